@@ -1,0 +1,1 @@
+"""The staged pipeline: nuScenes tables -> MCAP -> Arrow feature cache -> trainer -> evaluation."""
