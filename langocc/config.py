@@ -1,0 +1,262 @@
+"""Typed experiment configuration, loaded from YAML (``configs/{paper,cpu,tiny}.yaml``).
+
+Every field has a docstring-comment; unknown keys and wrong types are a :class:`~langocc.errors.ConfigError`
+that names the key. A YAML file may ``inherit: <preset or path>`` and override any subset of fields.
+Sections are owned by the code that uses them: ``grid``/``model``/``render``/``loss`` (langocc/),
+``data``/``train`` (pipeline/train/).
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+
+from langocc.errors import ConfigError
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+@dataclass
+class GridConfig:
+    """The voxel grid in the ego frame of the keyframe (Occ3D: [-40,-40,-1,40,40,5.4], 200x200x16)."""
+
+    bounds: tuple[float, float, float, float, float, float] = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
+    """[x_min, y_min, z_min, x_max, y_max, z_max] in metres."""
+    shape: tuple[int, int, int] = (200, 200, 16)
+    """(X, Y, Z) voxels."""
+
+    @property
+    def voxel_size(self) -> tuple[float, float, float]:
+        b, s = self.bounds, self.shape
+        return tuple((b[i + 3] - b[i]) / s[i] for i in range(3))  # type: ignore[return-value]
+
+
+@dataclass
+class ModelConfig:
+    """Image backbone, neck, 2D-to-3D lifting, 3D decoder and heads."""
+
+    backbone: str = "resnet50"
+    """torchvision model name (resnet50 as in the paper; resnet18 for CPU)."""
+    pretrained: bool = True
+    """ImageNet init when torchvision weights are available locally; random otherwise (a warning is logged)."""
+    image_size: tuple[int, int] = (256, 704)
+    """(H, W) network input."""
+    neck_channels: int = 256
+    """FPN-style neck output channels."""
+    feature_stride: int = 16
+    """Stride of the lifted image features."""
+    depth_bins: tuple[float, float, float] = (1.0, 45.0, 0.5)
+    """(min, max, step) metres of the LSS depth distribution (88 bins in the paper)."""
+    lift_channels: int = 32
+    """Context channels lifted per depth bin (C of V_f)."""
+    decoder_channels: tuple[int, ...] = (32, 64, 128)
+    """3D CNN decoder stage widths."""
+    decoder_out: int = 256
+    """3D decoder output channels."""
+    head_hidden: int = 256
+    """Hidden width of the density and language MLP heads."""
+    head_layers: int = 3
+    """Hidden layers per head."""
+    feature_dim: int = 512
+    """L (or L' with a reducer): language feature size; set from the cache / reducer at train time."""
+    rgb_head: bool = False
+    """Geometry baseline: replace the language head by an RGB head (spherical harmonics)."""
+    sh_degree: int = 2
+    """Spherical-harmonics degree of the RGB head."""
+
+
+@dataclass
+class RenderConfig:
+    """Ray sampling and volume rendering."""
+
+    near: float = 0.05
+    far: float = 40.0
+    n_samples: int = 100
+    """Samples per ray."""
+    stratified: bool = True
+    """Jitter sample positions during training."""
+    importance_samples: int = 0
+    """Extra importance-resampled points per ray (0 = off)."""
+    fast: bool = True
+    """Use the fast renderer (False: the dense reference)."""
+
+
+@dataclass
+class LossConfig:
+    """Feature distillation loss."""
+
+    name: str = "cos_guided_mse"
+    """cos_guided_mse | mse | cosine | rgb_mse."""
+    weight: float = 1.0
+
+
+@dataclass
+class DataConfig:
+    """What the trainer reads from the cache and how rays are drawn."""
+
+    horizon: int = 12
+    """Temporal rendering horizon H: keyframes t-H..t+H (clamped at scene ends)."""
+    rays_per_sample: int = 8192
+    """Rays per training sample, spread at random over all frames in the horizon."""
+    ray_source: str = "lidar"
+    """lidar (LiDAR-projected pixels, as the paper's code) | grid (camera pixel grid)."""
+    shuffle_buffer: int = 16
+    """Cross-scene shuffle buffer size in samples."""
+    num_input_frames: int = 1
+    """Frames fed to the encoder (1 = current only)."""
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation and bookkeeping."""
+
+    epochs: int = 18
+    max_steps: Optional[int] = None
+    """Stop after this many steps (overrides epochs when set)."""
+    max_minutes: Optional[float] = None
+    """Stop after this wall-clock budget."""
+    batch_size: int = 4
+    lr: float = 1e-4
+    weight_decay: float = 1e-2
+    warmup_steps: int = 200
+    min_lr: float = 1e-6
+    grad_clip: float = 5.0
+    ema: bool = False
+    ema_decay: float = 0.999
+    amp: bool = True
+    """Mixed precision on CUDA (ignored on CPU)."""
+    seed: int = 0
+    checkpoint_every: int = 500
+    log_every: int = 10
+    num_threads: Optional[int] = None
+    """torch CPU threads (None = torch default)."""
+
+
+@dataclass
+class ExperimentConfig:
+    """The whole training configuration (one YAML file)."""
+
+    name: str = "paper"
+    grid: GridConfig = field(default_factory=GridConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check ``value`` against the annotation ``tp`` (dataclass, tuple, Optional, scalar)."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
+        return _from_dict(tp, value, where)
+    if origin is typing.Union:
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(value, args[0], where)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], where) for v in value)
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, where) for v, a in zip(value, args))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _from_dict(cls: type, data: dict, where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(names))})")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def _merge(base: dict, override: dict) -> dict:
+    out = dict(base)
+    for k, v in override.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_yaml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: invalid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    parent = data.pop("inherit", None)
+    if parent is not None:
+        data = _merge(_read_yaml(resolve_config_path(str(parent), relative_to=path.parent)), data)
+    return data
+
+
+def resolve_config_path(name_or_path: str, relative_to: Optional[Path] = None) -> Path:
+    """A preset name (``paper``, ``cpu``, ``tiny``) or a path to a YAML file."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml"):
+        if not p.is_absolute() and relative_to is not None and not p.exists():
+            p = relative_to / p
+        return p
+    preset = CONFIG_DIR / f"{name_or_path}.yaml"
+    if not preset.is_file():
+        known = ", ".join(sorted(q.stem for q in CONFIG_DIR.glob("*.yaml")))
+        raise ConfigError(f"unknown config preset {name_or_path!r} (presets: {known}; or give a .yaml path)")
+    return preset
+
+
+def load_config(name_or_path: str, overrides: Optional[dict] = None) -> ExperimentConfig:
+    """Load a preset or YAML file (with ``inherit``), apply nested ``overrides``, and type-check every key."""
+    path = resolve_config_path(name_or_path)
+    data = _read_yaml(path)
+    if overrides:
+        data = _merge(data, overrides)
+    return _from_dict(ExperimentConfig, data, where=path.name)
+
+
+def config_to_dict(cfg: ExperimentConfig) -> dict:
+    """Plain nested dict (tuples as lists), suitable for YAML / JSON / checkpoints."""
+
+    def conv(x):
+        if isinstance(x, tuple):
+            return [conv(v) for v in x]
+        if isinstance(x, dict):
+            return {k: conv(v) for k, v in x.items()}
+        return x
+
+    return conv(dataclasses.asdict(cfg))
+
+
+def config_from_dict(data: dict) -> ExperimentConfig:
+    """Inverse of :func:`config_to_dict` (used when resuming from a checkpoint)."""
+    return _from_dict(ExperimentConfig, data, where="checkpoint config")

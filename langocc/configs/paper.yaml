@@ -1,0 +1,18 @@
+# The paper's configuration (LangOcc, 3DV 2025): 256x704 input, ResNet-50, 200x200x16 grid, horizon 12.
+name: paper
+grid: {bounds: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], shape: [200, 200, 16]}
+model:
+  backbone: resnet50
+  image_size: [256, 704]
+  neck_channels: 256
+  feature_stride: 16
+  depth_bins: [1.0, 45.0, 0.5]
+  lift_channels: 32
+  decoder_channels: [32, 64, 128]
+  decoder_out: 256
+  head_hidden: 256
+  head_layers: 3
+render: {near: 0.05, far: 40.0, n_samples: 100, stratified: true}
+loss: {name: cos_guided_mse}
+data: {horizon: 12, rays_per_sample: 8192, ray_source: lidar}
+train: {epochs: 18, batch_size: 4, lr: 1.0e-4, weight_decay: 1.0e-2, warmup_steps: 200, grad_clip: 5.0, ema: true}
