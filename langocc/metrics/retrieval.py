@@ -1,0 +1,153 @@
+"""POP-3D open-vocabulary retrieval metrics (average precision per query, mean over queries).
+
+Each benchmark sample is one LiDAR sweep, one text query and a binary label per LiDAR point. A method gives
+every point a score; per query
+
+* ``score = (cos(f_point, t_query) + 1) / 2`` (:func:`similarity_to_score`),
+* ``AP = sum_k (R_k - R_{k-1}) P_k`` over the score-sorted points (``sklearn.metrics.average_precision_score``),
+
+computed twice: over the points inside the voxel grid ("mAP", as LangOcc restricts POP-3D's benchmark) and over
+the points that are inside the grid and visible in a camera (``matching_points``; "mAP (v)").
+``mAP = mean`` of the per-query APs; queries with no positive point among the scored points have no AP
+(nan) and are left out of the mean (their count is reported).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+from sklearn.metrics import average_precision_score
+
+
+def similarity_to_score(cos: np.ndarray) -> np.ndarray:
+    """Map a cosine similarity in [-1, 1] to a retrieval score in [0, 1]: ``(cos + 1) / 2``."""
+    return (np.asarray(cos, dtype=np.float64) + 1.0) / 2.0
+
+
+def points_in_grid(points: np.ndarray, bounds: Sequence[float]) -> np.ndarray:
+    """Boolean ``(N,)``: ``bounds[:3] <= p < bounds[3:]`` per axis for ``(N, 3)`` points in the grid's frame."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be (N, 3), got {points.shape}")
+    lo = np.asarray(bounds[:3], dtype=np.float64)
+    hi = np.asarray(bounds[3:6], dtype=np.float64)
+    return np.all((points[:, :3] >= lo) & (points[:, :3] < hi), axis=1)
+
+
+def average_precision(labels: np.ndarray, scores: np.ndarray) -> float:
+    """Average precision of ``scores`` (N,) for binary ``labels`` (N,) via sklearn; nan if no positive label."""
+    labels = np.asarray(labels).astype(bool).ravel()
+    scores = np.asarray(scores, dtype=np.float64).ravel()
+    if labels.shape != scores.shape:
+        raise ValueError(f"labels {labels.shape} and scores {scores.shape} differ in length")
+    if not labels.any():
+        return float("nan")
+    return float(average_precision_score(labels, scores))
+
+
+@dataclass
+class QueryAP:
+    """AP of one benchmark sample (one query on one LiDAR sweep)."""
+
+    token: str
+    query: str
+    split: str
+    ap: float
+    """AP over in-grid points (nan when none of them is positive)."""
+    ap_visible: float
+    """AP over in-grid points visible in a camera (nan when none of them is positive)."""
+    n_points: int
+    n_in_grid: int
+    n_visible: int
+    n_positive_in_grid: int
+    n_positive_visible: int
+
+
+def query_ap(
+    labels: np.ndarray,
+    scores: np.ndarray,
+    in_grid: np.ndarray,
+    visible_idx: Optional[np.ndarray],
+    token: str = "",
+    query: str = "",
+    split: str = "",
+) -> QueryAP:
+    """Both APs of one sample.
+
+    Args:
+        labels: ``(N,)`` binary label per LiDAR point.
+        scores: ``(N,)`` score per point (higher = more likely the query).
+        in_grid: ``(N,)`` bool, point inside the voxel grid.
+        visible_idx: indices of the points visible in at least one camera (POP-3D ``matching_points``);
+            None = all points count as visible.
+    """
+    labels = np.asarray(labels).astype(bool).ravel()
+    scores = np.asarray(scores, dtype=np.float64).ravel()
+    in_grid = np.asarray(in_grid, dtype=bool).ravel()
+    n = labels.shape[0]
+    if scores.shape[0] != n or in_grid.shape[0] != n:
+        raise ValueError(f"labels ({n}), scores ({scores.shape[0]}) and in_grid ({in_grid.shape[0]}) differ in length")
+    visible = np.ones(n, dtype=bool)
+    if visible_idx is not None:
+        visible_idx = np.asarray(visible_idx, dtype=np.int64).ravel()
+        if visible_idx.size and (visible_idx.min() < 0 or visible_idx.max() >= n):
+            raise ValueError(f"visible point index out of range [0, {n})")
+        visible = np.zeros(n, dtype=bool)
+        visible[visible_idx] = True
+    vis = visible & in_grid
+    return QueryAP(
+        token=token,
+        query=query,
+        split=split,
+        ap=average_precision(labels[in_grid], scores[in_grid]),
+        ap_visible=average_precision(labels[vis], scores[vis]),
+        n_points=int(n),
+        n_in_grid=int(in_grid.sum()),
+        n_visible=int(vis.sum()),
+        n_positive_in_grid=int((labels & in_grid).sum()),
+        n_positive_visible=int((labels & vis).sum()),
+    )
+
+
+def mean_average_precision(aps: Sequence[float]) -> float:
+    """Mean of the finite APs (nan entries left out); nan if there is none."""
+    a = np.asarray(list(aps), dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else float("nan")
+
+
+@dataclass
+class RetrievalScores:
+    """mAP over all in-grid points and over visible points, plus every query's APs."""
+
+    map: float
+    map_visible: float
+    n_queries: int
+    n_without_positive: int
+    """Queries with no positive in-grid point (left out of mAP)."""
+    per_query: list[QueryAP]
+
+    def to_dict(self) -> dict:
+        def f(x):
+            return None if isinstance(x, float) and np.isnan(x) else x
+
+        return {
+            "map": f(self.map),
+            "map_visible": f(self.map_visible),
+            "n_queries": self.n_queries,
+            "n_without_positive": self.n_without_positive,
+            "per_query": [{k: f(v) for k, v in asdict(q).items()} for q in self.per_query],
+        }
+
+
+def retrieval_scores(per_query: Sequence[QueryAP]) -> RetrievalScores:
+    """Aggregate per-query APs into mAP and mAP (v)."""
+    per_query = list(per_query)
+    return RetrievalScores(
+        map=mean_average_precision([q.ap for q in per_query]),
+        map_visible=mean_average_precision([q.ap_visible for q in per_query]),
+        n_queries=len(per_query),
+        n_without_positive=sum(1 for q in per_query if not np.isfinite(q.ap)),
+        per_query=per_query,
+    )
