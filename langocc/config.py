@@ -83,6 +83,10 @@ class RenderConfig:
     """Extra importance-resampled points per ray (0 = off)."""
     fast: bool = True
     """Use the fast renderer (False: the dense reference)."""
+    density_scale: float = 1.0
+    """sigma = density_scale * density (1.0: the sigmoid density used directly as sigma, as in the anchor)."""
+    early_stop_eps: float = 1e-5
+    """Fast renderer: skip feature lookups once the transmittance is <= this (0 = exact reference)."""
 
 
 @dataclass

@@ -1,0 +1,141 @@
+"""Fast volume renderer: the same function as :func:`render_rays_reference`, with far less work.
+
+How it differs (and why the result is the same):
+
+1. Samples outside the grid bounds have density exactly 0 (so weight exactly 0); they are dropped before any
+   lookup.
+2. The density (1 channel) is looked up at the remaining samples and the weights ``w_i`` are computed densely
+   per ray, exactly as in the reference (cheap: R x S scalars), so the rendered depth and opacity are identical.
+3. Features (C channels, the expensive part) are looked up only at samples whose transmittance ``T_i`` is still
+   above ``early_stop_eps`` (early ray termination). The dropped samples have ``w_i < T_i <= eps`` and carry
+   at most ``(T_final_at_stop) * max|psi|`` of the rendered feature, so values and gradients differ from the
+   reference by at most ``eps * max|psi|`` (default eps 1e-5; ``early_stop_eps=0`` gives the exact reference).
+4. Feature lookup, weighting and the sum along each ray are fused: ``F_r = sum_{i in r} sum_c (w_i b_ic)
+   V[idx_ic]`` with trilinear corner weights ``b_ic`` and voxel rows ``V[idx]`` of the channels-last
+   volume [X*Y*Z, C]. :class:`WeightedVoxelSum` computes it in chunks with ``index_add_`` and never
+   materialises the (R, S, C) sample features; its backward scatters ``grad_F`` into the voxels and
+   computes the gradient of each coefficient ``w_i b_ic`` as a dot product, again in chunks.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from langocc.config import GridConfig
+from langocc.rendering.reference import check_render_inputs, weights_from_density
+from langocc.rendering.result import RenderResult
+from langocc.rendering.sampling import inside_grid, sample_along_rays, trilinear_corners
+
+__all__ = ["render_rays", "WeightedVoxelSum", "weighted_voxel_sum"]
+
+_CHUNK_ROWS = 1 << 16
+
+
+class WeightedVoxelSum(torch.autograd.Function):
+    """``out[r] = sum_{e: ray[e] = r} coef[e] * voxels[vox[e]]`` (R, C) for E entries (a sparse (R x V) @ (V x C)).
+
+    Inputs: coef (E,) float (differentiable), ray_index (E,) int64, voxel_index (E,) int64, voxels (V, C)
+    (differentiable), n_rays. Backward: ``grad_voxels = A^T grad_out`` (index_add), ``grad_coef[e] =
+    <grad_out[ray[e]], voxels[vox[e]]>``. Memory: (chunk, C) temporaries only.
+    """
+
+    @staticmethod
+    def forward(ctx, coef, ray_index, voxel_index, voxels, n_rays):
+        out = voxels.new_zeros((n_rays, voxels.shape[1]))
+        for s in range(0, coef.shape[0], _CHUNK_ROWS):
+            sl = slice(s, s + _CHUNK_ROWS)
+            out.index_add_(0, ray_index[sl], voxels.index_select(0, voxel_index[sl]) * coef[sl, None])
+        ctx.save_for_backward(coef, ray_index, voxel_index, voxels)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        coef, ray_index, voxel_index, voxels = ctx.saved_tensors
+        grad_coef = grad_vox = None
+        need_coef, need_vox = ctx.needs_input_grad[0], ctx.needs_input_grad[3]
+        if need_vox:
+            grad_vox = torch.zeros_like(voxels)
+        if need_coef:
+            grad_coef = torch.empty_like(coef)
+        grad_out = grad_out.contiguous()
+        for s in range(0, coef.shape[0], _CHUNK_ROWS):
+            sl = slice(s, s + _CHUNK_ROWS)
+            g_rows = grad_out.index_select(0, ray_index[sl])  # (chunk, C)
+            if need_vox:
+                grad_vox.index_add_(0, voxel_index[sl], g_rows * coef[sl, None])
+            if need_coef:
+                grad_coef[sl] = (g_rows * voxels.index_select(0, voxel_index[sl])).sum(dim=1)
+        return grad_coef, None, None, grad_vox, None
+
+
+def weighted_voxel_sum(coef, ray_index, voxel_index, voxels, n_rays: int) -> torch.Tensor:
+    """Functional form of :class:`WeightedVoxelSum`."""
+    return WeightedVoxelSum.apply(coef, ray_index, voxel_index, voxels, n_rays)
+
+
+def render_rays(
+    density: torch.Tensor,
+    features: torch.Tensor,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    grid: GridConfig,
+    near: float,
+    far: float,
+    n_samples: int,
+    stratified: bool = False,
+    generator: Optional[torch.Generator] = None,
+    density_scale: float = 1.0,
+    early_stop_eps: float = 1e-5,
+    return_weights: bool = True,
+) -> RenderResult:
+    """Volume-render voxel features along rays (fast path; same arguments and result as
+    :func:`~langocc.rendering.reference.render_rays_reference`).
+
+    ``w_i = T_i (1 - exp(-sigma_i delta_i))``, ``T_i = exp(-sum_{j<i} sigma_j delta_j)``, rendered feature
+    ``sum_i w_i psi_i``, depth ``sum_i w_i t_i``, opacity ``sum_i w_i``; ``sigma_i = density_scale * density``.
+    ``early_stop_eps``: skip feature lookups once ``T_i <= eps`` (see module docstring). Gradients flow to
+    ``density`` and ``features``. ``features`` stored channels-last (``features.permute(1, 2, 3, 0)``
+    contiguous, as :class:`~langocc.model.LangOccNet` returns it) avoids one copy of the volume.
+    """
+    check_render_inputs(density, features, origins, directions, grid)
+    R = origins.shape[0]
+    C = features.shape[0]
+    V = density.numel()
+    dtype = density.dtype
+    t, delta = sample_along_rays(R, near, far, n_samples, stratified, generator, origins.device, dtype)
+    with torch.no_grad():
+        points = origins[:, None, :].to(dtype) + t[..., None] * directions[:, None, :].to(dtype)  # (R, S, 3)
+        inside = inside_grid(points, grid)
+        flat_in = inside.reshape(-1).nonzero().squeeze(1)  # (P_in,) into R*S, ray-major order
+        corner_idx, corner_w = trilinear_corners(points.reshape(-1, 3)[flat_in], grid)  # (P_in, 8)
+    # 1-2: density at in-grid samples, dense weights
+    dens_in = (density.reshape(V)[corner_idx] * corner_w).sum(dim=1)  # (P_in,)
+    sigma = torch.zeros(R * n_samples, dtype=dtype, device=density.device)
+    sigma = sigma.index_put((flat_in,), density_scale * dens_in).view(R, n_samples)
+    weights, transmittance = weights_from_density(sigma, delta)
+    # 3: early termination -> the samples whose features are looked up
+    with torch.no_grad():
+        alive = transmittance.reshape(-1)[flat_in] > early_stop_eps
+        keep = alive.nonzero().squeeze(1)  # into flat_in
+        flat_keep = flat_in[keep]
+        ray_index = torch.div(flat_keep, n_samples, rounding_mode="floor")
+    # 4: fused trilinear lookup + weighting + sum along rays
+    coef = weights.reshape(-1)[flat_keep][:, None] * corner_w[keep]  # (P, 8)
+    voxels = features.permute(1, 2, 3, 0).reshape(V, C)
+    rendered = weighted_voxel_sum(
+        coef.reshape(-1),
+        ray_index.repeat_interleave(8),
+        corner_idx[keep].reshape(-1),
+        voxels,
+        R,
+    )
+    return RenderResult(
+        features=rendered,
+        depth=(weights * t).sum(dim=-1),
+        opacity=weights.sum(dim=-1),
+        weights=weights if return_weights else None,
+        t=t if return_weights else None,
+        n_feature_samples=int(flat_keep.numel()),
+    )
