@@ -1,0 +1,215 @@
+"""One training sample: the keyframe's cameras as model input, plus rays drawn over the temporal window.
+
+A sample for keyframe t0 of a scene holds
+
+* the model input: the 6 camera images of t0 (resized to the model's input size), their intrinsics ``K`` at that
+  size and ``T_ego0_cam`` = inv(T_world_ego(t0 LiDAR)) @ T_world_ego(t_cam) @ T_ego_cam;
+* ``rays_per_sample`` rays spread at random over every camera of every frame t0-H..t0+H (offsets beyond the
+  scene's ends clamped to its first / last keyframe, so the end frames count more than once), each expressed in
+  ego(t0) through cam(t) -> ego(t) -> world -> ego(t0) (:func:`langocc.rendering.rays.camera_to_reference`),
+  with its teacher target feature.
+
+Two ray sources (``DataConfig.ray_source``):
+
+* ``lidar`` -- the cache's LiDAR-projected pixels (``ray_uv``) with their stored features (``ray_features``), drawn
+  uniformly from the union of all rays in the window (what the paper's code does). Each ray also knows its LiDAR
+  distance (``ray_distance``, metres along the ray), used by tests and diagnostics only, never by the loss.
+* ``grid`` -- pixel centres drawn uniformly over (frame, camera, pixel) of the camera images, targets bilinearly
+  sampled from the stored feature map (``features_at``); no LiDAR needed, ``ray_distance`` is NaN.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from langocc.errors import DataError
+from langocc.geometry import scale_intrinsics
+from langocc.rendering.rays import camera_to_reference, rays_from_pixels
+
+from .stream import SampleKey
+
+RAY_SOURCES = ("lidar", "grid")
+
+
+@dataclass
+class TrainSample:
+    """Everything one training sample needs, in numpy (converted to torch by :func:`collate`).
+
+    Shapes: N cameras, (H, W) model input size, R rays, L target dim.
+    """
+
+    key: SampleKey
+    sample_token: str
+    images: np.ndarray  # (N, H, W, 3) uint8 RGB at the model input size
+    K: np.ndarray  # (N, 3, 3) float32 intrinsics at the model input size
+    T_ego0_cam: np.ndarray  # (N, 4, 4) float32 camera -> ego(t0)
+    origins: np.ndarray  # (R, 3) float32 ray origins in ego(t0)
+    directions: np.ndarray  # (R, 3) float32 unit directions in ego(t0)
+    targets: np.ndarray  # (R, L) float16 teacher features
+    ray_offset: np.ndarray  # (R,) int16 frame offset in -H..H each ray was drawn from (before clamping)
+    ray_distance: np.ndarray  # (R,) float32 LiDAR distance along the ray (NaN for grid rays)
+
+    @property
+    def n_rays(self) -> int:
+        return int(self.origins.shape[0])
+
+
+@dataclass
+class Batch:
+    """A collated batch (torch tensors; B samples of N cameras and R rays each)."""
+
+    images: torch.Tensor  # (B, N, 3, H, W) float32 in [0, 1]
+    K: torch.Tensor  # (B, N, 3, 3) float32
+    T_ego_cam: torch.Tensor  # (B, N, 4, 4) float32, camera -> ego(t0)
+    origins: torch.Tensor  # (B, R, 3)
+    directions: torch.Tensor  # (B, R, 3)
+    targets: torch.Tensor  # (B, R, L) float32
+    sample_tokens: list[str]
+    keys: list[SampleKey]
+
+    def to(self, device: torch.device) -> "Batch":
+        move = lambda t: t.to(device, non_blocking=True)  # noqa: E731
+        return Batch(move(self.images), move(self.K), move(self.T_ego_cam), move(self.origins),
+                     move(self.directions), move(self.targets), self.sample_tokens, self.keys)
+
+    @property
+    def n_rays(self) -> int:
+        return int(self.origins.shape[0] * self.origins.shape[1])
+
+
+def model_inputs(keyframe, image_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The keyframe's cameras as network input: images (N, H, W, 3) uint8 resized to ``image_size`` = (H, W)
+    (cv2 INTER_AREA), K (N, 3, 3) rescaled to that size (pixel-centre convention,
+    :func:`langocc.geometry.scale_intrinsics`), and T_ego0_cam (N, 4, 4)."""
+    H, W = image_size
+    images, Ks, Ts = [], [], []
+    for cam in keyframe.cameras:
+        img = np.asarray(cam.image)
+        h, w = img.shape[:2]
+        if (h, w) != (H, W):
+            img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if H < h else cv2.INTER_LINEAR)
+            K = scale_intrinsics(cam.K, W / w, H / h)
+        else:
+            K = np.asarray(cam.K, dtype=np.float64)
+        images.append(img)
+        Ks.append(K)
+        Ts.append(camera_to_reference(keyframe.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam))
+    return (np.stack(images).astype(np.uint8), np.stack(Ks).astype(np.float32), np.stack(Ts).astype(np.float32))
+
+
+def _split_counts(total_per_slot: np.ndarray, n_rays: int, rng: np.random.Generator) -> np.ndarray:
+    """Draw ``n_rays`` flat indices into the concatenation of slots of the given sizes.
+
+    Uniform over all entries without replacement when there are enough, with replacement otherwise.
+    """
+    total = int(total_per_slot.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.sort(rng.choice(total, size=n_rays, replace=total < n_rays))
+
+
+def draw_rays(
+    frames: Sequence,
+    center,
+    horizon: int,
+    n_rays: int,
+    source: str,
+    rng: np.random.Generator,
+) -> dict[str, np.ndarray]:
+    """Draw ``n_rays`` rays over the temporal window ``frames`` (2H+1 keyframes, clamped), in ego(``center``).
+
+    Returns a dict of origins (R, 3), directions (R, 3), targets (R, L), ray_offset (R,), ray_distance (R,).
+    The reference frame is ego at the centre keyframe's LiDAR time: T_ref_cam = inv(T_world_ego_lidar(t0)) @
+    T_world_ego(t_cam) @ T_ego_cam for each camera of each frame.
+    """
+    if source not in RAY_SOURCES:
+        raise ValueError(f"ray_source must be one of {RAY_SOURCES}, got {source!r}")
+    if len(frames) != 2 * horizon + 1:
+        raise ValueError(f"expected {2 * horizon + 1} frames for horizon {horizon}, got {len(frames)}")
+    slots = [(s, c) for s in range(len(frames)) for c in range(len(frames[s].cameras))]
+    if source == "lidar":
+        sizes = np.array([len(frames[s].cameras[c].ray_uv) for s, c in slots], dtype=np.int64)
+        flat = _split_counts(sizes, n_rays, rng)
+        if flat.size == 0:
+            raise DataError(f"sample {center.sample_token}: no LiDAR-projected rays in any camera of frames "
+                            f"t-{horizon}..t+{horizon} (use data.ray_source=grid?)")
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        slot_of = np.searchsorted(starts, flat, side="right") - 1
+    else:
+        slot_of = np.sort(rng.integers(len(slots), size=n_rays))
+    parts = {k: [] for k in ("origins", "directions", "targets", "ray_offset", "ray_distance")}
+    for si in np.unique(slot_of):
+        s, c = slots[si]
+        cam = frames[s].cameras[c]
+        sel = slot_of == si
+        if source == "lidar":
+            idx = flat[sel] - starts[si]
+            uv = np.asarray(cam.ray_uv, dtype=np.float64)[idx]
+            targets = np.asarray(cam.ray_features)[idx]
+            z_depth = np.asarray(cam.ray_depth, dtype=np.float64)[idx]
+        else:
+            h, w = np.asarray(cam.image).shape[:2]
+            m = int(sel.sum())
+            uv = np.stack([rng.integers(w, size=m), rng.integers(h, size=m)], axis=1).astype(np.float64)
+            targets = np.asarray(cam.features_at(uv.astype(np.float32)))
+            z_depth = np.full(m, np.nan)
+        T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
+        o, d, z_to_distance = rays_from_pixels(uv, cam.K, T_ref_cam)
+        parts["origins"].append(o)
+        parts["directions"].append(d)
+        parts["targets"].append(targets)
+        parts["ray_offset"].append(np.full(len(uv), s - horizon))
+        parts["ray_distance"].append(z_depth * z_to_distance)
+    out = {k: np.concatenate(v) for k, v in parts.items()}
+    perm = rng.permutation(len(out["origins"]))  # rays of one slot are not contiguous in the batch
+    return {
+        "origins": out["origins"][perm].astype(np.float32),
+        "directions": out["directions"][perm].astype(np.float32),
+        "targets": out["targets"][perm].astype(np.float16),
+        "ray_offset": out["ray_offset"][perm].astype(np.int16),
+        "ray_distance": out["ray_distance"][perm].astype(np.float32),
+    }
+
+
+def build_sample(
+    key: SampleKey,
+    frames: Sequence,
+    *,
+    horizon: int,
+    n_rays: int,
+    source: str,
+    image_size: tuple[int, int],
+    rng: np.random.Generator,
+    reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+) -> TrainSample:
+    """A :class:`TrainSample` for the centre keyframe of ``frames`` (a temporal window of length 2H+1).
+
+    ``reduce`` maps (R, L) teacher features to (R, L') (the reducer, applied on the fly when the cache is full-L).
+    """
+    center = frames[horizon]
+    images, K, T = model_inputs(center, image_size)
+    rays = draw_rays(frames, center, horizon, n_rays, source, rng)
+    targets = rays["targets"]
+    if reduce is not None:
+        targets = np.asarray(reduce(targets.astype(np.float32))).astype(np.float16)
+    if not np.isfinite(targets.astype(np.float32)).all():
+        raise DataError(f"sample {center.sample_token}: non-finite teacher features in the cache")
+    return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
+                       origins=rays["origins"], directions=rays["directions"], targets=targets,
+                       ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"])
+
+
+def collate(samples: Sequence[TrainSample]) -> Batch:
+    """Stack samples into a :class:`Batch` (images to float [0, 1] channels-first)."""
+    if not samples:
+        raise ValueError("collate needs at least one sample")
+    images = torch.from_numpy(np.stack([s.images for s in samples])).permute(0, 1, 4, 2, 3).float().div_(255.0)
+    stack = lambda name, dtype=torch.float32: torch.from_numpy(  # noqa: E731
+        np.stack([getattr(s, name) for s in samples])).to(dtype)
+    return Batch(images=images.contiguous(), K=stack("K"), T_ego_cam=stack("T_ego0_cam"), origins=stack("origins"),
+                 directions=stack("directions"), targets=stack("targets"),
+                 sample_tokens=[s.sample_token for s in samples], keys=[s.key for s in samples])

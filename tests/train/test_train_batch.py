@@ -1,0 +1,117 @@
+"""Training samples: rays cast at LiDAR-projected pixels land on the LiDAR points (current and adjacent frames),
+targets follow their rays, the window's frames are all used, grid rays sample the feature map."""
+import numpy as np
+import pytest
+from fake_cache import make_scene
+
+from langocc.errors import DataError
+from langocc.geometry import invert_transform, transform_points
+from langocc.pipeline.train.batch import build_sample, collate, draw_rays, model_inputs
+from langocc.pipeline.train.stream import SampleKey, temporal_windows
+
+
+def _windows(scene, H):
+    return dict(temporal_windows(scene.keyframes, H))
+
+
+def _world_point_of_ray(frames, ray_targets, ray_offset, H):
+    """Look up the world point of each ray by its (unique) target feature in the frame it came from."""
+    out = []
+    for tgt, off in zip(ray_targets, ray_offset):
+        for cam in frames[off + H].cameras:
+            hit = np.nonzero(np.all(np.abs(cam.ray_features.astype(np.float16) - tgt) == 0, axis=1))[0]
+            if hit.size:
+                out.append(cam.ray_world[hit[0]])
+                break
+        else:
+            raise AssertionError("ray target not found in its frame")
+    return np.array(out)
+
+
+@pytest.mark.parametrize("H", [0, 2])
+def test_lidar_rays_land_on_the_lidar_points_in_ego_t0(H):
+    scene = make_scene("geo", n_keyframes=6, seed=1)
+    t0 = 2
+    frames = _windows(scene, H)[t0]
+    center = frames[H]
+    rays = draw_rays(frames, center, H, 400, "lidar", np.random.default_rng(0))
+    pts = rays["origins"] + rays["directions"] * rays["ray_distance"][:, None]
+    world = _world_point_of_ray(frames, rays["targets"], rays["ray_offset"], H)
+    expected = transform_points(invert_transform(center.T_world_ego_lidar), world)
+    np.testing.assert_allclose(pts, expected, atol=2e-3)
+    np.testing.assert_allclose(np.linalg.norm(rays["directions"], axis=1), 1.0, atol=1e-5)
+    if H:
+        assert {-2, -1, 1, 2} <= set(rays["ray_offset"].tolist())  # adjacent frames really are used
+        assert np.abs(pts[rays["ray_offset"] != 0] - expected[rays["ray_offset"] != 0]).max() < 2e-3
+    else:
+        assert set(rays["ray_offset"].tolist()) == {0}
+
+
+def test_rays_spread_over_frames_and_cameras_and_clamp_at_scene_ends():
+    scene = make_scene("spread", n_keyframes=5, seed=2)
+    H = 3
+    frames = _windows(scene, H)[0]  # offsets -3..-1 clamp to keyframe 0
+    assert [f.index for f in frames] == [0, 0, 0, 0, 1, 2, 3]
+    rays = draw_rays(frames, frames[H], H, 3000, "lidar", np.random.default_rng(1))
+    counts = np.bincount(rays["ray_offset"] + H, minlength=2 * H + 1)
+    assert (counts > 0).all()
+    assert counts.sum() == 3000
+    assert rays["targets"].dtype == np.float16 and rays["targets"].shape == (3000, 8)
+
+
+def test_grid_rays_sample_the_feature_map():
+    scene = make_scene("grid", n_keyframes=3, seed=3)
+    frames = _windows(scene, 1)[1]
+    rays = draw_rays(frames, frames[1], 1, 500, "grid", np.random.default_rng(2))
+    assert np.isnan(rays["ray_distance"]).all()
+    assert set(rays["ray_offset"].tolist()) == {-1, 0, 1}
+    # every target is the bilinear feature of some integer pixel of a camera of the frame
+    cam = frames[1].cameras[0]
+    H, W = cam.image.shape[:2]
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    table = cam.features_at(np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float32)).astype(np.float16)
+    sel = rays["ray_offset"] == 0
+    hits = [(np.abs(table - t) == 0).all(axis=1).any() for t in rays["targets"][sel][:30]]
+    assert np.mean(hits) > 0.1  # (rays of camera 0 among those; fake maps are equal across cameras)
+
+
+def test_model_inputs_resize_and_scale_intrinsics():
+    scene = make_scene("in", n_keyframes=1, image_hw=(48, 80))
+    kf = scene.keyframes[0]
+    images, K, T = model_inputs(kf, (24, 40))
+    assert images.shape == (6, 24, 40, 3) and images.dtype == np.uint8
+    np.testing.assert_allclose(K[0, 0, 0], kf.cameras[0].K[0, 0] / 2, rtol=1e-6)
+    np.testing.assert_allclose(K[0, 0, 2], (kf.cameras[0].K[0, 2] + 0.5) / 2 - 0.5, rtol=1e-6)
+    # T_ego0_cam of camera 0 = inv(T_world_ego_lidar) T_world_ego(cam) T_ego_cam
+    c = kf.cameras[0]
+    np.testing.assert_allclose(T[0], invert_transform(kf.T_world_ego_lidar) @ c.T_world_ego @ c.T_ego_cam,
+                               atol=1e-6)
+
+
+def test_build_sample_and_collate_shapes_and_reducer():
+    scene = make_scene("b", n_keyframes=4, feature_dim=8)
+    w = _windows(scene, 1)
+    proj = np.random.default_rng(0).normal(size=(8, 3)).astype(np.float32)
+    samples = [build_sample(SampleKey("b", t), w[t], horizon=1, n_rays=64, source="lidar", image_size=(48, 80),
+                            rng=np.random.default_rng(t), reduce=lambda x: x @ proj) for t in (0, 3)]
+    batch = collate(samples)
+    assert batch.images.shape == (2, 6, 3, 48, 80) and float(batch.images.max()) <= 1.0
+    assert batch.targets.shape == (2, 64, 3)
+    assert batch.origins.shape == (2, 64, 3) and batch.T_ego_cam.shape == (2, 6, 4, 4)
+    assert batch.sample_tokens == ["b-kf0", "b-kf3"]
+    # same seed -> same rays (determinism of sample content, independent of stream order)
+    again = build_sample(SampleKey("b", 0), w[0], horizon=1, n_rays=64, source="lidar", image_size=(48, 80),
+                         rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(again.origins, samples[0].origins)
+
+
+def test_no_lidar_rays_is_a_data_error_naming_the_sample():
+    scene = make_scene("empty", n_keyframes=2, n_points=1)
+    for kf in scene.keyframes:
+        for cam in kf.cameras:
+            cam.ray_uv = cam.ray_uv[:0]
+            cam.ray_depth = cam.ray_depth[:0]
+            cam.ray_features = cam.ray_features[:0]
+    frames = _windows(scene, 0)[0]
+    with pytest.raises(DataError, match="empty-kf0"):
+        draw_rays(frames, frames[0], 0, 10, "lidar", np.random.default_rng(0))
