@@ -1,0 +1,463 @@
+"""The ingest stage: nuScenes tables (+ Occ3D, + synthetic labels) -> one MCAP per scene + manifest.json.
+
+For each selected scene (``--scenes``, then this shard's share):
+
+1. plan the scene from the tables (:mod:`langocc.pipeline.nuscenes.scenes`) and stat every input file
+   (a missing file is a DataError before anything is written);
+2. skip it when ``manifest.json`` already lists it with the same input fingerprint, schema and options and the
+   MCAP is on disk with the recorded size;
+3. otherwise write ``<scene>.mcap.tmp-<pid>`` in time order (file bytes read, checked and passed through),
+   ``os.replace`` it to ``<scene>.mcap`` and update the manifest atomically.
+
+A DataError in a scene removes that scene's temp file and stops the run; scenes written before stay listed.
+Shard assignment: ``int(sha1(scene_name)) % num_shards == shard_index`` (independent of the scene selection).
+"""
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+
+from langocc.errors import DataError
+from langocc.pipeline import mcap_writer
+from langocc.pipeline.mcap_writer import SceneMcapWriter
+from langocc.pipeline.nuscenes import files
+from langocc.pipeline.nuscenes.scenes import KeyframePlan, ScenePlan, SceneIndex, SensorSample, plan_scene
+from langocc.pipeline.nuscenes.splits import SplitResolver
+from langocc.pipeline.nuscenes.tables import NuScenesTables
+from langocc.pipeline.records import LIDAR_NAME
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "manifest.json"
+SYNTHETIC_DIR = "synthetic"
+INSTANCE_TABLE = os.path.join(SYNTHETIC_DIR, "instances.json")
+
+
+@dataclass
+class IngestConfig:
+    """Options of ``langocc ingest``."""
+
+    dataroot: str
+    """nuScenes dataroot (holds <version>/, samples/, sweeps/, lidarseg/)."""
+    version: str
+    """Table folder name, e.g. v1.0-trainval, v1.0-mini, v1.0-synth."""
+    out_dir: str
+    """Where <scene>.mcap and manifest.json go."""
+    occ3d_dir: Optional[str] = None
+    """Occ3D gts/ folder (<scene_name>/<sample_token>/labels.npz); None: no /occupancy/gt."""
+    scenes: Optional[list[str]] = None
+    """Scene names to ingest (default: all, in scene.json order)."""
+    sweeps: bool = False
+    """Also write the non-keyframe camera and LiDAR sample_data."""
+    num_shards: int = 1
+    shard_index: int = 0
+    compression: str = "lz4"
+    """MCAP chunk compression: none | lz4 | zstd."""
+    chunk_size: int = 4 * 1024 * 1024
+    """MCAP chunk size in bytes."""
+
+    def __post_init__(self) -> None:
+        if self.num_shards < 1 or not 0 <= self.shard_index < self.num_shards:
+            raise ValueError(f"need 0 <= shard_index < num_shards, got {self.shard_index} / {self.num_shards}")
+        if self.compression not in mcap_writer.COMPRESSIONS:
+            raise ValueError(f"compression must be one of {sorted(mcap_writer.COMPRESSIONS)}")
+
+
+@dataclass
+class SceneResult:
+    scene_name: str
+    status: str  # "written" | "skipped"
+    entry: dict
+
+
+@dataclass
+class IngestReport:
+    results: list[SceneResult] = field(default_factory=list)
+
+    @property
+    def written(self) -> list[str]:
+        return [r.scene_name for r in self.results if r.status == "written"]
+
+    @property
+    def skipped(self) -> list[str]:
+        return [r.scene_name for r in self.results if r.status == "skipped"]
+
+
+def shard_of(scene_name: str, num_shards: int) -> int:
+    """Deterministic shard of a scene: sha1 of its name modulo the shard count."""
+    return int(hashlib.sha1(scene_name.encode()).hexdigest(), 16) % num_shards
+
+
+# ---------------------------------------------------------------------------- inputs of one scene
+@dataclass
+class _SceneInputs:
+    """Absolute input paths of one scene, resolved and stat'ed before writing."""
+
+    plan: ScenePlan
+    split: str
+    instances: Optional[list[dict]]
+    instance_paths: dict[str, str]  # sample_data token -> synthetic instance file
+    lidarseg_paths: dict[str, str]  # sample_data token -> lidarseg .bin
+    occ_paths: dict[str, str]  # sample token -> labels.npz
+    stats: list[tuple[str, int, int]]  # (path relative to its root, size, mtime_ns)
+
+
+def _instance_path(dataroot: str, s: SensorSample) -> str:
+    """synthetic/instances/<channel>/<stem>.png|.bin beside the nuScenes sample file."""
+    base = os.path.basename(s.filename)
+    stem = base.split(".", 1)[0]
+    ext = ".png" if s.modality == "camera" else ".bin"
+    return os.path.join(dataroot, SYNTHETIC_DIR, "instances", s.channel, stem + ext)
+
+
+def _load_instance_table(dataroot: str) -> Optional[list[dict]]:
+    path = os.path.join(dataroot, INSTANCE_TABLE)
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            table = json.load(f)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DataError(f"malformed instance table {path}: {exc}") from None
+    if isinstance(table, dict) and isinstance(table.get("instances"), list):
+        table = table["instances"]
+    if isinstance(table, dict):
+        rows = []
+        for key, row in table.items():
+            if not isinstance(row, dict):
+                raise DataError(f"malformed instance table {path}: entry {key} is not an object")
+            rows.append({"id": int(key), **row} if "id" not in row else dict(row))
+        table = rows
+    if not isinstance(table, list) or not all(isinstance(r, dict) for r in table):
+        raise DataError(f"malformed instance table {path}: expected a list of objects or an id -> object map")
+    return table
+
+
+def _scene_instances(table: Optional[list[dict]], plan: ScenePlan) -> Optional[list[dict]]:
+    if table is None:
+        return None
+    keys = ("scene", "scene_name", "scene_token")
+    return [r for r in table if not any(k in r for k in keys) or any(r.get(k) in (plan.scene_name, plan.scene_token) for k in keys)]
+
+
+def _all_samples(plan: ScenePlan) -> list[SensorSample]:
+    return [s for kf in plan.keyframes for s in kf.sensors.values()] + list(plan.sweeps)
+
+
+# ---------------------------------------------------------------------------- the stage
+class Ingest:
+    """Runs the ingest stage for one config (construct, then :meth:`run`)."""
+
+    def __init__(self, cfg: IngestConfig):
+        self.cfg = cfg
+        self.tables = NuScenesTables(cfg.dataroot, cfg.version)
+        self.tables.validate()
+        self.index = SceneIndex(self.tables)
+        self.splits = SplitResolver(cfg.dataroot, cfg.version)
+        self.lidarseg = self.tables.lidarseg_by_sample_data()
+        self.instance_table = _load_instance_table(cfg.dataroot)
+        if cfg.occ3d_dir is not None and not os.path.isdir(cfg.occ3d_dir):
+            raise DataError(f"Occ3D folder {cfg.occ3d_dir} does not exist (expected <scene_name>/<sample_token>/labels.npz)")
+        self.layout = mcap_writer.layout()
+
+    def selected_scenes(self) -> list[dict]:
+        """Scenes of --scenes (or all), in scene.json order, restricted to this shard."""
+        by_name = self.tables.scene_by_name()
+        if self.cfg.scenes:
+            unknown = [n for n in self.cfg.scenes if n not in by_name]
+            if unknown:
+                raise DataError(f"unknown scene(s) {', '.join(unknown)}: not in {self.tables.table_path('scene')}")
+            wanted = set(self.cfg.scenes)
+            scenes = [r for r in self.tables.rows("scene") if r["name"] in wanted]
+        else:
+            scenes = list(self.tables.rows("scene"))
+        return [r for r in scenes if shard_of(r["name"], self.cfg.num_shards) == self.cfg.shard_index]
+
+    def run(self, on_scene: Optional[Callable[[SceneResult], None]] = None) -> IngestReport:
+        os.makedirs(self.cfg.out_dir, exist_ok=True)
+        report = IngestReport()
+        for scene in self.selected_scenes():
+            result = self.ingest_scene(scene)
+            report.results.append(result)
+            if on_scene is not None:
+                on_scene(result)
+        return report
+
+    # ------------------------------------------------------------ one scene
+    def _resolve_inputs(self, plan: ScenePlan) -> _SceneInputs:
+        root = self.tables.dataroot
+        synthetic = self.instance_table is not None
+        instance_paths, lidarseg_paths, occ_paths, stats = {}, {}, {}, []
+
+        def stat(path: str, rel_root: str, what: str) -> None:
+            try:
+                size, mtime = files.file_stat(path)
+            except DataError:
+                raise DataError(f"missing {what} {path}") from None
+            stats.append((os.path.relpath(path, rel_root), size, mtime))
+
+        keyframe_tokens = {s.sample_data_token for kf in plan.keyframes for s in kf.sensors.values()}
+        for s in _all_samples(plan):
+            stat(os.path.join(root, s.filename), root, f"file of sample_data {s.sample_data_token}:")
+            if synthetic:
+                p = _instance_path(root, s)
+                if s.sample_data_token in keyframe_tokens or os.path.isfile(p):  # sweeps: only when present
+                    stat(p, root, f"synthetic instance file of sample_data {s.sample_data_token}:")
+                    instance_paths[s.sample_data_token] = p
+            if s.channel == LIDAR_NAME and s.sample_data_token in keyframe_tokens and s.sample_data_token in self.lidarseg:
+                p = os.path.join(root, self.lidarseg[s.sample_data_token]["filename"])
+                stat(p, root, f"lidarseg file of sample_data {s.sample_data_token}:")
+                lidarseg_paths[s.sample_data_token] = p
+        if self.cfg.occ3d_dir is not None:
+            for kf in plan.keyframes:
+                p = os.path.join(self.cfg.occ3d_dir, plan.scene_name, kf.sample_token, "labels.npz")
+                stat(p, self.cfg.occ3d_dir, f"Occ3D labels of sample {kf.sample_token}:")
+                occ_paths[kf.sample_token] = p
+        return _SceneInputs(
+            plan=plan,
+            split=self.splits.split_of(plan.scene_name),
+            instances=_scene_instances(self.instance_table, plan),
+            instance_paths=instance_paths,
+            lidarseg_paths=lidarseg_paths,
+            occ_paths=occ_paths,
+            stats=stats,
+        )
+
+    def _description(self, inputs: _SceneInputs) -> dict:
+        """Everything the MCAP depends on except file contents: layout id, options, plan, split, instances."""
+        return {
+            "schema": self.layout["id"],
+            "version": self.cfg.version,
+            "sweeps": self.cfg.sweeps,
+            "occ3d": self.cfg.occ3d_dir is not None,
+            "compression": self.cfg.compression,
+            "chunk_size": self.cfg.chunk_size,
+            "plan": asdict(inputs.plan),
+            "split": inputs.split,
+            "instances": inputs.instances,
+        }
+
+    def ingest_scene(self, scene: dict) -> SceneResult:
+        plan = plan_scene(self.index, scene, sweeps=self.cfg.sweeps)
+        inputs = self._resolve_inputs(plan)
+        description = _canonical(self._description(inputs))
+        fingerprint = hashlib.sha256(description + _canonical(inputs.stats)).hexdigest()
+        out_name = f"{plan.scene_name}.mcap"
+        out_path = os.path.join(self.cfg.out_dir, out_name)
+
+        previous = read_manifest(self.cfg.out_dir).get("scenes", {}).get(plan.scene_name)
+        if (
+            previous is not None
+            and previous.get("input_fingerprint") == fingerprint
+            and previous.get("schema") == self.layout["id"]
+            and os.path.isfile(out_path)
+            and os.path.getsize(out_path) == previous.get("bytes")
+        ):
+            log.info("skip %s: finished and unchanged", plan.scene_name)
+            return SceneResult(plan.scene_name, "skipped", previous)
+
+        tmp_path = f"{out_path}.tmp-{os.getpid()}"
+        content_hash = hashlib.sha256(description)
+        try:
+            with open(tmp_path, "wb") as f:
+                writer = SceneMcapWriter(f, compression=self.cfg.compression, chunk_size=self.cfg.chunk_size)
+                self._write_scene(writer, inputs, content_hash)
+                writer.finish()
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp_path, out_path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(tmp_path)
+            raise
+        entry = {
+            "file": out_name,
+            "bytes": writer.n_bytes,
+            "sha256": writer.sha256,
+            "input_sha256": content_hash.hexdigest(),
+            "input_fingerprint": fingerprint,
+            "input_bytes": int(sum(s[1] for s in inputs.stats)),
+            "n_keyframes": len(plan.keyframes),
+            "n_messages": writer.n_messages,
+            "split": inputs.split,
+            "schema": self.layout["id"],
+            "scene_token": plan.scene_token,
+            "order": plan.order,
+            "sweeps": self.cfg.sweeps,
+            "occ3d": self.cfg.occ3d_dir is not None,
+        }
+        update_manifest(self.cfg.out_dir, plan.scene_name, entry, self.cfg.version)
+        log.info("wrote %s (%d keyframes, %.1f MB)", out_path, len(plan.keyframes), writer.n_bytes / 1e6)
+        return SceneResult(plan.scene_name, "written", entry)
+
+    def _write_scene(self, w: SceneMcapWriter, inputs: _SceneInputs, content_hash) -> None:
+        plan = inputs.plan
+        root = self.tables.dataroot
+        ego = self.layout["frames"]["ego"]
+        world = self.layout["frames"]["world"]
+
+        def read(reader, path, *args):
+            data = reader(path, *args)
+            content_hash.update(data if isinstance(data, bytes) else data[0])
+            return data
+
+        entries = [self._keyframe_entry(plan, kf, inputs) for kf in plan.keyframes]
+        has_occ = bool(inputs.occ_paths)
+        w.add_metadata(
+            "scene",
+            {
+                "schema": self.layout["id"],
+                "scene_token": plan.scene_token,
+                "scene_name": plan.scene_name,
+                "log_token": plan.log_token,
+                "location": plan.location,
+                "description": plan.description,
+                "split": inputs.split,
+                "n_keyframes": len(plan.keyframes),
+                "n_sweep_samples": len(plan.sweeps),
+                "dataroot_version": self.cfg.version,
+                "first_sample_token": plan.keyframes[0].sample_token,
+                "last_sample_token": plan.keyframes[-1].sample_token,
+                "sweeps": int(self.cfg.sweeps),
+                "has_occ": int(has_occ),
+            },
+        )
+        w.add_metadata("keyframes", {"json": json.dumps(entries, sort_keys=True)})
+        if inputs.instances is not None:
+            w.add_attachment("instances", json.dumps(inputs.instances, sort_keys=True).encode())
+
+        for event in _events(plan, has_occ):
+            t_us, kind, obj = event
+            if kind == "tf":
+                transforms = [(world, ego, obj[0].ego_translation, obj[0].ego_rotation_wxyz)]
+                transforms += [(ego, s.channel, s.sensor_translation, s.sensor_rotation_wxyz) for s in obj]
+                w.write_tf(t_us, transforms)
+            elif kind == "sensor":
+                s: SensorSample = obj
+                path = os.path.join(root, s.filename)
+                if s.modality == "camera":
+                    jpeg = read(files.read_jpeg, path)
+                    w.write_camera(s.channel, t_us, jpeg, s.camera_intrinsic, s.width, s.height)
+                    if s.sample_data_token in inputs.instance_paths:
+                        w.write_instance_image(s.channel, t_us, read(files.read_png, inputs.instance_paths[s.sample_data_token]))
+                else:
+                    pcd = read(files.read_lidar_bin, path)
+                    w.write_lidar(t_us, pcd)
+                    labels = {}
+                    n = len(pcd) // (4 * files.LIDAR_POINT_DIMS)
+                    if s.sample_data_token in inputs.lidarseg_paths:
+                        labels["lidarseg"] = _read_labels(read, inputs.lidarseg_paths[s.sample_data_token], n, np.uint8, "lidarseg labels")
+                    if s.sample_data_token in inputs.instance_paths:
+                        labels["instance"] = _read_labels(read, inputs.instance_paths[s.sample_data_token], n, np.uint16, "synthetic point instance ids")
+                    if labels:
+                        xyz = np.frombuffer(pcd, dtype=np.float32).reshape(n, files.LIDAR_POINT_DIMS)[:, :3]
+                        w.write_lidar_labels(t_us, xyz, labels)
+            elif kind == "occ":
+                kf: KeyframePlan = obj
+                _, arrays = read(files.read_occ3d, inputs.occ_paths[kf.sample_token])
+                w.write_occupancy(t_us, arrays)
+            elif kind == "sample":
+                w.write_sample(t_us, entries[obj.index])
+
+    def _keyframe_entry(self, plan: ScenePlan, kf: KeyframePlan, inputs: _SceneInputs) -> dict:
+        sensors = {}
+        for c, s in kf.sensors.items():
+            sensors[c] = {
+                "sample_data_token": s.sample_data_token,
+                "timestamp_us": s.timestamp_us,
+                "filename": s.filename,
+                "width": s.width,
+                "height": s.height,
+                "has_instance": s.sample_data_token in inputs.instance_paths,
+                "has_lidarseg": s.sample_data_token in inputs.lidarseg_paths,
+            }
+        lidar = kf.sensors.get(LIDAR_NAME)
+        return {
+            "scene_token": plan.scene_token,
+            "scene_name": plan.scene_name,
+            "sample_token": kf.sample_token,
+            "index": kf.index,
+            "timestamp_us": kf.timestamp_us,
+            "occ_timestamp_us": lidar.timestamp_us if lidar is not None else kf.timestamp_us,
+            "split": inputs.split,
+            "has_occ": kf.sample_token in inputs.occ_paths,
+            "sensors": sensors,
+        }
+
+
+def _read_labels(read, path: str, n: int, dtype, what: str) -> np.ndarray:
+    data = read(files.read_bytes, path, what)
+    labels = np.frombuffer(data, dtype=dtype)
+    if len(data) % np.dtype(dtype).itemsize or labels.shape[0] != n:
+        raise DataError(f"{what} {path} has {len(data)} bytes; expected {n} {np.dtype(dtype).name} (one per LiDAR point)")
+    return labels
+
+
+_KIND_ORDER = {"tf": 0, "sensor": 1, "occ": 2, "sample": 3}
+
+
+def _events(plan: ScenePlan, has_occ: bool) -> Iterator[tuple[int, str, object]]:
+    """Messages to write, time-ordered: per timestamp tf first, then sensors, occupancy, the sample record."""
+    samples = _all_samples(plan)
+    by_time: dict[int, list[SensorSample]] = {}
+    for s in samples:
+        by_time.setdefault(s.timestamp_us, []).append(s)
+    events: list[tuple[int, int, int, str, object]] = []
+    for t, group in by_time.items():
+        events.append((t, _KIND_ORDER["tf"], 0, "tf", group))
+    for i, s in enumerate(samples):
+        events.append((s.timestamp_us, _KIND_ORDER["sensor"], i, "sensor", s))
+    for kf in plan.keyframes:
+        lidar = kf.sensors.get(LIDAR_NAME)
+        if has_occ:
+            events.append((lidar.timestamp_us if lidar else kf.timestamp_us, _KIND_ORDER["occ"], kf.index, "occ", kf))
+        events.append((kf.timestamp_us, _KIND_ORDER["sample"], kf.index, "sample", kf))
+    events.sort(key=lambda e: e[:3])
+    for t, _, _, kind, obj in events:
+        yield t, kind, obj
+
+
+def _canonical(obj) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+
+
+# ---------------------------------------------------------------------------- manifest
+def read_manifest(out_dir: str) -> dict:
+    """The manifest of an MCAP folder ({} when there is none yet)."""
+    path = os.path.join(out_dir, MANIFEST)
+    if not os.path.isfile(path):
+        return {}
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DataError(f"malformed manifest {path}: {exc}; delete it to re-ingest") from None
+
+
+def update_manifest(out_dir: str, scene_name: str, entry: dict, version: str) -> None:
+    """Merge one scene's entry into manifest.json under a file lock (shards may share out_dir), atomically."""
+    path = os.path.join(out_dir, MANIFEST)
+    with open(os.path.join(out_dir, ".manifest.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            manifest = read_manifest(out_dir) or {}
+            scenes = dict(manifest.get("scenes", {}))
+            scenes[scene_name] = entry
+            ordered = dict(sorted(scenes.items(), key=lambda kv: (kv[1].get("order", 0), kv[0])))
+            manifest = {"schema": mcap_writer.LAYOUT_NAME, "dataroot_version": version, "scenes": ordered}
+            tmp = f"{path}.tmp-{os.getpid()}"
+            with open(tmp, "w") as f:
+                json.dump(manifest, f, indent=1, sort_keys=False)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)

@@ -1,0 +1,252 @@
+"""Write one scene's messages into an MCAP file with the Foxglove protobuf schemas (layout: mcap_topics.v1).
+
+:class:`SceneMcapWriter` owns the topic names, frame ids, field layouts and message types, all taken from
+``schemas/mcap_topics.v1.json`` (the reader loads the same file). Inputs are nuScenes values (metres,
+quaternions w, x, y, z, microseconds); log times are written as nanoseconds. Image and point payloads are passed
+through as bytes. The output stream is hashed as it is written (:attr:`SceneMcapWriter.sha256`).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import IO, Any, Optional, Sequence
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from foxglove_schemas_protobuf.VoxelGrid_pb2 import VoxelGrid
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from langocc.schemas import load_schema
+
+LAYOUT_NAME = "mcap_topics.v1"
+COMPRESSIONS = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+LIBRARY = "langocc ingest (mcap_topics.v1)"  # fixed header string: same input -> same bytes
+
+_NUMERIC = {
+    "UINT8": (PackedElementField.UINT8, np.uint8),
+    "UINT16": (PackedElementField.UINT16, np.uint16),
+    "FLOAT32": (PackedElementField.FLOAT32, np.float32),
+}
+
+
+def layout() -> dict[str, Any]:
+    """The topic layout both writer and reader use."""
+    return load_schema(LAYOUT_NAME)
+
+
+def topic_name(key: str, **fmt: str) -> str:
+    """Topic of a layout entry, e.g. ``topic_name("camera_image", camera="CAM_FRONT")`` -> "/CAM_FRONT/image"."""
+    return layout()["topics"][key]["topic"].format(**fmt)
+
+
+def stamp(t_us: int) -> Timestamp:
+    """protobuf Timestamp of integer microseconds."""
+    return Timestamp(seconds=t_us // 1_000_000, nanos=(t_us % 1_000_000) * 1000)
+
+
+class HashingStream:
+    """A write-only binary stream that forwards to ``raw`` and keeps a running sha256 and byte count."""
+
+    def __init__(self, raw: IO[bytes]):
+        self.raw = raw
+        self.hash = hashlib.sha256()
+        self.n_bytes = 0
+
+    def write(self, data) -> int:
+        self.raw.write(data)
+        self.hash.update(data)
+        self.n_bytes += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.n_bytes
+
+    def flush(self) -> None:
+        self.raw.flush()
+
+
+class SceneMcapWriter:
+    """Explicit lifecycle: construct (writes the header), ``write_*`` in time order, ``finish()`` (writes the index)."""
+
+    def __init__(self, raw: IO[bytes], compression: str = "lz4", chunk_size: int = 4 * 1024 * 1024):
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}")
+        self.layout = layout()
+        self.topics = self.layout["topics"]
+        self.frames = self.layout["frames"]
+        self.stream = HashingStream(raw)
+        self._writer = McapWriter(self.stream, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
+        self._writer.start(profile=self.layout["profile"], library=LIBRARY)
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[str, int] = {}
+        self._finished = False
+        self.n_messages = 0
+
+    # ------------------------------------------------------------ plumbing
+    def _channel(self, topic: str, key: str, message_class: Optional[type] = None) -> int:
+        if topic in self._channel_ids:
+            return self._channel_ids[topic]
+        spec = self.topics[key]
+        if spec["encoding"] == "protobuf":
+            name = message_class.DESCRIPTOR.full_name
+            assert name == spec["schema"], f"layout says {spec['schema']} for {key}, writer has {name}"
+            if name not in self._schema_ids:
+                fds = build_file_descriptor_set(message_class).SerializeToString()
+                self._schema_ids[name] = self._writer.register_schema(name=name, encoding="protobuf", data=fds)
+            schema_id = self._schema_ids[name]
+        else:
+            name = spec["schema"]
+            if name not in self._schema_ids:
+                data = json.dumps(self.layout["sample_json_schema"], sort_keys=True).encode()
+                self._schema_ids[name] = self._writer.register_schema(name=name, encoding=spec["schema_encoding"], data=data)
+            schema_id = self._schema_ids[name]
+        cid = self._writer.register_channel(topic=topic, message_encoding=spec["encoding"], schema_id=schema_id)
+        self._channel_ids[topic] = cid
+        return cid
+
+    def _write(self, key: str, topic: str, t_us: int, message: Any) -> None:
+        if isinstance(message, (bytes, bytearray)):
+            cid = self._channel(topic, key)
+            data = bytes(message)
+        else:
+            cid = self._channel(topic, key, type(message))
+            data = message.SerializeToString()
+        t_ns = int(t_us) * 1000
+        self._writer.add_message(channel_id=cid, log_time=t_ns, publish_time=t_ns, data=data, sequence=0)
+        self.n_messages += 1
+
+    # ------------------------------------------------------------ messages
+    def write_tf(self, t_us: int, transforms: Sequence[tuple[str, str, Sequence[float], Sequence[float]]]) -> None:
+        """One FrameTransforms at t: each entry (parent, child, translation xyz, rotation wxyz) is T_parent_child."""
+        msg = FrameTransforms()
+        for parent, child, t, q in transforms:
+            w, x, y, z = (float(v) for v in q)
+            msg.transforms.append(
+                FrameTransform(
+                    timestamp=stamp(t_us),
+                    parent_frame_id=parent,
+                    child_frame_id=child,
+                    translation=Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
+                    rotation=Quaternion(x=x, y=y, z=z, w=w),
+                )
+            )
+        self._write("tf", self.topics["tf"]["topic"], t_us, msg)
+
+    def write_camera(self, camera: str, t_us: int, jpeg: bytes, K: Sequence[Sequence[float]], width: int, height: int) -> None:
+        """camera_info (K, P = [K | 0], size, zero plumb_bob distortion) then the JPEG, both at t."""
+        info_spec = self.topics["camera_info"]
+        K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+        P = np.hstack([K, np.zeros((3, 1))])
+        info = CameraCalibration(
+            timestamp=stamp(t_us),
+            frame_id=info_spec["frame_id"].format(camera=camera),
+            width=int(width),
+            height=int(height),
+            distortion_model=info_spec["distortion_model"],
+            D=[0.0] * 5,
+            K=K.ravel().tolist(),
+            R=np.eye(3).ravel().tolist(),
+            P=P.ravel().tolist(),
+        )
+        self._write("camera_info", info_spec["topic"].format(camera=camera), t_us, info)
+        self._write_image("camera_image", camera, t_us, jpeg)
+
+    def write_instance_image(self, camera: str, t_us: int, png: bytes) -> None:
+        self._write_image("instance_image", camera, t_us, png)
+
+    def _write_image(self, key: str, camera: str, t_us: int, data: bytes) -> None:
+        spec = self.topics[key]
+        msg = CompressedImage(timestamp=stamp(t_us), frame_id=spec["frame_id"].format(camera=camera), data=data, format=spec["format"])
+        self._write(key, spec["topic"].format(camera=camera), t_us, msg)
+
+    def write_lidar(self, t_us: int, pcd_bin: bytes) -> None:
+        """The .pcd.bin bytes as a PointCloud in the LIDAR_TOP frame (fields from the layout)."""
+        spec = self.topics["lidar"]
+        fields = [PackedElementField(name=f["name"], offset=f["offset"], type=_NUMERIC[f["type"]][0]) for f in spec["fields"]]
+        msg = PointCloud(timestamp=stamp(t_us), frame_id=spec["frame_id"], pose=_identity_pose(), point_stride=spec["point_stride"], fields=fields, data=pcd_bin)
+        self._write("lidar", spec["topic"], t_us, msg)
+
+    def write_lidar_labels(self, t_us: int, xyz: np.ndarray, labels: dict[str, np.ndarray]) -> None:
+        """Per-point labels (``lidarseg`` uint8 and/or ``instance`` uint16) packed with x, y, z as a PointCloud."""
+        spec = self.topics["lidar_labels"]
+        n = xyz.shape[0]
+        columns = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], **labels}
+        present = [f for f in spec["fields"] if f["name"] in columns]
+        unknown = set(labels) - {f["name"] for f in spec["fields"]}
+        assert not unknown, f"labels {unknown} are not in the layout"
+        dtype = np.dtype([(f["name"], _NUMERIC[f["type"]][1]) for f in present])  # packed, little-endian
+        rec = np.empty(n, dtype=dtype.newbyteorder("<"))
+        for f in present:
+            col = columns[f["name"]]
+            assert col.shape == (n,), f"{f['name']} has shape {col.shape}, expected ({n},)"
+            rec[f["name"]] = col
+        fields = [PackedElementField(name=f["name"], offset=dtype.fields[f["name"]][1], type=_NUMERIC[f["type"]][0]) for f in present]
+        msg = PointCloud(timestamp=stamp(t_us), frame_id=spec["frame_id"], pose=_identity_pose(), point_stride=dtype.itemsize, fields=fields, data=rec.tobytes())
+        self._write("lidar_labels", spec["topic"], t_us, msg)
+
+    def write_occupancy(self, t_us: int, arrays: dict[str, np.ndarray]) -> None:
+        """Occ3D arrays ([x, y, z] uint8) as one VoxelGrid: interleaved fields, data order [z, y, x]."""
+        spec = self.topics["occupancy"]
+        X, Y, Z = spec["grid_shape"]
+        stacked = np.stack([arrays[f["name"]] for f in spec["fields"]], axis=-1)  # (X, Y, Z, F)
+        assert stacked.shape == (X, Y, Z, len(spec["fields"])), stacked.shape
+        data = np.ascontiguousarray(stacked.transpose(2, 1, 0, 3)).astype(np.uint8).tobytes()  # (Z, Y, X, F)
+        cs = spec["cell_stride"]
+        x0, y0, z0 = spec["grid_bounds"][:3]
+        s = float(spec["cell_size"])
+        msg = VoxelGrid(
+            timestamp=stamp(t_us),
+            frame_id=spec["frame_id"],
+            pose=Pose(position=Vector3(x=x0, y=y0, z=z0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+            row_count=Y,
+            column_count=X,
+            cell_size=Vector3(x=s, y=s, z=s),
+            slice_stride=X * Y * cs,
+            row_stride=X * cs,
+            cell_stride=cs,
+            fields=[PackedElementField(name=f["name"], offset=f["offset"], type=_NUMERIC[f["type"]][0]) for f in spec["fields"]],
+            data=data,
+        )
+        self._write("occupancy", spec["topic"], t_us, msg)
+
+    def write_sample(self, t_us: int, entry: dict) -> None:
+        """The keyframe entry as a JSON message on /sample."""
+        self._write("sample", self.topics["sample"]["topic"], t_us, json.dumps(entry, sort_keys=True).encode())
+
+    # ------------------------------------------------------------ records
+    def add_metadata(self, key: str, values: dict[str, str]) -> None:
+        self._writer.add_metadata(self.layout["metadata"][key]["name"], {k: str(v) for k, v in values.items()})
+
+    def add_attachment(self, key: str, data: bytes) -> None:
+        spec = self.layout["attachments"][key]
+        self._writer.add_attachment(create_time=0, log_time=0, name=spec["name"], media_type=spec["media_type"], data=data)
+
+    def finish(self) -> None:
+        """Write the summary and footer (idempotent)."""
+        if not self._finished:
+            self._writer.finish()
+            self.stream.flush()
+            self._finished = True
+
+    @property
+    def sha256(self) -> str:
+        return self.stream.hash.hexdigest()
+
+    @property
+    def n_bytes(self) -> int:
+        return self.stream.n_bytes
+
+
+def _identity_pose() -> Pose:
+    return Pose(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))

@@ -1,0 +1,98 @@
+"""Read the per-sample files of a dataroot as raw bytes, with cheap integrity checks (DataError naming the file).
+
+Nothing here decodes an image: JPEG / PNG bytes are checked by their markers and passed through unchanged.
+"""
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+
+import numpy as np
+
+from langocc.errors import DataError
+
+JPEG_SOI = b"\xff\xd8"
+JPEG_EOI = b"\xff\xd9"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_IEND = b"IEND\xaeB`\x82"
+LIDAR_POINT_DIMS = 5  # x, y, z, intensity, ring (float32)
+OCC3D_SHAPE = (200, 200, 16)
+OCC3D_KEYS = ("semantics", "mask_lidar", "mask_camera")
+
+
+def read_bytes(path: str, what: str) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise DataError(f"missing {what} {path}") from None
+    except OSError as exc:
+        raise DataError(f"cannot read {what} {path}: {exc}") from None
+
+
+def check_jpeg(data: bytes, path: str) -> None:
+    """A JPEG starts with SOI (FF D8) and ends with EOI (FF D9), trailing NUL padding allowed."""
+    if len(data) < 4 or not data.startswith(JPEG_SOI):
+        raise DataError(f"not a JPEG (no SOI marker): {path}")
+    if not data.rstrip(b"\x00").endswith(JPEG_EOI):
+        raise DataError(f"truncated JPEG (no EOI marker at the end): {path}")
+
+
+def read_jpeg(path: str) -> bytes:
+    data = read_bytes(path, "camera image")
+    check_jpeg(data, path)
+    return data
+
+
+def read_png(path: str) -> bytes:
+    """PNG bytes, checked by signature and final IEND chunk."""
+    data = read_bytes(path, "instance image")
+    if not data.startswith(PNG_SIGNATURE):
+        raise DataError(f"not a PNG (bad signature): {path}")
+    if not data.endswith(PNG_IEND):
+        raise DataError(f"truncated PNG (no IEND chunk at the end): {path}")
+    return data
+
+
+def read_lidar_bin(path: str) -> bytes:
+    """nuScenes .pcd.bin bytes: float32 (N, 5) x, y, z, intensity, ring."""
+    data = read_bytes(path, "LiDAR sweep")
+    if len(data) % (4 * LIDAR_POINT_DIMS):
+        raise DataError(f"truncated LiDAR sweep {path}: {len(data)} bytes is not a multiple of {4 * LIDAR_POINT_DIMS}")
+    return data
+
+
+def read_point_labels(path: str, n_points: int, dtype: np.dtype, what: str) -> np.ndarray:
+    """A flat per-point label file (lidarseg uint8 or instance uint16) of exactly n_points entries."""
+    data = read_bytes(path, what)
+    labels = np.frombuffer(data, dtype=dtype)
+    if len(data) % np.dtype(dtype).itemsize or labels.shape[0] != n_points:
+        raise DataError(f"{what} {path} has {len(data)} bytes; expected {n_points} {np.dtype(dtype).name} (one per LiDAR point)")
+    return labels
+
+
+def read_occ3d(path: str) -> tuple[bytes, dict[str, np.ndarray]]:
+    """Raw bytes and arrays (semantics, mask_lidar, mask_camera as uint8 (200, 200, 16)) of an Occ3D labels.npz."""
+    data = read_bytes(path, "Occ3D labels")
+    try:
+        with np.load(io.BytesIO(data)) as npz:
+            arrays = {k: np.asarray(npz[k]) for k in OCC3D_KEYS}
+    except KeyError as exc:
+        raise DataError(f"Occ3D labels {path} lack array {exc}") from None
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise DataError(f"malformed Occ3D labels {path}: {exc}") from None
+    for k, a in arrays.items():
+        if a.shape != OCC3D_SHAPE:
+            raise DataError(f"Occ3D labels {path}: {k} has shape {a.shape}, expected {OCC3D_SHAPE}")
+        arrays[k] = a.astype(np.uint8, copy=False)
+    return data, arrays
+
+
+def file_stat(path: str) -> tuple[int, int]:
+    """(size in bytes, mtime in ns) of a file; DataError when it is missing."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise DataError(f"missing file {path}") from None
+    return st.st_size, st.st_mtime_ns
