@@ -39,6 +39,8 @@ class GridConfig:
 class ModelConfig:
     """Image backbone, neck, 2D-to-3D lifting, 3D decoder and heads."""
 
+    encoder: str = "lss"
+    """2D-to-3D encoder from langocc.model.lifting.ENCODERS (lss: LSS depth distribution x context, 3D pooling)."""
     backbone: str = "resnet50"
     """torchvision model name (resnet50 as in the paper; resnet18 for CPU)."""
     pretrained: bool = True

@@ -1,0 +1,90 @@
+"""Feature-distillation losses between rendered and teacher features (and the RGB baseline loss).
+
+All losses take ``(pred [R, C], target [R, C], ray_weight [R]) -> scalar`` and average over **all** R rays (rays
+with ``ray_weight = 0`` contribute 0 but still count in the mean, as in the anchor's implementation).
+
+The rendered language features are **L2-normalised before the loss** (``normalize_pred=True``, as in the
+anchor); the teacher features are used as given (they are L2-normalised per pixel by the feature extractor).
+Rays with zero total rendering weight (``opacity == 0``, e.g. rays that never enter the grid) get no loss: use
+:func:`ray_weights_from_opacity`.
+
+* ``cos_guided_mse`` (the paper's Cosine Similarity Guided MSE):
+  ``w_r = 2 (1 - cos(pred_r, target_r)) * ray_weight_r`` (stop-gradient), loss ``= mean_r w_r sum_d (pred - target)^2``.
+* ``mse``: ``mean_r ray_weight_r sum_d (pred - target)^2``.
+* ``cosine``: ``mean_r ray_weight_r (1 - cos(pred_r, target_r))``.
+* ``rgb_mse`` (geometry baseline, colour in [0, 1], no normalisation): ``mean_r ray_weight_r mean_c (pred - target)^2``.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["cos_guided_mse", "mse", "cosine", "rgb_mse", "LOSSES", "get_loss", "ray_weights_from_opacity"]
+
+_EPS = 1e-6
+
+
+def _check(pred: torch.Tensor, target: torch.Tensor, ray_weight: torch.Tensor) -> None:
+    if pred.ndim != 2 or pred.shape != target.shape:
+        raise ValueError(f"pred and target must both be [R, C], got {tuple(pred.shape)} and {tuple(target.shape)}")
+    if ray_weight.shape != pred.shape[:1]:
+        raise ValueError(f"ray_weight must be [R]={pred.shape[0]}, got {tuple(ray_weight.shape)}")
+
+
+def ray_weights_from_opacity(opacity: torch.Tensor) -> torch.Tensor:
+    """Per-ray loss weights: 1 where the ray has any rendering weight (``opacity > 0``), else 0 (no gradient)."""
+    return (opacity.detach() > 0).to(opacity.dtype)
+
+
+def cos_guided_mse(pred: torch.Tensor, target: torch.Tensor, ray_weight: torch.Tensor,
+                   normalize_pred: bool = True) -> torch.Tensor:
+    """Cosine-similarity-guided MSE: ``mean_r sg[2 (1 - cos(p_r, g_r)) w_r] * ||p_r - g_r||^2``.
+
+    Example: pred = target -> 0; pred = -target (both unit) -> mean(2 * 2 * 4) = 16.
+    """
+    _check(pred, target, ray_weight)
+    if normalize_pred:
+        pred = F.normalize(pred, dim=-1, eps=_EPS)
+    with torch.no_grad():
+        guide = 2.0 * (1.0 - F.cosine_similarity(pred, target, dim=-1, eps=_EPS)) * ray_weight
+    return (guide * ((pred - target) ** 2).sum(dim=-1)).mean()
+
+
+def mse(pred: torch.Tensor, target: torch.Tensor, ray_weight: torch.Tensor, normalize_pred: bool = True) -> torch.Tensor:
+    """``mean_r w_r ||p_r - g_r||^2`` (p L2-normalised by default)."""
+    _check(pred, target, ray_weight)
+    if normalize_pred:
+        pred = F.normalize(pred, dim=-1, eps=_EPS)
+    return (ray_weight * ((pred - target) ** 2).sum(dim=-1)).mean()
+
+
+def cosine(pred: torch.Tensor, target: torch.Tensor, ray_weight: torch.Tensor, normalize_pred: bool = True) -> torch.Tensor:
+    """``mean_r w_r (1 - cos(p_r, g_r))`` (normalisation does not change the cosine; kept for a uniform API)."""
+    _check(pred, target, ray_weight)
+    return (ray_weight * (1.0 - F.cosine_similarity(pred, target, dim=-1, eps=_EPS))).mean()
+
+
+def rgb_mse(pred: torch.Tensor, target: torch.Tensor, ray_weight: torch.Tensor, normalize_pred: bool = False) -> torch.Tensor:
+    """Photometric baseline: ``mean_r w_r mean_c (rgb_r - target_r)^2`` (colours in [0, 1], never normalised)."""
+    _check(pred, target, ray_weight)
+    if normalize_pred:
+        raise ValueError("rgb_mse compares colours; normalize_pred must be False")
+    return (ray_weight * ((pred - target) ** 2).mean(dim=-1)).mean()
+
+
+LOSSES: dict[str, Callable[..., torch.Tensor]] = {
+    "cos_guided_mse": cos_guided_mse,
+    "mse": mse,
+    "cosine": cosine,
+    "rgb_mse": rgb_mse,
+}
+
+
+def get_loss(name: str) -> Callable[..., torch.Tensor]:
+    """The loss function registered under ``name`` (ValueError listing the known names otherwise)."""
+    try:
+        return LOSSES[name]
+    except KeyError:
+        raise ValueError(f"unknown loss {name!r} (known: {', '.join(sorted(LOSSES))})") from None
