@@ -1,0 +1,43 @@
+"""``langocc evaluate``: Occ3D zero-shot semantic occupancy + POP-3D retrieval of a checkpoint."""
+from __future__ import annotations
+
+import click
+
+from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
+
+
+@click.command("evaluate")
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, exists=True), help="RUN_DIR/checkpoint.pt (or any checkpoint file).")
+@click.option("--cache", "cache_dir", required=True, type=click.Path(file_okay=False, exists=True), help="Feature cache the model was trained on.")
+@click.option("--mcap", "mcap_dir", required=True, type=click.Path(file_okay=False, exists=True), help="MCAP folder (Occ3D GT and LiDAR; ingest with --occ3d).")
+@click.option("--retrieval", "retrieval_dir", default=None, type=click.Path(file_okay=False, exists=True),
+              help="POP-3D-format benchmark folder (DATAROOT/retrieval); omit to skip retrieval.")
+@click.option("--split", default="val", show_default=True, help="Scenes of this split (and retrieval_anns_<split>.csv).")
+@click.option("--tau", default=0.1, show_default=True, type=float, help="Density threshold below which a voxel is free.")
+@click.option("--taus", default=",".join(f"{t:g}" for t in DEFAULT_TAUS), show_default=True, help="Thresholds of the sweep picture (comma-separated).")
+@click.option("--device", default="cpu", show_default=True, help="torch device (cpu, cuda, cuda:1).")
+@click.option("--max-samples", default=None, type=int, help="Evaluate at most this many keyframes.")
+@click.option("--bev-pictures", default=3, show_default=True, type=int, help="BEV prediction-vs-GT pictures to draw.")
+@click.option("--no-baseline", is_flag=True, help="Skip the teacher-projection (MaskCLIP row) retrieval baseline.")
+@click.option("--no-ema", is_flag=True, help="Use the raw weights even if the checkpoint has EMA weights.")
+@click.option("--name", "method_name", default=None, help="Row name in the tables (default LangOcc (Full|Reduced)).")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="EVAL_DIR for eval.json, results.md and pictures/.")
+def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, tau, taus, device, max_samples, bev_pictures,
+            no_baseline, no_ema, method_name, out_dir) -> None:
+    """Score a checkpoint on Occ3D-format labels (IoU, mIoU, per class) and POP-3D retrieval (mAP, mAP(v))."""
+    try:
+        tau_list = tuple(float(t) for t in taus.split(",") if t.strip())
+    except ValueError:
+        raise click.BadParameter(f"--taus must be comma-separated numbers, got {taus!r}") from None
+    opts = EvaluateOptions(checkpoint=checkpoint, cache_dir=cache_dir, mcap_dir=mcap_dir, out_dir=out_dir,
+                           retrieval_dir=retrieval_dir, split=split, tau=tau, taus=tau_list, device=device,
+                           max_samples=max_samples, n_bev_pictures=bev_pictures, baseline=not no_baseline,
+                           use_ema=not no_ema, method_name=method_name)
+    result = evaluate(opts, progress=True)
+    from langocc.pipeline.eval_report import render_markdown
+
+    click.echo(render_markdown(result))
+    click.echo(f"wrote {result.files['json']}, {result.files['markdown']} and pictures:")
+    for key, path in sorted(result.files.items()):
+        if key not in ("json", "markdown"):
+            click.echo(f"  {key}: {path}")

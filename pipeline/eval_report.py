@@ -1,0 +1,121 @@
+"""Writing evaluation results: JSON and Markdown tables laid out like the paper's (per-class table:detailed,
+table:occ3d, table:openvoc). Numbers in the tables are percentages; '-' where a value does not exist."""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Optional, Sequence
+
+from langocc.metrics.occupancy import OCC3D_CLASS_NAMES, OccupancyScores
+
+SHORT_NAMES = {
+    "construction_vehicle": "cons. vehicle",
+    "traffic_cone": "traffic cone",
+    "driveable_surface": "driv. surf.",
+    "other_flat": "other flat",
+}
+
+
+def _atomic_write_text(path: Path, text: str) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def write_json(data: dict, path: Path) -> Path:
+    """JSON with nan / inf written as null."""
+    return _atomic_write_text(path, json.dumps(_clean(data), indent=2) + "\n")
+
+
+def _clean(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    return x
+
+
+def pct(x: Optional[float], digits: int = 1) -> str:
+    """``100 x`` with ``digits`` decimals, '-' for None / nan."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{100 * x:.{digits}f}"
+
+
+def occupancy_header() -> list[str]:
+    return ["Method", "Mode", "IoU", "mIoU"] + [SHORT_NAMES.get(c, c) for c in OCC3D_CLASS_NAMES[:17]]
+
+
+def occupancy_row(method: str, scores: OccupancyScores, mode: str = "C") -> list[str]:
+    """One row of the per-class table: IoU, mIoU (2 decimals) then each class IoU (1 decimal), in %."""
+    return [method, mode, pct(scores.geometric_iou, 2), pct(scores.miou, 2)] + [
+        pct(scores.per_class_iou.get(c)) for c in OCC3D_CLASS_NAMES[:17]
+    ]
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def retrieval_rows(result) -> list[list[str]]:
+    rows = []
+    if result.baseline is not None:
+        rows.append(["Teacher projected onto LiDAR (MaskCLIP row)", "L", "-", pct(result.baseline.map_visible)])
+    if result.retrieval is not None:
+        rows.append([result.method, "C", pct(result.retrieval.map), pct(result.retrieval.map_visible)])
+    return rows
+
+
+def render_markdown(result) -> str:
+    """The Markdown report of an :class:`~langocc.pipeline.evaluate.EvaluationResult`."""
+    m = result.meta
+    parts = [
+        f"# Evaluation of {result.method}",
+        "",
+        f"checkpoint `{m.get('checkpoint')}` (step {m.get('checkpoint_step')}), cache `{m.get('cache')}` "
+        f"(teacher {m.get('teacher_id')}, L={m.get('cache_feature_dim')}, model L={m.get('model_feature_dim')}), "
+        f"split `{m.get('split')}`: {m.get('n_keyframes')} keyframes, {m.get('n_keyframes_with_occ3d')} with Occ3D "
+        f"labels, {m.get('n_retrieval_queries')} retrieval queries; {m.get('seconds')} s.",
+        "",
+    ]
+    if result.occupancy is not None:
+        parts += [
+            f"## Zero-shot semantic occupancy (Occ3D, mask_camera, tau = {result.tau:g}), % IoU",
+            "",
+            markdown_table(occupancy_header(), [occupancy_row(result.method, result.occupancy)]),
+            "",
+        ]
+        if result.sweep:
+            best = max(result.sweep, key=lambda s: -1 if s["geometric_iou"] is None else s["geometric_iou"])
+            parts += [
+                "Density threshold sweep (geometric IoU / mIoU, %): "
+                + ", ".join(f"tau={s['tau']:g}: {pct(s['geometric_iou'], 2)} / {pct(s['miou'], 2)}" for s in result.sweep)
+                + f". Best geometric IoU at tau={best['tau']:g}.",
+                "",
+            ]
+    rows = retrieval_rows(result)
+    if rows:
+        parts += [
+            "## Open-vocabulary retrieval (POP-3D format), % AP",
+            "",
+            "mAP over LiDAR points inside the grid; mAP (v) over the in-grid points visible in a camera.",
+            "",
+            markdown_table(["Method", "Mode", "mAP", "mAP (v)"], rows),
+            "",
+        ]
+    if result.files:
+        parts += ["## Files", ""] + [f"- {k}: `{v}`" for k, v in sorted(result.files.items())] + [""]
+    return "\n".join(parts)
+
+
+def write_markdown(result, path: Path) -> Path:
+    return _atomic_write_text(path, render_markdown(result))

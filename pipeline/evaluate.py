@@ -1,0 +1,456 @@
+"""``langocc evaluate``: zero-shot semantic occupancy (Occ3D) and open-vocabulary retrieval (POP-3D) of a checkpoint.
+
+For every keyframe of the chosen split of the feature cache:
+
+1. model input = the cache's 6 images, K and T_ego0_cam of that keyframe, exactly as in training
+   (:func:`langocc.pipeline.train.batch.model_inputs`); one forward pass gives density and language voxels;
+2. **occupancy**: the model is queried (trilinear, :meth:`LangOccNet.query`) at the Occ3D voxel centres; each
+   voxel takes the Occ3D class of its most similar vocabulary prompt (background / sky -> 0 'others'), and 17
+   'free' where density < tau; the confusion matrix against the MCAP's Occ3D labels (mask_camera) is summed over
+   the split for tau and for every tau of the sweep (:mod:`langocc.metrics.occupancy`);
+3. **retrieval** (when a POP-3D folder is given and the keyframe is in it): the LiDAR sweep (MCAP) is moved into
+   ego(t0) with T_ego_lidar, the voxel features are sampled at the points, and
+   ``score = (cos(f, t_query) + 1) / 2``; AP per query over in-grid points and over visible in-grid points
+   (:mod:`langocc.metrics.retrieval`). The baseline of the paper's MaskCLIP row scores the same points with the
+   teacher's 2D features projected onto them (cache feature maps, needs the cameras to see the point).
+
+Text lives in three spaces that must match the voxel features: the teacher's (``teacher.encode_text``), the
+cache's (teacher, reduced when the cache was written with a reducer) and the model's (cache space, reduced
+again when the trainer reduced on the fly). Vocabulary prompts come from the cache's text table; free text is
+embedded with the cache's teacher and taken through the same reductions (:class:`TextSpace`).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+import torch
+
+from langocc.config import ExperimentConfig, GridConfig
+from langocc.errors import DataError
+from langocc.geometry import transform_points
+from langocc.metrics.occupancy import FREE_CLASS, OccupancyAccumulator, OccupancyScores, confusion_matrix
+from langocc.metrics.retrieval import (
+    RetrievalScores,
+    points_in_grid,
+    query_ap,
+    retrieval_scores,
+    similarity_to_score,
+)
+from langocc.pipeline.eval_report import write_json, write_markdown
+from langocc.pipeline.eval_scoring import (
+    classify_voxels,
+    project_teacher_onto_points,
+    prompt_labels,
+    text_similarity,
+    voxel_centres,
+)
+
+log = logging.getLogger(__name__)
+
+OCC3D_GRID = GridConfig(bounds=(-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), shape=(200, 200, 16))
+"""The Occ3D-nuScenes label grid (labels are always scored on it, whatever the model's grid)."""
+
+DEFAULT_TAUS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+@dataclass
+class EvaluateOptions:
+    """What ``langocc evaluate`` reads, and how it scores."""
+
+    checkpoint: Path
+    cache_dir: Path
+    mcap_dir: Path
+    out_dir: Path
+    retrieval_dir: Optional[Path] = None
+    """POP-3D-format benchmark folder (``DATAROOT/retrieval``); None skips retrieval."""
+    split: str = "val"
+    """Cache split to evaluate (the scenes' split); also the retrieval CSV (``retrieval_anns_{split}.csv``)."""
+    tau: float = 0.1
+    """Density threshold: voxels below it are free (the paper: 0.1)."""
+    taus: Sequence[float] = DEFAULT_TAUS
+    """Thresholds of the sweep picture."""
+    device: str = "cpu"
+    max_samples: Optional[int] = None
+    """Evaluate at most this many keyframes (None = the whole split)."""
+    n_bev_pictures: int = 3
+    """BEV pictures (prediction vs GT) for the first keyframes."""
+    pca_picture: bool = True
+    """Rendered-vs-teacher feature PCA picture of the first keyframe."""
+    baseline: bool = True
+    """Also score the teacher-projection (MaskCLIP-row) baseline on the retrieval benchmark."""
+    use_ema: bool = True
+    method_name: Optional[str] = None
+    """Row name in the tables (default: LangOcc (Full) / LangOcc (Reduced, L'=...))."""
+
+
+@dataclass
+class EvaluationResult:
+    """Everything ``langocc evaluate`` measured (written as ``EVAL_DIR/eval.json``)."""
+
+    method: str
+    occupancy: Optional[OccupancyScores]
+    tau: float
+    sweep: list[dict]
+    retrieval: Optional[RetrievalScores]
+    baseline: Optional[RetrievalScores]
+    meta: dict
+    files: dict[str, str] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "method": self.method,
+            "tau": self.tau,
+            "occupancy": self.occupancy.to_dict() if self.occupancy else None,
+            "tau_sweep": self.sweep,
+            "retrieval": self.retrieval.to_dict() if self.retrieval else None,
+            "baseline_teacher_projection": self.baseline.to_dict() if self.baseline else None,
+            "meta": self.meta,
+            "files": self.files,
+        }
+
+
+# ---------------------------------------------------------------------------------------------------- text spaces
+class TextSpace:
+    """Maps text into the cache's and the model's feature spaces.
+
+    ``cache(x)``: teacher-space embeddings (Q, L) -> cache space (reduced with the cache's reducer if any);
+    ``model(x)``: cache-space embeddings -> model space (the checkpoint's on-the-fly reducer if any).
+    """
+
+    def __init__(self, cache, checkpoint_state: dict, model_dim: int):
+        self.cache = cache
+        self.model_dim = int(model_dim)
+        self._teacher = None
+        self._cache_reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None  # loaded on first free-text query
+        self._model_reduce = _checkpoint_reducer(checkpoint_state)
+        cache_dim = cache.meta.feature_dim
+        if self._model_reduce is None and cache_dim != self.model_dim:
+            raise DataError(
+                f"model feature dim {self.model_dim} != cache feature dim {cache_dim} and the checkpoint names no "
+                f"reducer: evaluate the checkpoint with the cache it was trained on"
+            )
+
+    @property
+    def reduced(self) -> bool:
+        return self._model_reduce is not None or self.cache.meta.reducer_id is not None
+
+    def teacher_text(self, texts: Sequence[str]) -> np.ndarray:
+        """(Q, L) teacher-space embeddings of arbitrary texts (the cache's teacher, templates averaged)."""
+        if self._teacher is None:
+            from langocc.pipeline.teachers import build_teacher
+
+            self._teacher = build_teacher(**dict(self.cache.meta.teacher_config))
+        return np.asarray(self._teacher.encode_text(list(texts)), dtype=np.float32)
+
+    def to_cache(self, teacher_emb: np.ndarray) -> np.ndarray:
+        if self.cache.meta.reducer_id is None:
+            return teacher_emb
+        if self._cache_reduce is None:
+            self._cache_reduce = _cache_reducer(self.cache)
+        return _normalize(self._cache_reduce(teacher_emb))
+
+    def to_model(self, cache_emb: np.ndarray) -> np.ndarray:
+        out = cache_emb if self._model_reduce is None else self._model_reduce(cache_emb)
+        out = _normalize(np.asarray(out, dtype=np.float32))
+        if out.shape[1] != self.model_dim:
+            raise DataError(f"text embeddings have dim {out.shape[1]}, the model predicts {self.model_dim}")
+        return out
+
+    def cache_text(self, texts: Sequence[str]) -> np.ndarray:
+        return self.to_cache(self.teacher_text(texts))
+
+    def model_text(self, texts: Sequence[str]) -> np.ndarray:
+        return self.to_model(self.cache_text(texts))
+
+
+def _normalize(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+
+
+def _load_reducer_callable(path: Path) -> Callable[[np.ndarray], np.ndarray]:
+    """``x (N, L) -> normalize(x U) (N, L')`` of a reducer file written by ``langocc fit-reducer``."""
+    from langocc.reducer import load_reducer  # the features helper's reducer API
+
+    reducer = load_reducer(path)
+    return lambda x: np.asarray(reducer.reduce(np.asarray(x, dtype=np.float32)), dtype=np.float32)
+
+
+def _checkpoint_reducer(state: dict) -> Optional[Callable[[np.ndarray], np.ndarray]]:
+    info = state.get("reducer")
+    if not info:
+        return None
+    path = Path(info["path"]) if isinstance(info, dict) else Path(info)
+    if not path.is_file():
+        raise DataError(f"the checkpoint was trained with the reducer {path}, which is missing")
+    return _load_reducer_callable(path)
+
+
+def _cache_reducer(cache) -> Callable[[np.ndarray], np.ndarray]:
+    path = cache.manifest.get("reducer_path") or (cache.manifest.get("reducer") or {}).get("path")
+    if not path or not Path(path).is_file():
+        raise DataError(
+            f"{cache.cache_dir}: the cache was written with reducer {cache.meta.reducer_id} but its file is not "
+            f"found ({path}); free-text queries need it"
+        )
+    return _load_reducer_callable(Path(path))
+
+
+# --------------------------------------------------------------------------------------------- model + ground truth
+def load_for_inference(checkpoint: Path, device: str = "cpu", use_ema: bool = True):
+    """``(model, config, state)`` from a checkpoint, on ``device``, eval mode."""
+    from langocc.pipeline.train.checkpoint import load_model
+
+    model, cfg, state = load_model(Path(checkpoint), map_location="cpu", use_ema=use_ema)
+    return model.to(device).eval(), cfg, state
+
+
+@torch.no_grad()
+def predict_keyframe(model, cfg: ExperimentConfig, keyframe, device: str = "cpu"):
+    """VoxelOutputs of one cached keyframe (model input built exactly as in training)."""
+    from langocc.pipeline.train.batch import model_inputs
+
+    images, K, T = model_inputs(keyframe, tuple(cfg.model.image_size))
+    images_t = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None].to(device)
+    return model(images_t, torch.from_numpy(K)[None].to(device), torch.from_numpy(T)[None].to(device))
+
+
+@torch.no_grad()
+def query_points(model, outputs, points: np.ndarray, device: str = "cpu", chunk: int = 262144):
+    """(density (N,), features (N, L)) of the model at points (N, 3) in ego(t0), trilinear."""
+    dens, feats = [], []
+    pts = torch.from_numpy(np.asarray(points, dtype=np.float32)).to(device)
+    for i in range(0, pts.shape[0], chunk):
+        d, f = model.query(pts[None, i : i + chunk], outputs)
+        dens.append(d[0])
+        feats.append(f[0])
+    return torch.cat(dens), torch.cat(feats)
+
+
+def _mcap_index(mcap_dir: Path) -> dict[str, str]:
+    """scene name -> MCAP path, for every scene listed by the MCAP manifest."""
+    from langocc.pipeline.mcap_reader import list_scenes, open_scene
+
+    out = {}
+    for path in list_scenes(str(mcap_dir)):
+        with open_scene(path) as scene:
+            out[scene.info.scene_name] = path
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------- evaluation
+def method_name(space: TextSpace, model_dim: int) -> str:
+    return f"LangOcc (Reduced, L'={model_dim})" if space.reduced else "LangOcc (Full)"
+
+
+def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
+    """Run the whole evaluation and write ``eval.json``, ``results.md`` and the pictures under ``opts.out_dir``."""
+    from langocc.pipeline.feature_cache import FeatureCache
+    from langocc.pipeline.mcap_reader import open_scene
+
+    t_start = time.time()
+    out_dir = Path(opts.out_dir)
+    pic_dir = out_dir / "pictures"
+    model, cfg, state = load_for_inference(opts.checkpoint, opts.device, opts.use_ema)
+    model_dim = int(model.feature_dim)
+    cache = FeatureCache(opts.cache_dir)
+    space = TextSpace(cache, state, model_dim)
+    name = opts.method_name or method_name(space, model_dim)
+
+    vocab = cache.text_embeddings()
+    plabel = np.asarray(vocab.occ3d_indices) if vocab.occ3d_indices else prompt_labels(vocab.class_names)
+    prompt_model = torch.from_numpy(space.to_model(vocab.embeddings)).to(opts.device)
+
+    entries_by_token = defaultdict(list)
+    if opts.retrieval_dir is not None:
+        from langocc.pipeline.pop3d import read_benchmark
+
+        for e in read_benchmark(Path(opts.retrieval_dir), opts.split):
+            entries_by_token[e.token].append(e)
+    query_cache: dict[str, np.ndarray] = {}
+    baseline_query_cache: dict[str, np.ndarray] = {}
+
+    taus = sorted(set(float(t) for t in opts.taus) | {float(opts.tau)})
+    acc = {t: OccupancyAccumulator() for t in taus}
+    per_query, per_query_base = [], []
+    files: dict[str, str] = {}
+    centres = voxel_centres(OCC3D_GRID).reshape(-1, 3)
+    mcaps = _mcap_index(Path(opts.mcap_dir))
+    n_done, n_occ = 0, 0
+    scenes = [s for s in cache.scenes() if s.split == opts.split]
+    if not scenes:
+        raise DataError(f"{opts.cache_dir}: no scene of split {opts.split!r} in the cache "
+                        f"(splits: {sorted({s.split for s in cache.scenes()})})")
+    bar = _progress(sum(s.n_keyframes for s in scenes), progress, "evaluate")
+    for entry in scenes:
+        if opts.max_samples is not None and n_done >= opts.max_samples:
+            break
+        cscene = cache.load_scene(entry)
+        by_token = {kf.sample_token: kf for kf in cscene.keyframes}
+        if entry.scene_name not in mcaps:
+            raise DataError(f"scene {entry.scene_name} of the cache is not in the MCAP folder {opts.mcap_dir}")
+        with open_scene(mcaps[entry.scene_name]) as mscene:
+            for gkf in mscene.keyframes():
+                ckf = by_token.get(gkf.sample_token)
+                if ckf is None:
+                    continue
+                if opts.max_samples is not None and n_done >= opts.max_samples:
+                    break
+                outputs = predict_keyframe(model, cfg, ckf, opts.device)
+                # ---- occupancy
+                if gkf.occ is not None:
+                    gt = np.asarray(gkf.occ.semantics)
+                    if gt.shape != tuple(OCC3D_GRID.shape):
+                        raise DataError(f"Occ3D labels of {gkf.sample_token} have shape {gt.shape}, expected {OCC3D_GRID.shape}")
+                    mask = np.asarray(gkf.occ.mask_camera).astype(bool)
+                    dens, feats = query_points(model, outputs, centres, opts.device)
+                    semantic = classify_voxels(feats, dens, prompt_model, plabel, tau=-1.0)
+                    sem = semantic.cpu().numpy().reshape(gt.shape)
+                    den = dens.cpu().numpy().reshape(gt.shape)
+                    for t in taus:
+                        acc[t].add(np.where(den[mask] < t, FREE_CLASS, sem[mask]), gt[mask])
+                    if n_occ < opts.n_bev_pictures:
+                        from langocc.pipeline.viz import save_semantic_bev
+
+                        pred = np.where(den < opts.tau, FREE_CLASS, sem)
+                        p = save_semantic_bev(pred, gt, pic_dir / f"bev_{n_occ:02d}_{gkf.sample_token}.png",
+                                              mask_camera=mask, bounds=OCC3D_GRID.bounds,
+                                              title=f"{name}  {entry.scene_name} #{gkf.index}  tau={opts.tau:g}")
+                        files[f"bev_{n_occ:02d}"] = str(p)
+                    n_occ += 1
+                # ---- pictures of rendered features
+                if opts.pca_picture and n_done == 0 and not cfg.model.rgb_head:
+                    p = save_render_pca(outputs, cfg, ckf, pic_dir / f"feature_pca_{gkf.sample_token}.png", opts.device, title=name)
+                    files["feature_pca"] = str(p)
+                # ---- retrieval
+                entries = entries_by_token.get(gkf.sample_token, []) + (
+                    entries_by_token.get(gkf.lidar.sample_data_token, []) if gkf.lidar is not None else [])
+                if entries:
+                    if gkf.lidar is None:
+                        raise DataError(f"keyframe {gkf.sample_token} is in the retrieval benchmark but has no LiDAR in its MCAP")
+                    pts_ego = transform_points(gkf.lidar.T_ego_lidar, np.asarray(gkf.lidar.points)[:, :3])
+                    n_pts = pts_ego.shape[0]
+                    in_grid = points_in_grid(pts_ego, cfg.grid.bounds)
+                    _, pf = query_points(model, outputs, pts_ego, opts.device)
+                    base_f = seen = None
+                    if opts.baseline:
+                        base_f, seen = project_teacher_onto_points(pts_ego, ckf.T_world_ego_lidar, ckf.cameras)
+                    for e in entries:
+                        labels = e.labels(n_pts)
+                        vis = e.visible_indices(n_pts)
+                        if e.query not in query_cache:
+                            query_cache[e.query] = space.model_text([e.query])[0]
+                        cos = text_similarity(pf, torch.from_numpy(query_cache[e.query])[None])[:, 0].cpu().numpy()
+                        per_query.append(query_ap(labels, similarity_to_score(cos), in_grid, vis, e.token, e.query, e.split))
+                        if opts.baseline:
+                            if e.query not in baseline_query_cache:
+                                baseline_query_cache[e.query] = space.cache_text([e.query])[0]
+                            bcos = base_f @ baseline_query_cache[e.query]
+                            bscore = np.where(seen, similarity_to_score(bcos), 0.0)
+                            q = query_ap(labels, bscore, in_grid & seen, vis, e.token, e.query, e.split)
+                            q.ap = float("nan")  # the teacher cannot score points no camera sees (paper: '-')
+                            per_query_base.append(q)
+                n_done += 1
+                bar.update(1)
+    bar.close()
+    if n_done == 0:
+        raise DataError(f"no keyframe of split {opts.split!r} of the cache was found in the MCAPs of {opts.mcap_dir}")
+    if n_occ == 0:
+        log.warning("no keyframe has Occ3D labels (ingest with --occ3d): occupancy metrics skipped")
+    n_entries = sum(len(v) for v in entries_by_token.values())
+    if opts.retrieval_dir is not None and len(per_query) < n_entries and opts.max_samples is None:
+        log.warning("%d of %d retrieval entries matched no evaluated keyframe", n_entries - len(per_query), n_entries)
+
+    occupancy = acc[float(opts.tau)].scores() if n_occ else None
+    sweep = [
+        {"tau": t, "geometric_iou": _f(acc[t].scores().geometric_iou), "miou": _f(acc[t].scores().miou)} for t in taus
+    ] if n_occ else []
+    retrieval = retrieval_scores(per_query) if per_query else None
+    baseline = retrieval_scores(per_query_base) if per_query_base else None
+    if baseline is not None:
+        baseline.map = float("nan")
+    meta = {
+        "checkpoint": str(opts.checkpoint),
+        "checkpoint_step": int(state.get("step", -1)),
+        "cache": str(opts.cache_dir),
+        "teacher_id": cache.meta.teacher_id,
+        "cache_feature_dim": cache.meta.feature_dim,
+        "model_feature_dim": model_dim,
+        "reduced": space.reduced,
+        "split": opts.split,
+        "n_keyframes": n_done,
+        "n_keyframes_with_occ3d": n_occ,
+        "n_retrieval_queries": len(per_query),
+        "model_grid": {"bounds": list(cfg.grid.bounds), "shape": list(cfg.grid.shape)},
+        "config_name": cfg.name,
+        "seconds": round(time.time() - t_start, 1),
+    }
+    result = EvaluationResult(name, occupancy, float(opts.tau), sweep, retrieval, baseline, meta, files)
+    if sweep:
+        from langocc.pipeline.viz import save_tau_sweep
+
+        p = save_tau_sweep([s["tau"] for s in sweep], [_nan(s["geometric_iou"]) for s in sweep],
+                           [_nan(s["miou"]) for s in sweep], pic_dir / "tau_sweep.png", chosen_tau=opts.tau,
+                           title=f"{name}: free-space threshold sweep ({opts.split}, mask_camera)")
+        files["tau_sweep"] = str(p)
+    files["json"] = str(out_dir / "eval.json")
+    files["markdown"] = str(out_dir / "results.md")
+    write_json(result.to_dict(), out_dir / "eval.json")
+    write_markdown(result, out_dir / "results.md")
+    return result
+
+
+@torch.no_grad()
+def save_render_pca(outputs, cfg: ExperimentConfig, keyframe, path: Path, device: str = "cpu", title: str = "") -> Path:
+    """Render the voxel features into each camera at the teacher map's cell centres; PNG of the PCA of both."""
+    from langocc.rendering import camera_to_reference, rays_from_pixels, render_with_config
+    from langocc.pipeline.viz import save_feature_pca
+
+    images, teacher, rendered, names = [], [], [], []
+    for cam in keyframe.cameras:
+        fmap = cam.feature_map()
+        h, w = fmap.shape[:2]
+        H, W = cam.image.shape[:2]
+        jj, ii = np.meshgrid(np.arange(w), np.arange(h))
+        uv = np.stack([(jj + 0.5) * W / w - 0.5, (ii + 0.5) * H / h - 0.5], axis=-1).reshape(-1, 2)
+        T_ref_cam = camera_to_reference(keyframe.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
+        o, d, _ = rays_from_pixels(torch.from_numpy(uv.astype(np.float32)).to(device), torch.from_numpy(np.asarray(cam.K, dtype=np.float32)).to(device),
+                                   torch.from_numpy(T_ref_cam.astype(np.float32)).to(device))
+        res = render_with_config(outputs.density[0], outputs.features[0], o, d, cfg.grid, cfg.render, training=False)
+        rendered.append(res.features.float().cpu().numpy().reshape(h, w, -1))
+        teacher.append(fmap)
+        images.append(cam.image)
+        names.append(cam.name)
+    return save_feature_pca(images, teacher, rendered, names, path, title=title)
+
+
+def _f(x: float):
+    return None if x is None or (isinstance(x, float) and np.isnan(x)) else float(x)
+
+
+def _nan(x):
+    return float("nan") if x is None else float(x)
+
+
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, enabled: bool, desc: str):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="kf")
