@@ -20,10 +20,12 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
 @click.option("--bev-pictures", default=3, show_default=True, type=int, help="BEV prediction-vs-GT pictures to draw.")
 @click.option("--no-baseline", is_flag=True, help="Skip the teacher-projection (MaskCLIP row) retrieval baseline.")
 @click.option("--no-ema", is_flag=True, help="Use the raw weights even if the checkpoint has EMA weights.")
+@click.option("--reducer", default=None, type=click.Path(dir_okay=False, exists=True),
+              help="Reducer file of a reduced cache (needed to embed the retrieval queries).")
 @click.option("--name", "method_name", default=None, help="Row name in the tables (default LangOcc (Full|Reduced)).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="EVAL_DIR for eval.json, results.md and pictures/.")
 def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, tau, taus, device, max_samples, bev_pictures,
-            no_baseline, no_ema, method_name, out_dir) -> None:
+            no_baseline, no_ema, reducer, method_name, out_dir) -> None:
     """Score a checkpoint on Occ3D-format labels (IoU, mIoU, per class) and POP-3D retrieval (mAP, mAP(v))."""
     try:
         tau_list = tuple(float(t) for t in taus.split(",") if t.strip())
@@ -32,7 +34,7 @@ def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, tau, taus, de
     opts = EvaluateOptions(checkpoint=checkpoint, cache_dir=cache_dir, mcap_dir=mcap_dir, out_dir=out_dir,
                            retrieval_dir=retrieval_dir, split=split, tau=tau, taus=tau_list, device=device,
                            max_samples=max_samples, n_bev_pictures=bev_pictures, baseline=not no_baseline,
-                           use_ema=not no_ema, method_name=method_name)
+                           use_ema=not no_ema, reducer=reducer, method_name=method_name)
     result = evaluate(opts, progress=True)
     from langocc.pipeline.eval_report import render_markdown
 

@@ -13,13 +13,15 @@ from langocc.pipeline.query import run_query
 @click.option("--tau", default=0.1, show_default=True, type=float, help="Voxels with density below tau are free (not drawn).")
 @click.option("--camera", default="CAM_FRONT", show_default=True, help="Camera of the perspective picture.")
 @click.option("--device", default="cpu", show_default=True)
+@click.option("--reducer", default=None, type=click.Path(dir_okay=False, exists=True),
+              help="Reducer file of a reduced cache (the text is embedded through it).")
 @click.option("--no-mcap", is_flag=True, help="Skip the Foxglove MCAP.")
 @click.option("--out", "out_dir", default="query_out", show_default=True, type=click.Path(file_okay=False))
 @click.argument("texts", nargs=-1, required=True)
-def command(checkpoint, cache_dir, sample_token, tau, camera, device, no_mcap, out_dir, texts) -> None:
+def command(checkpoint, cache_dir, sample_token, tau, camera, device, reducer, no_mcap, out_dir, texts) -> None:
     """Write the similarity of every voxel to each TEXT (e.g. "a metal pole") as BEV and camera PNGs and an MCAP."""
     res = run_query(checkpoint, cache_dir, sample_token, list(texts), out_dir, tau=tau, device=device, camera=camera,
-                    write_mcap=not no_mcap)
+                    write_mcap=not no_mcap, reducer=reducer)
     occupied = res.density >= tau
     for text, sim in res.similarity.items():
         vals = sim[occupied]

@@ -87,6 +87,8 @@ class EvaluateOptions:
     baseline: bool = True
     """Also score the teacher-projection (MaskCLIP-row) baseline on the retrieval benchmark."""
     use_ema: bool = True
+    reducer: Optional[Path] = None
+    """The reducer file of a reduced cache (free-text queries are embedded through it)."""
     method_name: Optional[str] = None
     """Row name in the tables (default: LangOcc (Full) / LangOcc (Reduced, L'=...))."""
 
@@ -125,8 +127,9 @@ class TextSpace:
     ``model(x)``: cache-space embeddings -> model space (the checkpoint's on-the-fly reducer if any).
     """
 
-    def __init__(self, cache, checkpoint_state: dict, model_dim: int):
+    def __init__(self, cache, checkpoint_state: dict, model_dim: int, cache_reducer_path: Optional[Path] = None):
         self.cache = cache
+        self._cache_reducer_path = Path(cache_reducer_path) if cache_reducer_path else None
         self.model_dim = int(model_dim)
         self._teacher = None
         self._cache_reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None  # loaded on first free-text query
@@ -154,7 +157,7 @@ class TextSpace:
         if self.cache.meta.reducer_id is None:
             return teacher_emb
         if self._cache_reduce is None:
-            self._cache_reduce = _cache_reducer(self.cache)
+            self._cache_reduce = _cache_reducer(self.cache, self._cache_reducer_path)
         return _normalize(self._cache_reduce(teacher_emb))
 
     def to_model(self, cache_emb: np.ndarray) -> np.ndarray:
@@ -176,32 +179,38 @@ def _normalize(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
-def _load_reducer_callable(path: Path) -> Callable[[np.ndarray], np.ndarray]:
+def _load_reducer_callable(path: Path, expect_id: Optional[str] = None) -> Callable[[np.ndarray], np.ndarray]:
     """``x (N, L) -> normalize(x U) (N, L')`` of a reducer file written by ``langocc fit-reducer``."""
-    from langocc.reducer import load_reducer  # the features helper's reducer API
+    from langocc.reducer import Reducer
 
-    reducer = load_reducer(path)
+    reducer = Reducer.load(path)
+    if expect_id is not None and reducer.reducer_id != expect_id:
+        raise DataError(f"{path}: reducer {reducer.reducer_id}, but {expect_id} is needed here")
     return lambda x: np.asarray(reducer.reduce(np.asarray(x, dtype=np.float32)), dtype=np.float32)
 
 
 def _checkpoint_reducer(state: dict) -> Optional[Callable[[np.ndarray], np.ndarray]]:
+    """The reducer the trainer applied on the fly (``state["reducer"]``: {"path", "id"} or a path), or None."""
     info = state.get("reducer")
     if not info:
         return None
     path = Path(info["path"]) if isinstance(info, dict) else Path(info)
+    rid = info.get("id") or info.get("reducer_id") if isinstance(info, dict) else None
     if not path.is_file():
         raise DataError(f"the checkpoint was trained with the reducer {path}, which is missing")
-    return _load_reducer_callable(path)
+    return _load_reducer_callable(path, rid)
 
 
-def _cache_reducer(cache) -> Callable[[np.ndarray], np.ndarray]:
-    path = cache.manifest.get("reducer_path") or (cache.manifest.get("reducer") or {}).get("path")
+def _cache_reducer(cache, reducer_path: Optional[Path]) -> Callable[[np.ndarray], np.ndarray]:
+    """The reducer a reduced cache was written with (needed to embed free text into the cache's space)."""
+    info = cache.manifest.get("reducer") or {}
+    path = reducer_path or info.get("path")
     if not path or not Path(path).is_file():
         raise DataError(
-            f"{cache.cache_dir}: the cache was written with reducer {cache.meta.reducer_id} but its file is not "
-            f"found ({path}); free-text queries need it"
+            f"{cache.cache_dir}: the cache was written with reducer {cache.meta.reducer_id}; free-text queries "
+            f"need that reducer file: pass --reducer REDUCER.pt"
         )
-    return _load_reducer_callable(Path(path))
+    return _load_reducer_callable(Path(path), cache.meta.reducer_id)
 
 
 # --------------------------------------------------------------------------------------------- model + ground truth
@@ -262,7 +271,7 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
     model, cfg, state = load_for_inference(opts.checkpoint, opts.device, opts.use_ema)
     model_dim = int(model.feature_dim)
     cache = FeatureCache(opts.cache_dir)
-    space = TextSpace(cache, state, model_dim)
+    space = TextSpace(cache, state, model_dim, opts.reducer)
     name = opts.method_name or method_name(space, model_dim)
 
     vocab = cache.text_embeddings()

@@ -2,14 +2,14 @@
 
 Files under the benchmark folder (``DATAROOT/retrieval`` for synthetic worlds, the POP-3D release for nuScenes)::
 
-    retrieval_anns_{all,train,val,test}.csv      lines ``token;split;ann_path;pts_path;query``
-    annotations/{token}__retrieval.npy           binary label per LiDAR point of the keyframe sweep
-    matching_points/{token}__points.npy          indices of the points visible in at least one camera
+    retrieval_anns_{all,train,val,test}.csv      header + lines ``token;split;ann_path;pts_path;query``
+    annotations/{token}__retrieval.npy           uint8 label per LiDAR point of the keyframe sweep (file order)
+    matching_points/{token}__points.npy          int64 indices of the points visible in at least one camera
 
-``token`` names the keyframe (its sample token, or the LIDAR_TOP sample_data token as in POP-3D's release; the
-evaluation matches either). ``ann_path`` / ``pts_path`` are relative to the benchmark folder or, failing that,
-to its parent (the dataroot). Points are read through the MCAP reader, never from ``pts_path``; it is kept for
-reference only.
+``token`` names the keyframe (the sample token; the evaluation also accepts the LIDAR_TOP sample_data token).
+``ann_path`` is the label file and ``pts_path`` the matching-points file, both relative to the benchmark folder
+(or, failing that, to its parent). A missing matching-points file means "visibility unknown": mAP (v) then
+equals mAP for that query.
 """
 from __future__ import annotations
 
@@ -27,13 +27,10 @@ FIELDS = ("token", "split", "ann_path", "pts_path", "query")
 
 
 def _layout() -> dict:
-    """The benchmark layout from ``schemas/retrieval_benchmark.v1.json`` (defaults when the schema is absent)."""
-    try:
-        from langocc.schemas import load_schema
+    """The benchmark layout, ``schemas/retrieval_benchmark.v1.json``."""
+    from langocc.schemas import load_schema
 
-        return load_schema("retrieval_benchmark.v1")
-    except (ValueError, FileNotFoundError):
-        return {}
+    return load_schema("retrieval_benchmark.v1")
 
 
 @dataclass(frozen=True)
@@ -93,31 +90,32 @@ def read_benchmark(retrieval_dir: Path, split: str = "all") -> list[RetrievalEnt
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     root = Path(retrieval_dir)
     layout = _layout()
-    csv_name = layout.get("csv", {}).get("file", "retrieval_anns_{split}.csv") if isinstance(layout.get("csv"), dict) else "retrieval_anns_{split}.csv"
-    path = root / csv_name.format(split=split)
+    spec = layout["csv"]
+    columns = list(spec["columns"])
+    if columns != list(FIELDS):
+        raise DataError(f"retrieval schema lists columns {columns}; this reader reads {list(FIELDS)}")
+    path = root / f"retrieval_anns_{split}.csv"
     if not path.is_file():
         raise DataError(f"no retrieval benchmark file {path} (expected POP-3D layout retrieval_anns_{{all,train,val,test}}.csv)")
-    matching_tpl = "matching_points/{token}__points.npy"
+    delimiter = spec.get("delimiter", ";")
+    matching_tpl = layout["matching_points"]["path"]
     entries = []
     with open(path, newline="") as f:
-        for lineno, row in enumerate(csv.reader(f, delimiter=";"), start=1):
+        for lineno, row in enumerate(csv.reader(f, delimiter=delimiter), start=1):
             if not row or all(not c.strip() for c in row):
                 continue
-            if lineno == 1 and row[0].strip() == "token":
-                continue  # header line
+            if lineno == 1 and [c.strip() for c in row[:5]] == columns:
+                continue  # header line (the schema says there is one; POP-3D's own files may lack it)
             if len(row) < 5:
-                raise DataError(f"{path}:{lineno}: expected 5 fields token;split;ann_path;pts_path;query, got {len(row)}")
+                raise DataError(f"{path}:{lineno}: expected 5 fields {';'.join(columns)}, got {len(row)}")
             token, sp, ann, pts = (c.strip() for c in row[:4])
-            query = ";".join(row[4:]).strip()
-            mpath = _resolve(root, matching_tpl.format(token=token))
+            query = delimiter.join(row[4:]).strip()
+            mpath = _resolve(root, pts) if pts else _resolve(root, matching_tpl.format(token=token))
+            if not mpath.is_file():
+                alt = _resolve(root, matching_tpl.format(token=token))
+                mpath = alt if alt.is_file() else None
             entries.append(
-                RetrievalEntry(
-                    token=token,
-                    split=sp,
-                    query=query,
-                    ann_path=_resolve(root, ann),
-                    pts_path=pts,
-                    matching_path=mpath if mpath.exists() else None,
-                )
+                RetrievalEntry(token=token, split=sp, query=query, ann_path=_resolve(root, ann), pts_path=pts,
+                               matching_path=mpath)
             )
     return entries

@@ -20,7 +20,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -80,6 +80,7 @@ def run_query(
     device: str = "cpu",
     camera: str = "CAM_FRONT",
     write_mcap: bool = True,
+    reducer: Optional[Path] = None,
 ) -> QueryResult:
     """Query one keyframe with one or more texts; writes the PNGs, volumes and the MCAP (see module doc)."""
     from langocc.pipeline.evaluate import TextSpace, load_for_inference, predict_keyframe
@@ -91,7 +92,7 @@ def run_query(
         raise ValueError("give at least one non-empty query text")
     model, cfg, state = load_for_inference(checkpoint, device)
     cache = FeatureCache(cache_dir)
-    space = TextSpace(cache, state, int(model.feature_dim))
+    space = TextSpace(cache, state, int(model.feature_dim), reducer)
     scene, kf = find_keyframe(cache, sample_token)
     outputs = predict_keyframe(model, cfg, kf, device)
     emb = space.model_text(texts)

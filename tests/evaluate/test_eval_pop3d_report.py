@@ -21,8 +21,9 @@ def _bench(tmp_path):
     np.save(root / "matching_points" / "tok1__points.npy", np.array([1, 3]))
     np.save(root / "annotations" / "tok2__retrieval.npy", np.array([1, 0], dtype=np.uint8))
     lines = [
-        "tok1;val;annotations/tok1__retrieval.npy;samples/LIDAR_TOP/a.pcd.bin;a red hatchback",
-        "tok2;val;annotations/tok2__retrieval.npy;samples/LIDAR_TOP/b.pcd.bin;a tree; with a semicolon",
+        "token;split;ann_path;pts_path;query",
+        "tok1;val;annotations/tok1__retrieval.npy;matching_points/tok1__points.npy;a red hatchback",
+        "tok2;val;annotations/tok2__retrieval.npy;matching_points/tok2__points.npy;a tree; with a semicolon",
     ]
     (root / "retrieval_anns_val.csv").write_text("\n".join(lines) + "\n")
     return root
