@@ -15,6 +15,7 @@ from langocc.errors import LangOccError
 # Each module defines a click command called ``command``.
 COMMAND_MODULES = [
     "ingest",
+    "extract_features",
 ]
 
 
