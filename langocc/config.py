@@ -114,6 +114,10 @@ class DataConfig:
     """Cross-scene shuffle buffer size in samples."""
     num_input_frames: int = 1
     """Frames fed to the encoder (1 = current only)."""
+    split: str = "train"
+    """Cache split the trainer streams (scenes of other splits are never read)."""
+    shuffle_scenes: bool = True
+    """Permute the scene order every epoch (seeded) before the shuffle buffer."""
 
 
 @dataclass
@@ -140,6 +144,12 @@ class TrainConfig:
     log_every: int = 10
     num_threads: Optional[int] = None
     """torch CPU threads (None = torch default)."""
+    hold_steps: int = 0
+    """Steps held at ``lr`` after the warmup before the cosine decay starts (the anchor holds to epoch 7 of 18)."""
+    device: str = "auto"
+    """auto (CUDA when available, else CPU) | cpu | cuda | cuda:N."""
+    keep_checkpoints: int = 3
+    """How many ``checkpoints/step_*.pt`` files to keep (plus ``last.pt``)."""
 
 
 @dataclass

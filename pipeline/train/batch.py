@@ -112,6 +112,21 @@ def _split_counts(total_per_slot: np.ndarray, n_rays: int, rng: np.random.Genera
     return np.sort(rng.choice(total, size=n_rays, replace=total < n_rays))
 
 
+def sample_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear colours (M, 3) in [0, 1] of an (H, W, 3) uint8 image at pixel coordinates uv (M, 2) (pixel centres
+    at integers, clamped to the border)."""
+    img = np.asarray(image, dtype=np.float32) / 255.0
+    H, W = img.shape[:2]
+    x = np.clip(uv[:, 0], 0, W - 1)
+    y = np.clip(uv[:, 1], 0, H - 1)
+    x0 = np.minimum(np.floor(x).astype(np.int64), W - 2 if W > 1 else 0)
+    y0 = np.minimum(np.floor(y).astype(np.int64), H - 2 if H > 1 else 0)
+    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x1] + (1 - fx) * fy * img[y1, x0]
+            + fx * fy * img[y1, x1]).astype(np.float32)
+
+
 def draw_rays(
     frames: Sequence,
     center,
@@ -119,15 +134,21 @@ def draw_rays(
     n_rays: int,
     source: str,
     rng: np.random.Generator,
+    target: str = "features",
 ) -> dict[str, np.ndarray]:
     """Draw ``n_rays`` rays over the temporal window ``frames`` (2H+1 keyframes, clamped), in ego(``center``).
 
-    Returns a dict of origins (R, 3), directions (R, 3), targets (R, L), ray_offset (R,), ray_distance (R,).
+    ``target``: ``features`` (teacher features, L) or ``rgb`` (the pixel's colour in [0, 1], for the RGB-rendering
+    geometry baseline). Returns a dict of origins (R, 3), directions (R, 3), targets (R, L or 3), ray_offset (R,),
+    ray_distance (R,), and where each ray came from: ray_slot (R,) index into ``frames``, ray_cam (R,), ray_index
+    (R,) row of the camera's ``ray_uv`` (-1 for grid rays).
     The reference frame is ego at the centre keyframe's LiDAR time: T_ref_cam = inv(T_world_ego_lidar(t0)) @
     T_world_ego(t_cam) @ T_ego_cam for each camera of each frame.
     """
     if source not in RAY_SOURCES:
         raise ValueError(f"ray_source must be one of {RAY_SOURCES}, got {source!r}")
+    if target not in ("features", "rgb"):
+        raise ValueError(f"target must be features or rgb, got {target!r}")
     if len(frames) != 2 * horizon + 1:
         raise ValueError(f"expected {2 * horizon + 1} frames for horizon {horizon}, got {len(frames)}")
     slots = [(s, c) for s in range(len(frames)) for c in range(len(frames[s].cameras))]
@@ -141,7 +162,8 @@ def draw_rays(
         slot_of = np.searchsorted(starts, flat, side="right") - 1
     else:
         slot_of = np.sort(rng.integers(len(slots), size=n_rays))
-    parts = {k: [] for k in ("origins", "directions", "targets", "ray_offset", "ray_distance")}
+    parts = {k: [] for k in ("origins", "directions", "targets", "ray_offset", "ray_distance", "ray_slot",
+                             "ray_cam", "ray_index")}
     for si in np.unique(slot_of):
         s, c = slots[si]
         cam = frames[s].cameras[c]
@@ -149,14 +171,15 @@ def draw_rays(
         if source == "lidar":
             idx = flat[sel] - starts[si]
             uv = np.asarray(cam.ray_uv, dtype=np.float64)[idx]
-            targets = np.asarray(cam.ray_features)[idx]
             z_depth = np.asarray(cam.ray_depth, dtype=np.float64)[idx]
         else:
             h, w = np.asarray(cam.image).shape[:2]
             m = int(sel.sum())
+            idx = np.full(m, -1)
             uv = np.stack([rng.integers(w, size=m), rng.integers(h, size=m)], axis=1).astype(np.float64)
-            targets = np.asarray(cam.features_at(uv.astype(np.float32)))
             z_depth = np.full(m, np.nan)
+        # the cache's ray_features are features_at(ray_uv); sampling only the drawn pixels avoids decoding all M
+        targets = sample_image(cam.image, uv) if target == "rgb" else np.asarray(cam.features_at(uv.astype(np.float32)))
         T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
         o, d, z_to_distance = rays_from_pixels(uv, cam.K, T_ref_cam)
         parts["origins"].append(o)
@@ -164,6 +187,9 @@ def draw_rays(
         parts["targets"].append(targets)
         parts["ray_offset"].append(np.full(len(uv), s - horizon))
         parts["ray_distance"].append(z_depth * z_to_distance)
+        parts["ray_slot"].append(np.full(len(uv), s))
+        parts["ray_cam"].append(np.full(len(uv), c))
+        parts["ray_index"].append(idx)
     out = {k: np.concatenate(v) for k, v in parts.items()}
     perm = rng.permutation(len(out["origins"]))  # rays of one slot are not contiguous in the batch
     return {
@@ -172,6 +198,9 @@ def draw_rays(
         "targets": out["targets"][perm].astype(np.float16),
         "ray_offset": out["ray_offset"][perm].astype(np.int16),
         "ray_distance": out["ray_distance"][perm].astype(np.float32),
+        "ray_slot": out["ray_slot"][perm].astype(np.int16),
+        "ray_cam": out["ray_cam"][perm].astype(np.int16),
+        "ray_index": out["ray_index"][perm].astype(np.int64),
     }
 
 
@@ -185,16 +214,18 @@ def build_sample(
     image_size: tuple[int, int],
     rng: np.random.Generator,
     reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+    target: str = "features",
 ) -> TrainSample:
     """A :class:`TrainSample` for the centre keyframe of ``frames`` (a temporal window of length 2H+1).
 
-    ``reduce`` maps (R, L) teacher features to (R, L') (the reducer, applied on the fly when the cache is full-L).
+    ``reduce`` maps (R, L) teacher features to (R, L') (the reducer, applied on the fly when the cache is full-L);
+    ``target="rgb"`` supervises pixel colours instead (RGB-rendering baseline).
     """
     center = frames[horizon]
     images, K, T = model_inputs(center, image_size)
-    rays = draw_rays(frames, center, horizon, n_rays, source, rng)
+    rays = draw_rays(frames, center, horizon, n_rays, source, rng, target=target)
     targets = rays["targets"]
-    if reduce is not None:
+    if reduce is not None and target == "features":
         targets = np.asarray(reduce(targets.astype(np.float32))).astype(np.float16)
     if not np.isfinite(targets.astype(np.float32)).all():
         raise DataError(f"sample {center.sample_token}: non-finite teacher features in the cache")

@@ -26,6 +26,8 @@ from typing import Callable, Iterable, Iterator, Optional, Sequence, TypeVar
 
 import numpy as np
 
+from langocc.errors import DataError
+
 K = TypeVar("K")
 
 
@@ -209,4 +211,4 @@ def stream_samples(
                 return
     if pos != len(order):
         missing = order[pos]
-        raise RuntimeError(f"stream ended before planned sample {missing} (scene shorter than its manifest entry?)")
+        raise DataError(f"stream ended before planned sample {missing} (scene shorter than its manifest entry?)")

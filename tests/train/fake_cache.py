@@ -2,8 +2,8 @@
 
 A world of random 3D points seen by 6 cameras on an ego that drives along x and turns slowly; each camera's
 ``ray_uv``/``ray_depth`` are the world points projected into it (the LiDAR-projected pixels of the real cache),
-``ray_features`` a per-point feature (a function of the world point, so the same point has the same target in
-every frame), and the stored feature map a smooth function of the pixel (bilinear ``features_at``).
+the stored feature map a smooth function of the pixel (bilinear ``features_at``) and, as in the real cache,
+``ray_features = features_at(ray_uv)``. ``ray_world`` (the world point behind each ray) exists for tests only.
 """
 from __future__ import annotations
 
@@ -45,10 +45,15 @@ class FakeCamera:
     T_ego_cam: np.ndarray
     ray_uv: np.ndarray
     ray_depth: np.ndarray
-    ray_features: np.ndarray
+    point_features: np.ndarray  # (M, L) per-point features (tests only)
     ray_world: np.ndarray  # (M, 3) the world point behind each ray (tests only; not in the real API)
     feature_dim: int = 8
     reads: Optional[list] = None
+
+    @property
+    def ray_features(self) -> np.ndarray:
+        """As in the real cache: the stored map sampled at ray_uv."""
+        return self.features_at(self.ray_uv)
 
     def feature_map(self) -> np.ndarray:
         h, w = self.image.shape[0] // 4, self.image.shape[1] // 4

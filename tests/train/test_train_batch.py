@@ -14,18 +14,9 @@ def _windows(scene, H):
     return dict(temporal_windows(scene.keyframes, H))
 
 
-def _world_point_of_ray(frames, ray_targets, ray_offset, H):
-    """Look up the world point of each ray by its (unique) target feature in the frame it came from."""
-    out = []
-    for tgt, off in zip(ray_targets, ray_offset):
-        for cam in frames[off + H].cameras:
-            hit = np.nonzero(np.all(np.abs(cam.ray_features.astype(np.float16) - tgt) == 0, axis=1))[0]
-            if hit.size:
-                out.append(cam.ray_world[hit[0]])
-                break
-        else:
-            raise AssertionError("ray target not found in its frame")
-    return np.array(out)
+def _world_point_of_ray(frames, rays):
+    return np.array([frames[s].cameras[c].ray_world[i]
+                     for s, c, i in zip(rays["ray_slot"], rays["ray_cam"], rays["ray_index"])])
 
 
 @pytest.mark.parametrize("H", [0, 2])
@@ -36,10 +27,14 @@ def test_lidar_rays_land_on_the_lidar_points_in_ego_t0(H):
     center = frames[H]
     rays = draw_rays(frames, center, H, 400, "lidar", np.random.default_rng(0))
     pts = rays["origins"] + rays["directions"] * rays["ray_distance"][:, None]
-    world = _world_point_of_ray(frames, rays["targets"], rays["ray_offset"], H)
+    world = _world_point_of_ray(frames, rays)
     expected = transform_points(invert_transform(center.T_world_ego_lidar), world)
     np.testing.assert_allclose(pts, expected, atol=2e-3)
     np.testing.assert_allclose(np.linalg.norm(rays["directions"], axis=1), 1.0, atol=1e-5)
+    # each target is the teacher feature of the camera pixel the ray went through
+    for r in range(0, 400, 37):
+        cam = frames[rays["ray_slot"][r]].cameras[rays["ray_cam"][r]]
+        np.testing.assert_allclose(rays["targets"][r], cam.ray_features[rays["ray_index"][r]], atol=2e-3)
     if H:
         assert {-2, -1, 1, 2} <= set(rays["ray_offset"].tolist())  # adjacent frames really are used
         assert np.abs(pts[rays["ray_offset"] != 0] - expected[rays["ray_offset"] != 0]).max() < 2e-3
@@ -111,7 +106,19 @@ def test_no_lidar_rays_is_a_data_error_naming_the_sample():
         for cam in kf.cameras:
             cam.ray_uv = cam.ray_uv[:0]
             cam.ray_depth = cam.ray_depth[:0]
-            cam.ray_features = cam.ray_features[:0]
     frames = _windows(scene, 0)[0]
     with pytest.raises(DataError, match="empty-kf0"):
         draw_rays(frames, frames[0], 0, 10, "lidar", np.random.default_rng(0))
+
+
+def test_rgb_targets_are_the_pixel_colours():
+    scene = make_scene("rgb", n_keyframes=1)
+    frames = _windows(scene, 0)[0]
+    rays = draw_rays(frames, frames[0], 0, 50, "grid", np.random.default_rng(0), target="rgb")
+    assert rays["targets"].shape == (50, 3)
+    assert 0.0 <= float(rays["targets"].min()) and float(rays["targets"].max()) <= 1.0
+    from langocc.pipeline.train.batch import sample_image
+
+    img = np.zeros((4, 5, 3), np.uint8)
+    img[2, 3] = 255
+    np.testing.assert_allclose(sample_image(img, np.array([[3.0, 2.0], [3.5, 2.0]])), [[1, 1, 1], [0.5, 0.5, 0.5]])

@@ -1,6 +1,7 @@
 """Streaming: plan determinism, shuffle-buffer bounds, the temporal window reads each keyframe once, DDP shards."""
 import numpy as np
 import pytest
+from langocc.errors import DataError
 from fake_cache import CountingScenes, make_scene
 
 from langocc.pipeline.train.stream import (
@@ -103,5 +104,5 @@ def test_stream_skip_continues_the_same_order_without_building_skipped_samples()
 def test_stream_raises_when_a_scene_is_shorter_than_planned():
     src = CountingScenes([make_scene("s0", n_keyframes=4, n_points=50)])
     plan = plan_epoch([SceneLength("s0", 6)], seed=0, epoch=0, batch_size=1, shuffle_buffer=1)
-    with pytest.raises(RuntimeError, match="before planned sample"):
+    with pytest.raises(DataError, match="before planned sample"):
         list(stream_samples(plan, src.iter_keyframes, lambda k, w: k, horizon=0))

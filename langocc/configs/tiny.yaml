@@ -1,0 +1,28 @@
+# Tiny preset for tests and CI: a few seconds per step on one CPU core; proves the plumbing, not the science.
+inherit: paper
+name: tiny
+grid: {bounds: [-20.0, -20.0, -1.0, 20.0, 20.0, 5.4], shape: [20, 20, 4]}
+model:
+  backbone: resnet18
+  pretrained: false
+  image_size: [64, 112]
+  neck_channels: 32
+  feature_stride: 16
+  depth_bins: [1.0, 25.0, 3.0]
+  lift_channels: 8
+  decoder_channels: [8, 16]
+  decoder_out: 16
+  head_hidden: 16
+  head_layers: 1
+render: {near: 0.05, far: 30.0, n_samples: 16, stratified: true}
+data: {horizon: 1, rays_per_sample: 256, ray_source: lidar, shuffle_buffer: 4}
+train:
+  epochs: 1
+  max_steps: 4
+  batch_size: 1
+  lr: 1.0e-3
+  warmup_steps: 2
+  ema: true
+  checkpoint_every: 2
+  log_every: 1
+  num_threads: 1

@@ -1,0 +1,475 @@
+"""The optimisation loop: stream samples, render the predicted volumes at the rays, distil the teacher features.
+
+One step (per rank):
+
+1. the next ``batch_size`` samples of the epoch plan (:mod:`.stream`, :mod:`.batch`);
+2. ``LangOccNet(images, K, T_ego_cam) -> density [B, X, Y, Z], features [B, L, X, Y, Z]`` (autocast bf16 on CUDA
+   when ``train.amp``);
+3. volume rendering of each sample's rays in fp32 (:func:`langocc.rendering.render_rays_batched`), loss by name
+   (:mod:`langocc.losses`) with zero weight for rays that never hit the volume, averaged over the batch;
+4. non-finite loss -> :class:`TrainingDiverged` (names the step and sample tokens; no checkpoint is written after
+   it, so the last good one stays); else backward, gradient clipping, AdamW, LR schedule, EMA;
+5. every ``log_every`` steps a JSONL line (and TensorBoard scalars where installed), every ``checkpoint_every``
+   steps an atomic checkpoint; at the end ``RUN_DIR/checkpoint.pt`` and ``RUN_DIR/loss.png``.
+
+Determinism: sample content is seeded by (seed, epoch, scene, keyframe), the order by (seed, epoch, rank), the
+stratified jitter by a torch.Generator whose state is checkpointed, so ``--resume`` reproduces the losses of an
+uninterrupted run on CPU. Multi-process: under ``torchrun`` (WORLD_SIZE > 1) the model is wrapped in DDP (gloo on
+CPU, nccl on CUDA), every rank streams its own scenes and only rank 0 writes files.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Optional, Protocol, Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from langocc.config import ExperimentConfig, config_to_dict
+from langocc.errors import ConfigError, LangOccError
+from langocc.losses import get_loss, ray_weights_from_opacity
+from langocc.rendering import render_rays_batched
+
+from .batch import Batch, TrainSample, build_sample, collate
+from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint, atomic_torch_save
+from .schedule import make_scheduler
+from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch, stream_samples
+
+log = logging.getLogger(__name__)
+
+RESUMABLE_CHANGES = ("train.max_steps", "train.max_minutes", "train.epochs", "train.checkpoint_every",
+                     "train.log_every", "train.keep_checkpoints", "train.num_threads", "train.device")
+"""Config keys that may differ between a checkpoint and the ``--resume`` invocation (bookkeeping / stopping only)."""
+
+
+class TrainingDiverged(LangOccError):
+    """The loss became NaN / inf; the message names the step, the samples and the last good checkpoint."""
+
+
+class SceneSource(Protocol):
+    """What the trainer reads: scene lengths for planning and one scene's keyframes in time order."""
+
+    def lengths(self) -> list[SceneLength]: ...
+
+    def iter_keyframes(self, scene_name: str) -> Iterable: ...
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    checkpoint: Optional[Path]
+    steps: int
+    last_loss: float
+    metrics_path: Path
+    stopped_by: str  # "steps" | "epochs" | "time"
+    history: list[dict] = field(default_factory=list)
+
+
+@dataclass
+class _Dist:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_distributed(device_kind: str) -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
+    return _Dist(rank=dist.get_rank(), world_size=dist.get_world_size(),
+                 local_rank=int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    if name == "auto":
+        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"train.device={name} but CUDA is not available (use auto or cpu)")
+    if name == "cuda":
+        return torch.device(f"cuda:{local_rank}")
+    return torch.device(name)
+
+
+class EMA:
+    """Exponential moving average of a model's floating-point state: ``e <- d e + (1 - d) p`` after each step.
+
+    The decay warms up as ``min(d, (1 + n) / (10 + n))`` over the first updates so early weights do not dominate.
+    """
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.updates = 0
+        self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        for k, v in model.state_dict().items():
+            if v.dtype.is_floating_point:
+                self.state[k].mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                self.state[k].copy_(v)
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "updates": self.updates, "state": self.state}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.decay, self.updates = sd["decay"], sd["updates"]
+        for k, v in sd["state"].items():
+            self.state[k].copy_(v)
+
+
+def _diff_keys(a: dict, b: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        key = f"{prefix}{k}"
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _diff_keys(va, vb, key + ".")
+        elif va != vb:
+            out.append(key)
+    return out
+
+
+def _batches(samples: Iterator[TrainSample], batch_size: int) -> Iterator[list[TrainSample]]:
+    buf: list[TrainSample] = []
+    for s in samples:
+        buf.append(s)
+        if len(buf) == batch_size:
+            yield buf
+            buf = []
+
+
+def plot_loss_curves(history: Sequence[dict], path: Path) -> None:
+    """PNG of the training loss (raw and smoothed) and the learning rate against the step (atomic write)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not history:
+        return
+    steps = np.array([h["step"] for h in history])
+    loss = np.array([h["loss"] for h in history])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(steps, loss, lw=0.8, alpha=0.5, label="loss")
+    if len(loss) >= 5:
+        k = max(2, len(loss) // 20)
+        smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
+        ax.plot(steps[k - 1 :], smooth, lw=1.8, label=f"loss (mean of {k})")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log" if loss.min() > 0 else "linear")
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.plot(steps, [h["lr"] for h in history], color="gray", lw=0.8, ls="--", label="lr")
+    ax2.set_ylabel("learning rate")
+    ax.legend(loc="upper right")
+    ax.set_title("training loss")
+    fig.tight_layout()
+    tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    """Holds the model, optimiser and bookkeeping of one run (see the module docstring)."""
+
+    def __init__(self, cfg: ExperimentConfig, source: SceneSource, run_dir: Path, *,
+                 reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None, extra_state: Optional[dict] = None,
+                 resume: bool = False, progress: bool = False,
+                 model_factory: Optional[Callable[[ExperimentConfig], torch.nn.Module]] = None):
+        self.cfg = cfg
+        self.source = source
+        self.run_dir = Path(run_dir)
+        self.reduce = reduce
+        self.extra_state = dict(extra_state or {})
+        self.progress = progress
+        tc = cfg.train
+        if tc.num_threads:
+            torch.set_num_threads(tc.num_threads)
+        kind = "cuda" if tc.device.startswith("cuda") or (tc.device == "auto" and torch.cuda.is_available()) else "cpu"
+        self.dist = _init_distributed(kind)
+        self.device = resolve_device(tc.device, self.dist.local_rank)
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+        self.amp = bool(tc.amp and self.device.type == "cuda")
+        self.loss_fn = get_loss(cfg.loss.name)
+        self.target = "rgb" if cfg.loss.name == "rgb_mse" else "features"
+        if cfg.data.ray_source not in ("lidar", "grid"):
+            raise ConfigError(f"data.ray_source must be lidar or grid, got {cfg.data.ray_source!r}")
+        self.scenes = source.lengths()
+        if not self.scenes:
+            raise ConfigError(f"no scenes of split {cfg.data.split!r} to train on")
+
+        torch.manual_seed(derive_seed(tc.seed, "init"))  # identical initial weights on every rank
+        if model_factory is None:
+            from langocc.model import LangOccNet
+
+            model_factory = LangOccNet
+        self.model = model_factory(cfg).to(self.device)
+        self.ema = EMA(self.model, tc.ema_decay) if tc.ema else None
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        self.total_steps = self._total_steps()
+        self.scheduler = make_scheduler(self.optimizer, lr=tc.lr, min_lr=tc.min_lr, warmup_steps=tc.warmup_steps,
+                                        total_steps=self.total_steps, hold_steps=tc.hold_steps)
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(derive_seed(tc.seed, self.dist.rank, "render"))
+        torch.manual_seed(derive_seed(tc.seed, self.dist.rank, "global"))
+        self.step = 0
+        self.epoch = 0
+        self.step_in_epoch = 0
+        self.history: list[dict] = []
+        self.last_good: Optional[Path] = None
+        if resume:
+            self._resume()
+        self.net = self.model
+        if self.dist.enabled:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        self.metrics_path = self.run_dir / "metrics.jsonl"
+        self.tb = None
+
+    # ---- planning -------------------------------------------------------------------------------------------
+    def _plan(self, epoch: int) -> EpochPlan:
+        tc, dc = self.cfg.train, self.cfg.data
+        return plan_epoch(self.scenes, seed=tc.seed, epoch=epoch, batch_size=tc.batch_size,
+                          shuffle_buffer=dc.shuffle_buffer, rank=self.dist.rank, world_size=self.dist.world_size,
+                          shuffle_scenes=dc.shuffle_scenes)
+
+    def _total_steps(self) -> int:
+        tc = self.cfg.train
+        if tc.max_steps is not None:
+            return int(tc.max_steps)
+        total = sum(self._plan(e).n_steps for e in range(tc.epochs))
+        if total == 0:
+            raise ConfigError(f"no training steps: {sum(s.n_keyframes for s in self.scenes)} keyframes on "
+                              f"{self.dist.world_size} rank(s) is less than train.batch_size={tc.batch_size}")
+        return total
+
+    def _build(self, epoch: int) -> Callable[[SampleKey, list], TrainSample]:
+        dc, tc = self.cfg.data, self.cfg.train
+
+        def build(key: SampleKey, frames: list) -> TrainSample:
+            rng = np.random.default_rng(derive_seed(tc.seed, epoch, key.scene_name, key.index, "rays"))
+            return build_sample(key, frames, horizon=dc.horizon, n_rays=dc.rays_per_sample, source=dc.ray_source,
+                                image_size=tuple(self.cfg.model.image_size), rng=rng, reduce=self.reduce,
+                                target=self.target)
+
+        return build
+
+    # ---- checkpoints ----------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        rng = {"torch": torch.get_rng_state(), "render": self.generator.get_state()}
+        if torch.cuda.is_available():
+            rng["cuda"] = torch.cuda.get_rng_state_all()
+        return {
+            "step": self.step, "epoch": self.epoch, "step_in_epoch": self.step_in_epoch,
+            "model": self.model.state_dict(), "ema": self.ema.state if self.ema else None,
+            "ema_meta": self.ema.state_dict() if self.ema else None,
+            "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "rng": rng,
+            "config": config_to_dict(self.cfg), "history": self.history, "world_size": self.dist.world_size,
+            **self.extra_state,
+        }
+
+    def _resume(self) -> None:
+        path = latest_checkpoint(self.run_dir)
+        if path is None:
+            log.info("--resume: no checkpoint in %s, starting from scratch", self.run_dir)
+            return
+        state = load_checkpoint(path, map_location=self.device)
+        diff = [k for k in _diff_keys(state["config"], config_to_dict(self.cfg)) if k not in RESUMABLE_CHANGES]
+        if diff:
+            raise ConfigError(f"{path}: --resume with a different config ({', '.join(diff[:6])}); "
+                              f"use the run's config.yaml or a new --out")
+        if state.get("world_size", 1) != self.dist.world_size:
+            raise ConfigError(f"{path}: written by {state.get('world_size')} process(es), resuming with "
+                              f"{self.dist.world_size}; the data order would change")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if self.ema is not None and state.get("ema_meta") is not None:
+            self.ema.load_state_dict(state["ema_meta"])
+        torch.set_rng_state(state["rng"]["torch"].cpu())
+        self.generator.set_state(state["rng"]["render"].cpu() if self.device.type == "cpu" else state["rng"]["render"])
+        if "cuda" in state["rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+        self.step, self.epoch, self.step_in_epoch = state["step"], state["epoch"], state["step_in_epoch"]
+        self.history = list(state.get("history", []))
+        self.last_good = path
+        log.info("resumed from %s at step %d (epoch %d, step %d of it)", path, self.step, self.epoch,
+                 self.step_in_epoch)
+
+    def save(self) -> Optional[Path]:
+        if not self.dist.is_main:
+            return None
+        path = save_checkpoint(self.state_dict(), self.run_dir, keep=self.cfg.train.keep_checkpoints)
+        self.last_good = self.run_dir / "checkpoints" / "last.pt"
+        plot_loss_curves(self.history, self.run_dir / "loss.png")
+        return path
+
+    # ---- one step -------------------------------------------------------------------------------------------
+    def loss_of(self, batch: Batch, training: bool = True) -> tuple[torch.Tensor, dict]:
+        """Forward + render + loss for one batch; returns the scalar loss and per-batch statistics."""
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
+            out = self.net(batch.images, batch.K, batch.T_ego_cam)
+        density, features = out.density.float(), out.features.float()
+        results = render_rays_batched(density, features, list(batch.origins), list(batch.directions),
+                                      self.cfg.grid, self.cfg.render, training=training, generator=self.generator)
+        losses, opacity = [], []
+        for b, rr in enumerate(results):
+            w = ray_weights_from_opacity(rr.opacity)
+            pred = rr.features
+            if self.cfg.model.rgb_head:  # geometry baseline: rendered SH coefficients -> colour along the ray
+                pred = self.model.features_to_rgb(pred, batch.directions[b])
+            losses.append(self.loss_fn(pred, batch.targets[b], w) * self.cfg.loss.weight)
+            opacity.append(rr.opacity.detach().mean())
+        loss = torch.stack(losses).mean()
+        # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
+        # check the network outputs too
+        finite = bool(torch.isfinite(loss.detach())) and bool(torch.isfinite(density.detach()).all()) and bool(
+            torch.isfinite(features.detach()).all())
+        stats = {"opacity": float(torch.stack(opacity).mean()), "density_mean": float(density.detach().mean()),
+                 "finite": finite}
+        return loss, stats
+
+    def _all_finite(self, finite: bool) -> bool:
+        ok = torch.tensor([1.0 if finite else 0.0])
+        if self.dist.enabled:
+            dist.all_reduce(ok, op=dist.ReduceOp.MIN)
+        return bool(ok.item() > 0)
+
+    def _stop_for_time(self, t_start: float) -> bool:
+        mm = self.cfg.train.max_minutes
+        flag = torch.tensor([1.0 if (mm is not None and (time.time() - t_start) / 60.0 >= mm) else 0.0])
+        if self.dist.enabled:
+            dist.broadcast(flag, src=0)
+        return bool(flag.item() > 0)
+
+    def _log(self, record: dict) -> None:
+        self.history.append(record)
+        if not self.dist.is_main:
+            return
+        with open(self.metrics_path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self.tb is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and k != "step":
+                    self.tb.add_scalar(f"train/{k}", v, record["step"])
+
+    def _open_tensorboard(self) -> None:
+        if not self.dist.is_main:
+            return
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except Exception:  # tensorboard is optional
+            return
+        self.tb = SummaryWriter(log_dir=str(self.run_dir / "tensorboard"))
+
+    # ---- the loop -------------------------------------------------------------------------------------------
+    def fit(self) -> TrainResult:
+        tc = self.cfg.train
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._open_tensorboard()
+        if self.step == 0 and self.dist.is_main and self.metrics_path.exists():
+            self.metrics_path.unlink()  # a fresh run (not --resume) starts a fresh log
+        if self.step > 0 and self.dist.is_main:  # drop log lines written after the checkpoint we resumed from
+            self._rewrite_metrics()
+        bar = None
+        if self.progress and self.dist.is_main:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True)
+        t_start = time.time()
+        stopped_by = "steps" if tc.max_steps is not None else "epochs"
+        last_loss = float("nan")
+        self.model.train()
+        done = self.step >= self.total_steps
+        while not done:
+            if tc.max_steps is None and self.epoch >= tc.epochs:
+                break
+            plan = self._plan(self.epoch)
+            if plan.n_steps == 0:
+                raise ConfigError(f"epoch {self.epoch} has no full batch (batch_size={tc.batch_size})")
+            samples = stream_samples(plan, self.source.iter_keyframes, self._build(self.epoch),
+                                     self.cfg.data.horizon, skip=self.step_in_epoch * tc.batch_size)
+            t_step = time.time()
+            for group in _batches(samples, tc.batch_size):
+                batch = collate(group).to(self.device)
+                loss, stats = self.loss_of(batch)
+                if not self._all_finite(stats.pop("finite")):
+                    where = f"{self.last_good}" if self.last_good else "none written yet"
+                    raise TrainingDiverged(
+                        f"non-finite loss or network output (loss {float(loss.detach())}) at step {self.step + 1} (epoch {self.epoch}), "
+                        f"samples {', '.join(batch.sample_tokens)}; last good checkpoint: {where}")
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip)
+                self.optimizer.step()
+                self.scheduler.step()
+                if self.ema is not None:
+                    self.ema.update(self.model)
+                self.step += 1
+                self.step_in_epoch += 1
+                last_loss = float(loss.detach())
+                dt = time.time() - t_step
+                t_step = time.time()
+                rays_per_s = batch.n_rays * self.dist.world_size / max(dt, 1e-9)
+                if self.step % tc.log_every == 0 or self.step == 1 or self.step == self.total_steps:
+                    self._log({"step": self.step, "epoch": self.epoch, "loss": last_loss,
+                               "lr": self.optimizer.param_groups[0]["lr"], "grad_norm": float(grad_norm),
+                               "rays_per_s": rays_per_s, "step_s": dt, "time_s": time.time() - t_start, **stats})
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{last_loss:.4f}", rays_s=f"{rays_per_s:,.0f}")
+                if self.step % tc.checkpoint_every == 0:
+                    self.save()
+                    t_step = time.time()  # checkpoint I/O is not part of the next step's rays/s
+                if self.step >= self.total_steps:
+                    done = True
+                    break
+                if self._stop_for_time(t_start):
+                    stopped_by, done = "time", True
+                    break
+            if not done:
+                self.epoch += 1
+                self.step_in_epoch = 0
+        if bar is not None:
+            bar.close()
+        final = None
+        if self.dist.is_main:
+            self.save()
+            final = self.run_dir / "checkpoint.pt"
+            atomic_torch_save(load_checkpoint(self.run_dir / "checkpoints" / "last.pt"), final)
+        if self.tb is not None:
+            self.tb.close()
+        if self.dist.enabled:
+            dist.barrier()
+        return TrainResult(self.run_dir, final, self.step, last_loss, self.metrics_path, stopped_by,
+                           list(self.history))
+
+    def _rewrite_metrics(self) -> None:
+        lines = [json.dumps(h) for h in self.history]
+        tmp = self.metrics_path.with_name(f"metrics.jsonl.tmp-{os.getpid()}")
+        tmp.write_text("".join(line + "\n" for line in lines))
+        os.replace(tmp, self.metrics_path)

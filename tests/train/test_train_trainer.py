@@ -1,0 +1,90 @@
+"""The trainer on small in-memory scenes: deterministic, exact resume, NaN stops with the last good checkpoint."""
+import json
+import shutil
+
+import pytest
+import torch
+from fake_cache import CountingScenes, make_scene
+
+from langocc.config import load_config
+from langocc.errors import ConfigError
+from langocc.model import LangOccNet
+from langocc.pipeline.train.checkpoint import load_checkpoint, load_model
+from langocc.pipeline.train.trainer import Trainer, TrainingDiverged
+
+
+def _cfg(**train):
+    over = {"model": {"feature_dim": 8}, "data": {"rays_per_sample": 128},
+            "train": {"max_steps": 4, "checkpoint_every": 2, "log_every": 1, **train}}
+    return load_config("tiny", over)
+
+
+def _source():
+    return CountingScenes([make_scene(f"s{i}", n_keyframes=3, seed=i, image_hw=(64, 112), n_points=800)
+                           for i in range(2)])
+
+
+def _losses(history):
+    return [round(h["loss"], 6) for h in history]
+
+
+def test_same_seed_same_losses_and_outputs(tmp_path):
+    a = Trainer(_cfg(), _source(), tmp_path / "a").fit()
+    b = Trainer(_cfg(), _source(), tmp_path / "b").fit()
+    assert a.steps == 4 and _losses(a.history) == _losses(b.history)
+    lines = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2, 3, 4]
+    assert {"loss", "lr", "rays_per_s", "grad_norm", "opacity"} <= set(lines[0])
+    assert (tmp_path / "a" / "loss.png").stat().st_size > 1000
+    state = load_checkpoint(tmp_path / "a" / "checkpoint.pt")
+    assert state["step"] == 4 and state["config"]["name"] == "tiny" and state["ema"] is not None
+    model, cfg, _ = load_model(tmp_path / "a" / "checkpoint.pt")
+    assert isinstance(model, LangOccNet) and not model.training
+
+
+def test_resume_continues_with_the_same_losses(tmp_path):
+    full = Trainer(_cfg(), _source(), tmp_path / "full").fit()
+    run = tmp_path / "cut"
+    shutil.copytree(tmp_path / "full", run)  # simulate a crash right after the step-2 checkpoint
+    ck = run / "checkpoints"
+    (ck / "step_0000004.pt").unlink()
+    shutil.copy(ck / "step_0000002.pt", ck / "last.pt")
+    (run / "checkpoint.pt").unlink()
+    resumed = Trainer(_cfg(), _source(), run, resume=True).fit()
+    assert resumed.steps == 4
+    assert _losses(resumed.history) == _losses(full.history)
+    steps = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4]
+    a = load_checkpoint(tmp_path / "full" / "checkpoint.pt")["model"]
+    b = load_checkpoint(run / "checkpoint.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    Trainer(_cfg(max_steps=2), _source(), tmp_path / "r").fit()
+    with pytest.raises(ConfigError, match="train.lr"):
+        Trainer(_cfg(max_steps=2, lr=5e-4), _source(), tmp_path / "r", resume=True)
+
+
+class _NaNAfter(LangOccNet):
+    """LangOccNet whose density turns NaN from the 3rd forward on (a diverging run)."""
+
+    calls = 0
+
+    def forward(self, images, K, T_ego_cam):
+        out = super().forward(images, K, T_ego_cam)
+        type(self).calls += 1
+        if type(self).calls >= 3:
+            out.density = out.density * float("nan")
+        return out
+
+
+def test_nan_loss_stops_naming_step_and_sample_and_keeps_last_good_checkpoint(tmp_path):
+    _NaNAfter.calls = 0
+    tr = Trainer(_cfg(), _source(), tmp_path / "nan", model_factory=_NaNAfter)
+    with pytest.raises(TrainingDiverged) as info:
+        tr.fit()
+    msg = str(info.value)
+    assert "step 3" in msg and "-kf" in msg and "last.pt" in msg
+    assert load_checkpoint(tmp_path / "nan" / "checkpoints" / "last.pt")["step"] == 2
+    assert not (tmp_path / "nan" / "checkpoint.pt").exists()
