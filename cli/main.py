@@ -14,6 +14,7 @@ from langocc.errors import LangOccError
 
 # Each module defines a click command called ``command``.
 COMMAND_MODULES = [
+    "synth",
     "ingest",
     "extract_features",
 ]

@@ -1,0 +1,161 @@
+"""Occ3D-nuScenes ground truth of a synthetic keyframe: semantics, mask_lidar, mask_camera.
+
+Grid: [x_min, y_min, z_min, x_max, y_max, z_max] = [-40, -40, -1, 40, 40, 5.4] m, 200 x 200 x 16 voxels of
+0.4 m, indexed [x, y, z] in the ego frame at the keyframe's LiDAR timestamp; voxel (i, j, k) has centre
+min + (idx + 0.5) * 0.4. Labels 0..16 as Occ3D, 17 = free.
+
+Semantics are exact, from the analytic geometry (not from accumulated LiDAR as in Occ3D):
+* ground: the voxel of each column whose z range contains the ground height under the column centre gets the
+  ground class there (one voxel thick, like Occ3D's surface voxels);
+* objects: a voxel is occupied by a primitive part if its centre is within half a voxel (0.2 m) of the part,
+  measured as a Chebyshev-style distance in the part's frame (see :func:`part_distance`). Objects overwrite
+  the ground.
+
+Masks (Occ3D never released its mask code; these are ours):
+* :func:`camera_visibility_mask`: a voxel is camera-observed if its centre projects into some camera image and
+  its distance from that camera centre is <= the ray-cast distance at that pixel + half a voxel diagonal
+  (sky pixels have infinite distance, so the whole ray through the grid is observed, as Occ3D's camera ray
+  casting through free space);
+* :func:`lidar_visibility_mask`: the same with the LiDAR range image (nearest beam by elevation, nearest
+  azimuth column; the beam must pass within the voxel's angular radius); beams without a return observe
+  nothing (Occ3D casts LiDAR rays only to returned points).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from langocc.geometry import invert_transform, transform_points
+
+from .constants import OCC3D_FREE
+from .lidar import ELEVATIONS_DEG, N_AZIMUTH
+from .world import World
+
+GRID_BOUNDS = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
+GRID_SHAPE = (200, 200, 16)
+VOXEL_SIZE = 0.4
+HALF_DIAGONAL = 0.5 * VOXEL_SIZE * np.sqrt(3.0)
+OBJECT_RANGE = 75.0
+"""Objects whose origin is farther than this from the ego are skipped (they cannot reach the grid)."""
+
+
+def voxel_centres(bounds=GRID_BOUNDS, shape=GRID_SHAPE) -> np.ndarray:
+    """Voxel centres (X, Y, Z, 3) float64 in the grid frame: min + (idx + 0.5) * size."""
+    size = (np.array(bounds[3:]) - np.array(bounds[:3])) / np.array(shape)
+    axes = [bounds[a] + (np.arange(shape[a]) + 0.5) * size[a] for a in range(3)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def part_distance(kind: str, p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Approximate outside distance (<= 0 inside) of points (N, 3) in a primitive's frame.
+
+    box: max_a(|p_a| - s_a/2); cylinder (axis z): max(r - s_x/2, |z| - s_z/2); cone (base diameter s_x at
+    z = -s_z/2, apex at +s_z/2): max(r - s_x/2 (1/2 - z/s_z), |z| - s_z/2); ellipsoid: (|p / (s/2)| - 1) min(s)/2.
+    """
+    half = size / 2.0
+    if kind == "box":
+        return np.max(np.abs(p) - half, axis=1)
+    r = np.hypot(p[:, 0], p[:, 1])
+    if kind == "cylinder":
+        return np.maximum(r - half[0], np.abs(p[:, 2]) - half[2])
+    if kind == "cone":
+        radius = half[0] * np.clip(0.5 - p[:, 2] / size[2], 0.0, 1.0)
+        return np.maximum(r - radius, np.abs(p[:, 2]) - half[2])
+    if kind == "ellipsoid":
+        return (np.linalg.norm(p / half, axis=1) - 1.0) * half.min()
+    raise ValueError(f"unknown primitive {kind!r}")
+
+
+def voxelize(world: World, T_world_ego: np.ndarray, t: float, id_offset: int,
+             centres_ego: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Occ3D semantics (X, Y, Z) uint8 and instance ids (X, Y, Z) uint16 of ``world`` at scene time ``t``
+    in the ego frame ``T_world_ego`` (assumed level: roll = pitch = 0, as the synthetic ego always is)."""
+    if centres_ego is None:
+        centres_ego = voxel_centres()
+    X, Y, Z, _ = centres_ego.shape
+    sem = np.full((X, Y, Z), OCC3D_FREE, np.uint8)
+    inst = np.zeros((X, Y, Z), np.uint16)
+    zmin = GRID_BOUNDS[2]
+    # ground: one voxel per column
+    cols = transform_points(T_world_ego, centres_ego[:, :, 0].reshape(-1, 3))
+    cls, height, ginst = world.ground.ground_at(cols[:, :2])
+    k = np.floor((height - T_world_ego[2, 3] - zmin) / VOXEL_SIZE).astype(np.int64)
+    ok = (cls != OCC3D_FREE) & (k >= 0) & (k < Z)
+    ii, jj = np.divmod(np.nonzero(ok)[0], Y)
+    sem[ii, jj, k[ok]] = cls[ok]
+    inst[ii, jj, k[ok]] = (ginst[ok] + id_offset).astype(np.uint16)
+    # objects
+    T_ego_world = invert_transform(T_world_ego)
+    lo = np.array(GRID_BOUNDS[:3])
+    tol = 0.5 * VOXEL_SIZE
+    for obj in world.objects():
+        T_world_obj = obj.T_world_obj(t)
+        if np.hypot(*(T_world_obj[:2, 3] - T_world_ego[:2, 3])) > OBJECT_RANGE:
+            continue
+        T_ego_obj = T_ego_world @ T_world_obj
+        for part in obj.model.parts:
+            if not part.voxelize:
+                continue
+            T_ego_part = T_ego_obj @ part.T_obj_part
+            radius = 0.5 * np.linalg.norm(part.size) + tol
+            c = T_ego_part[:3, 3]
+            i0 = np.maximum(np.floor((c - radius - lo) / VOXEL_SIZE).astype(int), 0)
+            i1 = np.minimum(np.ceil((c + radius - lo) / VOXEL_SIZE).astype(int), (X, Y, Z))
+            if np.any(i1 <= i0):
+                continue
+            block = centres_ego[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]]
+            local = (block.reshape(-1, 3) - c) @ T_ego_part[:3, :3]
+            hit = (part_distance(part.kind, local, part.size) <= tol).reshape(block.shape[:3])
+            sem[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]][hit] = obj.occ3d_class
+            inst[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]][hit] = id_offset + obj.local_id
+    return sem, inst
+
+
+def _transform32(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """p' = R p + t in float32 for (N, 3) points."""
+    T = np.asarray(T, np.float32)
+    return np.einsum("ij,nj->ni", T[:3, :3], points, optimize=False) + T[:3, 3]
+
+
+def camera_visibility_mask(points_ego: np.ndarray, T_ego_cams: list[np.ndarray], Ks: list[np.ndarray],
+                           distance_images: list[np.ndarray], tolerance: float = HALF_DIAGONAL) -> np.ndarray:
+    """Boolean (N,): point observed by some camera.
+
+    For camera c with image distance D_c (H, W) (metres along the pixel ray, inf = sky): with p_c = T_cam_ego p,
+    (u, v) = round(K p_c / z), observed iff z > 0, (u, v) inside the image and |p_c| <= D_c[v, u] + tolerance.
+    """
+    pts = np.asarray(points_ego, np.float32)
+    seen = np.zeros(len(pts), bool)
+    for T_ego_cam, K, D in zip(T_ego_cams, Ks, distance_images):
+        p = _transform32(invert_transform(T_ego_cam), pts)
+        H, W = D.shape
+        idx = np.nonzero(p[:, 2] > 1e-3)[0]
+        q = p[idx]
+        u = np.round(K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2]).astype(np.int64)
+        v = np.round(K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]).astype(np.int64)
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        idx, q, u, v = idx[inside], q[inside], u[inside], v[inside]
+        dist = np.sqrt(np.einsum("ij,ij->i", q, q))
+        seen[idx[dist <= D[v, u] + tolerance]] = True
+    return seen
+
+
+def lidar_visibility_mask(points_ego: np.ndarray, T_ego_lidar: np.ndarray, range_image: np.ndarray,
+                          elevations_deg: np.ndarray = ELEVATIONS_DEG, n_azimuth: int = N_AZIMUTH,
+                          tolerance: float = HALF_DIAGONAL) -> np.ndarray:
+    """Boolean (N,): point observed by the LiDAR sweep.
+
+    With p_l = T_lidar_ego p, r = |p_l|, elevation e and azimuth a: take the beam b nearest in elevation and
+    column j = round(a / (2 pi / n_azimuth)) (elevations evenly spaced); observed iff |e - e_b| <= atan(tolerance / r) (the beam passes
+    through the voxel) and r <= range_image[b, j] + tolerance (inf = no return observes nothing).
+    """
+    p = _transform32(invert_transform(T_ego_lidar), np.asarray(points_ego, np.float32))
+    r = np.sqrt(np.einsum("ij,ij->i", p, p))
+    e = np.degrees(np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-9), -1, 1)))
+    a = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2 * np.pi)
+    j = np.mod(np.round(a / (2 * np.pi / n_azimuth)).astype(np.int64), n_azimuth)
+    step = (elevations_deg[-1] - elevations_deg[0]) / (len(elevations_deg) - 1)
+    assert np.allclose(np.diff(elevations_deg), step), "beam elevations must be evenly spaced"
+    b = np.clip(np.round((e - elevations_deg[0]) / step).astype(np.int64), 0, len(elevations_deg) - 1)
+    close = np.abs(e - elevations_deg[b]) <= np.degrees(np.arctan2(tolerance, np.maximum(r, 1e-9)))
+    rng = range_image[b, j]
+    return close & np.isfinite(rng) & (r <= rng + tolerance)
