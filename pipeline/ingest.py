@@ -14,14 +14,19 @@ Shard assignment: ``int(sha1(scene_name)) % num_shards == shard_index`` (indepen
 """
 from __future__ import annotations
 
+import bisect
 import contextlib
 import fcntl
+import functools
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Iterator, Optional
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from typing import Callable, Iterable, Iterator, Optional
 
 import numpy as np
 
@@ -63,10 +68,14 @@ class IngestConfig:
     """MCAP chunk compression: none | lz4 | zstd."""
     chunk_size: int = 4 * 1024 * 1024
     """MCAP chunk size in bytes."""
+    workers: int = 1
+    """Scenes ingested in parallel (forked processes); each also uses 2 reader threads and 1 writer thread."""
 
     def __post_init__(self) -> None:
         if self.num_shards < 1 or not 0 <= self.shard_index < self.num_shards:
             raise ValueError(f"need 0 <= shard_index < num_shards, got {self.shard_index} / {self.num_shards}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.compression not in mcap_writer.COMPRESSIONS:
             raise ValueError(f"compression must be one of {sorted(mcap_writer.COMPRESSIONS)}")
 
@@ -89,6 +98,15 @@ class IngestReport:
     @property
     def skipped(self) -> list[str]:
         return [r.scene_name for r in self.results if r.status == "skipped"]
+
+
+_FORKED_STAGE: Optional["Ingest"] = None
+
+
+def _ingest_in_worker(scene_token: str) -> "SceneResult":
+    stage = _FORKED_STAGE
+    assert stage is not None, "workers are forked from Ingest.run"
+    return stage.ingest_scene(stage.tables.get("scene", scene_token))
 
 
 def shard_of(scene_name: str, num_shards: int) -> int:
@@ -182,13 +200,44 @@ class Ingest:
         return [r for r in scenes if shard_of(r["name"], self.cfg.num_shards) == self.cfg.shard_index]
 
     def run(self, on_scene: Optional[Callable[[SceneResult], None]] = None) -> IngestReport:
+        """Ingest the selected scenes (``workers`` > 1: in forked processes, one scene each at a time).
+
+        The first DataError stops the run: scenes not started are cancelled, running ones finish (and are
+        recorded), then the error is raised.
+        """
         os.makedirs(self.cfg.out_dir, exist_ok=True)
+        scenes = self.selected_scenes()
         report = IngestReport()
-        for scene in self.selected_scenes():
-            result = self.ingest_scene(scene)
-            report.results.append(result)
-            if on_scene is not None:
-                on_scene(result)
+        if self.cfg.workers <= 1 or len(scenes) <= 1:
+            for scene in scenes:
+                result = self.ingest_scene(scene)
+                report.results.append(result)
+                if on_scene is not None:
+                    on_scene(result)
+            return report
+        global _FORKED_STAGE
+        _FORKED_STAGE = self  # inherited by the forked workers (tables are shared copy-on-write)
+        results: dict[str, SceneResult] = {}
+        error: Optional[BaseException] = None
+        ctx = multiprocessing.get_context("fork")
+        with ProcessPoolExecutor(max_workers=min(self.cfg.workers, len(scenes)), mp_context=ctx) as pool:
+            futures = {pool.submit(_ingest_in_worker, scene["token"]): scene["name"] for scene in scenes}
+            for fut in as_completed(futures):
+                try:
+                    result = fut.result()
+                except BaseException as exc:  # noqa: BLE001 - re-raised below, after the running scenes finish
+                    if error is None:
+                        error = exc
+                        for other in futures:
+                            other.cancel()
+                    continue
+                results[result.scene_name] = result
+                if on_scene is not None:
+                    on_scene(result)
+        _FORKED_STAGE = None
+        if error is not None:
+            raise error
+        report.results = [results[s["name"]] for s in scenes]
         return report
 
     # ------------------------------------------------------------ one scene
@@ -265,16 +314,18 @@ class Ingest:
             return SceneResult(plan.scene_name, "skipped", previous)
 
         tmp_path = f"{out_path}.tmp-{os.getpid()}"
-        content_hash = hashlib.sha256(description)
+        writer = None
         try:
             with open(tmp_path, "wb") as f:
                 writer = SceneMcapWriter(f, compression=self.cfg.compression, chunk_size=self.cfg.chunk_size)
-                self._write_scene(writer, inputs, content_hash)
+                writer.hash_input(description)
+                self._write_scene(writer, inputs)
                 writer.finish()
-                f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp_path, out_path)
         except BaseException:
+            if writer is not None:
+                writer.abort()
             with contextlib.suppress(FileNotFoundError):
                 os.remove(tmp_path)
             raise
@@ -282,7 +333,7 @@ class Ingest:
             "file": out_name,
             "bytes": writer.n_bytes,
             "sha256": writer.sha256,
-            "input_sha256": content_hash.hexdigest(),
+            "input_sha256": writer.input_sha256,
             "input_fingerprint": fingerprint,
             "input_bytes": int(sum(s[1] for s in inputs.stats)),
             "n_keyframes": len(plan.keyframes),
@@ -298,16 +349,11 @@ class Ingest:
         log.info("wrote %s (%d keyframes, %.1f MB)", out_path, len(plan.keyframes), writer.n_bytes / 1e6)
         return SceneResult(plan.scene_name, "written", entry)
 
-    def _write_scene(self, w: SceneMcapWriter, inputs: _SceneInputs, content_hash) -> None:
+    def _write_scene(self, w: SceneMcapWriter, inputs: _SceneInputs) -> None:
         plan = inputs.plan
         root = self.tables.dataroot
         ego = self.layout["frames"]["ego"]
         world = self.layout["frames"]["world"]
-
-        def read(reader, path, *args):
-            data = reader(path, *args)
-            content_hash.update(data if isinstance(data, bytes) else data[0])
-            return data
 
         entries = [self._keyframe_entry(plan, kf, inputs) for kf in plan.keyframes]
         has_occ = bool(inputs.occ_paths)
@@ -334,38 +380,79 @@ class Ingest:
         if inputs.instances is not None:
             w.add_attachment("instances", json.dumps(inputs.instances, sort_keys=True).encode())
 
-        for event in _events(plan, has_occ):
-            t_us, kind, obj = event
+        for op, payload in _prefetch(self._write_ops(inputs, has_occ), functools.partial(self._load, inputs), lookahead=PREFETCH):
+            kind, t_us, obj = op
+            if payload is not None:
+                for data in payload[0]:
+                    w.hash_input(data)
             if kind == "tf":
                 transforms = [(world, ego, obj[0].ego_translation, obj[0].ego_rotation_wxyz)]
                 transforms += [(ego, s.channel, s.sensor_translation, s.sensor_rotation_wxyz) for s in obj]
                 w.write_tf(t_us, transforms)
-            elif kind == "sensor":
-                s: SensorSample = obj
-                path = os.path.join(root, s.filename)
-                if s.modality == "camera":
-                    jpeg = read(files.read_jpeg, path)
-                    w.write_camera(s.channel, t_us, jpeg, s.camera_intrinsic, s.width, s.height)
-                    if s.sample_data_token in inputs.instance_paths:
-                        w.write_instance_image(s.channel, t_us, read(files.read_png, inputs.instance_paths[s.sample_data_token]))
-                else:
-                    pcd = read(files.read_lidar_bin, path)
-                    w.write_lidar(t_us, pcd)
-                    labels = {}
-                    n = len(pcd) // (4 * files.LIDAR_POINT_DIMS)
-                    if s.sample_data_token in inputs.lidarseg_paths:
-                        labels["lidarseg"] = _read_labels(read, inputs.lidarseg_paths[s.sample_data_token], n, np.uint8, "lidarseg labels")
-                    if s.sample_data_token in inputs.instance_paths:
-                        labels["instance"] = _read_labels(read, inputs.instance_paths[s.sample_data_token], n, np.uint16, "synthetic point instance ids")
-                    if labels:
-                        xyz = np.frombuffer(pcd, dtype=np.float32).reshape(n, files.LIDAR_POINT_DIMS)[:, :3]
-                        w.write_lidar_labels(t_us, xyz, labels)
+            elif kind == "camera_info":
+                w.write_camera_info(obj.channel, t_us, obj.camera_intrinsic, obj.width, obj.height)
+            elif kind == "image":
+                w.write_camera_image(obj.channel, t_us, payload[0][0])
+            elif kind == "instance_image":
+                w.write_instance_image(obj.channel, t_us, payload[0][0])
+            elif kind == "lidar":
+                w.write_lidar(t_us, payload[0][0])
+            elif kind == "lidar_labels":
+                hashed, labels, xyz = payload
+                if labels:
+                    w.write_lidar_labels(t_us, xyz, labels)
             elif kind == "occ":
-                kf: KeyframePlan = obj
-                _, arrays = read(files.read_occ3d, inputs.occ_paths[kf.sample_token])
-                w.write_occupancy(t_us, arrays)
+                w.write_occupancy_payload(t_us, payload[1])
             elif kind == "sample":
                 w.write_sample(t_us, entries[obj.index])
+
+    def _write_ops(self, inputs: _SceneInputs, has_occ: bool) -> Iterator[tuple[str, int, object]]:
+        """The scene's messages in file order: per window, the packed ones in time order, then the images."""
+        pending_raw: list[tuple[str, int, object]] = []
+        current_window = 0
+        for window, t_us, kind, obj in _events(inputs.plan, has_occ):
+            if window != current_window:
+                yield from pending_raw
+                pending_raw.clear()
+                current_window = window
+            if kind == "sensor" and obj.modality == "camera":
+                yield ("camera_info", t_us, obj)
+                pending_raw.append(("image", t_us, obj))
+                if obj.sample_data_token in inputs.instance_paths:
+                    pending_raw.append(("instance_image", t_us, obj))
+            elif kind == "sensor":
+                yield ("lidar_labels", t_us, obj)
+                pending_raw.append(("lidar", t_us, obj))
+            else:
+                yield (kind, t_us, obj)
+        yield from pending_raw
+
+    def _load(self, inputs: _SceneInputs, op: tuple[str, int, object]):
+        """Read (and check / decode) the inputs of one op on a prefetch thread: ((file bytes, ...), decoded...) or None."""
+        kind, _, obj = op
+        root = self.tables.dataroot
+        if kind == "image":
+            return ((files.read_jpeg(os.path.join(root, obj.filename)),),)
+        if kind == "instance_image":
+            return ((files.read_png(inputs.instance_paths[obj.sample_data_token]),),)
+        if kind == "lidar":
+            return ((files.read_lidar_bin(os.path.join(root, obj.filename)),),)
+        if kind == "lidar_labels":  # reads the sweep for its point count and xyz; hashes only the label files
+            raw = files.read_lidar_bin(os.path.join(root, obj.filename))
+            n = len(raw) // (4 * files.LIDAR_POINT_DIMS)
+            hashed, labels = [], {}
+            if obj.sample_data_token in inputs.lidarseg_paths:
+                data, labels["lidarseg"] = _read_labels(inputs.lidarseg_paths[obj.sample_data_token], n, np.uint8, "lidarseg labels")
+                hashed.append(data)
+            if obj.sample_data_token in inputs.instance_paths:
+                data, labels["instance"] = _read_labels(inputs.instance_paths[obj.sample_data_token], n, np.uint16, "synthetic point instance ids")
+                hashed.append(data)
+            xyz = np.frombuffer(raw, dtype=np.float32).reshape(n, files.LIDAR_POINT_DIMS)[:, :3] if labels else None
+            return (tuple(hashed), labels, xyz)
+        if kind == "occ":
+            data, arrays = files.read_occ3d(inputs.occ_paths[obj.sample_token])
+            return ((data,), mcap_writer.occupancy_payload(arrays))
+        return None
 
     def _keyframe_entry(self, plan: ScenePlan, kf: KeyframePlan, inputs: _SceneInputs) -> dict:
         sensors = {}
@@ -393,36 +480,69 @@ class Ingest:
         }
 
 
-def _read_labels(read, path: str, n: int, dtype, what: str) -> np.ndarray:
-    data = read(files.read_bytes, path, what)
+def _read_labels(path: str, n: int, dtype, what: str) -> tuple[bytes, np.ndarray]:
+    data = files.read_bytes(path, what)
     labels = np.frombuffer(data, dtype=dtype)
     if len(data) % np.dtype(dtype).itemsize or labels.shape[0] != n:
         raise DataError(f"{what} {path} has {len(data)} bytes; expected {n} {np.dtype(dtype).name} (one per LiDAR point)")
-    return labels
+    return data, labels
+
+
+PREFETCH = 24
+"""Input files read ahead of the writer (threads: file reads, zlib and hashing release the GIL)."""
+
+
+def _prefetch(ops: Iterable, load: Callable, lookahead: int, threads: int = 2) -> Iterator[tuple]:
+    """Yield ``(op, load(op))`` in order while up to ``lookahead`` later loads run on a thread pool."""
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="ingest-read") as pool:
+        window: deque = deque()
+        try:
+            for op in ops:
+                window.append((op, pool.submit(load, op)))
+                if len(window) > lookahead:
+                    op0, fut = window.popleft()
+                    yield op0, fut.result()
+            while window:
+                op0, fut = window.popleft()
+                yield op0, fut.result()
+        finally:
+            for _, fut in window:
+                fut.cancel()
 
 
 _KIND_ORDER = {"tf": 0, "sensor": 1, "occ": 2, "sample": 3}
 
 
 def _events(plan: ScenePlan, has_occ: bool) -> Iterator[tuple[int, str, object]]:
-    """Messages to write, time-ordered: per timestamp tf first, then sensors, occupancy, the sample record."""
+    """Messages to write: per keyframe window, time-ordered (per timestamp: tf, sensors, occupancy, sample).
+
+    Window k holds the times closer to keyframe k's sample time than to its neighbours'. Consumers write a
+    window's packed messages before its raw images (the layout's chunk_groups); this generator only orders.
+    """
     samples = _all_samples(plan)
     by_time: dict[int, list[SensorSample]] = {}
     for s in samples:
         by_time.setdefault(s.timestamp_us, []).append(s)
-    events: list[tuple[int, int, int, str, object]] = []
+    kf_times = [kf.timestamp_us for kf in plan.keyframes]
+    bounds = [(a + b) / 2 for a, b in zip(kf_times, kf_times[1:])]
+
+    def window(t: int) -> int:
+        return bisect.bisect_right(bounds, t)
+
+    events: list[tuple[int, int, int, int, str, object]] = []
     for t, group in by_time.items():
-        events.append((t, _KIND_ORDER["tf"], 0, "tf", group))
+        events.append((window(t), t, _KIND_ORDER["tf"], 0, "tf", group))
     for i, s in enumerate(samples):
-        events.append((s.timestamp_us, _KIND_ORDER["sensor"], i, "sensor", s))
+        events.append((window(s.timestamp_us), s.timestamp_us, _KIND_ORDER["sensor"], i, "sensor", s))
     for kf in plan.keyframes:
         lidar = kf.sensors.get(LIDAR_NAME)
+        t_occ = lidar.timestamp_us if lidar else kf.timestamp_us
         if has_occ:
-            events.append((lidar.timestamp_us if lidar else kf.timestamp_us, _KIND_ORDER["occ"], kf.index, "occ", kf))
-        events.append((kf.timestamp_us, _KIND_ORDER["sample"], kf.index, "sample", kf))
-    events.sort(key=lambda e: e[:3])
-    for t, _, _, kind, obj in events:
-        yield t, kind, obj
+            events.append((window(t_occ), t_occ, _KIND_ORDER["occ"], kf.index, "occ", kf))
+        events.append((window(kf.timestamp_us), kf.timestamp_us, _KIND_ORDER["sample"], kf.index, "sample", kf))
+    events.sort(key=lambda e: e[:4])
+    for w, t, _, _, kind, obj in events:
+        yield w, t, kind, obj
 
 
 def _canonical(obj) -> bytes:

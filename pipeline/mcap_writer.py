@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import queue
+import threading
 from typing import IO, Any, Optional, Sequence
 
 import numpy as np
@@ -55,29 +57,93 @@ def stamp(t_us: int) -> Timestamp:
     return Timestamp(seconds=t_us // 1_000_000, nanos=(t_us % 1_000_000) * 1000)
 
 
-class HashingStream:
-    """A write-only binary stream that forwards to ``raw`` and keeps a running sha256 and byte count."""
+def occupancy_payload(arrays: dict[str, np.ndarray]) -> bytes:
+    """VoxelGrid data of Occ3D arrays ([x, y, z] uint8 each): cells of interleaved fields in [z, y, x] order.
 
-    def __init__(self, raw: IO[bytes]):
+    ``data[((z * Y + y) * X + x) * cell_stride + offset(field)] = arrays[field][x, y, z]`` (Foxglove's order:
+    depth slices of rows of cells).
+    """
+    spec = layout()["topics"]["occupancy"]
+    X, Y, Z = spec["grid_shape"]
+    zyxf = np.zeros((Z, Y, X, spec["cell_stride"]), dtype=np.uint8)
+    for f in spec["fields"]:
+        a = arrays[f["name"]]
+        assert a.shape == (X, Y, Z), f"{f['name']} has shape {a.shape}, expected {(X, Y, Z)}"
+        zyxf[..., f["offset"]] = a.T  # [x, y, z] -> [z, y, x]
+    return zyxf.tobytes()
+
+
+class BackgroundSink:
+    """Writes output bytes and updates sha256 digests on a worker thread (hashlib and file writes release the GIL).
+
+    Two digests: ``output`` (every byte written to the file) and ``input`` (bytes handed to :meth:`hash_input`),
+    each updated in submission order. :meth:`close` waits for the queue and re-raises a worker error.
+    """
+
+    def __init__(self, raw: IO[bytes], max_queued: int = 64):
         self.raw = raw
-        self.hash = hashlib.sha256()
+        self.output = hashlib.sha256()
+        self.input = hashlib.sha256()
         self.n_bytes = 0
+        self._queue: queue.Queue = queue.Queue(maxsize=max_queued)
+        self._error: Optional[BaseException] = None
+        self._thread = threading.Thread(target=self._run, name="mcap-sink", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            kind, data = item
+            if self._error is not None:
+                continue
+            try:
+                if kind == "out":
+                    self.raw.write(data)
+                    self.output.update(data)
+                else:
+                    self.input.update(data)
+            except BaseException as exc:  # surfaced on the caller's thread
+                self._error = exc
+
+    def _put(self, kind: str, data: bytes) -> None:
+        if self._error is not None:
+            raise self._error
+        self._queue.put((kind, data))
 
     def write(self, data) -> int:
-        self.raw.write(data)
-        self.hash.update(data)
+        data = bytes(data) if not isinstance(data, bytes) else data
+        self._put("out", data)
         self.n_bytes += len(data)
         return len(data)
+
+    def hash_input(self, data: bytes) -> None:
+        self._put("in", data)
 
     def tell(self) -> int:
         return self.n_bytes
 
     def flush(self) -> None:
+        """No-op: the worker writes in order; :meth:`close` drains it."""
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        if self._error is not None:
+            raise self._error
         self.raw.flush()
 
 
 class SceneMcapWriter:
-    """Explicit lifecycle: construct (writes the header), ``write_*`` in time order, ``finish()`` (writes the index)."""
+    """Explicit lifecycle: construct (writes the header), ``write_*``, ``finish()`` (writes the index), ``close()``.
+
+    Chunks hold either 'packed' messages (compressed with ``compression``) or 'raw' ones (JPEG / PNG payloads,
+    never compressed again); a chunk is closed whenever the group changes, so callers write each window's packed
+    messages, then its raw ones (see the layout's ``chunk_groups``). Chunk CRCs are not computed: the whole file's
+    sha256 (:attr:`sha256`, computed on a worker thread as bytes are written) is recorded in the manifest instead.
+    """
 
     def __init__(self, raw: IO[bytes], compression: str = "lz4", chunk_size: int = 4 * 1024 * 1024):
         if compression not in COMPRESSIONS:
@@ -85,8 +151,12 @@ class SceneMcapWriter:
         self.layout = layout()
         self.topics = self.layout["topics"]
         self.frames = self.layout["frames"]
-        self.stream = HashingStream(raw)
-        self._writer = McapWriter(self.stream, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
+        self.stream = BackgroundSink(raw)
+        self._compression = {"packed": COMPRESSIONS[compression], "raw": COMPRESSIONS[self.layout["chunk_groups"]["raw"]]}
+        self._writer = McapWriter(self.stream, chunk_size=chunk_size, compression=self._compression["packed"], enable_crcs=False)
+        assert hasattr(self._writer, "_Writer__compression"), "mcap.writer.Writer layout changed: per-chunk compression needs it"
+        self._group = "packed"
+        self._group_has_messages = False
         self._writer.start(profile=self.layout["profile"], library=LIBRARY)
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
@@ -122,6 +192,13 @@ class SceneMcapWriter:
         else:
             cid = self._channel(topic, key, type(message))
             data = message.SerializeToString()
+        group = self.topics[key].get("chunk_group", "packed")
+        if group != self._group:
+            if self._group_has_messages:
+                self._writer.flush()  # closes the chunk of the other group
+            self._writer._Writer__compression = self._compression[group]  # per-chunk compression (MCAP allows it)
+            self._group = group
+        self._group_has_messages = True
         t_ns = int(t_us) * 1000
         self._writer.add_message(channel_id=cid, log_time=t_ns, publish_time=t_ns, data=data, sequence=0)
         self.n_messages += 1
@@ -143,8 +220,8 @@ class SceneMcapWriter:
             )
         self._write("tf", self.topics["tf"]["topic"], t_us, msg)
 
-    def write_camera(self, camera: str, t_us: int, jpeg: bytes, K: Sequence[Sequence[float]], width: int, height: int) -> None:
-        """camera_info (K, P = [K | 0], size, zero plumb_bob distortion) then the JPEG, both at t."""
+    def write_camera_info(self, camera: str, t_us: int, K: Sequence[Sequence[float]], width: int, height: int) -> None:
+        """camera_info at t: K, P = [K | 0], R = I, size, zero plumb_bob distortion (nuScenes images are undistorted)."""
         info_spec = self.topics["camera_info"]
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
         P = np.hstack([K, np.zeros((3, 1))])
@@ -160,6 +237,9 @@ class SceneMcapWriter:
             P=P.ravel().tolist(),
         )
         self._write("camera_info", info_spec["topic"].format(camera=camera), t_us, info)
+
+    def write_camera_image(self, camera: str, t_us: int, jpeg: bytes) -> None:
+        """The JPEG bytes as a CompressedImage (passed through)."""
         self._write_image("camera_image", camera, t_us, jpeg)
 
     def write_instance_image(self, camera: str, t_us: int, png: bytes) -> None:
@@ -196,13 +276,15 @@ class SceneMcapWriter:
         self._write("lidar_labels", spec["topic"], t_us, msg)
 
     def write_occupancy(self, t_us: int, arrays: dict[str, np.ndarray]) -> None:
-        """Occ3D arrays ([x, y, z] uint8) as one VoxelGrid: interleaved fields, data order [z, y, x]."""
+        """Occ3D arrays ([x, y, z] uint8) as one VoxelGrid (see :func:`occupancy_payload`)."""
+        self.write_occupancy_payload(t_us, occupancy_payload(arrays))
+
+    def write_occupancy_payload(self, t_us: int, data: bytes) -> None:
+        """A VoxelGrid whose data is :func:`occupancy_payload`'s bytes; pose = grid origin in the ego frame."""
         spec = self.topics["occupancy"]
         X, Y, Z = spec["grid_shape"]
-        stacked = np.stack([arrays[f["name"]] for f in spec["fields"]], axis=-1)  # (X, Y, Z, F)
-        assert stacked.shape == (X, Y, Z, len(spec["fields"])), stacked.shape
-        data = np.ascontiguousarray(stacked.transpose(2, 1, 0, 3)).astype(np.uint8).tobytes()  # (Z, Y, X, F)
         cs = spec["cell_stride"]
+        assert len(data) == X * Y * Z * cs, len(data)
         x0, y0, z0 = spec["grid_bounds"][:3]
         s = float(spec["cell_size"])
         msg = VoxelGrid(
@@ -232,16 +314,31 @@ class SceneMcapWriter:
         spec = self.layout["attachments"][key]
         self._writer.add_attachment(create_time=0, log_time=0, name=spec["name"], media_type=spec["media_type"], data=data)
 
+    def hash_input(self, data: bytes) -> None:
+        """Feed input bytes to :attr:`input_sha256` (on the worker thread, in call order)."""
+        self.stream.hash_input(data)
+
     def finish(self) -> None:
-        """Write the summary and footer (idempotent)."""
+        """Write the summary and footer and wait until every byte is written (idempotent)."""
         if not self._finished:
             self._writer.finish()
-            self.stream.flush()
+            self.stream.close()
             self._finished = True
+
+    def abort(self) -> None:
+        """Stop the worker thread after an error (the caller deletes the partial file)."""
+        try:
+            self.stream.close()
+        except BaseException:  # the original error matters, not the worker's
+            pass
 
     @property
     def sha256(self) -> str:
-        return self.stream.hash.hexdigest()
+        return self.stream.output.hexdigest()
+
+    @property
+    def input_sha256(self) -> str:
+        return self.stream.input.hexdigest()
 
     @property
     def n_bytes(self) -> int:

@@ -38,8 +38,38 @@ def _quat(rng) -> list[float]:
     return [float(v) for v in q]
 
 
-def write_minimal_dataroot(root: str, n_scenes: int = 2, n_keyframes: int = 3, seed: int = 0) -> MinimalDataroot:
+def _smooth_image(rng, h: int, w: int) -> np.ndarray:
+    """A photo-like image (smooth colour field plus mild noise) so JPEG sizes resemble real camera frames."""
+    small = rng.integers(0, 255, (max(h // 64, 2), max(w // 64, 2), 3), dtype=np.uint8)
+    img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC).astype(np.int16)
+    img += rng.integers(-12, 13, img.shape, dtype=np.int16)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _sparse_occ(rng) -> dict[str, np.ndarray]:
+    """Occ3D-like labels: mostly free (17), a ground layer and a few boxes, so npz sizes resemble real ones."""
+    sem = np.full((200, 200, 16), 17, np.uint8)
+    sem[:, :, 1] = 11
+    for _ in range(20):
+        x, y = rng.integers(0, 190, 2)
+        sem[x : x + rng.integers(3, 10), y : y + rng.integers(3, 10), 2 : 2 + rng.integers(2, 8)] = rng.integers(1, 17)
+    mask = (rng.random((200, 200, 16)) < 0.6).astype(np.uint8)
+    return {"semantics": sem, "mask_lidar": mask, "mask_camera": mask}
+
+
+def write_minimal_dataroot(
+    root: str,
+    n_scenes: int = 2,
+    n_keyframes: int = 3,
+    seed: int = 0,
+    width: int = W,
+    height: int = H,
+    n_points: int = N_POINTS,
+    realistic: bool = False,
+) -> MinimalDataroot:
+    """Write the dataroot; ``realistic`` makes photo-like JPEGs and mostly-free Occ3D grids (for benchmarks)."""
     rng = np.random.default_rng(seed)
+    W, H, N_POINTS = width, height, n_points
     tables: dict[str, list[dict]] = {
         k: [] for k in ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
                         "sample_annotation", "sample_data", "scene", "sensor", "visibility", "lidarseg")
@@ -102,9 +132,11 @@ def write_minimal_dataroot(root: str, n_scenes: int = 2, n_keyframes: int = 3, s
                         width = height = 0
                     else:
                         fname = f"{folder}/{c}/logA__{c}__{t}.jpg"
-                        img = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+                        img = _smooth_image(rng, H, W) if realistic else rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
                         _write(root, fname, cv2.imencode(".jpg", img)[1].tobytes())
                         inst = rng.integers(0, 3, (H, W)).astype(np.uint16)
+                        if realistic:  # piecewise-constant ids, like a rendered instance map
+                            inst = cv2.resize(rng.integers(0, 40, (H // 32, W // 32)).astype(np.uint16), (W, H), interpolation=cv2.INTER_NEAREST)
                         _write(root, f"synthetic/instances/{c}/logA__{c}__{t}.png", cv2.imencode(".png", inst)[1].tobytes())
                         width, height = W, H
                     row = {"token": sd, "sample_token": st, "ego_pose_token": ep, "calibrated_sensor_token": cs_tok[c],
@@ -114,7 +146,7 @@ def write_minimal_dataroot(root: str, n_scenes: int = 2, n_keyframes: int = 3, s
                         sd_rows[c][-1]["next"] = sd
                     prev_sd[c] = sd
                     sd_rows[c].append(row)
-            occ = {
+            occ = _sparse_occ(rng) if realistic else {
                 "semantics": rng.integers(0, 18, (200, 200, 16), dtype=np.uint8),
                 "mask_lidar": rng.integers(0, 2, (200, 200, 16), dtype=np.uint8),
                 "mask_camera": rng.integers(0, 2, (200, 200, 16), dtype=np.uint8),

@@ -134,3 +134,17 @@ def test_malformed_table(minimal_copy, tmp_path):
         f.write(json.dumps([{"token": "a"}])[:-3])
     line = _error_line(_run(minimal_copy, tmp_path))
     assert "malformed table" in line and path in line
+
+
+def test_bad_jpeg_with_parallel_workers(minimal_copy, tmp_path):
+    out = tmp_path / "out"
+    sd = _scene_files(minimal_copy, 0, ".jpg")[2]
+    path = os.path.join(minimal_copy.root, sd["filename"])
+    data = open(path, "rb").read()
+    with open(path, "wb") as f:
+        f.write(data[:-10])
+    line = _error_line(_run(minimal_copy, out, "--workers", "2"))
+    assert "truncated JPEG" in line and path in line
+    _no_temp_files(out)
+    assert list(read_manifest(str(out))["scenes"]) == ["scene-0001"]
+    assert not os.path.exists(out / "scene-0000.mcap")

@@ -173,3 +173,12 @@ def test_reader_errors(ingested, tmp_path):
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap at all")
     with pytest.raises(DataError, match="junk.mcap"):
         open_scene(str(tmp_path / "junk.mcap"))
+
+
+def test_parallel_workers_write_the_same_bytes(minimal_root, ingested, tmp_path):
+    _, out, _ = ingested
+    report = _ingest(minimal_root, tmp_path, workers=2)
+    assert [r.scene_name for r in report.results] == minimal_root.scene_names
+    for name in minimal_root.scene_names:
+        assert (tmp_path / f"{name}.mcap").read_bytes() == (out / f"{name}.mcap").read_bytes()
+    assert list(read_manifest(str(tmp_path))["scenes"]) == minimal_root.scene_names

@@ -1,0 +1,159 @@
+"""Ingest throughput versus ``cp`` of the same input on the same disk, side by side in one run.
+
+    .venv/bin/python benchmarks/bench_ingest.py [--workdir DIR] [--dataroot DIR --version V [--occ3d DIR]]
+        [--repeats 3] [--compression lz4] [--cache cold|warm|both]
+
+Without ``--dataroot`` it writes a nuScenes-format dataroot into ``--workdir`` (default: a temp folder):
+``--scenes`` scenes x ``--keyframes`` keyframes x 6 cameras at ``--width`` x ``--height`` (photo-like JPEGs),
+a 34,720-point LIDAR_TOP sweep with lidarseg and instance ids per keyframe, and Occ3D labels.
+
+Each repeat: ``cp -r`` of exactly the inputs ingest reads (tables, samples/, lidarseg/, synthetic/, splits.json,
+Occ3D gts/) to the same disk followed by ``sync``, then ``Ingest(...).run()`` (table loading, validation, MCAP
+writing with fsync, manifest) into a fresh folder on the same disk followed by ``sync``. Before each contender
+the inputs are either evicted from the page cache (``cold``: posix_fadvise DONTNEED, what a dataset larger than
+RAM sees) or read once (``warm``). Both throughputs use the same byte count (ratio = t_cp / t_ingest); the
+median ratio per mode is printed. Target: ratio >= 0.5.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "tests", "ingest"))
+
+
+def _input_paths(dataroot: str, version: str, occ3d: str | None) -> list[str]:
+    """What ingest reads: the tables, samples/ (sweeps/ only with --sweeps), lidarseg/, synthetic/, splits.json."""
+    names = [version, "samples", "lidarseg", "synthetic", "splits.json"]
+    paths = [os.path.join(dataroot, n) for n in names if os.path.exists(os.path.join(dataroot, n))]
+    if occ3d:
+        paths.append(occ3d)
+    return paths
+
+
+def _du(paths: list[str]) -> int:
+    total = 0
+    for p in paths:
+        if os.path.isfile(p):
+            total += os.path.getsize(p)
+            continue
+        for dirpath, _, files in os.walk(p):
+            total += sum(os.path.getsize(os.path.join(dirpath, f)) for f in files)
+    return total
+
+
+def _sync() -> None:
+    os.sync()
+
+
+def _files(paths: list[str]) -> list[str]:
+    out = []
+    for p in paths:
+        if os.path.isfile(p):
+            out.append(p)
+        for dirpath, _, names in os.walk(p):
+            out.extend(os.path.join(dirpath, n) for n in names)
+    return out
+
+
+def _evict(paths: list[str]) -> None:
+    """Drop these files' pages from the page cache (posix_fadvise DONTNEED, no root needed) after a sync."""
+    os.sync()
+    for path in _files(paths):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+def _prepare(mode: str, inputs: list[str]) -> None:
+    if mode == "cold":
+        _evict(inputs)
+    else:
+        _sync()
+        for path in _files(inputs):
+            with open(path, "rb") as f:
+                while f.read(1 << 22):
+                    pass
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--workdir", default=None, help="folder on the disk under test (default: a temp folder)")
+    ap.add_argument("--dataroot", default=None)
+    ap.add_argument("--version", default=None)
+    ap.add_argument("--occ3d", default=None)
+    ap.add_argument("--scenes", type=int, default=3)
+    ap.add_argument("--keyframes", type=int, default=10)
+    ap.add_argument("--width", type=int, default=1600)
+    ap.add_argument("--height", type=int, default=900)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--compression", default="lz4", choices=["none", "lz4", "zstd"])
+    ap.add_argument("--cache", default="both", choices=["cold", "warm", "both"],
+                    help="cold: evict the input files from the page cache before each contender (what a real, larger "
+                         "than RAM dataset sees); warm: read once beforehand so both read from memory")
+    args = ap.parse_args()
+
+    from langocc.pipeline.ingest import Ingest, IngestConfig
+
+    work = args.workdir or tempfile.mkdtemp(prefix="bench_ingest_")
+    os.makedirs(work, exist_ok=True)
+    if args.dataroot is None:
+        from minimal_dataroot import write_minimal_dataroot
+
+        t = time.perf_counter()
+        d = write_minimal_dataroot(
+            os.path.join(work, "dataroot"), n_scenes=args.scenes, n_keyframes=args.keyframes, width=args.width,
+            height=args.height, n_points=34720, realistic=True,
+        )
+        print(f"generated dataroot in {time.perf_counter() - t:.1f} s: {d.root}")
+        dataroot, version, occ3d = d.root, d.version, d.occ3d_dir
+    else:
+        dataroot, version, occ3d = args.dataroot, args.version, args.occ3d
+    inputs = _input_paths(dataroot, version, occ3d)
+    n_bytes = _du(inputs)
+    n_files = sum(len(f) for p in inputs if os.path.isdir(p) for _, _, f in os.walk(p))
+    print(f"input: {n_bytes / 1e6:.1f} MB in {n_files} files ({dataroot}, {version}, occ3d={'yes' if occ3d else 'no'})")
+
+    modes = ["cold", "warm"] if args.cache == "both" else [args.cache]
+    for mode in modes:
+        ratios = []
+        for r in range(args.repeats):
+            dst = os.path.join(work, f"cp_{r}")
+            _prepare(mode, inputs)
+            t = time.perf_counter()
+            os.makedirs(dst)
+            subprocess.run(["cp", "-r", *inputs, dst], check=True)
+            _sync()
+            t_cp = time.perf_counter() - t
+            shutil.rmtree(dst)
+
+            out = os.path.join(work, f"mcap_{r}")
+            _prepare(mode, inputs)
+            t = time.perf_counter()
+            report = Ingest(IngestConfig(dataroot=dataroot, version=version, out_dir=out, occ3d_dir=occ3d, compression=args.compression)).run()
+            _sync()
+            t_ing = time.perf_counter() - t
+            out_bytes = sum(res.entry["bytes"] for res in report.results)
+            shutil.rmtree(out)
+            cp_tp, ing_tp = n_bytes / t_cp, n_bytes / t_ing  # same bytes for both: ratio = t_cp / t_ingest
+            ratios.append(ing_tp / cp_tp)
+            print(
+                f"[{mode} cache] repeat {r}: cp {t_cp:.2f} s ({cp_tp / 1e6:.0f} MB/s) | ingest {t_ing:.2f} s "
+                f"({ing_tp / 1e6:.0f} MB/s -> {out_bytes / 1e6:.1f} MB MCAP) | ratio {ratios[-1]:.2f}"
+            )
+        print(f"[{mode} cache] ingest/cp throughput ratio (median of {args.repeats}): {statistics.median(ratios):.2f}  (target >= 0.50)")
+    if args.workdir is None:
+        shutil.rmtree(work)
+
+
+if __name__ == "__main__":
+    main()
