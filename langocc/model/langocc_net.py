@@ -1,0 +1,128 @@
+"""LangOccNet: images -> voxel density V_sigma [B, X, Y, Z] in [0, 1] and features V_psi [B, L, X, Y, Z].
+
+    V_f = encoder(I, K, T_ego_cam)           (LSS lifting into the 3D grid; pluggable, ``model.encoder``)
+    H   = Decoder3D(V_f)                     (3D CNN)
+    V_sigma = sigmoid(Phi_sigma(H)),  V_psi = Phi_psi(H)     (per-voxel MLP heads)
+
+With ``model.rgb_head`` the language head is replaced by a spherical-harmonics colour head (the paper's RGB
+geometry baseline); ``features`` then holds 3 (sh_degree + 1)^2 SH coefficients per voxel.
+
+Input images of another size than ``model.image_size`` are resized (bilinear) and K is rescaled accordingly
+(pixel-centre convention of :func:`langocc.geometry.scale_intrinsics`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Union
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from langocc.config import ExperimentConfig, GridConfig, ModelConfig
+from langocc.model.decoder3d import Decoder3D
+from langocc.model.heads import DensityHead, LanguageHead, SHColorHead, sh_n_coeffs, sh_to_rgb
+from langocc.model.lifting import build_encoder
+from langocc.rendering.sampling import grid_sample_coords, inside_grid
+
+__all__ = ["VoxelOutputs", "LangOccNet", "query_volume", "resize_inputs"]
+
+
+@dataclass
+class VoxelOutputs:
+    """density [B, X, Y, Z] in [0, 1]; features [B, L, X, Y, Z] (a channels-last view: ``features.permute(0, 2, 3,
+    4, 1)`` is contiguous)."""
+
+    density: torch.Tensor
+    features: torch.Tensor
+
+
+def resize_inputs(images: torch.Tensor, K: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Resize images [B, N, 3, H, W] to ``size`` (H', W') and rescale K [B, N, 3, 3]:
+    ``f' = s f``, ``c' = s (c + 0.5) - 0.5`` per axis."""
+    B, N, _, H, W = images.shape
+    if (H, W) == tuple(size):
+        return images, K
+    Hn, Wn = size
+    out = F.interpolate(images.reshape(B * N, 3, H, W), size=(Hn, Wn), mode="bilinear", align_corners=False,
+                        antialias=True)
+    sx, sy = Wn / W, Hn / H
+    K = K.clone()
+    K[..., 0, 0] *= sx
+    K[..., 0, 2] = sx * (K[..., 0, 2] + 0.5) - 0.5
+    K[..., 1, 1] *= sy
+    K[..., 1, 2] = sy * (K[..., 1, 2] + 0.5) - 0.5
+    return out.view(B, N, 3, Hn, Wn), K
+
+
+def query_volume(outputs: VoxelOutputs, points: torch.Tensor, grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Trilinear density [B, P] and features [B, P, L] at points [B, P, 3] (grid frame).
+
+    Same lookup as the renderer: voxel centres at ``min + (idx + 0.5) voxel_size``, border values between the outer
+    centres and the bounds, density 0 outside the bounds (features there are the border values).
+    """
+    if points.ndim != 3 or points.shape[-1] != 3 or points.shape[0] != outputs.density.shape[0]:
+        raise ValueError(f"points must be [B={outputs.density.shape[0]}, P, 3], got {tuple(points.shape)}")
+    pts = points.to(outputs.density.dtype)
+    g = grid_sample_coords(pts, grid)[:, :, None, None, :]  # (B, P, 1, 1, 3)
+    dens = F.grid_sample(outputs.density[:, None], g, mode="bilinear", padding_mode="border", align_corners=True)
+    dens = dens[:, 0, :, 0, 0] * inside_grid(pts, grid).to(pts.dtype)
+    feats = F.grid_sample(outputs.features, g, mode="bilinear", padding_mode="border", align_corners=True)
+    return dens, feats[:, :, :, 0, 0].transpose(1, 2)
+
+
+class LangOccNet(nn.Module):
+    """``LangOccNet(cfg)`` with an :class:`ExperimentConfig`, or ``LangOccNet(model_cfg, grid_cfg)``."""
+
+    def __init__(self, cfg: Union[ExperimentConfig, ModelConfig], grid: Optional[GridConfig] = None):
+        super().__init__()
+        if isinstance(cfg, ExperimentConfig):
+            model_cfg, grid = cfg.model, cfg.grid
+        else:
+            model_cfg = cfg
+            if grid is None:
+                raise ValueError("LangOccNet(ModelConfig, GridConfig): the grid is required")
+        self.cfg, self.grid = model_cfg, grid
+        self.encoder = build_encoder(model_cfg, grid)
+        self.decoder = Decoder3D(self.encoder.out_channels, tuple(model_cfg.decoder_channels), model_cfg.decoder_out)
+        c = model_cfg.decoder_out
+        self.density_head = DensityHead(c, model_cfg.head_hidden, model_cfg.head_layers)
+        if model_cfg.rgb_head:
+            self.feature_head = SHColorHead(c, model_cfg.head_hidden, model_cfg.head_layers, model_cfg.sh_degree)
+            self.feature_dim = 3 * sh_n_coeffs(model_cfg.sh_degree)
+        else:
+            self.feature_head = LanguageHead(c, model_cfg.head_hidden, model_cfg.head_layers, model_cfg.feature_dim)
+            self.feature_dim = model_cfg.feature_dim
+        self._last: Optional[VoxelOutputs] = None
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> VoxelOutputs:
+        """images [B, N, 3, H, W] float in [0, 1]; K [B, N, 3, 3] at (H, W); T_ego_cam [B, N, 4, 4] camera ->
+        ego(t0). Returns :class:`VoxelOutputs`."""
+        if images.ndim != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be [B, N, 3, H, W], got {tuple(images.shape)}")
+        B, N = images.shape[:2]
+        if K.shape != (B, N, 3, 3) or T_ego_cam.shape != (B, N, 4, 4):
+            raise ValueError(f"K must be [{B},{N},3,3] and T_ego_cam [{B},{N},4,4], got {tuple(K.shape)}, "
+                             f"{tuple(T_ego_cam.shape)}")
+        images, K = resize_inputs(images.float(), K.float(), tuple(self.cfg.image_size))
+        vox = self.encoder(images, K, T_ego_cam.float())  # (B, C, X, Y, Z)
+        hidden = self.decoder(vox).permute(0, 2, 3, 4, 1)  # (B, X, Y, Z, C) channels-last
+        density = self.density_head(hidden)  # (B, X, Y, Z)
+        features = self.feature_head(hidden).permute(0, 4, 1, 2, 3)  # (B, L, X, Y, Z) view of channels-last
+        out = VoxelOutputs(density=density, features=features)
+        self._last = out
+        return out
+
+    def query(self, points: torch.Tensor, outputs: Optional[VoxelOutputs] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Trilinear (density [B, P], features [B, P, L]) at points [B, P, 3] in ego(t0), from ``outputs`` or the
+        last :meth:`forward`'s outputs (see :func:`query_volume`)."""
+        outputs = outputs if outputs is not None else self._last
+        if outputs is None:
+            raise ValueError("query() needs outputs: call forward() first or pass outputs=")
+        return query_volume(outputs, points, self.grid)
+
+    def features_to_rgb(self, rendered_sh: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """RGB head only: colours [R, 3] of rendered SH coefficients [R, 3K] along ray directions [R, 3]."""
+        if not self.cfg.rgb_head:
+            raise ValueError("features_to_rgb needs model.rgb_head: true")
+        return sh_to_rgb(rendered_sh, directions, self.cfg.sh_degree)

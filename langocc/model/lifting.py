@@ -1,0 +1,154 @@
+"""2D-to-3D lifting (Lift-Splat-Shoot depth distribution x context, pooled into a 3D voxel grid).
+
+For every camera n, feature-map cell (i, j) and depth bin k the network predicts a depth probability
+``p[k]`` (softmax over the D bins) and a context vector ``c`` (C channels). The cell's frustum point
+
+    x_cam = d_k K^-1 [u_j, v_i, 1]^T,   x_ego = T_ego_cam x_cam,
+
+(``u_j = (j + 0.5) W / w - 0.5``, ``v_i = (i + 0.5) H / h - 0.5``: the cell centre in image pixels,
+``d_k = d_min + k step`` the bin's z-depth) falls into voxel ``v = floor((x_ego - min) / voxel_size)``, and
+
+    V_f[v] = sum over all (n, i, j, k) falling into v of p[k] c        (collapse_z off: a full X x Y x Z grid).
+
+Pooling is a single scatter-add (:func:`pool_frustum_to_voxels`, via the fused ``weighted_voxel_sum`` of the
+renderer) over precomputed flat voxel indices: no Python loop over points and no (points x C) temporary.
+
+Encoders are pluggable (the paper: "any other 2D-to-3D encoder could be used"): register a class in
+:data:`ENCODERS` with ``forward(images [B,N,3,H,W], K [B,N,3,3], T_ego_cam [B,N,4,4]) -> [B, C, X, Y, Z]`` and
+an ``out_channels`` attribute, and select it with ``model.encoder``.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+import torch.nn as nn
+
+from langocc.config import GridConfig, ModelConfig
+from langocc.model.backbone import ResNetBackbone
+from langocc.model.neck import FPNNeck
+from langocc.rendering.fast import weighted_voxel_sum
+
+__all__ = ["depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "LSSEncoder",
+           "ENCODERS", "register_encoder", "build_encoder"]
+
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def depth_bin_centres(depth_bins: tuple[float, float, float]) -> torch.Tensor:
+    """``d_k = d_min + k step`` for k = 0..D-1, D = round((d_max - d_min) / step) (88 bins for (1, 45, 0.5))."""
+    d_min, d_max, step = depth_bins
+    n = int(round((d_max - d_min) / step))
+    if n < 1:
+        raise ValueError(f"depth_bins {depth_bins} give no bins")
+    return d_min + step * torch.arange(n, dtype=torch.float32)
+
+
+@torch.no_grad()
+def frustum_points(K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int, int], feat_hw: tuple[int, int],
+                   depths: torch.Tensor) -> torch.Tensor:
+    """Ego-frame points of every (camera, depth bin, feature cell): [B, N, D, h, w, 3].
+
+    K: [B, N, 3, 3] at image size ``image_hw``; T_ego_cam: [B, N, 4, 4]; depths: [D] z-depths (m).
+    """
+    H, W = image_hw
+    h, w = feat_hw
+    dev = K.device
+    u = (torch.arange(w, device=dev, dtype=torch.float32) + 0.5) * (W / w) - 0.5
+    v = (torch.arange(h, device=dev, dtype=torch.float32) + 0.5) * (H / h) - 0.5
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    pix = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1).reshape(-1, 3)  # (h w, 3)
+    K_inv = torch.linalg.inv(K.float())  # (B, N, 3, 3)
+    R = T_ego_cam[..., :3, :3].float()
+    t = T_ego_cam[..., :3, 3].float()
+    rays = torch.einsum("bnij,pj->bnpi", R @ K_inv, pix)  # (B, N, hw, 3), z-depth 1 in camera frame
+    pts = t[:, :, None, None, :] + depths.to(dev)[None, None, :, None, None] * rays[:, :, None, :, :]
+    return pts.reshape(*K.shape[:2], depths.numel(), h, w, 3)
+
+
+@torch.no_grad()
+def frustum_voxel_index(points: torch.Tensor, grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat voxel index ``(i Y + j) Z + k`` of points [..., 3] and a bool mask of the points inside the grid."""
+    lo = torch.tensor(grid.bounds[:3], device=points.device, dtype=points.dtype)
+    vs = torch.tensor(grid.voxel_size, device=points.device, dtype=points.dtype)
+    sizes = torch.tensor(grid.shape, device=points.device)
+    ijk = torch.floor((points - lo) / vs).long()
+    valid = ((ijk >= 0) & (ijk < sizes)).all(dim=-1)
+    ijk = torch.where(valid[..., None], ijk, torch.zeros_like(ijk))
+    X, Y, Z = grid.shape
+    return (ijk[..., 0] * Y + ijk[..., 1]) * Z + ijk[..., 2], valid
+
+
+def pool_frustum_to_voxels(depth_prob: torch.Tensor, context: torch.Tensor, points: torch.Tensor,
+                           grid: GridConfig) -> torch.Tensor:
+    """Sum-pool ``depth_prob[b,n,k,i,j] * context[b,n,:,i,j]`` into voxels: [B, C, X, Y, Z].
+
+    depth_prob: [B, N, D, h, w]; context: [B, N, C, h, w]; points: [B, N, D, h, w, 3] (ego frame).
+    The returned volume is a channels-last tensor viewed as [B, C, X, Y, Z]. Differentiable in both inputs.
+    """
+    B, N, D, h, w = depth_prob.shape
+    C = context.shape[2]
+    V = grid.shape[0] * grid.shape[1] * grid.shape[2]
+    with torch.no_grad():
+        vox, valid = frustum_voxel_index(points, grid)  # (B, N, D, h, w)
+        b_idx = torch.arange(B, device=vox.device).view(B, 1, 1, 1, 1)
+        n_idx = torch.arange(N, device=vox.device).view(1, N, 1, 1, 1)
+        pix = torch.arange(h * w, device=vox.device).view(1, 1, 1, h, w)
+        ctx_row = (b_idx * N + n_idx) * (h * w) + pix  # row of the cell in context rows [(B N h w), C]
+        flat_valid = valid.reshape(-1).nonzero().squeeze(1)
+        out_row = (b_idx * V + vox).reshape(-1)[flat_valid]
+        ctx_row = ctx_row.expand(B, N, D, h, w).reshape(-1)[flat_valid]
+    ctx_rows = context.permute(0, 1, 3, 4, 2).reshape(B * N * h * w, C)
+    coef = depth_prob.reshape(-1)[flat_valid]
+    pooled = weighted_voxel_sum(coef, out_row, ctx_row, ctx_rows, B * V)  # (B V, C)
+    X, Y, Z = grid.shape
+    return pooled.view(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
+
+
+class LSSEncoder(nn.Module):
+    """ResNet + FPN neck + LSS depth/context head + voxel pooling (BEVDet/BEVStereo-style, single frame)."""
+
+    def __init__(self, model: ModelConfig, grid: GridConfig):
+        super().__init__()
+        self.grid = grid
+        self.backbone = ResNetBackbone(model.backbone, model.pretrained)
+        self.neck = FPNNeck(self.backbone.out_channels, self.backbone.strides, model.neck_channels, model.feature_stride)
+        self.register_buffer("depths", depth_bin_centres(model.depth_bins), persistent=False)
+        self.n_depth = int(self.depths.numel())
+        self.out_channels = model.lift_channels
+        c = model.neck_channels
+        self.depth_net = nn.Sequential(
+            nn.Conv2d(c, c, 3, padding=1, bias=False),
+            nn.BatchNorm2d(c),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c, self.n_depth + model.lift_channels, 1),
+        )
+        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:
+        B, N, _, H, W = images.shape
+        x = (images.reshape(B * N, 3, H, W) - self.mean) / self.std
+        feat = self.neck(self.backbone(x))  # (B N, c, h, w)
+        h, w = feat.shape[-2:]
+        out = self.depth_net(feat)
+        depth_prob = out[:, : self.n_depth].softmax(dim=1).view(B, N, self.n_depth, h, w)
+        context = out[:, self.n_depth:].reshape(B, N, self.out_channels, h, w)
+        points = frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
+        return pool_frustum_to_voxels(depth_prob, context, points, self.grid)
+
+
+ENCODERS: dict[str, Callable[[ModelConfig, GridConfig], nn.Module]] = {"lss": LSSEncoder}
+
+
+def register_encoder(name: str, builder: Callable[[ModelConfig, GridConfig], nn.Module]) -> None:
+    """Make another 2D-to-3D encoder selectable as ``model.encoder: <name>``."""
+    ENCODERS[name] = builder
+
+
+def build_encoder(model: ModelConfig, grid: GridConfig) -> nn.Module:
+    try:
+        return ENCODERS[model.encoder](model, grid)
+    except KeyError:
+        raise ValueError(f"unknown encoder {model.encoder!r} (known: {', '.join(sorted(ENCODERS))})") from None

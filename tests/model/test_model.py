@@ -1,0 +1,168 @@
+"""LangOccNet: output shapes for paper and CPU-like configs, any grid / image size / feature dim, query()."""
+import logging
+from pathlib import Path
+
+import pytest
+import torch
+
+from langocc.config import ExperimentConfig, GridConfig, ModelConfig, load_config
+from langocc.geometry import scale_intrinsics
+from langocc.model import ENCODERS, LangOccNet, VoxelOutputs, register_encoder
+from langocc.model.heads import sh_basis, sh_to_rgb
+from langocc.model.langocc_net import resize_inputs
+
+torch.set_num_threads(2)
+
+
+def _cams(B, N, H, W, dtype=torch.float32):
+    K = torch.tensor([[0.8 * W, 0.0, W / 2 - 0.5], [0.0, 0.8 * W, H / 2 - 0.5], [0.0, 0.0, 1.0]], dtype=dtype)
+    T = torch.eye(4, dtype=dtype).repeat(B, N, 1, 1)
+    base = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=dtype)
+    for n in range(N):
+        a = torch.tensor(2 * torch.pi * n / N, dtype=dtype)
+        Rz = torch.tensor([[torch.cos(a), -torch.sin(a), 0.0], [torch.sin(a), torch.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        T[:, n, :3, :3] = Rz @ base
+        T[:, n, :3, 3] = torch.tensor([1.0, 0.0, 1.6])
+    return K.repeat(B, N, 1, 1), T
+
+
+def _cpu_like(**over):
+    m = dict(backbone="resnet18", pretrained=False, image_size=(64, 176), neck_channels=32, depth_bins=(1.0, 41.0, 2.0),
+             lift_channels=8, decoder_channels=(8, 16, 32), decoder_out=32, head_hidden=32, head_layers=2,
+             feature_dim=24)
+    m.update(over)
+    return ModelConfig(**m)
+
+
+def test_cpu_like_forward_shapes_ranges_and_gradients():
+    grid = GridConfig(shape=(100, 100, 8))
+    net = LangOccNet(_cpu_like(), grid)
+    B, N = 2, 1
+    K, T = _cams(B, N, 64, 176)
+    out = net(torch.rand(B, N, 3, 64, 176), K, T)
+    assert isinstance(out, VoxelOutputs)
+    assert out.density.shape == (B, 100, 100, 8) and out.features.shape == (B, 24, 100, 100, 8)
+    assert out.density.min() >= 0 and out.density.max() <= 1
+    assert out.features.permute(0, 2, 3, 4, 1).is_contiguous()  # channels-last storage for the renderer
+    (out.density.mean() + out.features.pow(2).mean()).backward()
+    for name in ("encoder.backbone.stem.0.weight", "encoder.depth_net.3.weight", "decoder.out.0.weight",
+                 "density_head.net.0.weight", "feature_head.net.4.weight"):
+        p = dict(net.named_parameters())[name]
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_any_grid_shape_image_size_and_feature_dim():
+    grid = GridConfig(bounds=(-10.0, -6.0, -1.0, 12.0, 8.0, 3.0), shape=(37, 23, 5))
+    net = LangOccNet(_cpu_like(feature_dim=7, image_size=(48, 96), decoder_channels=(8, 16)), grid).eval()
+    K, T = _cams(1, 2, 90, 160)  # other size than image_size: resized inside, K rescaled
+    with torch.no_grad():
+        out = net(torch.rand(1, 2, 3, 90, 160), K, T)
+    assert out.density.shape == (1, 37, 23, 5) and out.features.shape == (1, 7, 37, 23, 5)
+
+
+def test_resize_rescales_intrinsics_like_geometry():
+    K, _ = _cams(1, 1, 90, 160, dtype=torch.float64)
+    imgs, K2 = resize_inputs(torch.rand(1, 1, 3, 90, 160, dtype=torch.float64), K, (45, 40))
+    assert imgs.shape == (1, 1, 3, 45, 40)
+    assert torch.allclose(K2[0, 0], torch.tensor(scale_intrinsics(K[0, 0].numpy(), 40 / 160, 45 / 90)))
+
+
+def test_rgb_head_variant():
+    grid = GridConfig(shape=(20, 20, 4))
+    net = LangOccNet(_cpu_like(rgb_head=True, sh_degree=2), grid)
+    K, T = _cams(1, 2, 64, 176)
+    out = net(torch.rand(1, 2, 3, 64, 176), K, T)
+    assert out.features.shape == (1, 27, 20, 20, 4)
+    d = torch.nn.functional.normalize(torch.randn(5, 3), dim=-1)
+    rgb = net.features_to_rgb(torch.randn(5, 27), d)
+    assert rgb.shape == (5, 3) and torch.all((rgb > 0) & (rgb < 1))
+    # degree 0: the colour does not depend on the view direction
+    sh0 = torch.randn(1, 3).repeat(2, 1)
+    two_dirs = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    c = sh_to_rgb(sh0, two_dirs, 0)
+    assert torch.allclose(c[0], c[1])
+    # orthonormality of the real SH basis (Monte-Carlo over the sphere)
+    dirs = torch.nn.functional.normalize(torch.randn(200000, 3, dtype=torch.float64), dim=-1)
+    Y = sh_basis(dirs, 3)
+    gram = 4 * torch.pi * Y.T @ Y / dirs.shape[0]
+    assert torch.allclose(gram, torch.eye(16, dtype=torch.float64), atol=0.03)
+    with pytest.raises(ValueError):
+        LangOccNet(_cpu_like(), grid).features_to_rgb(torch.randn(5, 27), d)
+
+
+def test_query_trilinear_at_voxel_centres_and_zero_density_outside():
+    grid = GridConfig(bounds=(0.0, 0.0, 0.0, 4.0, 3.0, 2.0), shape=(4, 3, 2))
+    net = LangOccNet(_cpu_like(), grid)
+    g = torch.Generator().manual_seed(0)
+    out = VoxelOutputs(density=torch.rand(1, 4, 3, 2, generator=g), features=torch.randn(1, 5, 4, 3, 2, generator=g))
+    centres = torch.tensor([[[0.5, 0.5, 0.5], [3.5, 2.5, 1.5], [1.5, 0.5, 1.5]]])
+    dens, feats = net.query(centres, out)
+    assert torch.allclose(dens[0], torch.stack([out.density[0, 0, 0, 0], out.density[0, 3, 2, 1],
+                                                out.density[0, 1, 0, 1]]), atol=1e-6)
+    assert torch.allclose(feats[0, 2], out.features[0, :, 1, 0, 1], atol=1e-6)
+    mid = torch.tensor([[[1.0, 0.5, 0.5]]])  # half-way between voxels (0,0,0) and (1,0,0)
+    d_mid, _ = net.query(mid, out)
+    assert d_mid[0, 0].item() == pytest.approx(0.5 * (out.density[0, 0, 0, 0] + out.density[0, 1, 0, 0]).item(), abs=1e-6)
+    d_out, f_out = net.query(torch.tensor([[[5.0, 1.0, 1.0], [-0.1, 1.0, 1.0]]]), out)
+    assert torch.all(d_out == 0) and f_out.shape == (1, 2, 5)
+    with pytest.raises(ValueError):
+        net.query(torch.zeros(1, 3, 3))  # no forward yet
+
+
+def test_encoder_is_pluggable():
+    class MeanColourEncoder(torch.nn.Module):
+        """Test encoder: the mean image colour of all cameras, broadcast over the grid."""
+
+        def __init__(self, model, grid):
+            super().__init__()
+            self.grid, self.out_channels = grid, 3
+            self.scale = torch.nn.Parameter(torch.ones(1))
+
+        def forward(self, images, K, T):
+            colour = images.mean(dim=(1, 3, 4)) * self.scale  # (B, 3)
+            return colour[:, :, None, None, None].expand(-1, -1, *self.grid.shape).contiguous()
+
+    register_encoder("mean_colour_test", MeanColourEncoder)
+    try:
+        grid = GridConfig(shape=(10, 10, 2))
+        net = LangOccNet(_cpu_like(encoder="mean_colour_test"), grid)
+        K, T = _cams(1, 2, 64, 176)
+        assert net(torch.rand(1, 2, 3, 64, 176), K, T).features.shape == (1, 24, 10, 10, 2)
+        with pytest.raises(ValueError, match="unknown encoder"):
+            LangOccNet(_cpu_like(encoder="nope"), grid)
+    finally:
+        ENCODERS.pop("mean_colour_test")
+
+
+def test_missing_imagenet_weights_fall_back_to_random_with_a_warning(caplog):
+    from langocc.model.backbone import ResNetBackbone, _local_imagenet_state
+
+    state, path = _local_imagenet_state("resnet18")
+    if state is not None:
+        pytest.skip(f"ImageNet weights are cached at {path}")
+    with caplog.at_level(logging.WARNING):
+        bb = ResNetBackbone("resnet18", pretrained=True)
+    assert not bb.pretrained_loaded and "random init" in caplog.text
+    with pytest.raises(ValueError, match="unknown backbone"):
+        ResNetBackbone("vgg11")
+
+
+def test_paper_config_structure():
+    cfg = load_config("paper")
+    assert isinstance(cfg, ExperimentConfig)
+    net = LangOccNet(cfg)
+    assert net.encoder.n_depth == 88 and net.encoder.out_channels == 32
+    assert net.feature_dim == 512 and tuple(net.grid.shape) == (200, 200, 16)
+    assert sum(isinstance(m, torch.nn.Linear) for m in net.density_head.modules()) == 4  # 3 hidden x 256 + out
+    with torch.no_grad():  # neck output at stride 16 for the 256x704 input: 16 x 44 cells
+        feat = net.encoder.neck(net.encoder.backbone(torch.rand(1, 3, 256, 704)))
+    assert feat.shape == (1, 256, 16, 44)
+
+
+@pytest.mark.slow
+def test_paper_config_forward_shapes():
+    net = LangOccNet(load_config("paper")).eval()
+    K, T = _cams(1, 2, 256, 704)
+    with torch.no_grad():
+        out = net(torch.rand(1, 2, 3, 256, 704), K, T)
+    assert out.density.shape == (1, 200, 200, 16) and out.features.shape == (1, 512, 200, 200, 16)
