@@ -62,22 +62,41 @@ def instance_triangles(inst: WorldInstance, T_world_obj: np.ndarray, global_id: 
 
 
 def ground_triangles(world: World, id_offset: int) -> TriangleSoup:
-    """Two triangles per meshed raster cell; vertex heights from the raster (kerbs become short slopes)."""
+    """The ground height field as triangles, cells merged into row runs.
+
+    A cell is flat when its four corner heights are equal. Along each raster row, consecutive flat cells with
+    the same zone, paint and instance become one quad (two triangles); every sloped cell (a kerb) stays its own
+    quad. Quads are grown by 1 mm so that T-junctions between rows leave no cracks. Texture is procedural in
+    world coordinates, so merging changes no pixel.
+    """
     g = world.ground
     ny, nx = g.zone.shape
-    vx = g.x0 + np.arange(nx + 1) * g.res
-    vy = g.y0 + np.arange(ny + 1) * g.res
-    X, Y = np.meshgrid(vx, vy)
-    V = np.stack([X, Y, g.vertex_height], axis=-1).astype(np.float32)  # (ny+1, nx+1, 3)
-    iy, ix = np.nonzero(g.keep)
-    v00, v01, v10, v11 = V[iy, ix], V[iy, ix + 1], V[iy + 1, ix], V[iy + 1, ix + 1]
-    # counter-clockwise seen from above (normals up): (00, 01, 11) and (00, 11, 10) with 01 = +x, 10 = +y
-    tri = np.concatenate([np.stack([v00, v01, v11], 1), np.stack([v00, v11, v10], 1)])
+    vh = g.vertex_height
+    flat = (vh[:-1, :-1] == vh[:-1, 1:]) & (vh[:-1, :-1] == vh[1:, :-1]) & (vh[:-1, :-1] == vh[1:, 1:])
+    key = (g.zone.astype(np.int64) * 2 + g.paint) * 1_000_000 + g.instance
+    key = np.where(flat, key, -2 - np.arange(ny * nx, dtype=np.int64).reshape(ny, nx))  # sloped: never merged
+    key = np.where(g.keep, key, -1)
+    start = np.ones((ny, nx), bool)
+    start[:, 1:] = key[:, 1:] != key[:, :-1]
+    first = np.flatnonzero(start)
+    iy, ix0 = np.divmod(first, nx)
+    ix1 = np.minimum(np.append(first[1:], ny * nx), (iy + 1) * nx) - iy * nx  # exclusive run end
+    ok = g.keep[iy, ix0]
+    iy, ix0, ix1 = iy[ok], ix0[ok], ix1[ok]
+    eps = 1e-3
+    xa, xb = g.x0 + ix0 * g.res - eps, g.x0 + ix1 * g.res + eps
+    ya, yb = g.y0 + iy * g.res - eps, g.y0 + (iy + 1) * g.res + eps
+    v00 = np.stack([xa, ya, vh[iy, ix0]], -1)
+    v01 = np.stack([xb, ya, vh[iy, ix1]], -1)
+    v10 = np.stack([xa, yb, vh[iy + 1, ix0]], -1)
+    v11 = np.stack([xb, yb, vh[iy + 1, ix1]], -1)
+    # counter-clockwise seen from above (normals up): (00, 01, 11) and (00, 11, 10)
+    tri = np.concatenate([np.stack([v00, v01, v11], 1), np.stack([v00, v11, v10], 1)]).astype(np.float32)
     zone_mat = np.zeros(8, np.int32)
     for z, m in world.ground_materials.items():
         zone_mat[z] = m
-    mat = np.where(g.paint[iy, ix], world.paint_material, zone_mat[g.zone[iy, ix]]).astype(np.int32)
-    inst = (g.instance[iy, ix] + id_offset).astype(np.uint16)
+    mat = np.where(g.paint[iy, ix0], world.paint_material, zone_mat[g.zone[iy, ix0]]).astype(np.int32)
+    inst = (g.instance[iy, ix0] + id_offset).astype(np.uint16)
     return TriangleSoup(tri, np.concatenate([inst, inst]), np.concatenate([mat, mat]))
 
 

@@ -13,15 +13,16 @@ Semantics are exact, from the analytic geometry (not from accumulated LiDAR as i
 
 Masks (Occ3D never released its mask code; these are ours):
 * :func:`camera_visibility_mask`: a voxel is camera-observed if its centre projects into some camera image and
-  its distance from that camera centre is <= the ray-cast distance at that pixel + half a voxel diagonal
-  (sky pixels have infinite distance, so the whole ray through the grid is observed, as Occ3D's camera ray
-  casting through free space);
+  its distance from that camera centre is <= the largest ray-cast distance over the pixels of the voxel's image
+  footprint + half a voxel diagonal (sky pixels have infinite distance, so the whole ray through the grid is
+  observed, as Occ3D's camera ray casting through free space);
 * :func:`lidar_visibility_mask`: the same with the LiDAR range image (nearest beam by elevation, nearest
   azimuth column; the beam must pass within the voxel's angular radius); beams without a return observe
   nothing (Occ3D casts LiDAR rays only to returned points).
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from langocc.geometry import invert_transform, transform_points
@@ -110,32 +111,61 @@ def voxelize(world: World, T_world_ego: np.ndarray, t: float, id_offset: int,
     return sem, inst
 
 
-def _transform32(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """p' = R p + t in float32 for (N, 3) points."""
-    T = np.asarray(T, np.float32)
-    return np.einsum("ij,nj->ni", T[:3, :3], points, optimize=False) + T[:3, 3]
+def _transform_columns(T: np.ndarray, cols: tuple[np.ndarray, np.ndarray, np.ndarray], rows=(0, 1, 2)):
+    """Rows of (x', y', z') = R (x, y, z) + t for float32 coordinate columns (N,) each (cheaper than
+    (N, 3) @ (3, 3))."""
+    T = np.asarray(T, np.float64)
+    x, y, z = cols
+    return tuple((np.float32(T[r, 0]) * x + np.float32(T[r, 1]) * y + np.float32(T[r, 2]) * z
+                  + np.float32(T[r, 3])) for r in rows)
+
+
+def _columns(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    p = np.asarray(points, np.float32)
+    return np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), np.ascontiguousarray(p[:, 2])
+
+
+FOOTPRINT_LEVELS = (0, 1, 2, 3, 4, 6, 8, 12, 16)
+"""Pixel radii of the max-filtered distance images used for a voxel's image footprint (capped at 16 px)."""
+
+
+def footprint_max_images(distance_image: np.ndarray, levels=FOOTPRINT_LEVELS) -> np.ndarray:
+    """(n_levels, H, W): the distance image max-filtered over (2r+1)^2 windows for each radius r in ``levels``."""
+    D = np.where(np.isfinite(distance_image), distance_image, np.float32(1e9)).astype(np.float32)
+    return np.stack([D if r == 0 else cv2.dilate(D, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) for r in levels])
 
 
 def camera_visibility_mask(points_ego: np.ndarray, T_ego_cams: list[np.ndarray], Ks: list[np.ndarray],
-                           distance_images: list[np.ndarray], tolerance: float = HALF_DIAGONAL) -> np.ndarray:
-    """Boolean (N,): point observed by some camera.
+                           distance_images: list[np.ndarray], tolerance: float = HALF_DIAGONAL,
+                           half_size: float = 0.5 * VOXEL_SIZE) -> np.ndarray:
+    """Boolean (N,): voxel (centre ``points_ego``) observed by some camera.
 
-    For camera c with image distance D_c (H, W) (metres along the pixel ray, inf = sky): with p_c = T_cam_ego p,
-    (u, v) = round(K p_c / z), observed iff z > 0, (u, v) inside the image and |p_c| <= D_c[v, u] + tolerance.
+    For camera c with distance image D_c (H, W) (metres along each pixel ray, inf = sky): p_c = T_cam_ego p,
+    (u, v) = round(K p_c / z). Some pixel ray reaches the voxel iff z > 0, (u, v) is inside the image and
+    |p_c| <= max_{window} D_c + tolerance, the max taken over the pixels of the voxel's image footprint, a
+    square of radius r = half_size * f / z pixels (rounded down to a level of :data:`FOOTPRINT_LEVELS`).
+    The window matters at grazing angles, where neighbouring pixel rays hit the ground metres apart.
     """
-    pts = np.asarray(points_ego, np.float32)
-    seen = np.zeros(len(pts), bool)
+    cols = _columns(points_ego)
+    seen = np.zeros(len(cols[0]), bool)
+    levels = np.array(FOOTPRINT_LEVELS)
     for T_ego_cam, K, D in zip(T_ego_cams, Ks, distance_images):
-        p = _transform32(invert_transform(T_ego_cam), pts)
+        T_cam_ego = invert_transform(T_ego_cam)
+        (z,) = _transform_columns(T_cam_ego, cols, rows=(2,))
+        idx = np.nonzero(z > 1e-3)[0]
+        x, y, z = _transform_columns(T_cam_ego, tuple(c[idx] for c in cols))
         H, W = D.shape
-        idx = np.nonzero(p[:, 2] > 1e-3)[0]
-        q = p[idx]
-        u = np.round(K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2]).astype(np.int64)
-        v = np.round(K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]).astype(np.int64)
+        u = np.rint(np.float32(K[0, 0]) * x / z + np.float32(K[0, 2])).astype(np.int32)
+        v = np.rint(np.float32(K[1, 1]) * y / z + np.float32(K[1, 2])).astype(np.int32)
         inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        idx, q, u, v = idx[inside], q[inside], u[inside], v[inside]
-        dist = np.sqrt(np.einsum("ij,ij->i", q, q))
-        seen[idx[dist <= D[v, u] + tolerance]] = True
+        if not inside.any():
+            continue
+        idx, u, v, x, y, z = idx[inside], u[inside], v[inside], x[inside], y[inside], z[inside]
+        radius_px = np.float32(half_size * K[0, 0]) / z
+        level = np.searchsorted(levels, radius_px, side="right") - 1
+        Dmax = footprint_max_images(D)
+        dist = np.sqrt(x * x + y * y + z * z)
+        seen[idx[dist <= Dmax[level, v, u] + tolerance]] = True
     return seen
 
 
@@ -148,10 +178,10 @@ def lidar_visibility_mask(points_ego: np.ndarray, T_ego_lidar: np.ndarray, range
     column j = round(a / (2 pi / n_azimuth)) (elevations evenly spaced); observed iff |e - e_b| <= atan(tolerance / r) (the beam passes
     through the voxel) and r <= range_image[b, j] + tolerance (inf = no return observes nothing).
     """
-    p = _transform32(invert_transform(T_ego_lidar), np.asarray(points_ego, np.float32))
-    r = np.sqrt(np.einsum("ij,ij->i", p, p))
-    e = np.degrees(np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-9), -1, 1)))
-    a = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2 * np.pi)
+    x, y, z = _transform_columns(invert_transform(T_ego_lidar), _columns(points_ego))
+    r = np.sqrt(x * x + y * y + z * z)
+    e = np.degrees(np.arctan2(z, np.sqrt(x * x + y * y)))
+    a = np.mod(np.arctan2(y, x), np.float32(2 * np.pi))
     j = np.mod(np.round(a / (2 * np.pi / n_azimuth)).astype(np.int64), n_azimuth)
     step = (elevations_deg[-1] - elevations_deg[0]) / (len(elevations_deg) - 1)
     assert np.allclose(np.diff(elevations_deg), step), "beam elevations must be evenly spaced"

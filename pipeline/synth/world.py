@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
 from . import objects as obj
@@ -225,6 +226,22 @@ def _curve_coords(curve: Curve, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return s, d
 
 
+def _curve_coords_grid(curve: Curve, vx: np.ndarray, vy: np.ndarray, step: int = 4) -> np.ndarray:
+    """(s, d) of the grid points (vy x vx, row-major) as ((ny nx), 2): exact on every ``step``-th grid point,
+    bilinear in between (s and signed d are smooth near the curve, where the ground classes change)."""
+    cx, cy = vx[::step], vy[::step]
+    if cx[-1] != vx[-1]:
+        cx = np.append(cx, vx[-1])
+    if cy[-1] != vy[-1]:
+        cy = np.append(cy, vy[-1])
+    coarse = np.stack(_curve_coords(curve, np.stack(np.meshgrid(cx, cy), -1).reshape(-1, 2)), 1)
+    coarse = coarse.reshape(len(cy), len(cx), 2)
+    fx = np.interp(vx, cx, np.arange(len(cx)))
+    fy = np.interp(vy, cy, np.arange(len(cy)))
+    coords = np.stack(np.meshgrid(fy, fx, indexing="ij"), 0).reshape(2, -1)
+    return np.stack([map_coordinates(coarse[:, :, c], coords, order=1) for c in (0, 1)], 1)
+
+
 def classify_ground(sd_main: np.ndarray, sd_side: np.ndarray | None, side_range: tuple[float, float] | None,
                     sidewalk: float, medians: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
     """(zone uint8, road index uint8: 0 main / 1 side) of ground points given their (s, d) on both roads (N, 2)."""
@@ -311,8 +328,8 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
         a = a.reshape(ny + 1, nx + 1, 2)
         return (0.25 * (a[:-1, :-1] + a[1:, :-1] + a[:-1, 1:] + a[1:, 1:])).reshape(-1, 2)
 
-    v_main = np.stack(_curve_coords(main, vxy), axis=1)
-    v_side = np.stack(_curve_coords(side, vxy), axis=1) if side is not None else None
+    v_main = _curve_coords_grid(main, vx, vy)
+    v_side = _curve_coords_grid(side, vx, vy) if side is not None else None
     side_range = (float(side.s[0]), float(side.s[-1])) if side is not None else None
     vzone, _ = classify_ground(v_main, v_side, side_range, sidewalk, medians)
     sd = corner_mean(v_main)
