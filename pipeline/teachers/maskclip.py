@@ -116,7 +116,11 @@ def load_clip(cfg: MaskCLIPConfig):
             except Exception as exc:  # noqa: BLE001 - any unreadable file is a data error
                 raise DataError(f"{cfg.checkpoint}: not a readable checkpoint ({type(exc).__name__}: {exc})"[:300]) \
                     from exc
-            result = model.load_state_dict(sd, strict=False)
+            try:
+                result = model.load_state_dict(sd, strict=False)
+            except RuntimeError as exc:  # shape mismatches
+                first = str(exc).split("\n\t")[1] if "\n\t" in str(exc) else str(exc)
+                raise DataError(f"{cfg.checkpoint}: does not fit {cfg.model_name} ({first.strip()[:200]})") from None
             if result.missing_keys or result.unexpected_keys:
                 raise DataError(
                     f"{cfg.checkpoint}: does not fit {cfg.model_name} ({len(result.missing_keys)} missing keys, e.g. "
