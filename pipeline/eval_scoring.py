@@ -121,6 +121,35 @@ def classify_voxels(
     return torch.where(density.to(features.device) < tau, torch.full_like(labels, FREE_CLASS), labels)
 
 
+@torch.no_grad()
+def prompt_score_volume(features: torch.Tensor, text_embeddings: torch.Tensor) -> torch.Tensor:
+    """Dot products of every voxel feature with every prompt: ``S[b, p] = <V_psi[b], t_p / |t_p|>``.
+
+    Args:
+        features: [B, L, X, Y, Z] voxel language features.
+        text_embeddings: (P, L).
+    Returns:
+        [B, P, X, Y, Z] float32 (contiguous).
+
+    Why: trilinear interpolation is linear, so the interpolated score equals the score of the interpolated
+    feature, ``interp(S)_p = <interp(V_psi), t_p>``; and the cosine of the interpolated feature differs from it
+    only by the factor ``1 / |interp(V_psi)|``, common to all prompts, so
+    ``argmax_p cos(interp(V_psi), t_p) = argmax_p interp(S)_p``. Querying S (P channels) instead of V_psi
+    (L channels) gives the same labels at a fraction of the cost.
+    """
+    t = F.normalize(text_embeddings.to(features.device, torch.float32), dim=-1)
+    return torch.einsum("blxyz,pl->bpxyz", features.float(), t).contiguous()
+
+
+@torch.no_grad()
+def labels_from_scores(scores: torch.Tensor, density: torch.Tensor, prompt_label: torch.Tensor | np.ndarray,
+                       tau: float = 0.1) -> torch.Tensor:
+    """Occ3D label per point from prompt scores (N, P): ``occ3d(argmax_p S_p)``, 17 where density < tau."""
+    plabel = torch.as_tensor(np.asarray(prompt_label), dtype=torch.int64, device=scores.device)
+    labels = plabel[scores.argmax(dim=1)] if scores.shape[0] else torch.zeros(0, dtype=torch.int64, device=scores.device)
+    return torch.where(density.to(scores.device) < tau, torch.full_like(labels, FREE_CLASS), labels)
+
+
 def labels_for_taus(semantic: torch.Tensor, density: torch.Tensor, taus: Sequence[float]) -> list[torch.Tensor]:
     """The label volume for several thresholds from one semantic argmax: ``where(density < tau, 17, semantic)``."""
     return [torch.where(density < t, torch.full_like(semantic, FREE_CLASS), semantic) for t in taus]

@@ -21,12 +21,10 @@ embedded with the cache's teacher and taken through the same reductions (:class:
 """
 from __future__ import annotations
 
-import json
 import logging
-import os
 import time
 from collections import defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -36,7 +34,7 @@ import torch
 from langocc.config import ExperimentConfig, GridConfig
 from langocc.errors import DataError
 from langocc.geometry import transform_points
-from langocc.metrics.occupancy import FREE_CLASS, OccupancyAccumulator, OccupancyScores, confusion_matrix
+from langocc.metrics.occupancy import FREE_CLASS, OccupancyAccumulator, OccupancyScores
 from langocc.metrics.retrieval import (
     RetrievalScores,
     points_in_grid,
@@ -46,7 +44,8 @@ from langocc.metrics.retrieval import (
 )
 from langocc.pipeline.eval_report import write_json, write_markdown
 from langocc.pipeline.eval_scoring import (
-    classify_voxels,
+    labels_from_scores,
+    prompt_score_volume,
     project_teacher_onto_points,
     prompt_labels,
     text_similarity,
@@ -233,7 +232,7 @@ def predict_keyframe(model, cfg: ExperimentConfig, keyframe, device: str = "cpu"
 
 
 @torch.no_grad()
-def query_points(model, outputs, points: np.ndarray, device: str = "cpu", chunk: int = 262144):
+def query_points(model, outputs, points: np.ndarray, device: str = "cpu", chunk: int = 65536):
     """(density (N,), features (N, L)) of the model at points (N, 3) in ego(t0), trilinear."""
     dens, feats = [], []
     pts = torch.from_numpy(np.asarray(points, dtype=np.float32)).to(device)
@@ -242,6 +241,28 @@ def query_points(model, outputs, points: np.ndarray, device: str = "cpu", chunk:
         dens.append(d[0])
         feats.append(f[0])
     return torch.cat(dens), torch.cat(feats)
+
+
+@torch.no_grad()
+def classify_points(model, outputs, points: np.ndarray, prompt_emb: torch.Tensor, prompt_label: np.ndarray,
+                    device: str = "cpu", chunk: int = 65536) -> tuple[np.ndarray, np.ndarray]:
+    """(Occ3D label of the best prompt (N,) uint8, density (N,) float32) at points (N, 3).
+
+    The model is queried on the prompt-score volume ``S = <V_psi, t_p>`` (:func:`prompt_score_volume`; same
+    argmax as scoring the interpolated features, P instead of L channels). The label ignores density; apply tau
+    with ``where(d < tau, 17, label)``.
+    """
+    from langocc.model import VoxelOutputs
+
+    scores = VoxelOutputs(density=outputs.density, features=prompt_score_volume(outputs.features, prompt_emb))
+    labels, dens = [], []
+    for i in range(0, points.shape[0], chunk):
+        d, s = query_points(model, scores, points[i : i + chunk], device, chunk)
+        labels.append(labels_from_scores(s, d, prompt_label, tau=-1.0).cpu().numpy().astype(np.uint8))
+        dens.append(d.float().cpu().numpy())
+    if not labels:
+        return np.zeros(0, np.uint8), np.zeros(0, np.float32)
+    return np.concatenate(labels), np.concatenate(dens)
 
 
 def _mcap_index(mcap_dir: Path) -> dict[str, str]:
@@ -320,17 +341,17 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
                     if gt.shape != tuple(OCC3D_GRID.shape):
                         raise DataError(f"Occ3D labels of {gkf.sample_token} have shape {gt.shape}, expected {OCC3D_GRID.shape}")
                     mask = np.asarray(gkf.occ.mask_camera).astype(bool)
-                    dens, feats = query_points(model, outputs, centres, opts.device)
-                    semantic = classify_voxels(feats, dens, prompt_model, plabel, tau=-1.0)
-                    sem = semantic.cpu().numpy().reshape(gt.shape)
-                    den = dens.cpu().numpy().reshape(gt.shape)
+                    idx = np.flatnonzero(mask.ravel())  # only voxels inside mask_camera are scored or drawn
+                    sem_m, den_m = classify_points(model, outputs, centres[idx], prompt_model, plabel, opts.device)
+                    gt_m = gt.ravel()[idx]
                     for t in taus:
-                        acc[t].add(np.where(den[mask] < t, FREE_CLASS, sem[mask]), gt[mask])
+                        acc[t].add(np.where(den_m < t, FREE_CLASS, sem_m), gt_m)
                     if n_occ < opts.n_bev_pictures:
                         from langocc.pipeline.viz import save_semantic_bev
 
-                        pred = np.where(den < opts.tau, FREE_CLASS, sem)
-                        p = save_semantic_bev(pred, gt, pic_dir / f"bev_{n_occ:02d}_{gkf.sample_token}.png",
+                        pred = np.full(gt.size, FREE_CLASS, dtype=np.uint8)
+                        pred[idx] = np.where(den_m < opts.tau, FREE_CLASS, sem_m)
+                        p = save_semantic_bev(pred.reshape(gt.shape), gt, pic_dir / f"bev_{n_occ:02d}_{gkf.sample_token}.png",
                                               mask_camera=mask, bounds=OCC3D_GRID.bounds,
                                               title=f"{name}  {entry.scene_name} #{gkf.index}  tau={opts.tau:g}")
                         files[f"bev_{n_occ:02d}"] = str(p)

@@ -112,3 +112,47 @@ def test_teacher_projection_sees_points_in_front_of_a_camera():
     feats, seen = project_teacher_onto_points(pts, np.eye(4), [cam])
     assert seen.tolist() == [True, False, False, False]
     assert np.allclose(feats[0], [0, 1]) and np.allclose(feats[1], 0)
+
+
+class _GridModel:
+    """The query half of LangOccNet: ``query(points, outputs)`` is the model's own ``query_volume`` on a grid."""
+
+    def __init__(self, grid):
+        self.grid = grid
+
+    def query(self, points, outputs):
+        from langocc.model import query_volume
+
+        return query_volume(outputs, points, self.grid)
+
+
+def test_ground_truth_through_evaluates_prompt_score_path_scores_one():
+    from langocc.model import VoxelOutputs
+    from langocc.pipeline.evaluate import classify_points
+
+    rng = np.random.default_rng(4)
+    vocab = load_vocabulary()
+    plabel = prompt_labels(vocab.prompt_class_names, vocab)
+    P, L = len(plabel), 48
+    text = torch.nn.functional.normalize(torch.randn(P, L, generator=torch.Generator().manual_seed(2)), dim=-1)
+    gt = _random_gt(rng, GRID.shape)
+    mask = rng.random(GRID.shape) > 0.25
+    prompt_of_class = {c: int(np.flatnonzero(plabel == c)[-1]) for c in range(17)}
+    idx = np.array([prompt_of_class.get(int(c), 0) for c in gt.ravel()])
+    scale = torch.from_numpy(rng.uniform(0.5, 3.0, size=len(idx)).astype(np.float32))[:, None]  # unnormalised
+    feats = (text[idx] * scale).T.reshape(1, L, *GRID.shape)
+    density = torch.from_numpy((gt != FREE_CLASS).astype(np.float32))[None]
+    centres = voxel_centres(GRID).reshape(-1, 3)[mask.ravel()]
+    labels, dens = classify_points(_GridModel(GRID), VoxelOutputs(density, feats), centres, text, plabel)
+    pred = np.where(dens < 0.5, FREE_CLASS, labels)
+    acc = OccupancyAccumulator()
+    acc.add(pred, gt[mask])
+    assert acc.scores().miou == 1.0 and acc.scores().geometric_iou == 1.0
+    # same labels as scoring the (normalised) interpolated features directly, also between voxel centres
+    pts = rng.uniform(GRID.bounds[:3], GRID.bounds[3:], size=(500, 3)).astype(np.float32)
+    lab2, d2 = classify_points(_GridModel(GRID), VoxelOutputs(density, feats), pts, text, plabel)
+    from langocc.model import query_volume
+
+    dq, fq = query_volume(VoxelOutputs(density, feats), torch.from_numpy(pts)[None], GRID)
+    direct = classify_voxels(fq[0], dq[0], text, plabel, tau=-1.0).numpy()
+    assert (lab2 == direct).mean() > 0.99
