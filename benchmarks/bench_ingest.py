@@ -17,6 +17,7 @@ median ratio per mode is printed. Target: ratio >= 0.5.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import statistics
@@ -97,6 +98,8 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=900)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compression", default="lz4", choices=["none", "lz4", "zstd"])
+    ap.add_argument("--workers", type=int, default=1, help="ingest --workers (scene processes)")
+    ap.add_argument("--without-occ3d", action="store_true", help="ingest without --occ3d (cameras + LiDAR only)")
     ap.add_argument("--cache", default="both", choices=["cold", "warm", "both"],
                     help="cold: evict the input files from the page cache before each contender (what a real, larger "
                          "than RAM dataset sees); warm: read once beforehand so both read from memory")
@@ -109,19 +112,31 @@ def main() -> None:
     if args.dataroot is None:
         from minimal_dataroot import write_minimal_dataroot
 
-        t = time.perf_counter()
-        d = write_minimal_dataroot(
-            os.path.join(work, "dataroot"), n_scenes=args.scenes, n_keyframes=args.keyframes, width=args.width,
-            height=args.height, n_points=34720, realistic=True,
-        )
-        print(f"generated dataroot in {time.perf_counter() - t:.1f} s: {d.root}")
-        dataroot, version, occ3d = d.root, d.version, d.occ3d_dir
+        from minimal_dataroot import VERSION
+
+        params = dict(n_scenes=args.scenes, n_keyframes=args.keyframes, width=args.width, height=args.height,
+                      n_points=34720, realistic=True)
+        root = os.path.join(work, "dataroot")
+        marker = os.path.join(work, "dataroot.params.json")
+        if os.path.isfile(marker) and json.load(open(marker)) == params:
+            print(f"reusing the generated dataroot {root}")
+        else:
+            shutil.rmtree(root, ignore_errors=True)
+            t = time.perf_counter()
+            write_minimal_dataroot(root, **params)
+            json.dump(params, open(marker, "w"))
+            print(f"generated dataroot in {time.perf_counter() - t:.1f} s: {root}")
+        dataroot, version, occ3d = root, VERSION, os.path.join(root, "gts")
+        if args.without_occ3d:
+            occ3d = None
     else:
         dataroot, version, occ3d = args.dataroot, args.version, args.occ3d
     inputs = _input_paths(dataroot, version, occ3d)
     n_bytes = _du(inputs)
     n_files = sum(len(f) for p in inputs if os.path.isdir(p) for _, _, f in os.walk(p))
-    print(f"input: {n_bytes / 1e6:.1f} MB in {n_files} files ({dataroot}, {version}, occ3d={'yes' if occ3d else 'no'})")
+    print(f"input: {n_bytes / 1e6:.1f} MB in {n_files} files ({dataroot}, {version}, occ3d={'yes' if occ3d else 'no'}); "
+          f"ingest --workers {args.workers} --compression {args.compression}; {os.cpu_count()} CPUs, load average "
+          f"{os.getloadavg()[0]:.1f}")
 
     modes = ["cold", "warm"] if args.cache == "both" else [args.cache]
     for mode in modes:
@@ -139,7 +154,7 @@ def main() -> None:
             out = os.path.join(work, f"mcap_{r}")
             _prepare(mode, inputs)
             t = time.perf_counter()
-            report = Ingest(IngestConfig(dataroot=dataroot, version=version, out_dir=out, occ3d_dir=occ3d, compression=args.compression)).run()
+            report = Ingest(IngestConfig(dataroot=dataroot, version=version, out_dir=out, occ3d_dir=occ3d, compression=args.compression, workers=args.workers)).run()
             _sync()
             t_ing = time.perf_counter() - t
             out_bytes = sum(res.entry["bytes"] for res in report.results)

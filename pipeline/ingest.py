@@ -66,8 +66,8 @@ class IngestConfig:
     shard_index: int = 0
     compression: str = "lz4"
     """MCAP chunk compression: none | lz4 | zstd."""
-    chunk_size: int = 4 * 1024 * 1024
-    """MCAP chunk size in bytes."""
+    chunk_size: int = 1024 * 1024
+    """MCAP chunk size in bytes (1 MiB: cheaper to build in Python than larger chunks, measured)."""
     workers: int = 1
     """Scenes ingested in parallel (forked processes); each also uses 2 reader threads and 1 writer thread."""
 
@@ -318,8 +318,8 @@ class Ingest:
         try:
             with open(tmp_path, "wb") as f:
                 writer = SceneMcapWriter(f, compression=self.cfg.compression, chunk_size=self.cfg.chunk_size)
-                writer.hash_input(description)
-                self._write_scene(writer, inputs)
+                input_hash = hashlib.sha256(description)
+                self._write_scene(writer, inputs, input_hash)
                 writer.finish()
                 os.fsync(f.fileno())
             os.replace(tmp_path, out_path)
@@ -333,7 +333,7 @@ class Ingest:
             "file": out_name,
             "bytes": writer.n_bytes,
             "sha256": writer.sha256,
-            "input_sha256": writer.input_sha256,
+            "input_sha256": input_hash.hexdigest(),
             "input_fingerprint": fingerprint,
             "input_bytes": int(sum(s[1] for s in inputs.stats)),
             "n_keyframes": len(plan.keyframes),
@@ -349,7 +349,8 @@ class Ingest:
         log.info("wrote %s (%d keyframes, %.1f MB)", out_path, len(plan.keyframes), writer.n_bytes / 1e6)
         return SceneResult(plan.scene_name, "written", entry)
 
-    def _write_scene(self, w: SceneMcapWriter, inputs: _SceneInputs) -> None:
+    def _write_scene(self, w: SceneMcapWriter, inputs: _SceneInputs, input_hash) -> None:
+        """Write the scene's records and messages; ``input_hash`` receives the sha256 of every input file, in order."""
         plan = inputs.plan
         root = self.tables.dataroot
         ego = self.layout["frames"]["ego"]
@@ -380,11 +381,12 @@ class Ingest:
         if inputs.instances is not None:
             w.add_attachment("instances", json.dumps(inputs.instances, sort_keys=True).encode())
 
-        for op, payload in _prefetch(self._write_ops(inputs, has_occ), functools.partial(self._load, inputs), lookahead=PREFETCH):
+        for op, loaded in _prefetch(self._write_ops(inputs, has_occ), functools.partial(self._load, inputs), lookahead=PREFETCH):
             kind, t_us, obj = op
-            if payload is not None:
-                for data in payload[0]:
-                    w.hash_input(data)
+            if loaded is not None:
+                digests, payload = loaded
+                for digest in digests:
+                    input_hash.update(digest)
             if kind == "tf":
                 transforms = [(world, ego, obj[0].ego_translation, obj[0].ego_rotation_wxyz)]
                 transforms += [(ego, s.channel, s.sensor_translation, s.sensor_rotation_wxyz) for s in obj]
@@ -392,17 +394,13 @@ class Ingest:
             elif kind == "camera_info":
                 w.write_camera_info(obj.channel, t_us, obj.camera_intrinsic, obj.width, obj.height)
             elif kind == "image":
-                w.write_camera_image(obj.channel, t_us, payload[0][0])
+                w.write_camera_image(obj.channel, t_us, payload)
             elif kind == "instance_image":
-                w.write_instance_image(obj.channel, t_us, payload[0][0])
+                w.write_instance_image(obj.channel, t_us, payload)
             elif kind == "lidar":
-                w.write_lidar(t_us, payload[0][0])
-            elif kind == "lidar_labels":
-                hashed, labels, xyz = payload
-                if labels:
-                    w.write_lidar_labels(t_us, xyz, labels)
+                w.write_lidar(t_us, payload)
             elif kind == "occ":
-                w.write_occupancy_payload(t_us, payload[1])
+                w.write_occupancy_payload(t_us, payload)
             elif kind == "sample":
                 w.write_sample(t_us, entries[obj.index])
 
@@ -421,37 +419,39 @@ class Ingest:
                 if obj.sample_data_token in inputs.instance_paths:
                     pending_raw.append(("instance_image", t_us, obj))
             elif kind == "sensor":
-                yield ("lidar_labels", t_us, obj)
                 pending_raw.append(("lidar", t_us, obj))
             else:
                 yield (kind, t_us, obj)
         yield from pending_raw
 
     def _load(self, inputs: _SceneInputs, op: tuple[str, int, object]):
-        """Read (and check / decode) the inputs of one op on a prefetch thread: ((file bytes, ...), decoded...) or None."""
+        """Read, check and decode the inputs of one op on a prefetch thread.
+
+        Returns None (no input file) or ``(digests, payload)``: the sha256 digest of each input file read (in a
+        fixed order; the scene's input hash chains them) and what the writer needs.
+        """
         kind, _, obj = op
         root = self.tables.dataroot
-        if kind == "image":
-            return ((files.read_jpeg(os.path.join(root, obj.filename)),),)
-        if kind == "instance_image":
-            return ((files.read_png(inputs.instance_paths[obj.sample_data_token]),),)
+        if kind in ("image", "instance_image"):
+            if kind == "image":
+                data = files.read_jpeg(os.path.join(root, obj.filename))
+            else:
+                data = files.read_png(inputs.instance_paths[obj.sample_data_token])
+            return (hashlib.sha256(data).digest(),), data
         if kind == "lidar":
-            return ((files.read_lidar_bin(os.path.join(root, obj.filename)),),)
-        if kind == "lidar_labels":  # reads the sweep for its point count and xyz; hashes only the label files
             raw = files.read_lidar_bin(os.path.join(root, obj.filename))
             n = len(raw) // (4 * files.LIDAR_POINT_DIMS)
-            hashed, labels = [], {}
+            digests, labels = [hashlib.sha256(raw).digest()], {}
             if obj.sample_data_token in inputs.lidarseg_paths:
                 data, labels["lidarseg"] = _read_labels(inputs.lidarseg_paths[obj.sample_data_token], n, np.uint8, "lidarseg labels")
-                hashed.append(data)
+                digests.append(hashlib.sha256(data).digest())
             if obj.sample_data_token in inputs.instance_paths:
                 data, labels["instance"] = _read_labels(inputs.instance_paths[obj.sample_data_token], n, np.uint16, "synthetic point instance ids")
-                hashed.append(data)
-            xyz = np.frombuffer(raw, dtype=np.float32).reshape(n, files.LIDAR_POINT_DIMS)[:, :3] if labels else None
-            return (tuple(hashed), labels, xyz)
+                digests.append(hashlib.sha256(data).digest())
+            return tuple(digests), mcap_writer.pack_lidar(raw, labels)
         if kind == "occ":
             data, arrays = files.read_occ3d(inputs.occ_paths[obj.sample_token])
-            return ((data,), mcap_writer.occupancy_payload(arrays))
+            return (hashlib.sha256(data).digest(),), mcap_writer.occupancy_payload(arrays)
         return None
 
     def _keyframe_entry(self, plan: ScenePlan, kf: KeyframePlan, inputs: _SceneInputs) -> dict:

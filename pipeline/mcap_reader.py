@@ -165,8 +165,6 @@ class SceneReader:
                 need(self._topic("tf"), t, k)
                 if channel == LIDAR_NAME:
                     need(self._topic("lidar"), t, k)
-                    if s.get("has_lidarseg") or s.get("has_instance"):
-                        need(self._topic("lidar_labels"), t, k)
                 else:
                     need(self._topic("camera_image", camera=channel), t, k)
                     need(self._topic("camera_info", camera=channel), t, k)
@@ -235,10 +233,7 @@ class SceneReader:
             T_ego_sensor = self._tf(buf, t, channel)
             if channel == LIDAR_NAME:
                 pc: PointCloud = buf[(self._topic("lidar"), t * 1000)]
-                points = np.frombuffer(pc.data, dtype="<f4").reshape(-1, len(self._topics["lidar"]["fields"])).copy()
-                labels = {}
-                if (self._topic("lidar_labels"), t * 1000) in buf:
-                    labels = _point_fields(buf[(self._topic("lidar_labels"), t * 1000)])
+                points, labels = _decode_lidar(pc, self._topics["lidar"])
                 lidar = LidarSweep(
                     sample_data_token=s["sample_data_token"],
                     timestamp_us=t,
@@ -279,6 +274,19 @@ class SceneReader:
             occ=occ,
             extras={"sample": e},
         )
+
+
+def _decode_lidar(pc: PointCloud, spec: dict) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(N, 5) float32 x, y, z, intensity, ring and the label columns present (lidarseg uint8, instance uint16)."""
+    names = [f["name"] for f in spec["fields"]]
+    if pc.point_stride == spec["point_stride"] and [f.name for f in pc.fields] == names:
+        return np.frombuffer(pc.data, dtype="<f4").reshape(-1, len(names)).copy(), {}
+    cols = _point_fields(pc)
+    missing = [n for n in names if n not in cols]
+    if missing:
+        raise SchemaMismatchError(f"/LIDAR_TOP PointCloud lacks fields {missing}")
+    points = np.stack([cols[n].astype(np.float32, copy=False) for n in names], axis=1)
+    return points, {f["name"]: cols[f["name"]] for f in spec["label_fields"] if f["name"] in cols}
 
 
 def _decode_occupancy(grid: VoxelGrid, spec: dict) -> Occ3DLabels:

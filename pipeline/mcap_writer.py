@@ -11,6 +11,7 @@ import hashlib
 import json
 import queue
 import threading
+from dataclasses import dataclass
 from typing import IO, Any, Optional, Sequence
 
 import numpy as np
@@ -57,6 +58,53 @@ def stamp(t_us: int) -> Timestamp:
     return Timestamp(seconds=t_us // 1_000_000, nanos=(t_us % 1_000_000) * 1000)
 
 
+@dataclass
+class PackedPoints:
+    """PointCloud payload: ``data`` holds ``stride``-byte points with ``fields`` = [(name, offset, type name)]."""
+
+    data: bytes
+    stride: int
+    fields: list[tuple[str, int, str]]
+
+
+def pack_lidar(pcd_bin: bytes, labels: Optional[dict[str, np.ndarray]] = None) -> PackedPoints:
+    """The .pcd.bin bytes (float32 (N, 5)), plus per-point label fields when given (layout: topics.lidar).
+
+    Without labels the bytes pass through unchanged (stride 20). Labels (``lidarseg`` uint8, ``instance``
+    uint16, shape (N,)) follow byte 20 in the layout's order at their natural alignment; the stride is rounded
+    up to a multiple of 4.
+    """
+    spec = layout()["topics"]["lidar"]
+    base = [(f["name"], f["offset"], f["type"]) for f in spec["fields"]]
+    stride = spec["point_stride"]
+    if not labels:
+        return PackedPoints(pcd_bin, stride, base)
+    unknown = set(labels) - {f["name"] for f in spec["label_fields"]}
+    assert not unknown, f"label fields {unknown} are not in the layout"
+    n = len(pcd_bin) // stride
+    fields, offset = list(base), stride
+    for f in spec["label_fields"]:
+        if f["name"] in labels:
+            size = np.dtype(_NUMERIC[f["type"]][1]).itemsize
+            offset = -(-offset // size) * size
+            fields.append((f["name"], offset, f["type"]))
+            offset += size
+    point_stride = -(-offset // 4) * 4
+    dtype = np.dtype({
+        "names": ["base"] + [name for name, _, _ in fields[len(base):]],
+        "formats": [np.dtype((np.uint8, stride))] + [np.dtype(_NUMERIC[t][1]).newbyteorder("<") for _, _, t in fields[len(base):]],
+        "offsets": [0] + [o for _, o, _ in fields[len(base):]],
+        "itemsize": point_stride,
+    })
+    rec = np.zeros(n, dtype=dtype)
+    rec["base"] = np.frombuffer(pcd_bin, dtype=np.uint8).reshape(n, stride)
+    for name, _, _ in fields[len(base):]:
+        col = labels[name]
+        assert col.shape == (n,), f"{name} has shape {col.shape}, expected ({n},)"
+        rec[name] = col
+    return PackedPoints(rec.tobytes(), point_stride, fields)
+
+
 def occupancy_payload(arrays: dict[str, np.ndarray]) -> bytes:
     """VoxelGrid data of Occ3D arrays ([x, y, z] uint8 each): cells of interleaved fields in [z, y, x] order.
 
@@ -76,14 +124,12 @@ def occupancy_payload(arrays: dict[str, np.ndarray]) -> bytes:
 class BackgroundSink:
     """Writes output bytes and updates sha256 digests on a worker thread (hashlib and file writes release the GIL).
 
-    Two digests: ``output`` (every byte written to the file) and ``input`` (bytes handed to :meth:`hash_input`),
-    each updated in submission order. :meth:`close` waits for the queue and re-raises a worker error.
+    ``output`` is the sha256 of every byte written. :meth:`close` waits for the queue and re-raises a worker error.
     """
 
     def __init__(self, raw: IO[bytes], max_queued: int = 64):
         self.raw = raw
         self.output = hashlib.sha256()
-        self.input = hashlib.sha256()
         self.n_bytes = 0
         self._queue: queue.Queue = queue.Queue(maxsize=max_queued)
         self._error: Optional[BaseException] = None
@@ -95,31 +141,21 @@ class BackgroundSink:
             item = self._queue.get()
             if item is None:
                 return
-            kind, data = item
             if self._error is not None:
                 continue
             try:
-                if kind == "out":
-                    self.raw.write(data)
-                    self.output.update(data)
-                else:
-                    self.input.update(data)
+                self.raw.write(item)
+                self.output.update(item)
             except BaseException as exc:  # surfaced on the caller's thread
                 self._error = exc
 
-    def _put(self, kind: str, data: bytes) -> None:
+    def write(self, data) -> int:
         if self._error is not None:
             raise self._error
-        self._queue.put((kind, data))
-
-    def write(self, data) -> int:
         data = bytes(data) if not isinstance(data, bytes) else data
-        self._put("out", data)
+        self._queue.put(data)
         self.n_bytes += len(data)
         return len(data)
-
-    def hash_input(self, data: bytes) -> None:
-        self._put("in", data)
 
     def tell(self) -> int:
         return self.n_bytes
@@ -145,7 +181,7 @@ class SceneMcapWriter:
     sha256 (:attr:`sha256`, computed on a worker thread as bytes are written) is recorded in the manifest instead.
     """
 
-    def __init__(self, raw: IO[bytes], compression: str = "lz4", chunk_size: int = 4 * 1024 * 1024):
+    def __init__(self, raw: IO[bytes], compression: str = "lz4", chunk_size: int = 1024 * 1024):
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}")
         self.layout = layout()
@@ -250,30 +286,12 @@ class SceneMcapWriter:
         msg = CompressedImage(timestamp=stamp(t_us), frame_id=spec["frame_id"].format(camera=camera), data=data, format=spec["format"])
         self._write(key, spec["topic"].format(camera=camera), t_us, msg)
 
-    def write_lidar(self, t_us: int, pcd_bin: bytes) -> None:
-        """The .pcd.bin bytes as a PointCloud in the LIDAR_TOP frame (fields from the layout)."""
+    def write_lidar(self, t_us: int, points: "PackedPoints") -> None:
+        """A LIDAR_TOP PointCloud in the sensor frame (:func:`pack_lidar` builds ``points``)."""
         spec = self.topics["lidar"]
-        fields = [PackedElementField(name=f["name"], offset=f["offset"], type=_NUMERIC[f["type"]][0]) for f in spec["fields"]]
-        msg = PointCloud(timestamp=stamp(t_us), frame_id=spec["frame_id"], pose=_identity_pose(), point_stride=spec["point_stride"], fields=fields, data=pcd_bin)
+        fields = [PackedElementField(name=n, offset=o, type=_NUMERIC[t][0]) for n, o, t in points.fields]
+        msg = PointCloud(timestamp=stamp(t_us), frame_id=spec["frame_id"], pose=_identity_pose(), point_stride=points.stride, fields=fields, data=points.data)
         self._write("lidar", spec["topic"], t_us, msg)
-
-    def write_lidar_labels(self, t_us: int, xyz: np.ndarray, labels: dict[str, np.ndarray]) -> None:
-        """Per-point labels (``lidarseg`` uint8 and/or ``instance`` uint16) packed with x, y, z as a PointCloud."""
-        spec = self.topics["lidar_labels"]
-        n = xyz.shape[0]
-        columns = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], **labels}
-        present = [f for f in spec["fields"] if f["name"] in columns]
-        unknown = set(labels) - {f["name"] for f in spec["fields"]}
-        assert not unknown, f"labels {unknown} are not in the layout"
-        dtype = np.dtype([(f["name"], _NUMERIC[f["type"]][1]) for f in present])  # packed, little-endian
-        rec = np.empty(n, dtype=dtype.newbyteorder("<"))
-        for f in present:
-            col = columns[f["name"]]
-            assert col.shape == (n,), f"{f['name']} has shape {col.shape}, expected ({n},)"
-            rec[f["name"]] = col
-        fields = [PackedElementField(name=f["name"], offset=dtype.fields[f["name"]][1], type=_NUMERIC[f["type"]][0]) for f in present]
-        msg = PointCloud(timestamp=stamp(t_us), frame_id=spec["frame_id"], pose=_identity_pose(), point_stride=dtype.itemsize, fields=fields, data=rec.tobytes())
-        self._write("lidar_labels", spec["topic"], t_us, msg)
 
     def write_occupancy(self, t_us: int, arrays: dict[str, np.ndarray]) -> None:
         """Occ3D arrays ([x, y, z] uint8) as one VoxelGrid (see :func:`occupancy_payload`)."""
@@ -314,10 +332,6 @@ class SceneMcapWriter:
         spec = self.layout["attachments"][key]
         self._writer.add_attachment(create_time=0, log_time=0, name=spec["name"], media_type=spec["media_type"], data=data)
 
-    def hash_input(self, data: bytes) -> None:
-        """Feed input bytes to :attr:`input_sha256` (on the worker thread, in call order)."""
-        self.stream.hash_input(data)
-
     def finish(self) -> None:
         """Write the summary and footer and wait until every byte is written (idempotent)."""
         if not self._finished:
@@ -336,9 +350,6 @@ class SceneMcapWriter:
     def sha256(self) -> str:
         return self.stream.output.hexdigest()
 
-    @property
-    def input_sha256(self) -> str:
-        return self.stream.input.hexdigest()
 
     @property
     def n_bytes(self) -> int:

@@ -42,19 +42,23 @@ def _smooth_image(rng, h: int, w: int) -> np.ndarray:
     """A photo-like image (smooth colour field plus mild noise) so JPEG sizes resemble real camera frames."""
     small = rng.integers(0, 255, (max(h // 64, 2), max(w // 64, 2), 3), dtype=np.uint8)
     img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC).astype(np.int16)
-    img += rng.integers(-12, 13, img.shape, dtype=np.int16)
+    img += rng.integers(-3, 4, img.shape, dtype=np.int16)
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
 def _sparse_occ(rng) -> dict[str, np.ndarray]:
-    """Occ3D-like labels: mostly free (17), a ground layer and a few boxes, so npz sizes resemble real ones."""
+    """Occ3D-like labels: mostly free (17), a ground layer, a few boxes, and masks that are spatially coherent
+    (inside a radius / below a height), so npz sizes and compressibility resemble the real ones."""
     sem = np.full((200, 200, 16), 17, np.uint8)
     sem[:, :, 1] = 11
     for _ in range(20):
         x, y = rng.integers(0, 190, 2)
         sem[x : x + rng.integers(3, 10), y : y + rng.integers(3, 10), 2 : 2 + rng.integers(2, 8)] = rng.integers(1, 17)
-    mask = (rng.random((200, 200, 16)) < 0.6).astype(np.uint8)
-    return {"semantics": sem, "mask_lidar": mask, "mask_camera": mask}
+    x, y, z = np.meshgrid(np.arange(200) - 99.5, np.arange(200) - 99.5, np.arange(16), indexing="ij")
+    r = np.hypot(x, y)
+    mask_lidar = ((r < 60 + 10 * rng.random()) & (z < 10)).astype(np.uint8)
+    mask_camera = ((r < 80) & (z < 8 + (x > 0))).astype(np.uint8)
+    return {"semantics": sem, "mask_lidar": mask_lidar, "mask_camera": mask_camera}
 
 
 def write_minimal_dataroot(

@@ -94,13 +94,15 @@ def test_every_message_decodes_with_its_embedded_schema(ingested):
             if channel.message_encoding == "json":
                 assert json.loads(message.data)["scene_name"] == "scene-0000"
             topics.add((channel.topic, schema.name))
-        for schema, channel, message, decoded in reader.iter_decoded_messages(topics=["/CAM_FRONT/image", "/occupancy/gt"]):
-            assert decoded.frame_id in ("CAM_FRONT", "base_link")
+        for schema, channel, message, decoded in reader.iter_decoded_messages(topics=["/CAM_FRONT/image", "/occupancy/gt", "/LIDAR_TOP"]):
+            assert decoded.frame_id in ("CAM_FRONT", "base_link", "LIDAR_TOP")
+            if channel.topic == "/LIDAR_TOP":  # keyframe sweeps carry their labels as extra fields
+                assert [f.name for f in decoded.fields] == ["x", "y", "z", "intensity", "ring", "lidarseg", "instance"]
+                assert decoded.point_stride == 24
     assert ("/CAM_FRONT/image", "foxglove.CompressedImage") in topics
     assert ("/CAM_BACK/camera_info", "foxglove.CameraCalibration") in topics
     assert ("/tf", "foxglove.FrameTransforms") in topics
     assert ("/LIDAR_TOP", "foxglove.PointCloud") in topics
-    assert ("/LIDAR_TOP/labels", "foxglove.PointCloud") in topics
     assert ("/occupancy/gt", "foxglove.VoxelGrid") in topics
     assert ("/synthetic/CAM_FRONT/instance", "foxglove.CompressedImage") in topics
     assert ("/sample", "langocc.Sample") in topics
