@@ -17,6 +17,8 @@ COMMAND_MODULES = [
     "synth",
     "ingest",
     "extract_features",
+    "evaluate",
+    "query",
 ]
 
 

@@ -1,0 +1,122 @@
+"""evaluate and query on the tiny synthetic world: real MCAPs, real cache, a trained tiny checkpoint."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from langocc.metrics import FREE_CLASS, OccupancyAccumulator
+
+
+@pytest.fixture
+def run_dir(request):
+    """The trainer's session fixture ``tiny_run_dir`` (tests/fixtures/model.py)."""
+    try:
+        return request.getfixturevalue("tiny_run_dir")
+    except pytest.FixtureLookupError:
+        pytest.skip("fixture tiny_run_dir (tests/fixtures/model.py) is not available yet")
+
+
+def _checkpoint(run_dir) -> Path:
+    p = Path(run_dir) / "checkpoint.pt"
+    assert p.is_file(), f"{run_dir} has no checkpoint.pt"
+    return p
+
+
+def test_ground_truth_of_the_tiny_world_through_evaluate_scores_one(tiny_mcap_dir, tiny_cache_dir):
+    """Occ3D labels of the MCAPs turned into voxel outputs (class prompt embedding, density 1 / 0) and scored by
+    evaluate's own path (prompt scores, trilinear query at the Occ3D voxel centres, argmax, tau) give 1."""
+    from langocc.model import VoxelOutputs, query_volume
+    from langocc.pipeline.eval_scoring import voxel_centres
+    from langocc.pipeline.evaluate import OCC3D_GRID, classify_points
+    from langocc.pipeline.feature_cache import FeatureCache
+    from langocc.pipeline.mcap_reader import list_scenes, open_scene
+
+    class OccGridModel:  # LangOccNet.query on the Occ3D grid
+        def query(self, points, outputs):
+            return query_volume(outputs, points, OCC3D_GRID)
+
+    vocab = FeatureCache(tiny_cache_dir).text_embeddings()
+    plabel = np.asarray(vocab.occ3d_indices)
+    text = torch.from_numpy(vocab.embeddings)
+    # one prompt per class whose best match among all prompts is itself (true for distinct prompts)
+    first_prompt = {}
+    for p, c in enumerate(plabel):
+        first_prompt.setdefault(int(c), p)
+    centres = voxel_centres(OCC3D_GRID).reshape(-1, 3)
+    acc = OccupancyAccumulator()
+    n = 0
+    for path in list_scenes(str(tiny_mcap_dir)):
+        with open_scene(path) as scene:
+            for kf in scene.keyframes():
+                if kf.occ is None or n >= 2:
+                    continue
+                gt = np.asarray(kf.occ.semantics)
+                mask = np.asarray(kf.occ.mask_camera).astype(bool)
+                prompt = np.array([first_prompt.get(int(c), first_prompt[0]) for c in gt.ravel()])
+                feats = text[prompt].T.reshape(1, -1, *gt.shape)
+                density = torch.from_numpy((gt != FREE_CLASS).astype(np.float32))[None]
+                idx = np.flatnonzero(mask.ravel())
+                labels, dens = classify_points(OccGridModel(), VoxelOutputs(density, feats), centres[idx], text, plabel)
+                acc.add(np.where(dens < 0.1, FREE_CLASS, labels), gt.ravel()[idx])
+                n += 1
+    assert n > 0, "the tiny MCAPs hold no Occ3D labels"
+    s = acc.scores()
+    assert s.miou == 1.0 and s.geometric_iou == 1.0
+    assert sum(1 for v in s.per_class_iou.values() if not np.isnan(v)) >= 5
+
+
+def test_evaluate_command_writes_metrics_tables_and_pictures(run_dir, tiny_cache_dir, tiny_mcap_dir,
+                                                             tiny_dataroot, tmp_path):
+    from langocc.cli.main import cli
+
+    out = tmp_path / "eval"
+    res = CliRunner().invoke(cli, [
+        "evaluate", "--checkpoint", str(_checkpoint(run_dir)), "--cache", str(tiny_cache_dir),
+        "--mcap", str(tiny_mcap_dir), "--retrieval", str(Path(tiny_dataroot) / "retrieval"), "--split", "val",
+        "--taus", "0.05,0.1,0.5", "--bev-pictures", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    d = json.loads((out / "eval.json").read_text())
+    occ = d["occupancy"]
+    assert 0.0 <= occ["geometric_iou"] <= 1.0 and 0.0 <= occ["miou"] <= 1.0
+    assert len(occ["per_class_iou"]) == 17 and np.asarray(occ["confusion"]).shape == (18, 18)
+    assert [s["tau"] for s in d["tau_sweep"]] == [0.05, 0.1, 0.5]
+    assert d["retrieval"]["n_queries"] >= 1 and d["retrieval"]["map_visible"] is not None
+    base = d["baseline_teacher_projection"]
+    assert base["map"] is None and base["map_visible"] is not None  # the teacher only scores visible points
+    for key in ("bev_00", "feature_pca", "tau_sweep"):
+        assert Path(d["files"][key]).stat().st_size > 1000, key
+    md = (out / "results.md").read_text()
+    assert "| Method | Mode | IoU | mIoU | others |" in md and "mAP (v)" in md
+    assert str(out / "eval.json") in res.output
+
+
+def test_query_command_writes_pngs_and_a_foxglove_mcap(run_dir, tiny_cache_dir, tmp_path):
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from langocc.cli.main import cli
+    from langocc.pipeline.feature_cache import FeatureCache
+
+    cache = FeatureCache(tiny_cache_dir)
+    token = cache.load_scene(cache.scenes()[-1]).keyframes[0].sample_token
+    out = tmp_path / "q"
+    res = CliRunner().invoke(cli, ["query", "--checkpoint", str(_checkpoint(run_dir)), "--cache",
+                                   str(tiny_cache_dir), "--sample", token, "--out", str(out), "a metal pole"])
+    assert res.exit_code == 0, res.output
+    assert (out / "a_metal_pole_bev.png").stat().st_size > 1000
+    assert (out / "a_metal_pole_CAM_FRONT.png").stat().st_size > 1000
+    vol = np.load(out / "a_metal_pole.npz")
+    assert vol["similarity"].shape == vol["density"].shape and np.abs(vol["similarity"]).max() <= 1.0 + 1e-5
+    topics = {}
+    with open(out / "query.mcap", "rb") as f:
+        for schema, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            topics[channel.topic] = (schema.name, msg)
+    name, grid = topics["/query/a_metal_pole"]
+    assert name == "foxglove.VoxelGrid" and grid.column_count * grid.row_count * grid.cell_stride * vol["density"].shape[2] == len(grid.data)
+    assert topics["/CAM_FRONT/image"][0] == "foxglove.CompressedImage"
+    res = CliRunner().invoke(cli, ["query", "--checkpoint", str(_checkpoint(run_dir)), "--cache",
+                                   str(tiny_cache_dir), "--sample", "no-such-token", "--out", str(out), "x"])
+    assert res.exit_code == 2 and "no-such-token" in res.output
