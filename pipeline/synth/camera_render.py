@@ -44,13 +44,18 @@ def render_camera(scenes: list[MeshScene], K: np.ndarray, width: int, height: in
                   mat_rgb: np.ndarray, mat_pattern: np.ndarray, sun: np.ndarray,
                   rng: np.random.Generator) -> CameraRender:
     """Cast all pixel rays of a camera at pose ``T_world_cam`` into ``scenes`` and shade the hits."""
-    d_world = pixel_rays_cam(K, width, height) @ T_world_cam[:3, :3].T.astype(np.float32)
-    origin = np.broadcast_to(T_world_cam[:3, 3].astype(np.float32), d_world.shape)
+    d_cam = pixel_rays_cam(K, width, height)
+    R = T_world_cam[:3, :3].astype(np.float32)
+    d_world = np.empty_like(d_cam)
+    for r in range(3):  # column form: much faster than (n, 3) @ (3, 3) in numpy
+        d_world[:, r] = R[r, 0] * d_cam[:, 0] + R[r, 1] * d_cam[:, 1] + R[r, 2] * d_cam[:, 2]
+    origin = np.ascontiguousarray(np.broadcast_to(T_world_cam[:3, 3].astype(np.float32), d_world.shape))
     hits = cast_nearest(scenes, origin, d_world)
     rgb = sky_colour(d_world)
     ok = hits.hit
     pts = origin[ok] + d_world[ok] * hits.distance[ok, None]
     rgb[ok] = shade_surfaces(pts, hits.normal[ok], hits.material[ok], d_world[ok], mat_rgb, mat_pattern, sun)
-    img = np.clip(rgb * 255.0 + rng.normal(0.0, 1.5, rgb.shape), 0, 255).astype(np.uint8)
+    noise = rng.standard_normal(rgb.shape, dtype=np.float32)
+    img = np.clip(rgb * np.float32(255.0) + np.float32(1.5) * noise + np.float32(0.5), 0, 255).astype(np.uint8)
     return CameraRender(img.reshape(height, width, 3), hits.instance.reshape(height, width),
                         hits.distance.reshape(height, width))

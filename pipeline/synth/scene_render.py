@@ -89,7 +89,9 @@ def _pose_record(token: str, ts: int, T: np.ndarray) -> dict:
 
 
 def _box_visibility(inst_T: np.ndarray, wlh, z_centre: float, cams: list[dict]) -> float:
-    """Fraction of 27 points spread through the box that some camera sees unoccluded (ray distance check)."""
+    """Fraction of 27 points spread through the box that some camera sees: a point counts when the first surface
+    along its pixel ray is at most half the box's smaller horizontal extent (+ 0.1 m) in front of it, i.e. on
+    the object itself rather than on an occluder."""
     w, l, h = wlh
     g = np.array([-0.35, 0.0, 0.35])
     pts = np.stack(np.meshgrid(g * l, g * w, g * h + z_centre, indexing="ij"), -1).reshape(-1, 3)
@@ -105,7 +107,7 @@ def _box_visibility(inst_T: np.ndarray, wlh, z_centre: float, cams: list[dict]) 
         ok &= (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
         idx = np.nonzero(ok)[0]
         d = np.linalg.norm(p[idx], axis=1)
-        seen[idx[d <= cam["distance"][uv[idx, 1], uv[idx, 0]] + 0.3]] = True
+        seen[idx[d <= cam["distance"][uv[idx, 1], uv[idx, 0]] + 0.5 * min(w, l) + 0.1]] = True
     return float(seen.mean())
 
 

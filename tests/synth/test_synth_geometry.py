@@ -4,14 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from conftest import project
 from langocc.geometry import transform_points
 from langocc.pipeline.synth import occ3d_labels as occ
+from langocc.pipeline.synth.checks import instance_agreement
 from langocc.pipeline.synth.world import build_world
 from fixtures.world import TINY_WORLD
-
-CAMS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-
 
 def _keyframes(tw):
     for scene in tw.t["scene"]:
@@ -62,43 +59,9 @@ def test_lidar_points_lie_on_the_surfaces(tiny_world):
     assert n_checked > 100_000
 
 
-def instance_agreement(tw) -> dict[str, float]:
-    """Fractions of (LiDAR points, camera-observed occupied GT voxels) projected into the cameras whose
-    instance-image pixel shows the same instance (points) / the same Occ3D class (voxels)."""
-    import numpy as np
-
-    cls_of = np.zeros(65536, np.int64) - 1
-    for iid, rec in tw.instances.items():
-        cls_of[iid] = rec["occ3d_class"]
-    pts_hit = pts_all = vox_hit = vox_all = 0
-    centres = occ.voxel_centres().reshape(-1, 3)
-    for scene, tok, _ in _keyframes(tw):
-        sds = tw.sample_data(tok)
-        lidar = sds["LIDAR_TOP"]
-        pts, inst, _ = tw.lidar(lidar)
-        pw = transform_points(tw.T_world_lidar(lidar), pts[:, :3].astype(np.float64))
-        gt = np.load(tw.root / f"gts/{scene['name']}/{tok}/labels.npz")
-        sem = gt["semantics"].reshape(-1)
-        keep = (sem != 17) & (gt["mask_camera"].reshape(-1) > 0)
-        vw = transform_points(tw.T_world_ego(lidar), centres[keep])
-        vcls = sem[keep]
-        for ch in CAMS:
-            sd = sds[ch]
-            img = tw.instance_image(sd, ch)
-            T = tw.T_world_cam(sd)
-            u, v, ok, _ = project(tw.K(sd), T, pw, sd["width"], sd["height"])
-            pts_all += ok.sum()
-            pts_hit += (img[v[ok], u[ok]] == inst[ok]).sum()
-            u, v, ok, _ = project(tw.K(sd), T, vw, sd["width"], sd["height"])
-            vox_all += ok.sum()
-            vox_hit += (cls_of[img[v[ok], u[ok]]] == vcls[ok]).sum()
-    return {"lidar_points": pts_hit / pts_all, "gt_voxels": vox_hit / vox_all, "n_points": int(pts_all),
-            "n_voxels": int(vox_all)}
-
-
 def test_instance_images_agree_with_geometry(tiny_world):
-    agree = instance_agreement(tiny_world)
+    agree = instance_agreement(tiny_world.root)
     print(agree)
-    assert agree["n_points"] > 50_000 and agree["n_voxels"] > 50_000
+    assert agree["n_point_projections"] > 50_000 and agree["n_voxel_projections"] > 50_000
     assert agree["lidar_points"] > 0.9
     assert agree["gt_voxels"] > 0.75

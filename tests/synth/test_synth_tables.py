@@ -166,3 +166,10 @@ def test_splits_and_occ3d_annotations(tiny_world):
         for tok, info in infos.items():
             assert info["gt_path"] == f"gts/{scene['name']}/{tok}/labels.npz"
             assert (tiny_world.root / info["gt_path"]).is_file()
+
+
+def test_tables_pass_the_ingest_validator(tiny_dataroot):
+    """The ingest stage's own nuScenes table loader accepts the world (links, poses, timestamps)."""
+    from langocc.pipeline.nuscenes.tables import NuScenesTables
+
+    NuScenesTables(str(tiny_dataroot), "v1.0-synth").validate()
