@@ -120,3 +120,44 @@ def test_query_command_writes_pngs_and_a_foxglove_mcap(run_dir, tiny_cache_dir, 
     res = CliRunner().invoke(cli, ["query", "--checkpoint", str(_checkpoint(run_dir)), "--cache",
                                    str(tiny_cache_dir), "--sample", "no-such-token", "--out", str(out), "x"])
     assert res.exit_code == 2 and "no-such-token" in res.output
+
+
+def test_an_objects_own_description_ranks_its_points_first(run_dir, tiny_cache_dir, tiny_mcap_dir):
+    """On the trained tiny model, the largest object of a val keyframe (by LiDAR points in the grid) is retrieved
+    by its own free-text description: AP over the in-grid points closes at least 40% of the gap between the base
+    rate (random ranking) and 1, and its points score higher on average than the other points."""
+    from langocc.geometry import transform_points
+    from langocc.metrics import average_precision, points_in_grid
+    from langocc.pipeline.eval_scoring import text_similarity
+    from langocc.pipeline.evaluate import TextSpace, load_for_inference, predict_keyframe, query_points
+    from langocc.pipeline.feature_cache import FeatureCache
+    from langocc.pipeline.mcap_reader import list_scenes, open_scene
+
+    model, cfg, state = load_for_inference(_checkpoint(run_dir))
+    cache = FeatureCache(tiny_cache_dir)
+    space = TextSpace(cache, state, model.feature_dim)
+    val = {s.scene_name for s in cache.scenes() if s.split == "val"}
+    checked = 0
+    for path in list_scenes(str(tiny_mcap_dir)):
+        with open_scene(path) as scene:
+            if scene.info.scene_name not in val:
+                continue
+            descriptions = {int(r["id"]): r["description"] for r in scene.info.instances}
+            cached = {k.sample_token: k for k in cache.load_scene(scene.info.scene_name).keyframes}
+            kf = next(iter(scene.keyframes()))
+            pts = transform_points(kf.lidar.T_ego_lidar, kf.lidar.points[:, :3])
+            inside = points_in_grid(pts, cfg.grid.bounds)
+            pts, ids = pts[inside], np.asarray(kf.lidar.instance_ids)[inside]
+            obj_ids, counts = np.unique(ids[ids > 0], return_counts=True)
+            target = int(obj_ids[np.argmax(counts)])
+            outputs = predict_keyframe(model, cfg, cached[kf.sample_token])
+            _, feats = query_points(model, outputs, pts)
+            text = torch.from_numpy(space.model_text([descriptions[target]]))
+            sim = text_similarity(feats, text)[:, 0].numpy()
+            labels = ids == target
+            base = labels.mean()
+            ap = average_precision(labels, sim)
+            assert ap >= base + 0.4 * (1 - base), (descriptions[target], ap, base)
+            assert sim[labels].mean() > sim[~labels].mean()
+            checked += 1
+    assert checked > 0
