@@ -31,8 +31,12 @@ from langocc.geometry import scale_intrinsics
 from langocc.pipeline.feature_cache.encoding import quantize_int8
 from langocc.pipeline.feature_cache.io import remove_stale_tmp, sha256_file, tmp_name, write_json_atomic
 from langocc.pipeline.feature_cache.rays import lidar_rays
-from langocc.pipeline.feature_cache.schema import CACHE_CONFIG, MANIFEST, SCHEMA_VERSION, SHARD_DIR, TEXT_FILE
-from langocc.pipeline.feature_cache.writer import ShardWriter, shard_path, write_manifest, write_text_table
+from langocc.pipeline.feature_cache.schema import (
+    CACHE_CONFIG, MANIFEST, PROGRESS_DIR, SCHEMA_VERSION, SHARD_DIR, TEXT_FILE,
+)
+from langocc.pipeline.feature_cache.writer import (
+    ShardWriter, shard_path, sidecar_path, write_manifest, write_text_table,
+)
 from langocc.pipeline.records import CAMERA_NAMES
 from langocc.pipeline.teachers import Teacher, TeacherView, build_teacher
 from langocc.vocabulary import Vocabulary, load_vocabulary
@@ -209,6 +213,7 @@ class FeatureExtraction:
     # -- setup -------------------------------------------------------------------------------------------------
     def _prepare_dir(self) -> None:
         (self.out / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+        (self.out / PROGRESS_DIR).mkdir(parents=True, exist_ok=True)
         path = self.out / CACHE_CONFIG
         if path.is_file():
             old = json.loads(path.read_text())
@@ -235,7 +240,7 @@ class FeatureExtraction:
 
     def _done(self, name: str) -> Optional[dict]:
         """The sidecar of a complete shard (checked by size and sha256), else None."""
-        side = shard_path(self.out, name).with_suffix(".json")
+        side = sidecar_path(self.out, name)
         shard = shard_path(self.out, name)
         if not (side.is_file() and shard.is_file()):
             return None
@@ -348,7 +353,7 @@ class FeatureExtraction:
                     writer = None
                     rec.update({"file": f"{SHARD_DIR}/{info.scene_name}.arrow", "scene_name": info.scene_name,
                                 "scene_token": info.scene_token, "split": info.split, "n_keyframes": n_kf})
-                    write_json_atomic(shard_path(self.out, info.scene_name).with_suffix(".json"), rec)
+                    write_json_atomic(sidecar_path(self.out, info.scene_name), rec)
                     report.written.append(info.scene_name)
         finally:
             if writer is not None:
@@ -369,7 +374,7 @@ class FeatureExtraction:
         for name in todo:  # leftovers of an interrupted run of this scene
             for p in (self.out / SHARD_DIR).glob(f"{name}.arrow.tmp-*"):
                 p.unlink(missing_ok=True)
-            shard_path(self.out, name).with_suffix(".json").unlink(missing_ok=True)
+            sidecar_path(self.out, name).unlink(missing_ok=True)
         if todo:
             producer = _Worker(lambda put: self._produce(todo, put), self.cfg.prefetch, "extract-prefetch")
             write_q: queue.Queue = queue.Queue(maxsize=self.cfg.prefetch)

@@ -6,7 +6,7 @@ Layout (``schemas/feature_cache.v1.json``)::
     CACHE_DIR/cache_config.json          the extraction settings (a rerun must match them to resume)
     CACHE_DIR/text_embeddings.arrow      vocabulary prompt embeddings (P, L), tagged with teacher id and L
     CACHE_DIR/shards/<scene>.arrow       one row per (keyframe, camera), one record batch per keyframe
-    CACHE_DIR/shards/<scene>.json        sidecar: the shard is complete (rows, bytes, sha256)
+    CACHE_DIR/progress/<scene>.json      sidecar: the shard is complete (rows, bytes, sha256)
 
 Reader API (docs/design.md)::
 

@@ -12,6 +12,7 @@ from langocc.schemas import load_schema
 SCHEMA_NAME = "feature_cache"
 SCHEMA_VERSION = 1
 SHARD_DIR = "shards"
+PROGRESS_DIR = "progress"
 MANIFEST = "manifest.json"
 CACHE_CONFIG = "cache_config.json"
 TEXT_FILE = "text_embeddings.arrow"

@@ -1,7 +1,7 @@
 """Writing the feature cache: one Arrow IPC (zstd) shard per scene, the text table, sidecars and the manifest.
 
 Every file is written to ``<name>.tmp-<pid>`` and ``os.replace``d into place. A scene's shard is complete once its
-sidecar ``shards/<scene>.json`` (rows, bytes, sha256) exists; the manifest is written last, only when every scene
+sidecar ``progress/<scene>.json`` (rows, bytes, sha256) exists; the manifest is written last, only when every scene
 of the MCAP dir has a complete shard.
 """
 from __future__ import annotations
@@ -15,7 +15,7 @@ import pyarrow as pa
 
 from langocc.pipeline.feature_cache.io import sha256_file, tmp_name, write_json_atomic
 from langocc.pipeline.feature_cache.schema import (
-    FEATURE_ENCODING, IPC_OPTIONS, MANIFEST, SCHEMA_NAME, SCHEMA_VERSION, SHARD_DIR, TEXT_FILE, row_schema,
+    FEATURE_ENCODING, IPC_OPTIONS, MANIFEST, PROGRESS_DIR, SCHEMA_NAME, SCHEMA_VERSION, SHARD_DIR, TEXT_FILE, row_schema,
     shard_metadata, text_schema,
 )
 
@@ -135,3 +135,8 @@ def write_manifest(cache_dir: Path, cache_config: dict, scene_records: Sequence[
 
 def shard_path(cache_dir: Path, scene_name: str) -> Path:
     return Path(cache_dir) / SHARD_DIR / f"{scene_name}.arrow"
+
+
+def sidecar_path(cache_dir: Path, scene_name: str) -> Path:
+    """``progress/<scene>.json``: written after the scene's shard is in place (rows, bytes, sha256)."""
+    return Path(cache_dir) / PROGRESS_DIR / f"{scene_name}.json"
