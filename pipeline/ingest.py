@@ -23,7 +23,7 @@ import json
 import logging
 import multiprocessing
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from typing import Callable, Iterable, Iterator, Optional
@@ -289,7 +289,7 @@ class Ingest:
             "occ3d": self.cfg.occ3d_dir is not None,
             "compression": self.cfg.compression,
             "chunk_size": self.cfg.chunk_size,
-            "plan": asdict(inputs.plan),
+            "plan": _plan_record(inputs.plan),
             "split": inputs.split,
             "instances": inputs.instances,
         }
@@ -543,6 +543,14 @@ def _events(plan: ScenePlan, has_occ: bool) -> Iterator[tuple[int, str, object]]
     events.sort(key=lambda e: e[:4])
     for w, t, _, _, kind, obj in events:
         yield w, t, kind, obj
+
+
+def _plan_record(plan: ScenePlan) -> dict:
+    """A JSON-able copy of a plan (what :func:`dataclasses.asdict` gives, without its deep copies)."""
+    rec = dict(vars(plan))
+    rec["keyframes"] = [{**vars(kf), "sensors": {c: vars(s) for c, s in kf.sensors.items()}} for kf in plan.keyframes]
+    rec["sweeps"] = [vars(s) for s in plan.sweeps]
+    return rec
 
 
 def _canonical(obj) -> bytes:
