@@ -189,12 +189,25 @@ def _load_reducer_callable(path: Path, expect_id: Optional[str] = None) -> Calla
 
 
 def _checkpoint_reducer(state: dict) -> Optional[Callable[[np.ndarray], np.ndarray]]:
-    """The reducer the trainer applied on the fly (``state["reducer"]``: {"path", "id"} or a path), or None."""
+    """The reducer the trainer applied on the fly, or None.
+
+    ``state["reducer"]`` is the reducer's JSON plus its ``U`` (written by the trainer), or ``{"path", ...}``.
+    """
     info = state.get("reducer")
     if not info:
         return None
+    from langocc.reducer import Reducer
+
+    if isinstance(info, dict) and info.get("U") is not None:
+        U = info["U"]
+        U = U.detach().cpu().numpy() if hasattr(U, "detach") else np.asarray(U)
+        reducer = Reducer(U=U.astype(np.float32), teacher_id=str(info.get("teacher_id", "")),
+                          vocabulary_hash=str(info.get("vocabulary_hash", "")))
+        if info.get("reducer_id") and reducer.reducer_id != info["reducer_id"]:
+            raise DataError(f"checkpoint reducer U does not match its id {info['reducer_id']} (checkpoint modified?)")
+        return lambda x: np.asarray(reducer.reduce(np.asarray(x, dtype=np.float32)), dtype=np.float32)
     path = Path(info["path"]) if isinstance(info, dict) else Path(info)
-    rid = info.get("id") or info.get("reducer_id") if isinstance(info, dict) else None
+    rid = info.get("reducer_id") if isinstance(info, dict) else None
     if not path.is_file():
         raise DataError(f"the checkpoint was trained with the reducer {path}, which is missing")
     return _load_reducer_callable(path, rid)

@@ -156,3 +156,20 @@ def test_ground_truth_through_evaluates_prompt_score_path_scores_one():
     dq, fq = query_volume(VoxelOutputs(density, feats), torch.from_numpy(pts)[None], GRID)
     direct = classify_voxels(fq[0], dq[0], text, plabel, tau=-1.0).numpy()
     assert (lab2 == direct).mean() > 0.99
+
+
+def test_checkpoint_reducer_maps_text_into_the_reduced_space():
+    from langocc.pipeline.evaluate import _checkpoint_reducer
+    from langocc.reducer import Reducer
+
+    rng = np.random.default_rng(5)
+    U = rng.normal(size=(16, 4)).astype(np.float32)
+    r = Reducer(U=U, teacher_id="t", vocabulary_hash="h")
+    state = {"reducer": {**r.to_json(), "U": torch.from_numpy(U), "path": "/nonexistent/reducer.pt"}}
+    fn = _checkpoint_reducer(state)
+    x = rng.normal(size=(3, 16)).astype(np.float32)
+    assert np.allclose(fn(x), r.reduce(x), atol=1e-6)
+    assert _checkpoint_reducer({"reducer": None}) is None
+    bad = {"reducer": {**r.to_json(), "U": torch.from_numpy(U + 1)}}
+    with pytest.raises(Exception, match="does not match"):
+        _checkpoint_reducer(bad)
