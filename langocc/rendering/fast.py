@@ -10,63 +10,100 @@ How it differs (and why the result is the same):
    above ``early_stop_eps`` (early ray termination). The dropped samples have ``w_i < T_i <= eps`` and carry
    at most ``(T_final_at_stop) * max|psi|`` of the rendered feature, so values and gradients differ from the
    reference by at most ``eps * max|psi|`` (default eps 1e-5; ``early_stop_eps=0`` gives the exact reference).
-4. Feature lookup, weighting and the sum along each ray are fused: ``F_r = sum_{i in r} sum_c (w_i b_ic)
-   V[idx_ic]`` with trilinear corner weights ``b_ic`` and voxel rows ``V[idx]`` of the channels-last
-   volume [X*Y*Z, C]. :class:`WeightedVoxelSum` computes it in chunks with ``index_add_`` and never
-   materialises the (R, S, C) sample features; its backward scatters ``grad_F`` into the voxels and
-   computes the gradient of each coefficient ``w_i b_ic`` as a dot product, again in chunks.
+4. Feature lookup, weighting and the sum along each ray are fused into one sparse matrix product:
+   ``F_r = sum_{i in r} sum_c (w_i b_ic) V[idx_ic]`` with trilinear corner weights ``b_ic`` and the rows
+   ``V[idx]`` of the channels-last volume [X*Y*Z, C], i.e. ``F = A V`` with a sparse (R x X*Y*Z) matrix A whose
+   entries are the coefficients ``w_i b_ic`` (duplicates summed). :class:`WeightedVoxelSum` never materialises
+   the (R, S, C) sample features; its backward is ``A^T grad_F`` for the voxels and a sampled dense-dense
+   product for the coefficients (which carries the gradient on to the weights and the density).
 """
 from __future__ import annotations
 
+import warnings
 from typing import Optional
 
 import torch
 
 from langocc.config import GridConfig
-from langocc.rendering.reference import check_render_inputs, weights_from_density
+from langocc.rendering.reference import check_render_inputs, common_float, weights_from_density
 from langocc.rendering.result import RenderResult
 from langocc.rendering.sampling import inside_grid, sample_along_rays, trilinear_corners
 
 __all__ = ["render_rays", "WeightedVoxelSum", "weighted_voxel_sum"]
 
-_CHUNK_ROWS = 1 << 16
+def _coalesced_csr(coef: torch.Tensor, row: torch.Tensor, col: torch.Tensor, n_rows: int, n_cols: int):
+    """CSR matrix A (n_rows x n_cols) with ``A[row[e], col[e]] += coef[e]`` (duplicates summed) and the map
+    ``inverse`` (E,) from each entry to its stored value."""
+    key = row * n_cols + col
+    uniq, inverse = torch.unique(key, sorted=True, return_inverse=True)
+    values = torch.zeros(uniq.numel(), dtype=coef.dtype, device=coef.device).index_add_(0, inverse, coef)
+    rows = torch.div(uniq, n_cols, rounding_mode="floor")
+    crow = torch.zeros(n_rows + 1, dtype=torch.int64, device=coef.device)
+    crow[1:] = torch.bincount(rows, minlength=n_rows).cumsum(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
+        A = torch.sparse_csr_tensor(crow, uniq - rows * n_cols, values, (n_rows, n_cols), check_invariants=False)
+    return A, inverse
+
+
+_CPU_CHUNK_ELEMENTS = 1 << 22
+
+
+def _transposed_product(A: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """``A^T grad`` (n_cols x C) dense. On the CPU the sparse kernel allocates about twice its output, which for
+    the voxel gradient (X*Y*Z x C) is the largest buffer of the step; there the product is formed in channel
+    blocks of <= 4M elements written into one preallocated result."""
+    At = A.t().to_sparse_csr()
+    if grad.device.type != "cpu":
+        return torch.sparse.mm(At, grad)
+    n_cols, C = At.shape[0], grad.shape[1]
+    block = max(16, _CPU_CHUNK_ELEMENTS // max(n_cols, 1))
+    if block >= C:
+        return torch.sparse.mm(At, grad)
+    out = grad.new_empty((n_cols, C))
+    for c0 in range(0, C, block):
+        out[:, c0:c0 + block] = torch.sparse.mm(At, grad[:, c0:c0 + block].contiguous())
+    return out
 
 
 class WeightedVoxelSum(torch.autograd.Function):
-    """``out[r] = sum_{e: ray[e] = r} coef[e] * voxels[vox[e]]`` (R, C) for E entries (a sparse (R x V) @ (V x C)).
+    """``out[r] = sum_{e: ray[e] = r} coef[e] * voxels[vox[e]]`` (R, C) for E entries: a sparse (R x V) @ dense
+    (V x C) product.
 
+    The E entries are coalesced (a ray's consecutive samples share trilinear corners, so about half of them merge)
+    into a CSR matrix A and multiplied with the library's sparse kernels (MKL / cuSPARSE). Backward:
+    ``grad_voxels = A^T grad_out`` and ``grad_coef[e] = <grad_out[ray[e]], voxels[vox[e]]>`` as a sampled dense-dense
+    product on A's pattern (``torch.sparse.sampled_addmm``). No (E, C) temporaries.
     Inputs: coef (E,) float (differentiable), ray_index (E,) int64, voxel_index (E,) int64, voxels (V, C)
-    (differentiable), n_rays. Backward: ``grad_voxels = A^T grad_out`` (index_add), ``grad_coef[e] =
-    <grad_out[ray[e]], voxels[vox[e]]>``. Memory: (chunk, C) temporaries only.
+    (differentiable), n_rays.
     """
 
     @staticmethod
     def forward(ctx, coef, ray_index, voxel_index, voxels, n_rays):
-        out = voxels.new_zeros((n_rays, voxels.shape[1]))
-        for s in range(0, coef.shape[0], _CHUNK_ROWS):
-            sl = slice(s, s + _CHUNK_ROWS)
-            out.index_add_(0, ray_index[sl], voxels.index_select(0, voxel_index[sl]) * coef[sl, None])
-        ctx.save_for_backward(coef, ray_index, voxel_index, voxels)
+        voxels = voxels.contiguous()
+        A, inverse = _coalesced_csr(coef.detach(), ray_index, voxel_index, n_rays, voxels.shape[0])
+        out = torch.sparse.mm(A, voxels) if A._nnz() else voxels.new_zeros((n_rays, voxels.shape[1]))
+        ctx.A, ctx.n_rays = A, n_rays
+        ctx.save_for_backward(inverse, voxels)
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        coef, ray_index, voxel_index, voxels = ctx.saved_tensors
+        inverse, voxels = ctx.saved_tensors
+        A = ctx.A
         grad_coef = grad_vox = None
-        need_coef, need_vox = ctx.needs_input_grad[0], ctx.needs_input_grad[3]
-        if need_vox:
-            grad_vox = torch.zeros_like(voxels)
-        if need_coef:
-            grad_coef = torch.empty_like(coef)
         grad_out = grad_out.contiguous()
-        for s in range(0, coef.shape[0], _CHUNK_ROWS):
-            sl = slice(s, s + _CHUNK_ROWS)
-            g_rows = grad_out.index_select(0, ray_index[sl])  # (chunk, C)
-            if need_vox:
-                grad_vox.index_add_(0, voxel_index[sl], g_rows * coef[sl, None])
-            if need_coef:
-                grad_coef[sl] = (g_rows * voxels.index_select(0, voxel_index[sl])).sum(dim=1)
+        if A._nnz() == 0:
+            zc = torch.zeros_like(inverse, dtype=voxels.dtype) if ctx.needs_input_grad[0] else None
+            return zc, None, None, (torch.zeros_like(voxels) if ctx.needs_input_grad[3] else None), None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            if ctx.needs_input_grad[3]:
+                grad_vox = _transposed_product(A, grad_out)
+            if ctx.needs_input_grad[0]:
+                sampled = torch.sparse.sampled_addmm(A, grad_out, voxels.t(), beta=0.0)
+                grad_coef = sampled.values()[inverse]
         return grad_coef, None, None, grad_vox, None
 
 
@@ -100,6 +137,7 @@ def render_rays(
     contiguous, as :class:`~langocc.model.LangOccNet` returns it) avoids one copy of the volume.
     """
     check_render_inputs(density, features, origins, directions, grid)
+    density, features = common_float(density, features)
     R = origins.shape[0]
     C = features.shape[0]
     V = density.numel()

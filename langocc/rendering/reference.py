@@ -13,7 +13,7 @@ from langocc.config import GridConfig
 from langocc.rendering.result import RenderResult
 from langocc.rendering.sampling import grid_sample_coords, inside_grid, sample_along_rays
 
-__all__ = ["render_rays_reference", "weights_from_density", "check_render_inputs"]
+__all__ = ["render_rays_reference", "weights_from_density", "check_render_inputs", "common_float"]
 
 
 def check_render_inputs(density: torch.Tensor, features: torch.Tensor, origins: torch.Tensor,
@@ -25,6 +25,15 @@ def check_render_inputs(density: torch.Tensor, features: torch.Tensor, origins: 
         raise ValueError(f"features must be [C,X,Y,Z] with XYZ={tuple(grid.shape)}, got {tuple(features.shape)}")
     if origins.ndim != 2 or origins.shape[1] != 3 or directions.shape != origins.shape:
         raise ValueError(f"origins/directions must be [R,3], got {tuple(origins.shape)}, {tuple(directions.shape)}")
+
+
+def common_float(density: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Render in one dtype: the promoted dtype of both volumes, at least float32 (bf16/fp16 volumes from autocast
+    are rendered in float32; the cast is differentiable)."""
+    dtype = torch.promote_types(density.dtype, features.dtype)
+    if dtype in (torch.float16, torch.bfloat16):
+        dtype = torch.float32
+    return density.to(dtype), features.to(dtype)
 
 
 def weights_from_density(sigma: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -68,6 +77,7 @@ def render_rays_reference(
     Gradients flow to ``density`` and ``features`` (not to the rays).
     """
     check_render_inputs(density, features, origins, directions, grid)
+    density, features = common_float(density, features)
     R = origins.shape[0]
     t, delta = sample_along_rays(R, near, far, n_samples, stratified, generator, origins.device, density.dtype)
     points = origins[:, None, :].to(t.dtype) + t[..., None] * directions[:, None, :].to(t.dtype)  # (R, S, 3)

@@ -80,3 +80,23 @@ def test_gradcheck_weighted_voxel_sum():
     assert torch.autograd.gradcheck(lambda c, v: weighted_voxel_sum(c, rays, vox, v, 4), (coef, voxels))
     dense = torch.zeros(4, 6, dtype=torch.float64).index_put((rays, vox), coef.detach(), accumulate=True)
     assert torch.allclose(weighted_voxel_sum(coef, rays, vox, voxels, 4), dense @ voxels)
+
+
+def test_channel_blocked_voxel_gradient_matches(monkeypatch):
+    """The CPU path forms A^T grad in channel blocks when the volume is large; force blocks on a small case."""
+    import langocc.rendering.fast as fast
+
+    g = torch.Generator().manual_seed(1)
+    coef = torch.rand(300, generator=g, dtype=torch.float64, requires_grad=True)
+    rays = torch.randint(0, 20, (300,), generator=g)
+    vox = torch.randint(0, 50, (300,), generator=g)
+    voxels = torch.randn(50, 40, generator=g, dtype=torch.float64, requires_grad=True)
+    upstream = torch.randn(20, 40, generator=g, dtype=torch.float64)
+    (weighted_voxel_sum(coef, rays, vox, voxels, 20) * upstream).sum().backward()
+    full = voxels.grad.clone()
+    voxels.grad = None
+    monkeypatch.setattr(fast, "_CPU_CHUNK_ELEMENTS", 50 * 16)  # blocks of 16 channels: 16 + 16 + 8
+    (weighted_voxel_sum(coef, rays, vox, voxels, 20) * upstream).sum().backward()
+    assert torch.allclose(voxels.grad, full, atol=1e-12)
+    dense = torch.zeros(20, 50, dtype=torch.float64).index_put((rays, vox), coef.detach(), accumulate=True)
+    assert torch.allclose(full, dense.T @ upstream, atol=1e-12)

@@ -1,0 +1,234 @@
+"""Fast vs dense-reference volume rendering: time and peak memory of one training step, side by side.
+
+One "training step" here = render the batch's rays from the voxel volumes (density [X,Y,Z], features [L,X,Y,Z] of
+the config's grid and feature size), the cosine-guided MSE loss against unit teacher features, and backward to the
+volumes. The same rays, samples (same generator seed) and volumes go to both renderers.
+
+Rays: the six nuScenes cameras (``/work/shared/notes/nuscenes-calibration.json`` copied into this script's
+defaults), intrinsics scaled to ``model.image_size``, pixels drawn uniformly at random, spread over the frames of the
+temporal horizon (ego moved 2.5 m per keyframe along x, as at ~5 m/s and 2 Hz).
+
+Volumes (``--volume``):
+  scene  a trained-model-like occupancy: ground (z < 0) and two rows of buildings (|y| > 12 m) plus cars with
+         density 0.98, free space 0.01; random features.
+  model  the output of an untrained LangOccNet(cfg) on random images (density ~ 0.5 everywhere: a worst case for
+         early termination).
+
+Peak memory: each renderer runs in its own subprocess with ``MALLOC_MMAP_THRESHOLD_=65536`` (every tensor buffer
+above 64 KiB is its own mmap, returned to the OS on free); the peak resident set (VmHWM) is reset through
+``/proc/self/clear_refs`` right before the step and read after it, minus the resident set before the step. So the
+number is the extra memory the step needs on top of the volumes (activations, saved tensors, gradients).
+
+Usage: python benchmarks/bench_render.py [--config cpu] [--volume scene] [--repeats 3] [--threads 2] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from langocc.config import load_config
+from langocc.geometry import make_transform, scale_intrinsics
+from langocc.losses import cos_guided_mse, ray_weights_from_opacity
+from langocc.rendering import camera_to_reference, rays_from_pixels, render_rays, render_rays_reference
+
+CAMERAS = {  # nuScenes n015 calibrated_sensor (translation m, rotation wxyz sensor->ego, fx, cx, cy at 1600x900)
+    "CAM_FRONT": ([1.70079118954, 0.0159456324149, 1.51095763913],
+                  [0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755],
+                  1266.417203046554, 816.2670197447984, 491.50706579294757),
+    "CAM_FRONT_RIGHT": ([1.5508477543, -0.493404796419, 1.49574800619],
+                        [0.2060347966337182, -0.2026940577919598, 0.6824507824531167, -0.6713610884174485],
+                        1260.8474446004698, 807.968244525554, 495.3344268742088),
+    "CAM_FRONT_LEFT": ([1.52387798135, 0.494631336551, 1.50932822144],
+                       [0.6757265034669446, -0.6736266522251881, 0.21214015046209478, -0.21122827103904068],
+                       1272.5979470598488, 826.6154927353808, 479.75165386361925),
+    "CAM_BACK": ([0.0283260309358, 0.00345136761476, 1.57910346144],
+                 [0.5037872666382278, -0.49740249788611096, -0.4941850223835201, 0.5045496097725578],
+                 809.2209905677063, 829.2196003259838, 481.77842384512485),
+    "CAM_BACK_LEFT": ([1.03569100218, 0.484795032713, 1.59097014818],
+                      [0.6924185592174665, -0.7031619420114925, -0.11648342771943819, 0.11203317912370753],
+                      1256.7414812095406, 792.1125740759628, 492.7757465151356),
+    "CAM_BACK_RIGHT": ([1.0148780988, -0.480568219723, 1.56239545128],
+                       [0.12280980120078765, -0.132400842670559, -0.7004305821388234, 0.690496031265798],
+                       1259.5137405846733, 807.2529053838625, 501.19579884916527),
+}
+
+
+def camera_rig(image_size):
+    H, W = image_size
+    Ks, Ts = [], []
+    for t, q, f, cx, cy in CAMERAS.values():
+        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+        Ks.append(scale_intrinsics(K, W / 1600, H / 900))
+        Ts.append(make_transform(t, q))
+    return np.stack(Ks), np.stack(Ts)
+
+
+def make_rays(cfg, n_rays, seed=0):
+    H, W = cfg.model.image_size
+    Ks, T_ego_cams = camera_rig((H, W))
+    rng = np.random.default_rng(seed)
+    horizon = cfg.data.horizon
+    frame = rng.integers(-horizon, horizon + 1, n_rays)
+    cam = rng.integers(0, len(Ks), n_rays)
+    uv = np.stack([rng.uniform(0, W - 1, n_rays), rng.uniform(0, H - 1, n_rays)], 1)
+    origins, dirs = np.zeros((n_rays, 3)), np.zeros((n_rays, 3))
+    for k in np.unique(frame):
+        T_world_ego_k = make_transform([2.5 * k, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
+        for n in range(len(Ks)):
+            sel = (frame == k) & (cam == n)
+            if sel.any():
+                T_ref_cam = camera_to_reference(np.eye(4), T_world_ego_k, T_ego_cams[n])
+                origins[sel], dirs[sel], _ = rays_from_pixels(uv[sel], Ks[n], T_ref_cam)
+    return torch.tensor(origins, dtype=torch.float32), torch.tensor(dirs, dtype=torch.float32)
+
+
+def make_volumes(cfg, kind, feature_dim, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    X, Y, Z = cfg.grid.shape
+    if kind == "model":
+        from langocc.model import LangOccNet
+
+        cfg.model.feature_dim = feature_dim
+        net = LangOccNet(cfg).eval()
+        H, W = cfg.model.image_size
+        Ks, Ts = camera_rig((H, W))
+        with torch.no_grad():
+            out = net(torch.rand(1, 6, 3, H, W, generator=g), torch.tensor(Ks, dtype=torch.float32)[None],
+                      torch.tensor(Ts, dtype=torch.float32)[None])
+        return out.density[0].contiguous(), out.features[0].permute(1, 2, 3, 0).contiguous()
+    lo, vs = np.array(cfg.grid.bounds[:3]), np.array(cfg.grid.voxel_size)
+    cx, cy, cz = (torch.tensor(lo[i] + (np.arange(s) + 0.5) * vs[i], dtype=torch.float32) for i, s in enumerate((X, Y, Z)))
+    xx, yy, zz = torch.meshgrid(cx, cy, cz, indexing="ij")
+    occ = (zz < 0.0) | ((yy.abs() > 12.0) & (zz < 5.0))
+    for x0 in range(-35, 36, 9):  # parked cars on both sides
+        for y0 in (-6.0, 6.0):
+            occ |= ((xx - x0).abs() < 2.2) & ((yy - y0).abs() < 1.0) & (zz < 1.6)
+    density = torch.where(occ, torch.tensor(0.98), torch.tensor(0.01))
+    feats = torch.randn(X, Y, Z, feature_dim, generator=g)
+    return density.contiguous(), feats
+
+
+def child(args):
+    torch.set_num_threads(args.threads)
+    data = torch.load(args.data, weights_only=False)
+    cfg = load_config(args.config)
+    render = render_rays if args.child == "fast" else render_rays_reference
+    density = data["density"].requires_grad_(True)
+    # each renderer gets the layout it is fastest with, so its gradient needs no layout copy: channels-last for the
+    # fast path (as the model's heads produce it), channels-first [L, X, Y, Z] (grid_sample's layout) for the reference
+    if args.child == "fast":
+        leaf = data["features_cl"].requires_grad_(True)
+        features = lambda: leaf.permute(3, 0, 1, 2)  # noqa: E731
+    else:
+        leaf = data["features_cl"].permute(3, 0, 1, 2).contiguous().requires_grad_(True)
+        features = lambda: leaf  # noqa: E731
+    origins, dirs, target = data["origins"], data["directions"], data["target"]
+    kw = dict(near=cfg.render.near, far=cfg.render.far, n_samples=cfg.render.n_samples, stratified=True,
+              density_scale=cfg.render.density_scale)
+    if args.child == "fast":
+        kw["early_stop_eps"] = cfg.render.early_stop_eps
+
+    def step():
+        res = render(density, features(), origins, dirs, cfg.grid,
+                     generator=torch.Generator().manual_seed(1), **kw)
+        loss = cos_guided_mse(res.features, target, ray_weights_from_opacity(res.opacity))
+        loss.backward()
+        return res, loss
+
+    def status():
+        s = open("/proc/self/status").read()
+        return {k: int(re.search(rf"{k}:\s+(\d+)", s).group(1)) * 1024 for k in ("VmRSS", "VmHWM")}
+
+    def clear_grads():
+        density.grad = leaf.grad = None
+
+    step()  # warm-up
+    times = []
+    for _ in range(args.repeats):
+        clear_grads()
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    clear_grads()
+    base = status()["VmRSS"]
+    with open("/proc/self/clear_refs", "w") as fh:
+        fh.write("5")
+    res, loss = step()
+    peak = status()["VmHWM"] - base
+    out = {"renderer": args.child, "step_s": statistics.median(times), "times": times, "peak_bytes": peak,
+           "n_feature_samples": res.n_feature_samples, "loss": loss.item()}
+    g_features = leaf.grad if args.child == "fast" else leaf.grad.permute(1, 2, 3, 0)
+    torch.save({"features": res.features.detach(), "g_density": density.grad, "g_features": g_features},
+               args.data + f".{args.child}.out")
+    print("RESULT " + json.dumps(out))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--volume", choices=["scene", "model"], default="scene")
+    ap.add_argument("--rays", type=int, default=None, help="rays per step (default: rays_per_sample x batch_size)")
+    ap.add_argument("--feature-dim", type=int, default=None, help="L (default: model.feature_dim)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--child", choices=["fast", "reference"], help=argparse.SUPPRESS)
+    ap.add_argument("--data", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        return child(args)
+
+    cfg = load_config(args.config)
+    L = args.feature_dim or cfg.model.feature_dim
+    n_rays = args.rays or cfg.data.rays_per_sample * cfg.train.batch_size
+    torch.manual_seed(0)
+    density, feats_cl = make_volumes(cfg, args.volume, L)
+    origins, dirs = make_rays(cfg, n_rays)
+    target = torch.nn.functional.normalize(torch.randn(n_rays, L, generator=torch.Generator().manual_seed(2)), dim=-1)
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        data = str(Path(tmp) / "bench.pt")
+        torch.save({"density": density, "features_cl": feats_cl, "origins": origins, "directions": dirs,
+                    "target": target}, data)
+        env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", OMP_NUM_THREADS=str(args.threads))
+        for which in ("reference", "fast"):
+            cmd = [sys.executable, __file__, "--child", which, "--data", data, "--config", args.config,
+                   "--repeats", str(args.repeats), "--threads", str(args.threads)]
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+            if proc.returncode != 0 or not line:
+                sys.exit(f"{which} renderer failed:\n{proc.stderr[-3000:]}")
+            results[which] = json.loads(line[0][7:])
+        ref_out, fast_out = (torch.load(data + f".{w}.out") for w in ("reference", "fast"))
+    diff = {k: (ref_out[k] - fast_out[k]).abs().max().item() for k in ref_out}
+    ref, fast = results["reference"], results["fast"]
+    speedup = ref["step_s"] / fast["step_s"]
+    mem_ratio = fast["peak_bytes"] / ref["peak_bytes"]
+    X, Y, Z = cfg.grid.shape
+    print(f"config={args.config} grid={X}x{Y}x{Z} L={L} rays={n_rays} samples/ray={cfg.render.n_samples} "
+          f"volume={args.volume} threads={args.threads} torch={torch.__version__}")
+    print(f"{'renderer':<10} {'step [s]':>9} {'peak extra [MiB]':>17} {'feature lookups':>16}")
+    for r in (ref, fast):
+        print(f"{r['renderer']:<10} {r['step_s']:>9.3f} {r['peak_bytes'] / 2**20:>17.1f} {r['n_feature_samples']:>16d}")
+    print(f"speed-up (reference / fast step time): {speedup:.2f}x")
+    print(f"peak memory ratio (fast / reference):  {mem_ratio:.3f}")
+    print("max |fast - reference|: " + ", ".join(f"{k} {v:.2e}" for k, v in diff.items()))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "results": results, "speedup": speedup,
+                                               "memory_ratio": mem_ratio, "max_abs_diff": diff}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
