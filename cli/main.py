@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "synth",
     "ingest",
     "extract_features",
+    "train",
     "evaluate",
     "query",
 ]

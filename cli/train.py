@@ -24,6 +24,11 @@ def parse_overrides(pairs: tuple[str, ...]) -> dict:
             value = yaml.safe_load(raw) if raw.strip() else None
         except yaml.YAMLError:
             raise ConfigError(f"--set {pair!r}: value is not valid YAML") from None
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         node = out
         for p in parts[:-1]:
             node = node.setdefault(p, {})

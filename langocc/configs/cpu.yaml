@@ -1,0 +1,33 @@
+# CPU preset: trains on the quickstart synthetic world (6 scenes x 20 keyframes) in <= 10 minutes on 2 cores.
+# Measured margins and the commands that reproduce them: docs/training.md.
+inherit: paper
+name: cpu
+grid: {bounds: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], shape: [80, 80, 16]}
+model:
+  backbone: resnet18
+  pretrained: false
+  image_size: [128, 224]
+  neck_channels: 64
+  feature_stride: 8
+  depth_bins: [1.0, 41.0, 1.0]
+  lift_channels: 16
+  decoder_channels: [16, 32]
+  decoder_out: 32
+  head_hidden: 32
+  head_layers: 2
+render: {near: 0.05, far: 40.0, n_samples: 48, stratified: true}
+loss: {name: cos_guided_mse}
+data: {horizon: 4, rays_per_sample: 1024, ray_source: lidar, shuffle_buffer: 8}
+train:
+  epochs: 6
+  max_minutes: 9.0
+  batch_size: 1
+  lr: 2.0e-3
+  weight_decay: 1.0e-2
+  warmup_steps: 20
+  min_lr: 1.0e-5
+  grad_clip: 5.0
+  ema: false
+  checkpoint_every: 100
+  log_every: 10
+  num_threads: 2
