@@ -33,8 +33,8 @@ class SynthConfig:
         """Raise ValueError with a one-line message on a bad setting."""
         if not 1 <= self.scenes <= MAX_SCENES:
             raise ValueError(f"--scenes must be in 1..{MAX_SCENES} (got {self.scenes})")
-        if not 1 <= self.frames <= 400:
-            raise ValueError(f"--frames must be in 1..400 (got {self.frames})")
+        if not 1 <= self.frames <= 240:
+            raise ValueError(f"--frames must be in 1..240 (got {self.frames})")
         if not 0.02 <= self.image_scale <= 1.0:
             raise ValueError(f"--image-scale must be in [0.02, 1] (got {self.image_scale})")
         if self.seed < 0:

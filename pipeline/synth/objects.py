@@ -82,7 +82,7 @@ def _wheels(length, width, radius, tyre, mat, n_axles=2, voxelize=True) -> list[
     for x in xs:
         for side in (-1, 1):
             parts.append(Part("cylinder", np.array([2 * radius, 2 * radius, tyre]),
-                              _T(x, side * (width / 2 - tyre / 2), radius, roll=np.pi / 2), mat, voxelize))
+                              _T(x, side * (width / 2 - tyre / 2 + 0.03), radius, roll=np.pi / 2), mat, voxelize))
     return parts
 
 
@@ -104,14 +104,14 @@ def build_model(kind: str, rng: np.random.Generator, mats: MaterialTable, rgb) -
         l, w, h = u(3.9, 4.8), u(1.7, 1.95), u(1.4, 1.65)
         parts = [_box(l, w, 0.62, 0, 0, 0.3, body),
                  _box(0.55 * l, 0.92 * w, h - 0.92, -0.06 * l, 0, 0.92, glass),
-                 _box(0.5 * l, 0.94 * w, 0.06, -0.06 * l, 0, h - 0.06, body, voxelize=False)]
+                 _box(0.5 * l, 0.94 * w, 0.06, -0.06 * l, 0, h - 0.03, body, voxelize=False)]
         parts += _wheels(l, w, 0.32, 0.24, rubber)
         return ObjectModel(parts, (w, l, h))
     if kind == "truck":
         l, w, h = u(6.5, 9.0), u(2.3, 2.5), u(2.9, 3.5)
         cab = 1.9
         parts = [_box(cab, w, h - 0.6, l / 2 - cab / 2, 0, 0.6, body),
-                 _box(0.5, 0.9 * w, 0.8, l / 2 - 0.25, 0, h - 1.4, glass, voxelize=False),
+                 _box(0.5, 0.9 * w, 0.8, l / 2 - 0.23, 0, h - 1.4, glass, voxelize=False),
                  _box(l - cab - 0.2, w, h - 0.9, -cab / 2 - 0.1, 0, 0.9, mats.add((220, 220, 215), PATTERN_METAL, 0.7))]
         parts += _wheels(l, w, 0.48, 0.35, rubber, n_axles=3)
         return ObjectModel(parts, (w, l, h))

@@ -414,11 +414,15 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
     s_lo, s_hi = -30.0, travel + 30.0
     # --- roadworks zone in a parking strip: cones, barriers, an excavator on the verge or the side road
     s_work = float(rng.uniform(0.2, 0.8) * travel)
-    for k in range(int(rng.integers(4, 8))):
-        add_thing("traffic_cone", s_work + 2.2 * k, side_sign * (LANES_HALF + 0.5), 0.0, (ZONE_PARKING,), margin=0.05)
-    for k in range(int(rng.integers(2, 4))):
-        add_thing("barrier", s_work + 2.6 * k - 1.0, side_sign * (MAIN_HALF_WIDTH - 0.7), 0.0, (ZONE_PARKING,),
-                  margin=0.05)
+    n_cones, n_barriers = int(rng.integers(4, 8)), int(rng.integers(2, 4))
+    for attempt in range(8):  # move the zone along the road until it fits (junctions, medians are in the way)
+        cones = [add_thing("traffic_cone", s_work + 2.2 * k, side_sign * (LANES_HALF + 0.5), 0.0, (ZONE_PARKING,),
+                           margin=0.05) for k in range(n_cones)]
+        barriers = [add_thing("barrier", s_work + 2.6 * k - 1.0, side_sign * (MAIN_HALF_WIDTH - 0.7), 0.0,
+                              (ZONE_PARKING,), margin=0.05) for k in range(n_barriers)]
+        if any(c is not None for c in cones) and any(b is not None for b in barriers):
+            break
+        s_work = float(rng.uniform(-10.0, travel + 10.0))
     cv = None
     for attempt in range(12):
         if side is not None and attempt < 6:
@@ -439,7 +443,7 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
         parked.insert(0, ("bus", 1))
     for kind, count in parked:
         n_done, tries = 0, 0
-        while n_done < count and tries < 40:
+        while n_done < count and tries < 80:
             tries += 1
             sgn = 1 if rng.random() < 0.5 else -1
             d = (lambda w, sgn=sgn: sgn * (MAIN_HALF_WIDTH - 0.2 - w / 2))
