@@ -27,7 +27,7 @@ import torch
 from langocc.config import GridConfig
 from langocc.rendering.reference import check_render_inputs, common_float, weights_from_density
 from langocc.rendering.result import RenderResult
-from langocc.rendering.sampling import inside_grid, sample_along_rays, trilinear_corners
+from langocc.rendering.sampling import inside_grid, plan_samples, trilinear_corners
 
 __all__ = ["render_rays", "WeightedVoxelSum", "weighted_voxel_sum"]
 
@@ -79,6 +79,7 @@ class WeightedVoxelSum(torch.autograd.Function):
     """
 
     @staticmethod
+    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)  # sparse kernels in fp32 under autocast
     def forward(ctx, coef, ray_index, voxel_index, voxels, n_rays):
         voxels = voxels.contiguous()
         A, inverse = _coalesced_csr(coef.detach(), ray_index, voxel_index, n_rays, voxels.shape[0])
@@ -88,6 +89,7 @@ class WeightedVoxelSum(torch.autograd.Function):
         return out
 
     @staticmethod
+    @torch.amp.custom_bwd(device_type="cuda")
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
         inverse, voxels = ctx.saved_tensors
@@ -124,6 +126,7 @@ def render_rays(
     stratified: bool = False,
     generator: Optional[torch.Generator] = None,
     density_scale: float = 1.0,
+    importance_samples: int = 0,
     early_stop_eps: float = 1e-5,
     return_weights: bool = True,
 ) -> RenderResult:
@@ -132,7 +135,9 @@ def render_rays(
 
     ``w_i = T_i (1 - exp(-sigma_i delta_i))``, ``T_i = exp(-sum_{j<i} sigma_j delta_j)``, rendered feature
     ``sum_i w_i psi_i``, depth ``sum_i w_i t_i``, opacity ``sum_i w_i``; ``sigma_i = density_scale * density``.
-    ``early_stop_eps``: skip feature lookups once ``T_i <= eps`` (see module docstring). Gradients flow to
+    Samples (uniform / stratified, optionally plus importance samples) come from :func:`.sampling.plan_samples`,
+    shared with the reference, so both see the same distances. ``early_stop_eps``: skip feature lookups once
+    ``T_i <= eps`` (see module docstring). Gradients flow to
     ``density`` and ``features``. ``features`` stored channels-last (``features.permute(1, 2, 3, 0)``
     contiguous, as :class:`~langocc.model.LangOccNet` returns it) avoids one copy of the volume.
     """
@@ -142,7 +147,9 @@ def render_rays(
     C = features.shape[0]
     V = density.numel()
     dtype = density.dtype
-    t, delta = sample_along_rays(R, near, far, n_samples, stratified, generator, origins.device, dtype)
+    t, delta = plan_samples(density, origins, directions, grid, near, far, n_samples, stratified, generator,
+                            importance_samples, density_scale)
+    S = t.shape[1]
     with torch.no_grad():
         points = origins[:, None, :].to(dtype) + t[..., None] * directions[:, None, :].to(dtype)  # (R, S, 3)
         inside = inside_grid(points, grid)
@@ -150,15 +157,15 @@ def render_rays(
         corner_idx, corner_w = trilinear_corners(points.reshape(-1, 3)[flat_in], grid)  # (P_in, 8)
     # 1-2: density at in-grid samples, dense weights
     dens_in = (density.reshape(V)[corner_idx] * corner_w).sum(dim=1)  # (P_in,)
-    sigma = torch.zeros(R * n_samples, dtype=dtype, device=density.device)
-    sigma = sigma.index_put((flat_in,), density_scale * dens_in).view(R, n_samples)
+    sigma = torch.zeros(R * S, dtype=dtype, device=density.device)
+    sigma = sigma.index_put((flat_in,), density_scale * dens_in).view(R, S)
     weights, transmittance = weights_from_density(sigma, delta)
     # 3: early termination -> the samples whose features are looked up
     with torch.no_grad():
         alive = transmittance.reshape(-1)[flat_in] > early_stop_eps
         keep = alive.nonzero().squeeze(1)  # into flat_in
         flat_keep = flat_in[keep]
-        ray_index = torch.div(flat_keep, n_samples, rounding_mode="floor")
+        ray_index = torch.div(flat_keep, S, rounding_mode="floor")
     # 4: fused trilinear lookup + weighting + sum along rays
     coef = weights.reshape(-1)[flat_keep][:, None] * corner_w[keep]  # (P, 8)
     voxels = features.permute(1, 2, 3, 0).reshape(V, C)

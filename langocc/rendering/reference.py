@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from langocc.config import GridConfig
 from langocc.rendering.result import RenderResult
-from langocc.rendering.sampling import grid_sample_coords, inside_grid, sample_along_rays
+from langocc.rendering.sampling import grid_sample_coords, inside_grid, plan_samples
 
 __all__ = ["render_rays_reference", "weights_from_density", "check_render_inputs", "common_float"]
 
@@ -63,6 +63,7 @@ def render_rays_reference(
     stratified: bool = False,
     generator: Optional[torch.Generator] = None,
     density_scale: float = 1.0,
+    importance_samples: int = 0,
 ) -> RenderResult:
     """Volume-render voxel features along rays (dense reference).
 
@@ -72,14 +73,18 @@ def render_rays_reference(
 
     Args:
         density: [X, Y, Z] in [0, 1]. features: [C, X, Y, Z]. origins, directions: [R, 3] in the grid frame
-        (directions unit). near, far, n_samples, stratified, generator: see :func:`.sampling.sample_along_rays`.
+        (directions unit). near, far, n_samples, stratified, generator, importance_samples: see
+        :func:`.sampling.plan_samples` (importance_samples > 0 adds that many samples per ray drawn from the uniform
+        samples' weights; S = n_samples + importance_samples).
     Returns: :class:`RenderResult` (features [R, C], depth [R], opacity [R], weights [R, S], t [R, S]).
     Gradients flow to ``density`` and ``features`` (not to the rays).
     """
     check_render_inputs(density, features, origins, directions, grid)
     density, features = common_float(density, features)
     R = origins.shape[0]
-    t, delta = sample_along_rays(R, near, far, n_samples, stratified, generator, origins.device, density.dtype)
+    t, delta = plan_samples(density, origins, directions, grid, near, far, n_samples, stratified, generator,
+                            importance_samples, density_scale)
+    S = t.shape[1]
     points = origins[:, None, :].to(t.dtype) + t[..., None] * directions[:, None, :].to(t.dtype)  # (R, S, 3)
     inside = inside_grid(points, grid)  # (R, S)
     g = grid_sample_coords(points, grid)[None, :, :, None, :]  # (1, R, S, 1, 3)
@@ -95,5 +100,5 @@ def render_rays_reference(
         opacity=weights.sum(dim=-1),
         weights=weights,
         t=t,
-        n_feature_samples=R * n_samples,
+        n_feature_samples=R * S,
     )

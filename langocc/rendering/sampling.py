@@ -116,3 +116,81 @@ def trilinear_corners(points: torch.Tensor, grid: GridConfig) -> tuple[torch.Ten
                 idx.append((ix * Y + iy) * Z + iz)
                 wts.append(wx * wy * wz)
     return torch.stack(idx, dim=1), torch.stack(wts, dim=1)
+
+
+@torch.no_grad()
+def density_at(density: torch.Tensor, points: torch.Tensor, grid: GridConfig) -> torch.Tensor:
+    """Trilinear density (...,) at points (..., 3), 0 outside the grid bounds (no gradient; used for planning)."""
+    shape = points.shape[:-1]
+    flat = points.reshape(-1, 3)
+    inside = inside_grid(flat, grid)
+    out = torch.zeros(flat.shape[0], dtype=density.dtype, device=density.device)
+    if inside.any():
+        idx, w = trilinear_corners(flat[inside], grid)
+        out[inside] = (density.reshape(-1)[idx] * w.to(density.dtype)).sum(dim=1)
+    return out.view(shape)
+
+
+@torch.no_grad()
+def importance_resample(t: torch.Tensor, weights: torch.Tensor, near: float, far: float, n_fine: int,
+                        stratified: bool, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+    """``n_fine`` distances per ray drawn from the piecewise-constant PDF of the coarse ``weights`` (R, S) over the
+    coarse bins ``[near + i step, near + (i + 1) step]`` (inverse-CDF sampling, NeRF's hierarchical sampling).
+
+    ``u`` is stratified-uniform (``(j + U[0,1)) / n_fine``) in training and ``(j + 0.5) / n_fine`` otherwise. A
+    small constant (1e-5 per bin) keeps rays without weight sampled uniformly. Returns (R, n_fine), unsorted.
+    """
+    R, S = weights.shape
+    step = (far - near) / S
+    edges = near + step * torch.arange(S + 1, device=t.device, dtype=t.dtype)
+    pdf = weights + 1e-5
+    pdf = pdf / pdf.sum(dim=-1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, dim=-1)], dim=-1)  # (R, S + 1)
+    cdf[:, -1] = 1.0
+    base = torch.arange(n_fine, device=t.device, dtype=t.dtype)
+    if stratified:
+        gen_device = generator.device if generator is not None else t.device
+        jitter = torch.rand((R, n_fine), generator=generator, device=gen_device, dtype=t.dtype).to(t.device)
+    else:
+        jitter = torch.full((R, n_fine), 0.5, device=t.device, dtype=t.dtype)
+    u = (base + jitter) / n_fine
+    hi = torch.searchsorted(cdf, u.contiguous(), right=True).clamp(1, S)
+    lo = hi - 1
+    c_lo, c_hi = cdf.gather(1, lo), cdf.gather(1, hi)
+    frac = (u - c_lo) / torch.clamp(c_hi - c_lo, min=1e-12)
+    return edges[lo] + frac.clamp(0, 1) * step
+
+
+def intervals_from_sorted(t_sorted: torch.Tensor, near: float, far: float) -> torch.Tensor:
+    """Lengths of the intervals that tile [near, far] around sorted samples: boundaries at ``near``, the midpoints
+    between neighbours, and ``far`` (so ``sum delta = far - near``)."""
+    mids = 0.5 * (t_sorted[:, 1:] + t_sorted[:, :-1])
+    lo = torch.cat([torch.full_like(t_sorted[:, :1], near), mids], dim=1)
+    hi = torch.cat([mids, torch.full_like(t_sorted[:, :1], far)], dim=1)
+    return hi - lo
+
+
+def plan_samples(density: torch.Tensor, origins: torch.Tensor, directions: torch.Tensor, grid: GridConfig,
+                 near: float, far: float, n_samples: int, stratified: bool,
+                 generator: Optional[torch.Generator] = None, importance_samples: int = 0,
+                 density_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sample distances ``t`` and lengths ``delta`` (R, S') both renderers use (S' = n_samples + importance).
+
+    Without importance sampling: :func:`sample_along_rays`. With it (the anchor: 50 uniform + 100 importance
+    samples): the uniform samples' weights (density looked up without gradient) give a PDF, ``importance_samples``
+    more distances are drawn from it (:func:`importance_resample`), all distances are sorted and each sample gets
+    the interval between the midpoints to its neighbours (:func:`intervals_from_sorted`). Rendering then uses all
+    S' samples with their ``delta``; gradients do not flow through the sample positions.
+    """
+    R = origins.shape[0]
+    t, delta = sample_along_rays(R, near, far, n_samples, stratified, generator, origins.device, density.dtype)
+    if importance_samples <= 0:
+        return t, delta
+    with torch.no_grad():
+        pts = origins[:, None, :].to(t.dtype) + t[..., None] * directions[:, None, :].to(t.dtype)
+        sigma = density_scale * density_at(density.detach(), pts, grid)
+        tau = sigma * delta
+        w = torch.exp(-(torch.cumsum(tau, -1) - tau)) * (1 - torch.exp(-tau))
+        t_fine = importance_resample(t, w, near, far, importance_samples, stratified, generator)
+        t_all = torch.sort(torch.cat([t, t_fine], dim=1), dim=1).values
+        return t_all, intervals_from_sorted(t_all, near, far)

@@ -100,3 +100,12 @@ def test_channel_blocked_voxel_gradient_matches(monkeypatch):
     assert torch.allclose(voxels.grad, full, atol=1e-12)
     dense = torch.zeros(20, 50, dtype=torch.float64).index_put((rays, vox), coef.detach(), accumulate=True)
     assert torch.allclose(full, dense.T @ upstream, atol=1e-12)
+
+
+def test_fast_matches_reference_with_importance_samples():
+    density, feats, o, d = _scene(torch.float32, R=200, C=8, seed=2)
+    ref, gd_ref, gf_ref = _loss_and_grads(render_rays_reference, density, feats, o, d, importance_samples=48)
+    fast, gd_fast, gf_fast = _loss_and_grads(render_rays, density, feats, o, d, importance_samples=48)
+    assert ref.t.shape == (200, 96 + 48) and torch.equal(ref.t, fast.t)
+    for a, b in [(ref.features, fast.features), (ref.depth, fast.depth), (gd_ref, gd_fast), (gf_ref, gf_fast)]:
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4), (a - b).abs().max().item()

@@ -112,3 +112,24 @@ def test_shape_contract_errors_name_the_shapes():
     with pytest.raises(ValueError, match=r"\(3, 3, 3\)"):
         render_rays(torch.zeros(3, 3, 3), torch.zeros(1, 50, 10, 10), torch.zeros(1, 3), torch.zeros(1, 3), GRID,
                     0.1, 1.0, 4)
+
+
+def test_importance_samples_follow_the_coarse_weights_and_tile_the_interval():
+    from langocc.rendering.sampling import importance_resample, intervals_from_sorted, plan_samples
+
+    t, _ = sample_along_rays(2, 0.0, 10.0, 10, False)
+    w = torch.zeros(2, 10)
+    w[0, 3] = 1.0  # all weight in the bin [3, 4]
+    fine = importance_resample(t, w, 0.0, 10.0, 64, stratified=True, generator=torch.Generator().manual_seed(0))
+    assert ((fine[0] >= 3.0) & (fine[0] <= 4.0)).float().mean() > 0.99
+    assert fine[1].min() >= 0.0 and fine[1].max() <= 10.0 and fine[1].std() > 2.0  # no weight: ~uniform
+    ts = torch.sort(torch.cat([t, fine], 1), 1).values
+    assert torch.allclose(intervals_from_sorted(ts, 0.0, 10.0).sum(1), torch.full((2,), 10.0))
+    # through plan_samples: a slab puts the extra samples at the slab
+    density = torch.zeros(GRID.shape)
+    density[30:] = 1.0
+    o, d = _ray_along_x(dtype=torch.float32)
+    t_all, delta = plan_samples(density, o, d, GRID, 0.05, 9.95, 20, False, importance_samples=30, density_scale=20.0)
+    assert t_all.shape == (1, 50) and torch.all(t_all[0, 1:] >= t_all[0, :-1])
+    assert ((t_all[0] > 5.5) & (t_all[0] < 7.0)).sum() >= 25
+    assert delta.sum().item() == pytest.approx(9.9, abs=1e-4)
