@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import io
 import os
+import struct
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -76,17 +78,49 @@ def read_occ3d(path: str) -> tuple[bytes, dict[str, np.ndarray]]:
     """Raw bytes and arrays (semantics, mask_lidar, mask_camera as uint8 (200, 200, 16)) of an Occ3D labels.npz."""
     data = read_bytes(path, "Occ3D labels")
     try:
-        with np.load(io.BytesIO(data)) as npz:
-            arrays = {k: np.asarray(npz[k]) for k in OCC3D_KEYS}
+        arrays = _npz_arrays(data, OCC3D_KEYS)
     except KeyError as exc:
         raise DataError(f"Occ3D labels {path} lack array {exc}") from None
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError, zlib.error, struct.error) as exc:
         raise DataError(f"malformed Occ3D labels {path}: {exc}") from None
     for k, a in arrays.items():
         if a.shape != OCC3D_SHAPE:
             raise DataError(f"Occ3D labels {path}: {k} has shape {a.shape}, expected {OCC3D_SHAPE}")
         arrays[k] = a.astype(np.uint8, copy=False)
     return data, arrays
+
+
+def _npz_arrays(data: bytes, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Arrays of an .npz held in memory, each member inflated in one zlib call (about 2x faster than np.load).
+
+    The zip central directory gives each member's offset and compressed size; the member's .npy header gives
+    dtype and shape; the array is a read-only view of the inflated bytes. Anything but stored / deflated
+    members falls back to np.load.
+    """
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        infos = {i.filename: i for i in zf.infolist()}
+    out = {}
+    for key in keys:
+        info = infos[key + ".npy"] if key + ".npy" in infos else infos[key]
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or info.flag_bits & 0x1:
+            with np.load(io.BytesIO(data)) as npz:
+                return {k: np.asarray(npz[k]) for k in keys}
+        off = info.header_offset
+        if data[off : off + 4] != b"PK\x03\x04":
+            raise zipfile.BadZipFile(f"bad local header of member {info.filename}")
+        name_len, extra_len = struct.unpack_from("<HH", data, off + 26)
+        start = off + 30 + name_len + extra_len
+        member = data[start : start + info.compress_size]
+        raw = zlib.decompress(member, -15) if info.compress_type == zipfile.ZIP_DEFLATED else member
+        if len(raw) != info.file_size:
+            raise ValueError(f"member {info.filename} inflates to {len(raw)} bytes, the zip says {info.file_size}")
+        head = io.BytesIO(raw[:4096])
+        version = np.lib.format.read_magic(head)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read_header(head)
+        arr = np.frombuffer(raw, dtype=dtype, offset=head.tell())
+        out[key] = arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+    return out
 
 
 def file_stat(path: str) -> tuple[int, int]:

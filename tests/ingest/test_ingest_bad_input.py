@@ -148,3 +148,21 @@ def test_bad_jpeg_with_parallel_workers(minimal_copy, tmp_path):
     _no_temp_files(out)
     assert list(read_manifest(str(out))["scenes"]) == ["scene-0001"]
     assert not os.path.exists(out / "scene-0000.mcap")
+
+
+@pytest.mark.parametrize("damage", ["truncated", "wrong_shape"])
+def test_malformed_occ3d_labels(minimal_copy, tmp_path, damage):
+    import numpy as np
+
+    occ = os.path.join(minimal_copy.occ3d_dir, "scene-0001", "sample-1-2", "labels.npz")
+    if damage == "truncated":
+        data = open(occ, "rb").read()
+        open(occ, "wb").write(data[: len(data) // 2])
+    else:
+        z = np.zeros((200, 200, 8), np.uint8)
+        np.savez_compressed(occ, semantics=z, mask_lidar=z, mask_camera=z)
+    out = tmp_path / "out"
+    line = _error_line(_run(minimal_copy, out))
+    assert occ in line and ("malformed" in line or "shape" in line)
+    _no_temp_files(out)
+    assert list(read_manifest(str(out))["scenes"]) == ["scene-0000"]
