@@ -117,7 +117,9 @@ class OracleTeacher(Teacher):
         if self.config.stride < 1:
             raise ValueError("oracle stride must be >= 1")
         from sentence_transformers import SentenceTransformer
+        from transformers.utils import logging as hf_logging
 
+        hf_logging.disable_progress_bar()  # no "Loading weights" bar in CLI output
         self._model = SentenceTransformer(_model_path(), device=device)
         get_dim = getattr(self._model, "get_embedding_dimension", None) or \
             self._model.get_sentence_embedding_dimension
