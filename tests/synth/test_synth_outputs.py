@@ -41,6 +41,7 @@ def test_other_seed_other_world(tmp_path):
 
 def test_occ3d_files(tiny_world):
     counts = np.zeros(18, np.int64)
+    seen_cam, seen_lidar = [], []
     for scene in tiny_world.t["scene"]:
         for p in sorted((tiny_world.root / "gts" / scene["name"]).glob("*/labels.npz")):
             with np.load(p) as gt:
@@ -50,9 +51,16 @@ def test_occ3d_files(tiny_world):
                     assert gt[m].dtype == np.uint8 and set(np.unique(gt[m])) <= {0, 1}
                 assert gt["semantics"].max() <= 17
                 counts += np.bincount(gt["semantics"].ravel(), minlength=18)
-                occupied = gt["semantics"] != 17
                 assert 0.05 < gt["mask_camera"].mean() < 0.9
-                assert (gt["mask_camera"][occupied] > 0).mean() > 0.1  # solid objects: interiors are unobserved
+                # the road around the ego (6..15 m away; nearer is below the cameras' fields of view) is seen by the cameras and the LiDAR
+                r = np.hypot(*np.meshgrid((np.arange(200) + 0.5) * 0.4 - 40.0, (np.arange(200) + 0.5) * 0.4 - 40.0,
+                                          indexing="ij"))
+                near_road = (gt["semantics"] == 11) & ((r > 6) & (r < 15))[:, :, None]
+                assert near_road.sum() > 100
+                seen_cam.append(gt["mask_camera"][near_road].mean())
+                seen_lidar.append(gt["mask_lidar"][near_road].mean())
+    print("near road observed: camera", np.mean(seen_cam), "lidar", np.mean(seen_lidar))
+    assert np.mean(seen_cam) > 0.7 and np.mean(seen_lidar) > 0.5  # the rest is hidden by passing vehicles
     present = {OCC3D_CLASSES[c] for c in np.nonzero(counts[:17])[0]}
     # the tiny world is short: check the classes every scene has next to its road
     assert {"car", "pedestrian", "traffic_cone", "barrier", "driveable_surface", "sidewalk", "terrain", "manmade",
