@@ -1,0 +1,80 @@
+"""The oracle teacher on the tiny synthetic world: fidelity to the instance table, degradations, refusals."""
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from langocc.errors import DataError
+from langocc.pipeline.mcap_reader import list_scenes, open_scene
+from langocc.pipeline.records import SceneInfo
+from langocc.pipeline.teachers.base import TeacherView
+from langocc.pipeline.teachers.oracle_check import oracle_agreement
+
+# measured on the full tiny world (all pixels) with stride 8: see docs/features.md
+DESCRIPTION_ACCURACY_MIN = 0.85  # measured 0.92 with confusion 0
+CLASS_ACCURACY_MIN = 0.60  # measured 0.67 with confusion 0 (the sentence model vs the paper's prompts)
+
+
+def _with(teacher, **changes):
+    t = copy.copy(teacher)
+    t.config = dataclasses.replace(teacher.config, **changes)
+    return t
+
+
+def test_pixels_match_their_object(oracle_teacher, tiny_mcap_dir):
+    paths = list_scenes(str(tiny_mcap_dir))
+    clean = oracle_agreement(_with(oracle_teacher, confusion_rate=0.0), paths, max_keyframes=2, pixel_step=2)
+    assert clean.pixels > 10_000
+    assert clean.description_accuracy >= DESCRIPTION_ACCURACY_MIN
+    assert clean.class_accuracy >= CLASS_ACCURACY_MIN
+    confused = oracle_agreement(_with(oracle_teacher, confusion_rate=0.5), paths, max_keyframes=2, pixel_step=2)
+    assert confused.description_accuracy < clean.description_accuracy - 0.05
+
+
+def _first_view(tiny_mcap_dir):
+    with open_scene(list_scenes(str(tiny_mcap_dir))[0]) as scene:
+        info = scene.info
+        kf = next(scene.keyframes())
+    cam = kf.cameras["CAM_FRONT"]
+    rgb = cv2.imdecode(np.frombuffer(cam.jpeg, np.uint8), cv2.IMREAD_COLOR)
+    ids = cv2.imdecode(np.frombuffer(cam.instance_png, np.uint8), cv2.IMREAD_UNCHANGED)
+    return info, rgb, ids
+
+
+def test_degradations_and_determinism(oracle_teacher, tiny_mcap_dir):
+    info, rgb, ids = _first_view(tiny_mcap_dir)
+    oracle_teacher.begin_scene(info)
+    view = TeacherView(rgb, "scene/sample/CAM_FRONT", instance_ids=ids)
+    a = oracle_teacher.encode_images([view])[0]
+    b = oracle_teacher.encode_images([view])[0]
+    assert np.array_equal(a, b)  # seeded by the view key
+    other = oracle_teacher.encode_images([TeacherView(rgb, "scene/sample/CAM_BACK", instance_ids=ids)])[0]
+    assert not np.array_equal(a, other)  # per-view noise
+    H, W = ids.shape
+    assert a.shape == (H // 8, W // 8, 384) and np.allclose(np.linalg.norm(a, axis=-1), 1, atol=1e-5)
+    sharp = _with(oracle_teacher, bleed_sigma=0.0, noise_std=0.0, view_bias=0.0, confusion_rate=0.0)
+    s = sharp.encode_images([view])[0]
+    # without noise a cell covering a single instance is exactly that instance's description embedding
+    cell = ids[:8 * (H // 8), :8 * (W // 8)].reshape(H // 8, 8, W // 8, 8).transpose(0, 2, 1, 3).reshape(
+        H // 8, W // 8, 64)
+    pure = (cell == cell[..., :1]).all(-1)
+    i, j = np.argwhere(pure & (cell[..., 0] != 0))[0]
+    desc = [r["description"] for r in info.instances if r["id"] == cell[i, j, 0]][0]
+    assert np.allclose(s[i, j], oracle_teacher.encode_text_raw([desc])[0], atol=1e-5)
+    assert np.abs(s - a).max() > 0.01  # noise / bleed change the map
+
+
+def test_refuses_data_without_instances(oracle_teacher, tiny_mcap_dir):
+    info, rgb, _ = _first_view(tiny_mcap_dir)
+    with pytest.raises(DataError, match="instance table"):
+        oracle_teacher.begin_scene(dataclasses.replace(info, instances=None))
+    oracle_teacher.begin_scene(info)
+    with pytest.raises(DataError, match="no instance image"):
+        oracle_teacher.prepare(TeacherView(rgb, "k", instance_ids=None))
+    with pytest.raises(DataError, match="not in the scene's instance table"):
+        oracle_teacher.prepare(TeacherView(rgb, "k", instance_ids=np.full(rgb.shape[:2], 60000, np.uint16)))
+    assert isinstance(info, SceneInfo)
