@@ -158,7 +158,7 @@ def render_scene(job: SceneJob, progress=None) -> SceneResult:
     sd_tokens = {ch: [make_token("sample_data", seed, i, k, ch) for k in range(cfg.frames)] for ch in calib}
     inst_by_local = {inst.local_id: inst for inst in world.instances}
     ann_per_instance: dict[int, list[str]] = {}
-    retrieval_frames = [k for k in range(cfg.frames) if k % 3 == 1 or cfg.frames == 1]
+    retrieval_frames = [k for k in range(cfg.frames) if k % 2 == 1 or cfg.frames == 1]
     class_counts = np.zeros(18, np.int64)
     occ_infos = {}
     seg_lut = np.zeros(id_offset + IDS_PER_SCENE, np.uint8)

@@ -43,9 +43,12 @@ class SynthSummary:
 
 
 def _run_job(job: SceneJob, progress_queue) -> SceneResult:
-    from threadpoolctl import threadpool_limits
+    try:
+        from threadpoolctl import threadpool_limits
 
-    threadpool_limits(1)  # one BLAS thread per worker process: the processes already fill the cores
+        threadpool_limits(1)  # one BLAS thread per worker process: the processes already fill the cores
+    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
+        pass
     return render_scene(job, progress=(lambda: progress_queue.put(1)) if progress_queue is not None else None)
 
 
@@ -113,7 +116,7 @@ def _run_jobs(cfg: SynthConfig, jobs: list[SceneJob], progress: bool) -> list[Sc
         n_workers = min(cfg.workers, len(jobs), os.cpu_count() or 1)
         if n_workers <= 1:
             return [render_scene(job, progress=(lambda: bar.update(1)) if bar else None) for job in jobs]
-        ctx = mp.get_context("fork")
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         with ctx.Manager() as manager:
             q = manager.Queue()
             with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:

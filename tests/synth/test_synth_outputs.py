@@ -150,3 +150,15 @@ def test_cli_rerun_and_errors(tmp_path):
         assert len([ln for ln in r.output.splitlines() if ln.startswith("Error")]) == 1
     assert not (tmp_path / "bad").exists()
     assert not list(tmp_path.glob(".*tmp-*")), "no temporary folder left behind"
+
+
+@pytest.mark.parametrize("scenes,val,expected", [(6, -1, 2), (2, -1, 1), (1, -1, 0), (10, 0.3, 3), (5, 2, 2)])
+def test_val_scene_count(scenes, val, expected):
+    assert SynthConfig(scenes=scenes, val_scenes=val).n_val_scenes() == expected
+
+
+def test_config_rejects_bad_values():
+    for kw in ({"scenes": 0}, {"frames": 0}, {"image_scale": 0.0}, {"seed": -1}, {"val_scenes": 6},
+               {"val_scenes": 2.5}, {"version_name": "a b"}, {"workers": 0}):
+        with pytest.raises(ValueError):
+            SynthConfig(**{"scenes": 6, **kw}).validate()
