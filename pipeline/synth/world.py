@@ -114,6 +114,7 @@ class WorldInstance:
     trajectory: Trajectory | None = None
     z0: float = 0.0
     attribute: str | None = None
+    colour: str | None = None  # colour word of the description (the rendered body colour), if any
 
     @property
     def occ3d_class(self) -> int:
@@ -349,10 +350,10 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
     mats = obj.MaterialTable()
     instances: list[WorldInstance] = []
 
-    def new_instance(kind, **kw) -> WorldInstance:
-        desc, colour = describe(kind, rng)
-        inst = WorldInstance(len(instances) + 1, kind, desc, KIND_LIDARSEG[kind], **kw)
-        inst.colour = colour  # type: ignore[attr-defined]
+    def new_instance(kind, text: tuple[str, str | None] | None = None, **kw) -> WorldInstance:
+        """Append an instance; ``text`` = (description, colour name), drawn here when not given."""
+        desc, colour = text if text is not None else describe(kind, rng)
+        inst = WorldInstance(len(instances) + 1, kind, desc, KIND_LIDARSEG[kind], colour=colour, **kw)
         instances.append(inst)
         return inst
 
@@ -381,7 +382,8 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
 
     taken = np.zeros((ny, nx), dtype=bool)
 
-    def place(kind, model, x, y, yaw, zones, margin=0.3, **kw) -> WorldInstance | None:
+    def place(kind, model, x, y, yaw, zones, margin=0.3, text=None, **kw) -> WorldInstance | None:
+        """Book the footprint (l x w + margin) if it is free and entirely in ``zones``; then add the instance."""
         w, l, _ = model.wlh
         cells = _rect_cells(ground, x, y, yaw, l, w, margin)
         if cells is None or len(cells[0]) == 0:
@@ -391,8 +393,7 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
             return None
         taken[iy, ix] = True
         z0 = float(ground.cell_height(*ground.cell_index(np.array([x, y]))[:2]))
-        inst = new_instance(kind, model=model, trajectory=Trajectory(x, y, yaw), z0=z0, **kw)
-        return inst
+        return new_instance(kind, text, model=model, trajectory=Trajectory(x, y, yaw), z0=z0, **kw)
 
     def add_thing(kind, s, d, yaw_off, zones, attribute=None, curve=None, margin=0.3):
         curve = curve or main
@@ -405,10 +406,7 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
         if callable(d):
             d = d(model.wlh[0])
         x, y, h = curve.frame(s, d)
-        inst = place(kind, model, x, y, h + yaw_off, zones, margin, attribute=attribute)
-        if inst is not None:
-            inst.description, inst.colour = desc, colour  # type: ignore[attr-defined]
-        return inst
+        return place(kind, model, x, y, h + yaw_off, zones, margin, text=(desc, colour), attribute=attribute)
 
     side_sign = 1 if rng.random() < 0.5 else -1
     s_lo, s_hi = -30.0, travel + 30.0
@@ -516,9 +514,7 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
         z0 = HEIGHT["road"] if abs(d) < MAIN_HALF_WIDTH else HEIGHT["sidewalk"]
         traj = Trajectory(curve=main, s0=s0, speed=speed, offset=d, direction=direction, wobble_amp=wobble,
                           wobble_freq=0.7)
-        inst = new_instance(kind, model=model, trajectory=traj, z0=z0, attribute=attribute)
-        inst.description, inst.colour = desc, colour  # type: ignore[attr-defined]
-        return inst
+        return new_instance(kind, (desc, colour), model=model, trajectory=traj, z0=z0, attribute=attribute)
 
     add_mover("car", float(rng.uniform(14, 24)), -LANE_OFFSET, v_ego, 1, "vehicle.moving")
     add_mover("car", float(rng.uniform(-22, -13)), -LANE_OFFSET, v_ego, 1, "vehicle.moving")
