@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -73,6 +74,12 @@ def _evict(paths: list[str]) -> None:
             os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
         finally:
             os.close(fd)
+
+
+def _children_cpu() -> float:
+    """User + system CPU seconds of finished child processes (cp; ingest --workers)."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 def _prepare(mode: str, inputs: list[str]) -> None:
@@ -140,13 +147,15 @@ def main() -> None:
 
     modes = ["cold", "warm"] if args.cache == "both" else [args.cache]
     for mode in modes:
-        ratios = []
+        ratios, cpu_ms = [], []
         for r in range(args.repeats):
             dst = os.path.join(work, f"cp_{r}")
             _prepare(mode, inputs)
             t = time.perf_counter()
+            children0 = _children_cpu()
             os.makedirs(dst)
             subprocess.run(["cp", "-r", *inputs, dst], check=True)
+            cpu_cp = _children_cpu() - children0
             _sync()
             t_cp = time.perf_counter() - t
             shutil.rmtree(dst)
@@ -154,18 +163,23 @@ def main() -> None:
             out = os.path.join(work, f"mcap_{r}")
             _prepare(mode, inputs)
             t = time.perf_counter()
+            cpu0, children0 = time.process_time(), _children_cpu()
             report = Ingest(IngestConfig(dataroot=dataroot, version=version, out_dir=out, occ3d_dir=occ3d, compression=args.compression, workers=args.workers)).run()
             _sync()
             t_ing = time.perf_counter() - t
+            cpu_ing = time.process_time() - cpu0 + _children_cpu() - children0
             out_bytes = sum(res.entry["bytes"] for res in report.results)
             shutil.rmtree(out)
             cp_tp, ing_tp = n_bytes / t_cp, n_bytes / t_ing  # same bytes for both: ratio = t_cp / t_ingest
             ratios.append(ing_tp / cp_tp)
+            cpu_ms.append((cpu_cp * 1e3 / (n_bytes / 1e6), cpu_ing * 1e3 / (n_bytes / 1e6)))
             print(
-                f"[{mode} cache] repeat {r}: cp {t_cp:.2f} s ({cp_tp / 1e6:.0f} MB/s) | ingest {t_ing:.2f} s "
-                f"({ing_tp / 1e6:.0f} MB/s -> {out_bytes / 1e6:.1f} MB MCAP) | ratio {ratios[-1]:.2f}"
+                f"[{mode} cache] repeat {r}: cp {t_cp:.2f} s ({cp_tp / 1e6:.0f} MB/s, CPU {cpu_cp:.2f} s) | ingest {t_ing:.2f} s "
+                f"({ing_tp / 1e6:.0f} MB/s, CPU {cpu_ing:.2f} s, -> {out_bytes / 1e6:.1f} MB MCAP) | ratio {ratios[-1]:.2f}"
             )
-        print(f"[{mode} cache] ingest/cp throughput ratio (median of {args.repeats}): {statistics.median(ratios):.2f}  (target >= 0.50)")
+        print(f"[{mode} cache] ingest/cp throughput ratio (median of {args.repeats}): {statistics.median(ratios):.2f}  (target >= 0.50); "
+              f"CPU per MB: cp {statistics.median(c for c, _ in cpu_ms):.2f} ms, ingest {statistics.median(i for _, i in cpu_ms):.2f} ms "
+              f"(all threads / processes)")
     if args.workdir is None:
         shutil.rmtree(work)
 
