@@ -48,7 +48,8 @@ def main() -> None:
           f"load average at start {load0:.1f}")
     print(f"wall {wall:.1f} s | {n_images / wall:.1f} images/s | {cfg.scenes * cfg.frames / wall:.2f} keyframes/s | "
           f"cpu {cpu:.1f} s | {size_mb:.0f} MB written")
-    print(f"ratio to the {TARGET_S:.0f} s target: {wall / TARGET_S:.2f} ({'meets' if wall <= TARGET_S else 'misses'} it)")
+    verdict = "meets" if wall <= TARGET_S else "misses"
+    print(f"ratio to the {TARGET_S:.0f} s target: {wall / TARGET_S:.2f} ({verdict} it)")
 
 
 if __name__ == "__main__":

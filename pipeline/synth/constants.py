@@ -37,9 +37,9 @@ LIDARSEG_TO_OCC3D = (
 
 LIDARSEG_DESCRIPTIONS = {
     "flat.driveable_surface": "All paved or unpaved surfaces that a car can drive on with no concern of traffic rules.",
-    "flat.other": "All other forms of horizontal ground-level structures that do not belong to any of driveable_surface, "
-                  "curb, sidewalk and terrain. Includes elevated parts of traffic islands, delimiters, rail tracks, "
-                  "stairs with at most 3 steps and larger bodies of water.",
+    "flat.other": "All other forms of horizontal ground-level structures that do not belong to any of "
+                  "driveable_surface, curb, sidewalk and terrain. Includes elevated parts of traffic islands, "
+                  "delimiters, rail tracks, stairs with at most 3 steps and larger bodies of water.",
     "flat.sidewalk": "Sidewalk, pedestrian walkways, bike paths, etc. Part of the ground designated for pedestrians or "
                      "cyclists.",
     "flat.terrain": "Natural horizontal surfaces such as ground level horizontal vegetation (< 20 cm tall), grass, "

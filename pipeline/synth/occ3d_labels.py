@@ -175,8 +175,9 @@ def lidar_visibility_mask(points_ego: np.ndarray, T_ego_lidar: np.ndarray, range
     """Boolean (N,): point observed by the LiDAR sweep.
 
     With p_l = T_lidar_ego p, r = |p_l|, elevation e and azimuth a: take the beam b nearest in elevation and
-    column j = round(a / (2 pi / n_azimuth)) (elevations evenly spaced); observed iff |e - e_b| <= atan(tolerance / r) (the beam passes
-    through the voxel) and r <= range_image[b, j] + tolerance (inf = no return observes nothing).
+    column j = round(a / (2 pi / n_azimuth)) (elevations evenly spaced); observed iff
+    |e - e_b| <= atan(tolerance / r) (the beam passes through the voxel) and r <= range_image[b, j] + tolerance
+    (inf = no return observes nothing).
     """
     x, y, z = _transform_columns(invert_transform(T_ego_lidar), _columns(points_ego))
     r = np.sqrt(x * x + y * y + z * z)

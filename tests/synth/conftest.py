@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from langocc.geometry import invert_transform, make_transform
+from langocc.geometry import make_transform
 
 VERSION = "v1.0-synth"
 
@@ -72,17 +72,3 @@ class TinyWorld:
 @pytest.fixture(scope="session")
 def tiny_world(tiny_dataroot) -> TinyWorld:
     return TinyWorld(tiny_dataroot)
-
-
-def project(K: np.ndarray, T_world_cam: np.ndarray, points_world: np.ndarray, width: int, height: int):
-    """(u, v, ok, distance): nearest pixel of world points in a camera; ok = in front and inside the image."""
-    p = (points_world - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.rint(K[0, 0] * p[:, 0] / z + K[0, 2])
-        v = np.rint(K[1, 1] * p[:, 1] / z + K[1, 2])
-    ok = (z > 0.5) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    return np.where(ok, u, 0).astype(int), np.where(ok, v, 0).astype(int), ok, np.linalg.norm(p, axis=1)
-
-
-__all__ = ["TinyWorld", "project", "invert_transform"]

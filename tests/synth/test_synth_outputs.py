@@ -52,7 +52,8 @@ def test_occ3d_files(tiny_world):
                 assert gt["semantics"].max() <= 17
                 counts += np.bincount(gt["semantics"].ravel(), minlength=18)
                 assert 0.05 < gt["mask_camera"].mean() < 0.9
-                # the road around the ego (6..15 m away; nearer is below the cameras' fields of view) is seen by the cameras and the LiDAR
+                # the road around the ego (6..15 m away; nearer is below the cameras' fields of view) is seen by
+                # the cameras and the LiDAR
                 r = np.hypot(*np.meshgrid((np.arange(200) + 0.5) * 0.4 - 40.0, (np.arange(200) + 0.5) * 0.4 - 40.0,
                                           indexing="ij"))
                 near_road = (gt["semantics"] == 11) & ((r > 6) & (r < 15))[:, :, None]
