@@ -17,6 +17,8 @@ COMMAND_MODULES = [
     "synth",
     "ingest",
     "extract_features",
+    "fit_reducer",
+    "embed_text",
     "train",
     "evaluate",
     "query",

@@ -81,7 +81,7 @@ def fit_reducer(t: ArrayLike, dim: int, epochs: int = 250, lr: float = 1e-3, ini
     for _ in range(epochs):
         opt.zero_grad()
         loss = reducer_loss(t, U)
-        value = float(loss)
+        value = float(loss.detach())
         if not np.isfinite(value):
             reason = "nan"
             break

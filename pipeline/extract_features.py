@@ -43,6 +43,9 @@ from langocc.vocabulary import Vocabulary, load_vocabulary
 
 log = logging.getLogger(__name__)
 
+REDUCER_FILE = "reducer.pt"
+"""Copy of the reducer a reduced cache was written with (free-text queries are reduced with it)."""
+
 
 @dataclass
 class ExtractConfig:
@@ -113,7 +116,8 @@ def _cache_config(cfg: ExtractConfig, teacher: Teacher, reducer, vocab: Vocabula
                     "config": teacher.config_dict()},
         "feature_dim": reducer.dim if reducer else teacher.feature_dim,
         "reducer_id": reducer.reducer_id if reducer else None,
-        "reducer": reducer.to_json() if reducer else None,
+        "reducer": ({**reducer.to_json(), "file": REDUCER_FILE,
+                     "path": os.path.abspath(os.path.join(cfg.out_dir, REDUCER_FILE))} if reducer else None),
         "image_size": list(cfg.image_size),
         "vocabulary_hash": vocab.content_hash(),
         "extraction": {"jpeg_quality": cfg.jpeg_quality, "min_depth": cfg.min_depth, "max_depth": cfg.max_depth,
@@ -226,6 +230,8 @@ class FeatureExtraction:
                                   "use a new --out folder")
         else:
             write_json_atomic(path, self.cache_config)
+        if self.reducer is not None and not (self.out / REDUCER_FILE).is_file():
+            self.reducer.save(self.out / REDUCER_FILE)  # queries of a reduced cache need U
         text_path = self.out / TEXT_FILE
         if not (text_path.is_file() and text_path.with_name(TEXT_FILE + ".json").is_file()):
             emb = self.teacher.encode_text(self.vocab.prompts)
