@@ -150,6 +150,9 @@ class TrainConfig:
     """auto (CUDA when available, else CPU) | cpu | cuda | cuda:N."""
     keep_checkpoints: int = 3
     """How many ``checkpoints/step_*.pt`` files to keep (plus ``last.pt``)."""
+    density_init: Optional[float] = None
+    """Start the density head near this value everywhere (its output bias set to logit(value) at init; None = the
+    model's own init). A small value starts the volume transparent so rays reach far surfaces early."""
 
 
 @dataclass

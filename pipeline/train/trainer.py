@@ -108,6 +108,25 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     return torch.device(name)
 
 
+def init_density_bias(model: torch.nn.Module, density: float) -> None:
+    """Set the density head's output bias to ``logit(density)`` (ConfigError if the model has no such head).
+
+    With the head's hidden layers at their random init the initial density is then close to ``density`` in every
+    voxel (sigmoid(logit(p) + small)).
+    """
+    if not 0.0 < density < 1.0:
+        raise ConfigError(f"train.density_init must be in (0, 1), got {density}")
+    head = getattr(model, "density_head", None)
+    last = None
+    if head is not None:
+        linears = [m for m in head.modules() if isinstance(m, torch.nn.Linear)]
+        last = linears[-1] if linears else None
+    if last is None or last.bias is None or last.out_features != 1:
+        raise ConfigError("train.density_init: the model has no density_head ending in a Linear(., 1)")
+    with torch.no_grad():
+        last.bias.fill_(math.log(density / (1.0 - density)))
+
+
 class EMA:
     """Exponential moving average of a model's floating-point state: ``e <- d e + (1 - d) p`` after each step.
 
@@ -228,6 +247,8 @@ class Trainer:
 
             model_factory = LangOccNet
         self.model = model_factory(cfg).to(self.device)
+        if tc.density_init is not None:
+            init_density_bias(self.model, tc.density_init)
         self.ema = EMA(self.model, tc.ema_decay) if tc.ema else None
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.total_steps = self._total_steps()
