@@ -313,6 +313,7 @@ class Ingest:
             log.info("skip %s: finished and unchanged", plan.scene_name)
             return SceneResult(plan.scene_name, "skipped", previous)
 
+        _remove_stale_temp_files(out_path)
         tmp_path = f"{out_path}.tmp-{os.getpid()}"
         writer = None
         try:
@@ -543,6 +544,29 @@ def _events(plan: ScenePlan, has_occ: bool) -> Iterator[tuple[int, str, object]]
     events.sort(key=lambda e: e[:4])
     for w, t, _, _, kind, obj in events:
         yield w, t, kind, obj
+
+
+def _remove_stale_temp_files(out_path: str) -> None:
+    """Delete ``<out_path>.tmp-<pid>`` files left by killed runs (pid not alive here; a scene has one writer)."""
+    folder, name = os.path.split(out_path)
+    for entry in os.listdir(folder or "."):
+        if not entry.startswith(name + ".tmp-"):
+            continue
+        pid = entry.rsplit("-", 1)[-1]
+        if pid.isdigit() and not _pid_alive(int(pid)):
+            log.info("removing %s (left by an interrupted run)", entry)
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(os.path.join(folder, entry))
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _plan_record(plan: ScenePlan) -> dict:

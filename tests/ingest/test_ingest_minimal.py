@@ -184,3 +184,14 @@ def test_parallel_workers_write_the_same_bytes(minimal_root, ingested, tmp_path)
     for name in minimal_root.scene_names:
         assert (tmp_path / f"{name}.mcap").read_bytes() == (out / f"{name}.mcap").read_bytes()
     assert list(read_manifest(str(tmp_path))["scenes"]) == minimal_root.scene_names
+
+
+def test_temp_file_of_a_killed_run_is_removed(minimal_root, tmp_path):
+    import subprocess
+
+    proc = subprocess.Popen(["true"])
+    proc.wait()  # its pid is no longer alive
+    stale = tmp_path / f"scene-0000.mcap.tmp-{proc.pid}"
+    stale.write_bytes(b"half a file")
+    _ingest(minimal_root, tmp_path, scenes=["scene-0000"], occ3d=None)
+    assert not stale.exists() and (tmp_path / "scene-0000.mcap").is_file()
