@@ -54,7 +54,19 @@ def render_camera(scenes: list[MeshScene], K: np.ndarray, width: int, height: in
     rgb = sky_colour(d_world)
     ok = hits.hit
     pts = origin[ok] + d_world[ok] * hits.distance[ok, None]
-    rgb[ok] = shade_surfaces(pts, hits.normal[ok], hits.material[ok], d_world[ok], mat_rgb, mat_pattern, sun)
+    normals = hits.normal[ok]
+    # sun shadows: one occlusion ray towards the sun from every lit hit (offset 2 cm along the normal)
+    sun32 = sun.astype(np.float32)
+    lit = np.nonzero(normals @ sun32 > 0)[0]
+    shadow = np.zeros(len(pts), bool)
+    if len(lit):
+        o = pts[lit] + 0.02 * normals[lit]
+        dirs = np.broadcast_to(sun32, o.shape)
+        blocked = np.zeros(len(lit), bool)
+        for sc in scenes:
+            blocked |= sc.occluded(o, dirs)
+        shadow[lit] = blocked
+    rgb[ok] = shade_surfaces(pts, normals, hits.material[ok], d_world[ok], mat_rgb, mat_pattern, sun, shadow)
     noise = rng.standard_normal(rgb.shape, dtype=np.float32)
     img = np.clip(rgb * np.float32(255.0) + np.float32(1.5) * noise + np.float32(0.5), 0, 255).astype(np.uint8)
     return CameraRender(img.reshape(height, width, 3), hits.instance.reshape(height, width),

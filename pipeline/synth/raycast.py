@@ -66,6 +66,15 @@ class MeshScene:
         return Hits(dist, inst, mat, normal)
 
 
+    def occluded(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """(n_rays,) bool: the ray from ``origins`` along ``directions`` hits something (Embree occlusion query)."""
+        if self.scene is None or len(directions) == 0:
+            return np.zeros(len(directions), bool)
+        out = self.scene.run(np.ascontiguousarray(origins, dtype=np.float32),
+                             np.ascontiguousarray(directions, dtype=np.float32), query="OCCLUDED")
+        return np.asarray(out) != -1
+
+
 def cast_nearest(scenes: list[MeshScene], origins: np.ndarray, directions: np.ndarray) -> Hits:
     """Nearest hit over several scenes (static + dynamic)."""
     best = scenes[0].cast(origins, directions)

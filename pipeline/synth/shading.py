@@ -45,10 +45,12 @@ def sky_colour(directions: np.ndarray) -> np.ndarray:
 
 
 def shade_surfaces(points: np.ndarray, normals: np.ndarray, material: np.ndarray, directions: np.ndarray,
-                   mat_rgb: np.ndarray, mat_pattern: np.ndarray, sun: np.ndarray) -> np.ndarray:
+                   mat_rgb: np.ndarray, mat_pattern: np.ndarray, sun: np.ndarray,
+                   shadow: np.ndarray | None = None) -> np.ndarray:
     """Colour (N, 3) in 0..1 of hit points (N, 3) with unit normals (N, 3) and material ids (N,).
 
-    colour = albedo(material, pattern(point)) * (0.42 + 0.7 max(0, n . sun) + 0.08 n_z)
+    colour = albedo(material, pattern(point)) * (0.42 + 0.7 max(0, n . sun) (1 - shadow) + 0.08 n_z),
+    shadow (N,) bool = the point does not see the sun.
     """
     base = mat_rgb[material].copy()
     pat = mat_pattern[material]
@@ -103,5 +105,7 @@ def shade_surfaces(points: np.ndarray, normals: np.ndarray, material: np.ndarray
     f[k] = 0.9 + 0.1 * value_noise(points[k] * 6.0)
 
     lambert = np.clip(normals @ sun.astype(np.float32), 0.0, None)
+    if shadow is not None:
+        lambert = np.where(shadow, np.float32(0.0), lambert)
     light = 0.42 + 0.7 * lambert + 0.08 * normals[:, 2]
     return np.clip(base * (f * light)[:, None], 0.0, 1.0)
