@@ -23,9 +23,9 @@ import json
 import logging
 import multiprocessing
 import os
-from dataclasses import dataclass, field
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from typing import Callable, Iterable, Iterator, Optional
 
 import numpy as np

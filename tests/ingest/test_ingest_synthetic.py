@@ -5,7 +5,6 @@ import json
 import os
 
 import numpy as np
-import pytest
 from geometry_check import measure
 
 from langocc.geometry import make_transform
