@@ -518,16 +518,17 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
 
     add_mover("car", float(rng.uniform(14, 24)), -LANE_OFFSET, v_ego, 1, "vehicle.moving")
     add_mover("car", float(rng.uniform(-22, -13)), -LANE_OFFSET, v_ego, 1, "vehicle.moving")
-    for k in range(int(rng.integers(2, 5))):
-        v = float(rng.uniform(6, 11))
-        add_mover("car", float(rng.uniform(0, travel + v * duration + 30)), LANE_OFFSET, v, -1, "vehicle.moving")
-    if bus_moving:
-        v = float(rng.uniform(5, 9))
-        add_mover("bus", float(rng.uniform(travel * 0.5, travel + v * duration)), LANE_OFFSET, v, -1,
-                  "vehicle.moving")
+    # oncoming lane: one common speed (nobody drives through anybody), queue gaps >= 16 m (bus 20 m)
+    v_opp = float(rng.uniform(6, 10))
+    oncoming = ["car"] * int(rng.integers(2, 5)) + (["bus"] if bus_moving else [])
+    rng.shuffle(oncoming)
+    s_next = float(rng.uniform(10, 40))
+    for kind in oncoming:
+        add_mover(kind, s_next, LANE_OFFSET, v_opp, -1, "vehicle.moving")
+        s_next += float(rng.uniform(16, 40)) + (8 if kind == "bus" else 0)
     for k in range(int(rng.integers(4, 8))):
         sgn = 1 if rng.random() < 0.5 else -1
-        d = sgn * (MAIN_HALF_WIDTH + sidewalk * float(rng.uniform(0.35, 0.55)))
+        d = sgn * (MAIN_HALF_WIDTH + sidewalk * float(rng.uniform(0.34, 0.45)))  # clear of lamps and bins
         if rng.random() < 0.8:
             add_mover("pedestrian", float(rng.uniform(s_lo, s_hi)), d, float(rng.uniform(0.9, 1.6)),
                       1 if rng.random() < 0.5 else -1, "pedestrian.moving")
