@@ -14,28 +14,33 @@ SKY_ZENITH = np.array([0.33, 0.52, 0.82], np.float32)
 WINDOW_RGB = np.array([0.20, 0.25, 0.33], np.float32)
 
 
+_PERIOD = 64
+_LATTICE = np.random.default_rng(20240611).random(_PERIOD ** 3, dtype=np.float32)
+"""Fixed random lattice values (a 64^3 tile, 1 MB: cache-friendly): value noise repeats every 64 lattice cells."""
+
+
 def value_noise(p: np.ndarray) -> np.ndarray:
-    """Smooth lattice value noise in [0, 1] at points (N, 3): trilinear blend (smoothstep weights) of hashed
-    integer-lattice values."""
-    p = np.asarray(p, np.float64)
+    """Smooth lattice value noise in [0, 1] at points (N, 3): trilinear blend (smoothstep weights) of the fixed
+    random values at the 8 surrounding integer lattice points (lattice tiled every 64 cells)."""
+    p = np.asarray(p, np.float32)
     i = np.floor(p)
     f = p - i
-    w = f * f * (3.0 - 2.0 * f)
+    w = f * f * (np.float32(3.0) - np.float32(2.0) * f)
     i = i.astype(np.int64)
-    out = np.zeros(len(p), np.float64)
-    for dx in (0, 1):
-        wx = w[:, 0] if dx else 1.0 - w[:, 0]
-        for dy in (0, 1):
-            wy = w[:, 1] if dy else 1.0 - w[:, 1]
-            for dz in (0, 1):
-                wz = w[:, 2] if dz else 1.0 - w[:, 2]
-                h = ((i[:, 0] + dx) * 73856093) ^ ((i[:, 1] + dy) * 19349663) ^ ((i[:, 2] + dz) * 83492791)
-                h &= 0xFFFFFFFF
-                h ^= h >> 13
-                h = (h * 0x5BD1E995) & 0xFFFFFFFF
-                h ^= h >> 15
-                out += wx * wy * wz * (h & 0xFFFF) / 65535.0
-    return out.astype(np.float32)
+    m = _PERIOD - 1
+    ix = (i[:, 0] & m, (i[:, 0] + 1) & m)
+    iy = (i[:, 1] & m, (i[:, 1] + 1) & m)
+    iz = (i[:, 2] & m, (i[:, 2] + 1) & m)
+    wx = (1 - w[:, 0], w[:, 0])
+    wy = (1 - w[:, 1], w[:, 1])
+    wz = (1 - w[:, 2], w[:, 2])
+    out = np.zeros(len(p), np.float32)
+    for a in (0, 1):
+        for b in (0, 1):
+            base = (ix[a] * _PERIOD + iy[b]) * _PERIOD
+            wab = wx[a] * wy[b]
+            out += wab * (wz[0] * _LATTICE[base + iz[0]] + wz[1] * _LATTICE[base + iz[1]])
+    return out
 
 
 def sky_colour(directions: np.ndarray) -> np.ndarray:
