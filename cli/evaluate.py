@@ -17,6 +17,8 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
 @click.option("--taus", default=",".join(f"{t:g}" for t in DEFAULT_TAUS), show_default=True, help="Thresholds of the sweep picture (comma-separated).")
 @click.option("--device", default="cpu", show_default=True, help="torch device (cpu, cuda, cuda:1).")
 @click.option("--max-samples", default=None, type=int, help="Evaluate at most this many keyframes.")
+@click.option("--every", default=1, show_default=True, type=int,
+              help="Score every N-th keyframe of each scene (keyframes with retrieval queries always).")
 @click.option("--bev-pictures", default=3, show_default=True, type=int, help="BEV prediction-vs-GT pictures to draw.")
 @click.option("--no-baseline", is_flag=True, help="Skip the teacher-projection (MaskCLIP row) retrieval baseline.")
 @click.option("--no-ema", is_flag=True, help="Use the raw weights even if the checkpoint has EMA weights.")
@@ -24,7 +26,7 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
               help="Reducer file of a reduced cache (needed to embed the retrieval queries).")
 @click.option("--name", "method_name", default=None, help="Row name in the tables (default LangOcc (Full|Reduced)).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="EVAL_DIR for eval.json, results.md and pictures/.")
-def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, tau, taus, device, max_samples, bev_pictures,
+def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, tau, taus, device, max_samples, every, bev_pictures,
             no_baseline, no_ema, reducer, method_name, out_dir) -> None:
     """Score a checkpoint on Occ3D-format labels (IoU, mIoU, per class) and POP-3D retrieval (mAP, mAP(v))."""
     try:
@@ -33,7 +35,7 @@ def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, tau, taus, de
         raise click.BadParameter(f"--taus must be comma-separated numbers, got {taus!r}") from None
     opts = EvaluateOptions(checkpoint=checkpoint, cache_dir=cache_dir, mcap_dir=mcap_dir, out_dir=out_dir,
                            retrieval_dir=retrieval_dir, split=split, tau=tau, taus=tau_list, device=device,
-                           max_samples=max_samples, n_bev_pictures=bev_pictures, baseline=not no_baseline,
+                           max_samples=max_samples, every=every, n_bev_pictures=bev_pictures, baseline=not no_baseline,
                            use_ema=not no_ema, reducer=reducer, method_name=method_name)
     result = evaluate(opts, progress=True)
     from langocc.pipeline.eval_report import render_markdown

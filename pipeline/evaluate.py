@@ -78,6 +78,8 @@ class EvaluateOptions:
     """Thresholds of the sweep picture."""
     device: str = "cpu"
     max_samples: Optional[int] = None
+    every: int = 1
+    """Score every N-th keyframe of each scene (keyframes in the retrieval benchmark are always scored)."""
     """Evaluate at most this many keyframes (None = the whole split)."""
     n_bev_pictures: int = 3
     """BEV pictures (prediction vs GT) for the first keyframes."""
@@ -299,6 +301,8 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
     from langocc.pipeline.feature_cache import FeatureCache
     from langocc.pipeline.mcap_reader import open_scene
 
+    if opts.every < 1:
+        raise ValueError(f"every must be >= 1, got {opts.every}")
     t_start = time.time()
     out_dir = Path(opts.out_dir)
     pic_dir = out_dir / "pictures"
@@ -347,6 +351,11 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
                     continue
                 if opts.max_samples is not None and n_done >= opts.max_samples:
                     break
+                entries = entries_by_token.get(gkf.sample_token, []) + (
+                    entries_by_token.get(gkf.lidar.sample_data_token, []) if gkf.lidar is not None else [])
+                if opts.every > 1 and gkf.index % opts.every != 0 and not entries:
+                    bar.update(1)
+                    continue
                 outputs = predict_keyframe(model, cfg, ckf, opts.device)
                 # ---- occupancy
                 if gkf.occ is not None:
@@ -374,8 +383,6 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
                     p = save_render_pca(outputs, cfg, ckf, pic_dir / f"feature_pca_{gkf.sample_token}.png", opts.device, title=name)
                     files["feature_pca"] = str(p)
                 # ---- retrieval
-                entries = entries_by_token.get(gkf.sample_token, []) + (
-                    entries_by_token.get(gkf.lidar.sample_data_token, []) if gkf.lidar is not None else [])
                 if entries:
                     if gkf.lidar is None:
                         raise DataError(f"keyframe {gkf.sample_token} is in the retrieval benchmark but has no LiDAR in its MCAP")
@@ -430,6 +437,7 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
         "reduced": space.reduced,
         "split": opts.split,
         "n_keyframes": n_done,
+        "every": opts.every,
         "n_keyframes_with_occ3d": n_occ,
         "n_retrieval_queries": len(per_query),
         "model_grid": {"bounds": list(cfg.grid.bounds), "shape": list(cfg.grid.shape)},
