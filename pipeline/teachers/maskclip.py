@@ -50,8 +50,10 @@ class MaskCLIPConfig:
     """open_clip architecture name."""
     checkpoint: Optional[str] = None
     """Local weights file or open_clip pretrained tag; None = random weights (tests only)."""
-    input_size: tuple[int, int] = (448, 800)
-    """(H, W) each image is resized to before the forward pass (multiples of the patch size)."""
+    input_size: tuple[int, int] = (416, 736)
+    """(H, W) each image is resized to before the forward pass (multiples of the patch size). 416 x 736 (a 26 x 46
+    map, 16:9) is the largest such size whose int8 map stays within 1/4 of the anchor's fp16-at-ray-pixels bytes at
+    nuScenes LiDAR density (~15k rays per keyframe; docs/features.md)."""
     window: Optional[int] = None
     """Sliding-window crop size in input pixels (square); None = whole image at once."""
     window_stride: Optional[int] = None

@@ -1,0 +1,21 @@
+"""Shared by the feature benchmarks: a synthetic world ingested to MCAP in a work folder (reused when present)."""
+from __future__ import annotations
+
+import os
+
+
+def world_mcap(workdir: str, scenes: int = 2, frames: int = 4, image_scale: float = 0.5, seed: int = 0) -> str:
+    """MCAP dir of a ``langocc synth`` world (``scenes`` x ``frames`` keyframes at ``image_scale``)."""
+    from langocc.pipeline.ingest import Ingest, IngestConfig
+    from langocc.pipeline.synth import SynthConfig, generate_dataroot
+
+    tag = f"world-s{scenes}-f{frames}-x{image_scale}-seed{seed}"
+    root = os.path.join(workdir, tag, "dataroot")
+    mcap = os.path.join(workdir, tag, "mcap")
+    if not os.path.isfile(os.path.join(root, "splits.json")):
+        generate_dataroot(SynthConfig(scenes=scenes, frames=frames, seed=seed, image_scale=image_scale, workers=2),
+                          root)
+    if not os.path.isfile(os.path.join(mcap, "manifest.json")):
+        Ingest(IngestConfig(dataroot=root, version="v1.0-synth", out_dir=mcap, occ3d_dir=os.path.join(root, "gts"))
+               ).run()
+    return mcap
