@@ -135,9 +135,27 @@ def footprint_max_images(distance_image: np.ndarray, levels=FOOTPRINT_LEVELS) ->
     return np.stack([D if r == 0 else cv2.dilate(D, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) for r in levels])
 
 
+def camera_candidates(points_ego: np.ndarray, T_ego_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                      margin_deg: float = 10.0, near: float = 4.5) -> np.ndarray:
+    """Indices of the points that a camera near its nominal pose ``T_ego_cam`` can see: within ``near`` metres,
+    or inside the field of view widened by ``margin_deg``. Between the camera's and the LiDAR's timestamps the ego
+    moves < 0.5 m and turns < 1 deg, which shifts a point >= 4.5 m away by < 7 deg, so the margin is safe."""
+    x, y, z = _transform_columns(invert_transform(T_ego_cam), _columns(points_ego))
+
+    def widened(tan_half: float) -> np.float32:  # tan(half angle + margin), "everything" past 89 deg
+        angle = np.arctan(tan_half) + np.radians(margin_deg)
+        return np.float32(np.tan(angle) if angle < np.radians(89.0) else 1e9)
+
+    tan_u = widened(max(K[0, 2] + 0.5, width - 0.5 - K[0, 2]) / K[0, 0])
+    tan_v = widened(max(K[1, 2] + 0.5, height - 0.5 - K[1, 2]) / K[1, 1])
+    inside = (z > 0) & (np.abs(x) <= tan_u * z) & (np.abs(y) <= tan_v * z)
+    return np.nonzero(inside | (x * x + y * y + z * z < near * near))[0]
+
+
 def camera_visibility_mask(points_ego: np.ndarray, T_ego_cams: list[np.ndarray], Ks: list[np.ndarray],
                            distance_images: list[np.ndarray], tolerance: float = HALF_DIAGONAL,
-                           half_size: float = 0.5 * VOXEL_SIZE) -> np.ndarray:
+                           half_size: float = 0.5 * VOXEL_SIZE, candidates: list[np.ndarray] | None = None
+                           ) -> np.ndarray:
     """Boolean (N,): voxel (centre ``points_ego``) observed by some camera.
 
     For camera c with distance image D_c (H, W) (metres along each pixel ray, inf = sky): p_c = T_cam_ego p,
@@ -145,14 +163,21 @@ def camera_visibility_mask(points_ego: np.ndarray, T_ego_cams: list[np.ndarray],
     |p_c| <= max_{window} D_c + tolerance, the max taken over the pixels of the voxel's image footprint, a
     square of radius r = half_size * f / z pixels (rounded down to a level of :data:`FOOTPRINT_LEVELS`).
     The window matters at grazing angles, where neighbouring pixel rays hit the ground metres apart.
+    ``candidates`` (one index array per camera, see :func:`camera_candidates`) restricts the work to points the
+    camera may see; the result is the same.
     """
     cols = _columns(points_ego)
     seen = np.zeros(len(cols[0]), bool)
     levels = np.array(FOOTPRINT_LEVELS)
-    for T_ego_cam, K, D in zip(T_ego_cams, Ks, distance_images):
+    for c, (T_ego_cam, K, D) in enumerate(zip(T_ego_cams, Ks, distance_images)):
         T_cam_ego = invert_transform(T_ego_cam)
-        (z,) = _transform_columns(T_cam_ego, cols, rows=(2,))
-        idx = np.nonzero(z > 1e-3)[0]
+        if candidates is None:
+            (z,) = _transform_columns(T_cam_ego, cols, rows=(2,))
+            idx = np.nonzero(z > 1e-3)[0]
+        else:
+            cand = candidates[c]
+            (z,) = _transform_columns(T_cam_ego, tuple(col[cand] for col in cols), rows=(2,))
+            idx = cand[z > 1e-3]
         x, y, z = _transform_columns(T_cam_ego, tuple(c[idx] for c in cols))
         H, W = D.shape
         u = np.rint(np.float32(K[0, 0]) * x / z + np.float32(K[0, 2])).astype(np.int32)
@@ -169,16 +194,11 @@ def camera_visibility_mask(points_ego: np.ndarray, T_ego_cams: list[np.ndarray],
     return seen
 
 
-def lidar_visibility_mask(points_ego: np.ndarray, T_ego_lidar: np.ndarray, range_image: np.ndarray,
-                          elevations_deg: np.ndarray = ELEVATIONS_DEG, n_azimuth: int = N_AZIMUTH,
-                          tolerance: float = HALF_DIAGONAL) -> np.ndarray:
-    """Boolean (N,): point observed by the LiDAR sweep.
-
-    With p_l = T_lidar_ego p, r = |p_l|, elevation e and azimuth a: take the beam b nearest in elevation and
-    column j = round(a / (2 pi / n_azimuth)) (elevations evenly spaced); observed iff
-    |e - e_b| <= atan(tolerance / r) (the beam passes through the voxel) and r <= range_image[b, j] + tolerance
-    (inf = no return observes nothing).
-    """
+def lidar_beam_lookup(points_ego: np.ndarray, T_ego_lidar: np.ndarray, elevations_deg: np.ndarray = ELEVATIONS_DEG,
+                      n_azimuth: int = N_AZIMUTH, tolerance: float = HALF_DIAGONAL):
+    """The part of :func:`lidar_visibility_mask` that does not depend on the sweep: (index (M,) of the points a
+    beam passes through, beam b (M,), column j (M,), range r (M,)). The grid and the sensor are fixed in the ego
+    frame of the keyframe, so a scene computes this once."""
     x, y, z = _transform_columns(invert_transform(T_ego_lidar), _columns(points_ego))
     r = np.sqrt(x * x + y * y + z * z)
     e = np.degrees(np.arctan2(z, np.sqrt(x * x + y * y)))
@@ -188,5 +208,23 @@ def lidar_visibility_mask(points_ego: np.ndarray, T_ego_lidar: np.ndarray, range
     assert np.allclose(np.diff(elevations_deg), step), "beam elevations must be evenly spaced"
     b = np.clip(np.round((e - elevations_deg[0]) / step).astype(np.int64), 0, len(elevations_deg) - 1)
     close = np.abs(e - elevations_deg[b]) <= np.degrees(np.arctan2(tolerance, np.maximum(r, 1e-9)))
+    idx = np.nonzero(close)[0]
+    return idx, b[idx], j[idx], r[idx]
+
+
+def lidar_visibility_mask(points_ego: np.ndarray, T_ego_lidar: np.ndarray, range_image: np.ndarray,
+                          elevations_deg: np.ndarray = ELEVATIONS_DEG, n_azimuth: int = N_AZIMUTH,
+                          tolerance: float = HALF_DIAGONAL, lookup=None) -> np.ndarray:
+    """Boolean (N,): point observed by the LiDAR sweep.
+
+    With p_l = T_lidar_ego p, r = |p_l|, elevation e and azimuth a: take the beam b nearest in elevation and
+    column j = round(a / (2 pi / n_azimuth)) (elevations evenly spaced); observed iff
+    |e - e_b| <= atan(tolerance / r) (the beam passes through the voxel) and r <= range_image[b, j] + tolerance
+    (inf = no return observes nothing). ``lookup`` = :func:`lidar_beam_lookup` of the same points, if at hand.
+    """
+    idx, b, j, r = lookup if lookup is not None else lidar_beam_lookup(points_ego, T_ego_lidar, elevations_deg,
+                                                                       n_azimuth, tolerance)
     rng = range_image[b, j]
-    return close & np.isfinite(rng) & (r <= rng + tolerance)
+    seen = np.zeros(len(points_ego), bool)
+    seen[idx[np.isfinite(rng) & (r <= rng + tolerance)]] = True
+    return seen

@@ -152,6 +152,9 @@ def render_scene(job: SceneJob, progress=None) -> SceneResult:
     start_us = BASE_TIMESTAMP_US + seed * 7_919_000_000 + i * 60_000_000 + int(rng_t.integers(0, 1_000_000))
     centres = occ3d_labels.voxel_centres()
     centres_flat = centres.reshape(-1, 3)
+    lidar_lookup = occ3d_labels.lidar_beam_lookup(centres_flat, calib[LIDAR_NAME]["T_ego_sensor"])
+    cam_candidates = [occ3d_labels.camera_candidates(centres_flat, calib[ch]["T_ego_sensor"], calib[ch]["K"], W, H)
+                      for ch in CAMERA_NAMES]
     res = SceneResult(i)
     t = {k: [] for k in ("sample", "sample_data", "ego_pose", "sample_annotation", "lidarseg")}
     sample_tokens = [make_token("sample", seed, i, k) for k in range(cfg.frames)]
@@ -214,9 +217,9 @@ def render_scene(job: SceneJob, progress=None) -> SceneResult:
         T_ego0_world = invert_transform(T_world_ego0)
         T_ego0_cams = [T_ego0_world @ c["T_world_cam"] for c in cams]
         mask_cam = occ3d_labels.camera_visibility_mask(centres_flat, T_ego0_cams, [c["K"] for c in cams],
-                                                       [c["distance"] for c in cams])
+                                                       [c["distance"] for c in cams], candidates=cam_candidates)
         mask_lid = occ3d_labels.lidar_visibility_mask(centres_flat, calib[LIDAR_NAME]["T_ego_sensor"],
-                                                      sweep.range_image)
+                                                      sweep.range_image, lookup=lidar_lookup)
         shape = occ3d_labels.GRID_SHAPE
         gt_rel = f"gts/{names['scene_name']}/{sample_tokens[k]}/labels.npz"
         write_bytes(root / gt_rel, npz_bytes(semantics=sem, mask_lidar=mask_lid.reshape(shape).astype(np.uint8),

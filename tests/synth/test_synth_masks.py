@@ -110,3 +110,30 @@ def test_voxelize_box_on_flat_ground():
     ks = [2, 3, 4, 5, 6, 7]
     assert (sem[np.ix_(i, j, ks)] == 4).all() and (inst[np.ix_(i, j, ks)] == 2).all()
     assert (sem == 4).sum() == len(i) * len(j) * len(ks)
+
+
+def test_camera_candidates_change_nothing():
+    """Restricting each camera to its candidate voxels (nominal pose + margin) gives the same mask for a camera
+    that moved 0.45 m and turned 1 deg, as between a camera's and the LiDAR's timestamps."""
+    from langocc.geometry import make_transform
+    from langocc.pipeline.synth.constants import nuscenes_calibration
+
+    rng = np.random.default_rng(0)
+    pts = occ.voxel_centres().reshape(-1, 3)[::7]
+    c = nuscenes_calibration()
+    Ts, Ks, Ds, cands = [], [], [], []
+    for ch in ("CAM_FRONT", "CAM_BACK", "CAM_FRONT_LEFT"):
+        T_nominal = make_transform(c[ch]["translation"], c[ch]["rotation"])
+        K = np.array([[c[ch]["fx"] / 4, 0, c[ch]["cx"] / 4], [0, c[ch]["fx"] / 4, c[ch]["cy"] / 4], [0, 0, 1]])
+        yaw = np.radians(1.0)
+        moved = np.array([[np.cos(yaw), -np.sin(yaw), 0, -0.45], [np.sin(yaw), np.cos(yaw), 0, 0.05],
+                          [0, 0, 1, 0], [0, 0, 0, 1]]) @ T_nominal
+        Ts.append(moved)
+        Ks.append(K)
+        Ds.append(rng.uniform(2, 60, (225, 400)).astype(np.float32))
+        cands.append(occ.camera_candidates(pts, T_nominal, K, 400, 225))
+    full = occ.camera_visibility_mask(pts, Ts, Ks, Ds)
+    fast = occ.camera_visibility_mask(pts, Ts, Ks, Ds, candidates=cands)
+    assert full.sum() > 1000
+    np.testing.assert_array_equal(full, fast)
+    assert sum(len(x) for x in cands) < 0.6 * 3 * len(pts)
