@@ -70,6 +70,11 @@ class IngestConfig:
     """MCAP chunk size in bytes (1 MiB: cheaper to build in Python than larger chunks, measured)."""
     workers: int = 1
     """Scenes ingested in parallel (forked processes); each also uses 2 reader threads and 1 writer thread."""
+    hash_inputs: bool = False
+    """Also record ``input_sha256`` (sha256 over the content of every input file): reads nothing extra but costs
+    ~0.9 ms of CPU per input MB, as much as ``cp`` spends in all, so it is opt-in. The skip check never needed
+    it (it compares ``input_fingerprint``: table rows, options, each file's path, size and mtime) and the MCAP's
+    own ``sha256`` is always recorded."""
 
     def __post_init__(self) -> None:
         if self.num_shards < 1 or not 0 <= self.shard_index < self.num_shards:
@@ -309,6 +314,7 @@ class Ingest:
             and previous.get("schema") == self.layout["id"]
             and os.path.isfile(out_path)
             and os.path.getsize(out_path) == previous.get("bytes")
+            and (not self.cfg.hash_inputs or "input_sha256" in previous)
         ):
             log.info("skip %s: finished and unchanged", plan.scene_name)
             return SceneResult(plan.scene_name, "skipped", previous)
@@ -319,7 +325,7 @@ class Ingest:
         try:
             with open(tmp_path, "wb") as f:
                 writer = SceneMcapWriter(f, compression=self.cfg.compression, chunk_size=self.cfg.chunk_size)
-                input_hash = hashlib.sha256(description)
+                input_hash = hashlib.sha256(description) if self.cfg.hash_inputs else None
                 self._write_scene(writer, inputs, input_hash)
                 writer.finish()
                 os.fsync(f.fileno())
@@ -334,7 +340,7 @@ class Ingest:
             "file": out_name,
             "bytes": writer.n_bytes,
             "sha256": writer.sha256,
-            "input_sha256": input_hash.hexdigest(),
+            **({"input_sha256": input_hash.hexdigest()} if input_hash is not None else {}),
             "input_fingerprint": fingerprint,
             "input_bytes": int(sum(s[1] for s in inputs.stats)),
             "n_keyframes": len(plan.keyframes),
@@ -351,7 +357,8 @@ class Ingest:
         return SceneResult(plan.scene_name, "written", entry)
 
     def _write_scene(self, w: SceneMcapWriter, inputs: _SceneInputs, input_hash) -> None:
-        """Write the scene's records and messages; ``input_hash`` receives the sha256 of every input file, in order."""
+        """Write the scene's records and messages; ``input_hash`` (None: not computed) receives the sha256 of every
+        input file, in order."""
         plan = inputs.plan
         root = self.tables.dataroot
         ego = self.layout["frames"]["ego"]
@@ -381,8 +388,11 @@ class Ingest:
         w.add_metadata("keyframes", {"json": json.dumps(entries, sort_keys=True)})
         if inputs.instances is not None:
             w.add_attachment("instances", json.dumps(inputs.instances, sort_keys=True).encode())
+        if has_occ:
+            w.register("occupancy")  # its chunks are built on the reader threads
 
-        for op, loaded in _prefetch(self._write_ops(inputs, has_occ), functools.partial(self._load, inputs), lookahead=PREFETCH):
+        load = functools.partial(self._load, inputs, w, input_hash is not None)
+        for op, loaded in _prefetch(self._write_ops(inputs, has_occ), load, lookahead=PREFETCH):
             kind, t_us, obj = op
             if loaded is not None:
                 digests, payload = loaded
@@ -401,7 +411,7 @@ class Ingest:
             elif kind == "lidar":
                 w.write_lidar(t_us, payload)
             elif kind == "occ":
-                w.write_occupancy_payload(t_us, payload)
+                w.write_chunk(payload)
             elif kind == "sample":
                 w.write_sample(t_us, entries[obj.index])
 
@@ -425,34 +435,39 @@ class Ingest:
                 yield (kind, t_us, obj)
         yield from pending_raw
 
-    def _load(self, inputs: _SceneInputs, op: tuple[str, int, object]):
+    def _load(self, inputs: _SceneInputs, w: SceneMcapWriter, hash_inputs: bool, op: tuple[str, int, object]):
         """Read, check and decode the inputs of one op on a prefetch thread.
 
         Returns None (no input file) or ``(digests, payload)``: the sha256 digest of each input file read (in a
-        fixed order; the scene's input hash chains them) and what the writer needs.
+        fixed order; the scene's input hash chains them; empty unless ``hash_inputs``) and what the writer needs
+        (bytes passed through; an Occ3D grid as a finished, compressed chunk).
         """
-        kind, _, obj = op
+        kind, t_us, obj = op
         root = self.tables.dataroot
+
+        def digest(data) -> tuple:
+            return (hashlib.sha256(data).digest(),) if hash_inputs else ()
+
         if kind in ("image", "instance_image"):
             if kind == "image":
                 data = files.read_jpeg(os.path.join(root, obj.filename))
             else:
                 data = files.read_png(inputs.instance_paths[obj.sample_data_token])
-            return (hashlib.sha256(data).digest(),), data
+            return digest(data), data
         if kind == "lidar":
             raw = files.read_lidar_bin(os.path.join(root, obj.filename))
             n = len(raw) // (4 * files.LIDAR_POINT_DIMS)
-            digests, labels = [hashlib.sha256(raw).digest()], {}
+            digests, labels = digest(raw), {}
             if obj.sample_data_token in inputs.lidarseg_paths:
                 data, labels["lidarseg"] = _read_labels(inputs.lidarseg_paths[obj.sample_data_token], n, np.uint8, "lidarseg labels")
-                digests.append(hashlib.sha256(data).digest())
+                digests += digest(data)
             if obj.sample_data_token in inputs.instance_paths:
                 data, labels["instance"] = _read_labels(inputs.instance_paths[obj.sample_data_token], n, np.uint16, "synthetic point instance ids")
-                digests.append(hashlib.sha256(data).digest())
-            return tuple(digests), mcap_writer.pack_lidar(raw, labels)
+                digests += digest(data)
+            return digests, mcap_writer.pack_lidar(raw, labels)
         if kind == "occ":
             data, arrays = files.read_occ3d(inputs.occ_paths[obj.sample_token])
-            return (hashlib.sha256(data).digest(),), mcap_writer.occupancy_payload(arrays)
+            return digest(data), w.occupancy_chunk(t_us, arrays)
         return None
 
     def _keyframe_entry(self, plan: ScenePlan, kf: KeyframePlan, inputs: _SceneInputs) -> dict:

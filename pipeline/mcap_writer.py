@@ -3,18 +3,26 @@
 :class:`SceneMcapWriter` owns the topic names, frame ids, field layouts and message types, all taken from
 ``schemas/mcap_topics.v1.json`` (the reader loads the same file). Inputs are nuScenes values (metres,
 quaternions w, x, y, z, microseconds); log times are written as nanoseconds. Image and point payloads are passed
-through as bytes. The output stream is hashed as it is written (:attr:`SceneMcapWriter.sha256`).
+through without copies: their protobuf messages are written as the serialised fields before the payload, the
+payload buffer itself and the fields after it (byte-identical to ``SerializeToString`` of the whole message), and the
+MCAP records are built by :class:`McapFile` (the format's records, written as a list of buffers) instead of the
+``mcap`` package's writer, which copies every payload three times. The output stream is written and hashed on a
+worker thread as it is produced (:attr:`SceneMcapWriter.sha256`).
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import queue
+import struct
 import threading
-from dataclasses import dataclass
-from typing import IO, Any, Optional, Sequence
+from dataclasses import dataclass, field
+from typing import IO, Any, Optional, Sequence, Union
 
+import cv2
+import lz4.frame
 import numpy as np
+import zstandard
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
@@ -26,14 +34,34 @@ from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from foxglove_schemas_protobuf.VoxelGrid_pb2 import VoxelGrid
 from google.protobuf.timestamp_pb2 import Timestamp
-from mcap.writer import CompressionType
-from mcap.writer import Writer as McapWriter
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from langocc.schemas import load_schema
 
 LAYOUT_NAME = "mcap_topics.v1"
-COMPRESSIONS = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+COMPRESSIONS = {"none": "", "lz4": "lz4", "zstd": "zstd"}
+"""--compression name -> MCAP chunk compression string."""
+ZSTD_LEVEL = 1
+"""zstd level of compressed chunks (level 1: the Occ3D grids shrink ~280x at ~1 GB/s; level 3 gains <20 % more)."""
+MAGIC = b"\x89MCAP0\r\n"
+Buffer = Union[bytes, bytearray, memoryview]
 LIBRARY = "langocc ingest (mcap_topics.v1)"  # fixed header string: same input -> same bytes
 
 _NUMERIC = {
@@ -62,7 +90,7 @@ def stamp(t_us: int) -> Timestamp:
 class PackedPoints:
     """PointCloud payload: ``data`` holds ``stride``-byte points with ``fields`` = [(name, offset, type name)]."""
 
-    data: bytes
+    data: Buffer
     stride: int
     fields: list[tuple[str, int, str]]
 
@@ -102,29 +130,155 @@ def pack_lidar(pcd_bin: bytes, labels: Optional[dict[str, np.ndarray]] = None) -
         col = labels[name]
         assert col.shape == (n,), f"{name} has shape {col.shape}, expected ({n},)"
         rec[name] = col
-    return PackedPoints(rec.tobytes(), point_stride, fields)
+    return PackedPoints(memoryview(rec.view(np.uint8)), point_stride, fields)
 
 
-def occupancy_payload(arrays: dict[str, np.ndarray]) -> bytes:
+def occupancy_payload(arrays: dict[str, np.ndarray]) -> memoryview:
     """VoxelGrid data of Occ3D arrays ([x, y, z] uint8 each): cells of interleaved fields in [z, y, x] order.
 
     ``data[((z * Y + y) * X + x) * cell_stride + offset(field)] = arrays[field][x, y, z]`` (Foxglove's order:
-    depth slices of rows of cells).
+    depth slices of rows of cells). Built as: per field, the (X, Y * Z) matrix transposed to [y, z, x] (cv2, SIMD),
+    the fields interleaved (cv2.merge), then the y and z axes swapped (rows of X cells stay contiguous): ~3x
+    faster than numpy's strided [x, y, z] -> [z, y, x] copy.
     """
     spec = layout()["topics"]["occupancy"]
     X, Y, Z = spec["grid_shape"]
-    zyxf = np.zeros((Z, Y, X, spec["cell_stride"]), dtype=np.uint8)
-    for f in spec["fields"]:
-        a = arrays[f["name"]]
-        assert a.shape == (X, Y, Z), f"{f['name']} has shape {a.shape}, expected {(X, Y, Z)}"
-        zyxf[..., f["offset"]] = a.T  # [x, y, z] -> [z, y, x]
-    return zyxf.tobytes()
+    names = [f["name"] for f in sorted(spec["fields"], key=lambda f: f["offset"])]
+    assert [f["offset"] for f in sorted(spec["fields"], key=lambda f: f["offset"])] == list(range(len(names))) == list(range(spec["cell_stride"])), "dense cells"
+    yzx = []
+    for name in names:
+        a = arrays[name]
+        assert a.shape == (X, Y, Z), f"{name} has shape {a.shape}, expected {(X, Y, Z)}"
+        yzx.append(cv2.transpose(np.ascontiguousarray(a, dtype=np.uint8).reshape(X, Y * Z)))  # (Y * Z, X)
+    cells = cv2.merge(yzx) if len(yzx) > 1 else yzx[0]
+    zyxf = np.ascontiguousarray(cells.reshape(Y, Z, X, len(names)).transpose(1, 0, 2, 3))
+    return memoryview(zyxf.reshape(-1))
+
+
+# ---------------------------------------------------------------------------- protobuf wire format
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def nbytes(buf: Buffer) -> int:
+    return buf.nbytes if isinstance(buf, memoryview) else len(buf)
+
+
+def bytes_field_pieces(before: Any, field_number: int, payload: Buffer, after: Optional[Any] = None) -> list[Buffer]:
+    """A protobuf message as buffers: ``before`` (the fields numbered below ``field_number``) serialised, the
+    bytes field's tag and length, ``payload`` itself (not copied), ``after`` (the higher-numbered fields).
+
+    protobuf serialises known fields in field-number order, so the concatenation equals ``SerializeToString``
+    of the whole message (tested); an empty payload is omitted as proto3 does.
+    """
+    pieces: list[Buffer] = [before.SerializeToString()]
+    n = nbytes(payload)
+    if n:
+        pieces += [_varint((field_number << 3) | 2) + _varint(n), payload]
+    if after is not None:
+        pieces.append(after.SerializeToString())
+    return pieces
+
+
+# ---------------------------------------------------------------------------- MCAP records
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+_MESSAGE_FIXED = 2 + 4 + 8 + 8
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start, end, uncompressed size, uncompressed crc
+
+
+def _compress(pieces: Sequence[Buffer], compression: str, size: int) -> bytes:
+    """One compressed stream of the concatenated pieces (streaming: the pieces are not joined first)."""
+    if compression == "lz4":
+        c = lz4.frame.LZ4FrameCompressor()
+        parts = [c.begin(size)] + [c.compress(p) for p in pieces] + [c.flush()]
+    elif compression == "zstd":
+        c = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compressobj(size=size)
+        parts = [c.compress(p) for p in pieces] + [c.flush()]
+    else:
+        raise ValueError(f"unknown chunk compression {compression!r}")
+    return b"".join(parts)
+
+
+@dataclass
+class BuiltChunk:
+    """A finished Chunk record (its buffers) and what its ChunkIndex and MessageIndex records need.
+
+    Position-independent (message offsets are relative to the chunk's records), so it may be built on any thread
+    and written later.
+    """
+
+    pieces: list[Buffer]
+    length: int
+    compression: str
+    compressed_size: int
+    uncompressed_size: int
+    start: int
+    end: int
+    index: dict[int, list[tuple[int, int]]]  # channel id -> [(log time, offset in the uncompressed records)]
+
+
+@dataclass
+class ChunkBuilder:
+    """Message records of one chunk in the making, kept as a list of buffers (payloads are not copied)."""
+
+    pieces: list[Buffer] = field(default_factory=list)
+    size: int = 0
+    start: int = 0
+    end: int = 0
+    index: dict[int, list[tuple[int, int]]] = field(default_factory=dict)
+
+    def add(self, channel_id: int, t_ns: int, payload: Sequence[Buffer]) -> None:
+        n = sum(nbytes(p) for p in payload)
+        if not self.index:
+            self.start = self.end = t_ns
+        self.start, self.end = min(self.start, t_ns), max(self.end, t_ns)
+        self.index.setdefault(channel_id, []).append((t_ns, self.size))
+        self.pieces.append(_MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + n, channel_id, 0, t_ns, t_ns))
+        self.pieces.extend(payload)
+        self.size += 9 + _MESSAGE_FIXED + n
+
+    def build(self, compression: str) -> BuiltChunk:
+        """The Chunk record (``compression``: "" | "lz4" | "zstd"); CRCs are 0 (the manifest's sha256 covers the file)."""
+        if compression:
+            body: list[Buffer] = [_compress(self.pieces, compression, self.size)]
+            csize = len(body[0])
+        else:
+            body, csize = list(self.pieces), self.size
+        comp = compression.encode()
+        head = (
+            _CHUNK_HEAD.pack(Opcode.CHUNK, 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + csize, self.start, self.end, self.size, 0)
+            + struct.pack("<I", len(comp)) + comp + struct.pack("<Q", csize)
+        )
+        return BuiltChunk([head, *body], len(head) + csize, compression, csize, self.size, self.start, self.end, self.index)
+
+
+def single_message_chunk(channel_id: int, t_ns: int, payload: Sequence[Buffer], compression: str) -> BuiltChunk:
+    """A chunk holding one message (built off the writer thread, e.g. an Occ3D grid compressed on a reader thread)."""
+    b = ChunkBuilder()
+    b.add(channel_id, t_ns, payload)
+    return b.build(compression)
+
+
+def _record(*records: Any) -> bytes:
+    rb = RecordBuilder()
+    for r in records:
+        r.write(rb)
+    return rb.end()
 
 
 class BackgroundSink:
-    """Writes output bytes and updates sha256 digests on a worker thread (hashlib and file writes release the GIL).
+    """Writes output buffers and updates a sha256 digest on a worker thread (hashlib and file writes release the GIL).
 
-    ``output`` is the sha256 of every byte written. :meth:`close` waits for the queue and re-raises a worker error.
+    ``output`` is the sha256 of every byte written; :attr:`n_bytes` counts the bytes handed over (= the file offset
+    of the next one). :meth:`close` waits for the queue and re-raises a worker error.
     """
 
     def __init__(self, raw: IO[bytes], max_queued: int = 64):
@@ -138,30 +292,31 @@ class BackgroundSink:
 
     def _run(self) -> None:
         while True:
-            item = self._queue.get()
-            if item is None:
+            pieces = self._queue.get()
+            if pieces is None:
                 return
             if self._error is not None:
                 continue
             try:
-                self.raw.write(item)
-                self.output.update(item)
+                for p in pieces:
+                    self.raw.write(p)
+                    self.output.update(p)
             except BaseException as exc:  # surfaced on the caller's thread
                 self._error = exc
 
-    def write(self, data) -> int:
+    def write_pieces(self, pieces: list[Buffer]) -> None:
+        """Queue buffers to be written in order (the caller must not modify them afterwards)."""
         if self._error is not None:
             raise self._error
-        data = bytes(data) if not isinstance(data, bytes) else data
-        self._queue.put(data)
-        self.n_bytes += len(data)
-        return len(data)
+        self._queue.put(pieces)
+        self.n_bytes += sum(nbytes(p) for p in pieces)
+
+    def write(self, data: Buffer) -> int:
+        self.write_pieces([data])
+        return nbytes(data)
 
     def tell(self) -> int:
         return self.n_bytes
-
-    def flush(self) -> None:
-        """No-op: the worker writes in order; :meth:`close` drains it."""
 
     def close(self) -> None:
         if self._thread.is_alive():
@@ -172,13 +327,138 @@ class BackgroundSink:
         self.raw.flush()
 
 
+class McapFile:
+    """The MCAP records of one file, written to a :class:`BackgroundSink` as lists of buffers.
+
+    Layout (same as the ``mcap`` writer with CRCs off, minus its copies): magic, header, then schema / channel /
+    metadata / attachment records and chunks (each followed by its message indexes) in call order, data end,
+    summary (schemas, channels, statistics, chunk / attachment / metadata indexes, summary offsets), footer,
+    magic. A chunk holds consecutive messages of one compression and is closed when it exceeds ``chunk_size``
+    bytes or the compression changes.
+    """
+
+    def __init__(self, sink: BackgroundSink, chunk_size: int, profile: str, library: str):
+        self.sink = sink
+        self.chunk_size = chunk_size
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._counts: dict[int, int] = {}
+        self._start: Optional[int] = None
+        self._end = 0
+        self._chunk: Optional[ChunkBuilder] = None
+        self._chunk_compression = ""
+        self.sink.write_pieces([MAGIC, _record(Header(profile=profile, library=library))])
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self.sink.write_pieces([_record(schema)])
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding, schema_id=schema_id, metadata={})
+        self._channels.append(channel)
+        self.sink.write_pieces([_record(channel)])
+        return channel.id
+
+    def add_message(self, channel_id: int, t_ns: int, payload: Sequence[Buffer], compression: str) -> None:
+        if self._chunk is not None and compression != self._chunk_compression:
+            self.close_chunk()
+        if self._chunk is None:
+            self._chunk, self._chunk_compression = ChunkBuilder(), compression
+        self._chunk.add(channel_id, t_ns, payload)
+        if self._chunk.size > self.chunk_size:
+            self.close_chunk()
+
+    def add_chunk(self, built: BuiltChunk) -> None:
+        """Write a chunk built elsewhere (after closing the open one)."""
+        self.close_chunk()
+        self._emit_chunk(built)
+
+    def close_chunk(self) -> None:
+        if self._chunk is not None and self._chunk.index:
+            self._emit_chunk(self._chunk.build(self._chunk_compression))
+        self._chunk = None
+
+    def _emit_chunk(self, built: BuiltChunk) -> None:
+        offset = self.sink.n_bytes
+        self.sink.write_pieces(built.pieces)
+        index_start = offset + built.length
+        rb = RecordBuilder()
+        index_offsets = {}
+        for cid, records in built.index.items():
+            index_offsets[cid] = index_start + rb.count
+            MessageIndex(channel_id=cid, records=records).write(rb)
+            self._counts[cid] = self._counts.get(cid, 0) + len(records)
+        index_length = rb.count
+        self.sink.write_pieces([rb.end()])
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=built.start, message_end_time=built.end, chunk_start_offset=offset, chunk_length=built.length,
+            message_index_offsets=index_offsets, message_index_length=index_length, compression=built.compression,
+            compressed_size=built.compressed_size, uncompressed_size=built.uncompressed_size,
+        ))
+        self._start = built.start if self._start is None else min(self._start, built.start)
+        self._end = max(self._end, built.end)
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        data = _record(Metadata(name=name, metadata=values))
+        self._metadata_indexes.append(MetadataIndex(offset=self.sink.n_bytes, length=len(data), name=name))
+        self.sink.write_pieces([data])
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time: int = 0, create_time: int = 0) -> None:
+        rec = _record(Attachment(create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data))
+        self._attachment_indexes.append(AttachmentIndex(
+            offset=self.sink.n_bytes, length=len(rec), create_time=create_time, log_time=log_time, data_size=len(data),
+            name=name, media_type=media_type,
+        ))
+        self.sink.write_pieces([rec])
+
+    @property
+    def n_messages(self) -> int:
+        return sum(self._counts.values())
+
+    def finish(self) -> None:
+        """Close the open chunk; write data end, summary, footer and magic."""
+        self.close_chunk()
+        self.sink.write_pieces([_record(DataEnd(data_section_crc=0))])
+        summary_start = self.sink.n_bytes
+        sb = RecordBuilder()
+        offsets = []
+        stats = Statistics(
+            message_count=self.n_messages, schema_count=len(self._schemas), channel_count=len(self._channels),
+            attachment_count=len(self._attachment_indexes), metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes), message_start_time=self._start or 0, message_end_time=self._end,
+            channel_message_counts=dict(self._counts),
+        )
+        groups = [
+            (Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels), (Opcode.STATISTICS, [stats]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes), (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        ]
+        for opcode, records in groups:
+            group_start = sb.count
+            for r in records:
+                r.write(sb)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + group_start, group_length=sb.count - group_start))
+        summary_offset_start = summary_start + sb.count
+        for o in offsets:
+            o.write(sb)
+        Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=0).write(sb)
+        self.sink.write_pieces([sb.end(), MAGIC])
+
+
 class SceneMcapWriter:
     """Explicit lifecycle: construct (writes the header), ``write_*``, ``finish()`` (writes the index), ``close()``.
 
-    Chunks hold either 'packed' messages (compressed with ``compression``) or 'raw' ones (JPEG / PNG payloads,
-    never compressed again); a chunk is closed whenever the group changes, so callers write each window's packed
-    messages, then its raw ones (see the layout's ``chunk_groups``). Chunk CRCs are not computed: the whole file's
-    sha256 (:attr:`sha256`, computed on a worker thread as bytes are written) is recorded in the manifest instead.
+    Chunks hold either 'packed' messages (compressed with ``compression``) or 'raw' ones (JPEG / PNG payloads and
+    points, never compressed); a chunk is closed whenever the group changes, so callers write each window's packed
+    messages, then its raw ones (see the layout's ``chunk_groups``). An Occ3D grid goes in a chunk of its own,
+    which :meth:`occupancy_chunk` builds and compresses on the caller's (reader) thread. Chunk CRCs are not
+    computed: the whole file's sha256 (:attr:`sha256`, computed on a worker thread as bytes are written) is
+    recorded in the manifest instead.
     """
 
     def __init__(self, raw: IO[bytes], compression: str = "lz4", chunk_size: int = 1024 * 1024):
@@ -189,15 +469,11 @@ class SceneMcapWriter:
         self.frames = self.layout["frames"]
         self.stream = BackgroundSink(raw)
         self._compression = {"packed": COMPRESSIONS[compression], "raw": COMPRESSIONS[self.layout["chunk_groups"]["raw"]]}
-        self._writer = McapWriter(self.stream, chunk_size=chunk_size, compression=self._compression["packed"], enable_crcs=False)
-        assert hasattr(self._writer, "_Writer__compression"), "mcap.writer.Writer layout changed: per-chunk compression needs it"
-        self._group = "packed"
-        self._group_has_messages = False
-        self._writer.start(profile=self.layout["profile"], library=LIBRARY)
+        self._file = McapFile(self.stream, chunk_size=chunk_size, profile=self.layout["profile"], library=LIBRARY)
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
+        self._tails: dict[tuple[str, str], Any] = {}
         self._finished = False
-        self.n_messages = 0
 
     # ------------------------------------------------------------ plumbing
     def _channel(self, topic: str, key: str, message_class: Optional[type] = None) -> int:
@@ -209,45 +485,39 @@ class SceneMcapWriter:
             assert name == spec["schema"], f"layout says {spec['schema']} for {key}, writer has {name}"
             if name not in self._schema_ids:
                 fds = build_file_descriptor_set(message_class).SerializeToString()
-                self._schema_ids[name] = self._writer.register_schema(name=name, encoding="protobuf", data=fds)
+                self._schema_ids[name] = self._file.register_schema(name=name, encoding="protobuf", data=fds)
             schema_id = self._schema_ids[name]
         else:
             name = spec["schema"]
             if name not in self._schema_ids:
                 data = json.dumps(self.layout["sample_json_schema"], sort_keys=True).encode()
-                self._schema_ids[name] = self._writer.register_schema(name=name, encoding=spec["schema_encoding"], data=data)
+                self._schema_ids[name] = self._file.register_schema(name=name, encoding=spec["schema_encoding"], data=data)
             schema_id = self._schema_ids[name]
-        cid = self._writer.register_channel(topic=topic, message_encoding=spec["encoding"], schema_id=schema_id)
+        cid = self._file.register_channel(topic=topic, message_encoding=spec["encoding"], schema_id=schema_id)
         self._channel_ids[topic] = cid
         return cid
 
     def _write(self, key: str, topic: str, t_us: int, message: Any) -> None:
         if isinstance(message, (bytes, bytearray)):
-            cid = self._channel(topic, key)
-            data = bytes(message)
+            self._write_pieces(key, topic, t_us, None, [bytes(message)])
         else:
-            cid = self._channel(topic, key, type(message))
-            data = message.SerializeToString()
+            self._write_pieces(key, topic, t_us, type(message), [message.SerializeToString()])
+
+    def _write_pieces(self, key: str, topic: str, t_us: int, message_class: Optional[type], pieces: list[Buffer]) -> None:
+        cid = self._channel(topic, key, message_class)
         group = self.topics[key].get("chunk_group", "packed")
-        if group != self._group:
-            if self._group_has_messages:
-                self._writer.flush()  # closes the chunk of the other group
-            self._writer._Writer__compression = self._compression[group]  # per-chunk compression (MCAP allows it)
-            self._group = group
-        self._group_has_messages = True
-        t_ns = int(t_us) * 1000
-        self._writer.add_message(channel_id=cid, log_time=t_ns, publish_time=t_ns, data=data, sequence=0)
-        self.n_messages += 1
+        self._file.add_message(cid, int(t_us) * 1000, pieces, self._compression[group])
 
     # ------------------------------------------------------------ messages
     def write_tf(self, t_us: int, transforms: Sequence[tuple[str, str, Sequence[float], Sequence[float]]]) -> None:
         """One FrameTransforms at t: each entry (parent, child, translation xyz, rotation wxyz) is T_parent_child."""
         msg = FrameTransforms()
+        ts = stamp(t_us)
         for parent, child, t, q in transforms:
             w, x, y, z = (float(v) for v in q)
             msg.transforms.append(
                 FrameTransform(
-                    timestamp=stamp(t_us),
+                    timestamp=ts,
                     parent_frame_id=parent,
                     child_frame_id=child,
                     translation=Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
@@ -274,38 +544,45 @@ class SceneMcapWriter:
         )
         self._write("camera_info", info_spec["topic"].format(camera=camera), t_us, info)
 
-    def write_camera_image(self, camera: str, t_us: int, jpeg: bytes) -> None:
-        """The JPEG bytes as a CompressedImage (passed through)."""
+    def write_camera_image(self, camera: str, t_us: int, jpeg: Buffer) -> None:
+        """The JPEG bytes as a CompressedImage (passed through, not copied)."""
         self._write_image("camera_image", camera, t_us, jpeg)
 
-    def write_instance_image(self, camera: str, t_us: int, png: bytes) -> None:
+    def write_instance_image(self, camera: str, t_us: int, png: Buffer) -> None:
         self._write_image("instance_image", camera, t_us, png)
 
-    def _write_image(self, key: str, camera: str, t_us: int, data: bytes) -> None:
+    def _write_image(self, key: str, camera: str, t_us: int, data: Buffer) -> None:
         spec = self.topics[key]
-        msg = CompressedImage(timestamp=stamp(t_us), frame_id=spec["frame_id"].format(camera=camera), data=data, format=spec["format"])
-        self._write(key, spec["topic"].format(camera=camera), t_us, msg)
+        tail = self._tails.get((key, camera))
+        if tail is None:  # CompressedImage fields: timestamp 1, data 2, format 3, frame_id 4
+            tail = self._tails[(key, camera)] = CompressedImage(format=spec["format"], frame_id=spec["frame_id"].format(camera=camera))
+        pieces = bytes_field_pieces(CompressedImage(timestamp=stamp(t_us)), 2, data, tail)
+        self._write_pieces(key, spec["topic"].format(camera=camera), t_us, CompressedImage, pieces)
 
     def write_lidar(self, t_us: int, points: "PackedPoints") -> None:
-        """A LIDAR_TOP PointCloud in the sensor frame (:func:`pack_lidar` builds ``points``)."""
+        """A LIDAR_TOP PointCloud in the sensor frame (:func:`pack_lidar` builds ``points``; data, field 6, not copied)."""
         spec = self.topics["lidar"]
         fields = [PackedElementField(name=n, offset=o, type=_NUMERIC[t][0]) for n, o, t in points.fields]
-        msg = PointCloud(timestamp=stamp(t_us), frame_id=spec["frame_id"], pose=_identity_pose(), point_stride=points.stride, fields=fields, data=points.data)
-        self._write("lidar", spec["topic"], t_us, msg)
+        head = PointCloud(timestamp=stamp(t_us), frame_id=spec["frame_id"], pose=_identity_pose(), point_stride=points.stride, fields=fields)
+        self._write_pieces("lidar", spec["topic"], t_us, PointCloud, bytes_field_pieces(head, 6, points.data))
 
     def write_occupancy(self, t_us: int, arrays: dict[str, np.ndarray]) -> None:
         """Occ3D arrays ([x, y, z] uint8) as one VoxelGrid (see :func:`occupancy_payload`)."""
         self.write_occupancy_payload(t_us, occupancy_payload(arrays))
 
-    def write_occupancy_payload(self, t_us: int, data: bytes) -> None:
-        """A VoxelGrid whose data is :func:`occupancy_payload`'s bytes; pose = grid origin in the ego frame."""
+    def register(self, key: str) -> None:
+        """Register a topic's channel now (call before building its chunks on other threads: ids stay deterministic)."""
+        cls = {"occupancy": VoxelGrid}[key]
+        self._channel(self.topics[key]["topic"], key, cls)
+
+    def _voxel_grid_pieces(self, t_us: int, data: Buffer) -> list[Buffer]:
         spec = self.topics["occupancy"]
         X, Y, Z = spec["grid_shape"]
         cs = spec["cell_stride"]
-        assert len(data) == X * Y * Z * cs, len(data)
+        assert nbytes(data) == X * Y * Z * cs, nbytes(data)
         x0, y0, z0 = spec["grid_bounds"][:3]
         s = float(spec["cell_size"])
-        msg = VoxelGrid(
+        head = VoxelGrid(
             timestamp=stamp(t_us),
             frame_id=spec["frame_id"],
             pose=Pose(position=Vector3(x=x0, y=y0, z=z0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
@@ -316,9 +593,25 @@ class SceneMcapWriter:
             row_stride=X * cs,
             cell_stride=cs,
             fields=[PackedElementField(name=f["name"], offset=f["offset"], type=_NUMERIC[f["type"]][0]) for f in spec["fields"]],
-            data=data,
         )
-        self._write("occupancy", spec["topic"], t_us, msg)
+        return bytes_field_pieces(head, 11, data)  # VoxelGrid.data is field 11, the last one
+
+    def write_occupancy_payload(self, t_us: int, data: Buffer) -> None:
+        """A VoxelGrid whose data is :func:`occupancy_payload`'s bytes; pose = grid origin in the ego frame."""
+        self._write_pieces("occupancy", self.topics["occupancy"]["topic"], t_us, VoxelGrid, self._voxel_grid_pieces(t_us, data))
+
+    def occupancy_chunk(self, t_us: int, arrays: dict[str, np.ndarray]) -> BuiltChunk:
+        """The VoxelGrid of Occ3D arrays as a finished chunk of its own, compressed like the packed messages.
+
+        Thread-safe after :meth:`register` ("occupancy"); the result goes to :meth:`write_chunk` in file order.
+        """
+        topic = self.topics["occupancy"]["topic"]
+        assert topic in self._channel_ids, "register('occupancy') first"
+        pieces = self._voxel_grid_pieces(t_us, occupancy_payload(arrays))
+        return single_message_chunk(self._channel_ids[topic], int(t_us) * 1000, pieces, self._compression["packed"])
+
+    def write_chunk(self, built: BuiltChunk) -> None:
+        self._file.add_chunk(built)
 
     def write_sample(self, t_us: int, entry: dict) -> None:
         """The keyframe entry as a JSON message on /sample."""
@@ -326,16 +619,16 @@ class SceneMcapWriter:
 
     # ------------------------------------------------------------ records
     def add_metadata(self, key: str, values: dict[str, str]) -> None:
-        self._writer.add_metadata(self.layout["metadata"][key]["name"], {k: str(v) for k, v in values.items()})
+        self._file.add_metadata(self.layout["metadata"][key]["name"], {k: str(v) for k, v in values.items()})
 
     def add_attachment(self, key: str, data: bytes) -> None:
         spec = self.layout["attachments"][key]
-        self._writer.add_attachment(create_time=0, log_time=0, name=spec["name"], media_type=spec["media_type"], data=data)
+        self._file.add_attachment(name=spec["name"], media_type=spec["media_type"], data=data)
 
     def finish(self) -> None:
         """Write the summary and footer and wait until every byte is written (idempotent)."""
         if not self._finished:
-            self._writer.finish()
+            self._file.finish()
             self.stream.close()
             self._finished = True
 
@@ -350,6 +643,9 @@ class SceneMcapWriter:
     def sha256(self) -> str:
         return self.stream.output.hexdigest()
 
+    @property
+    def n_messages(self) -> int:
+        return self._file.n_messages
 
     @property
     def n_bytes(self) -> int:

@@ -132,16 +132,16 @@ def test_deterministic_bytes(minimal_root, ingested, tmp_path):
 
 def test_rerun_skips_finished_and_redoes_changed(minimal_copy, tmp_path):
     d = minimal_copy
-    first = _ingest(d, tmp_path)
+    first = _ingest(d, tmp_path, hash_inputs=True)
     assert first.written == d.scene_names
-    again = _ingest(d, tmp_path)
+    again = _ingest(d, tmp_path, hash_inputs=True)
     assert again.skipped == d.scene_names and not again.written
     sd = next(r for r in load_table(d.root, "sample_data") if r["sample_token"] == "sample-1-0" and r["filename"].endswith(".jpg"))
     path = os.path.join(d.root, sd["filename"])
     data = open(path, "rb").read()
     with open(path, "wb") as f:  # same size, other content, newer mtime
         f.write(data[:-3] + bytes([data[-3] ^ 1]) + data[-2:])
-    third = _ingest(d, tmp_path)
+    third = _ingest(d, tmp_path, hash_inputs=True)
     assert third.skipped == ["scene-0000"] and third.written == ["scene-0001"]
     manifest = read_manifest(str(tmp_path))
     assert list(manifest["scenes"]) == d.scene_names
@@ -151,6 +151,17 @@ def test_rerun_skips_finished_and_redoes_changed(minimal_copy, tmp_path):
     import hashlib
 
     assert e["sha256"] == hashlib.sha256((tmp_path / "scene-0001.mcap").read_bytes()).hexdigest()
+
+
+def test_input_content_hash_is_opt_in(minimal_copy, tmp_path):
+    d = minimal_copy
+    first = _ingest(d, tmp_path, occ3d=None)
+    assert all("input_sha256" not in r.entry and r.entry["sha256"] for r in first.results)
+    assert _ingest(d, tmp_path, occ3d=None).skipped == d.scene_names
+    hashed = _ingest(d, tmp_path, occ3d=None, hash_inputs=True)  # asked for now: the entries lack it, so rewrite
+    assert hashed.written == d.scene_names and all(len(r.entry["input_sha256"]) == 64 for r in hashed.results)
+    for a, b in zip(first.results, hashed.results):
+        assert a.entry["sha256"] == b.entry["sha256"]  # same MCAP bytes either way
 
 
 def test_shards_partition_scenes_and_share_one_manifest(minimal_root, tmp_path):
