@@ -14,6 +14,9 @@ Volumes (``--volume``):
   model  the output of an untrained LangOccNet(cfg) on random images (density ~ 0.5 everywhere: a worst case for
          early termination).
 
+Time: both renderers in one subprocess, steps interleaved (reference, fast, reference, ...) after one warm-up
+step each, median per renderer; so a change in machine load hits both alike.
+
 Peak memory: each renderer runs in its own subprocess with ``MALLOC_MMAP_THRESHOLD_=65536`` (every tensor buffer
 above 64 KiB is its own mmap, returned to the OS on free); the peak resident set (VmHWM) is reset through
 ``/proc/self/clear_refs`` right before the step and read after it, minus the resident set before the step. So the
@@ -120,55 +123,72 @@ def make_volumes(cfg, kind, feature_dim, seed=0):
     return density.contiguous(), feats
 
 
-def child(args):
-    torch.set_num_threads(args.threads)
-    data = torch.load(args.data, weights_only=False)
-    cfg = load_config(args.config)
-    render = render_rays if args.child == "fast" else render_rays_reference
-    density = data["density"].requires_grad_(True)
-    # each renderer gets the layout it is fastest with, so its gradient needs no layout copy: channels-last for the
-    # fast path (as the model's heads produce it), channels-first [L, X, Y, Z] (grid_sample's layout) for the reference
-    if args.child == "fast":
-        leaf = data["features_cl"].requires_grad_(True)
+def _leaf_and_step(which, data, cfg):
+    """The step closure of one renderer, its leaves and a function clearing their gradients.
+
+    Each renderer gets the feature layout it is fastest with, so its gradient needs no layout copy: channels-last
+    for the fast path (as the model's heads produce it), channels-first [L, X, Y, Z] (grid_sample's layout) for the
+    reference.
+    """
+    render = render_rays if which == "fast" else render_rays_reference
+    density = data["density"].clone().requires_grad_(True)
+    if which == "fast":
+        leaf = data["features_cl"].clone().requires_grad_(True)
         features = lambda: leaf.permute(3, 0, 1, 2)  # noqa: E731
     else:
         leaf = data["features_cl"].permute(3, 0, 1, 2).contiguous().requires_grad_(True)
         features = lambda: leaf  # noqa: E731
     origins, dirs, target = data["origins"], data["directions"], data["target"]
     kw = dict(near=cfg.render.near, far=cfg.render.far, n_samples=cfg.render.n_samples, stratified=True,
-              density_scale=cfg.render.density_scale)
-    if args.child == "fast":
+              density_scale=cfg.render.density_scale, importance_samples=cfg.render.importance_samples)
+    if which == "fast":
         kw["early_stop_eps"] = cfg.render.early_stop_eps
 
     def step():
-        res = render(density, features(), origins, dirs, cfg.grid,
-                     generator=torch.Generator().manual_seed(1), **kw)
+        res = render(density, features(), origins, dirs, cfg.grid, generator=torch.Generator().manual_seed(1), **kw)
         loss = cos_guided_mse(res.features, target, ray_weights_from_opacity(res.opacity))
         loss.backward()
         return res, loss
+
+    def clear():
+        density.grad = leaf.grad = None
+
+    return step, clear, density, leaf
+
+
+def child(args):
+    torch.set_num_threads(args.threads)
+    data = torch.load(args.data, weights_only=False)
+    cfg = load_config(args.config)
+    if args.child == "time":  # both renderers in one process, steps interleaved: load changes hit both alike
+        runs = {w: _leaf_and_step(w, data, cfg) for w in ("reference", "fast")}
+        times = {w: [] for w in runs}
+        for w, (step, clear, _, _) in runs.items():  # warm-up
+            step()
+            clear()
+        for _ in range(args.repeats):
+            for w, (step, clear, _, _) in runs.items():
+                t0 = time.perf_counter()
+                step()
+                times[w].append(time.perf_counter() - t0)
+                clear()
+        print("RESULT " + json.dumps({w: {"step_s": statistics.median(t), "times": t} for w, t in times.items()}))
+        return
+
+    step, clear, density, leaf = _leaf_and_step(args.child, data, cfg)
 
     def status():
         s = open("/proc/self/status").read()
         return {k: int(re.search(rf"{k}:\s+(\d+)", s).group(1)) * 1024 for k in ("VmRSS", "VmHWM")}
 
-    def clear_grads():
-        density.grad = leaf.grad = None
-
     step()  # warm-up
-    times = []
-    for _ in range(args.repeats):
-        clear_grads()
-        t0 = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t0)
-    clear_grads()
+    clear()
     base = status()["VmRSS"]
     with open("/proc/self/clear_refs", "w") as fh:
         fh.write("5")
     res, loss = step()
     peak = status()["VmHWM"] - base
-    out = {"renderer": args.child, "step_s": statistics.median(times), "times": times, "peak_bytes": peak,
-           "n_feature_samples": res.n_feature_samples, "loss": loss.item()}
+    out = {"renderer": args.child, "peak_bytes": peak, "n_feature_samples": res.n_feature_samples, "loss": loss.item()}
     g_features = leaf.grad if args.child == "fast" else leaf.grad.permute(1, 2, 3, 0)
     torch.save({"features": res.features.detach(), "g_density": density.grad, "g_features": g_features},
                args.data + f".{args.child}.out")
@@ -184,7 +204,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None, help="also write the results here")
-    ap.add_argument("--child", choices=["fast", "reference"], help=argparse.SUPPRESS)
+    ap.add_argument("--child", choices=["fast", "reference", "time"], help=argparse.SUPPRESS)
     ap.add_argument("--data", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -203,31 +223,40 @@ def main():
         torch.save({"density": density, "features_cl": feats_cl, "origins": origins, "directions": dirs,
                     "target": target}, data)
         env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", OMP_NUM_THREADS=str(args.threads))
-        for which in ("reference", "fast"):
+        for which in ("reference", "fast", "time"):
             cmd = [sys.executable, __file__, "--child", which, "--data", data, "--config", args.config,
                    "--repeats", str(args.repeats), "--threads", str(args.threads)]
             proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
             line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
             if proc.returncode != 0 or not line:
-                sys.exit(f"{which} renderer failed:\n{proc.stderr[-3000:]}")
+                sys.exit(f"{which} run failed:\n{proc.stderr[-3000:]}")
             results[which] = json.loads(line[0][7:])
+        timing = results.pop("time")
+        for which in ("reference", "fast"):
+            results[which].update(timing[which])
         ref_out, fast_out = (torch.load(data + f".{w}.out") for w in ("reference", "fast"))
     diff = {k: (ref_out[k] - fast_out[k]).abs().max().item() for k in ref_out}
     ref, fast = results["reference"], results["fast"]
     speedup = ref["step_s"] / fast["step_s"]
     mem_ratio = fast["peak_bytes"] / ref["peak_bytes"]
+    grad_bytes = feats_cl.numel() * feats_cl.element_size()  # the dense feature gradient both must return
+    work_ratio = (fast["peak_bytes"] - grad_bytes) / (ref["peak_bytes"] - grad_bytes)
     X, Y, Z = cfg.grid.shape
     print(f"config={args.config} grid={X}x{Y}x{Z} L={L} rays={n_rays} samples/ray={cfg.render.n_samples} "
           f"volume={args.volume} threads={args.threads} torch={torch.__version__}")
-    print(f"{'renderer':<10} {'step [s]':>9} {'peak extra [MiB]':>17} {'feature lookups':>16}")
+    print(f"{'renderer':<10} {'step [s]':>9} {'peak extra [MiB]':>17} {'w/o feature grad':>17} {'feature lookups':>16}")
     for r in (ref, fast):
-        print(f"{r['renderer']:<10} {r['step_s']:>9.3f} {r['peak_bytes'] / 2**20:>17.1f} {r['n_feature_samples']:>16d}")
+        print(f"{r['renderer']:<10} {r['step_s']:>9.3f} {r['peak_bytes'] / 2**20:>17.1f} "
+              f"{(r['peak_bytes'] - grad_bytes) / 2**20:>17.1f} {r['n_feature_samples']:>16d}")
     print(f"speed-up (reference / fast step time): {speedup:.2f}x")
-    print(f"peak memory ratio (fast / reference):  {mem_ratio:.3f}")
+    print(f"peak memory ratio (fast / reference):  {mem_ratio:.3f}   (the step's whole extra memory)")
+    print(f"working memory ratio (fast / reference, without the {grad_bytes / 2**20:.0f} MiB L x X x Y x Z feature "
+          f"gradient that both return): {work_ratio:.3f}")
     print("max |fast - reference|: " + ", ".join(f"{k} {v:.2e}" for k, v in diff.items()))
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "results": results, "speedup": speedup,
-                                               "memory_ratio": mem_ratio, "max_abs_diff": diff}, indent=2))
+                                               "memory_ratio": mem_ratio, "working_memory_ratio": work_ratio,
+                                               "feature_grad_bytes": grad_bytes, "max_abs_diff": diff}, indent=2))
 
 
 if __name__ == "__main__":
