@@ -96,6 +96,7 @@ class ExtractReport:
     images: int = 0
     seconds: float = 0.0
     forward_seconds: float = 0.0  # time spent inside teacher.forward
+    pipeline_seconds: float = 0.0  # wall time of the threaded read/forward/write loop (no setup, no text table)
 
 
 def scene_name_of(path: str) -> str:
@@ -403,6 +404,7 @@ class FeatureExtraction:
                 raise _Stopped()
 
             writer_thread = threading.Thread(target=write_loop, name="extract-writer", daemon=True)
+            t_loop = time.perf_counter()
             producer.start()
             writer_thread.start()
             try:
@@ -420,6 +422,7 @@ class FeatureExtraction:
                         continue
                 writer_thread.join()
                 producer.join(timeout=5.0)
+                report.pipeline_seconds = time.perf_counter() - t_loop
             if write_error:
                 raise write_error[0]
         report.seconds = time.perf_counter() - t_start
