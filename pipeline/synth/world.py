@@ -243,6 +243,32 @@ def _curve_coords_grid(curve: Curve, vx: np.ndarray, vy: np.ndarray, step: int =
     return np.stack([map_coordinates(coarse[:, :, c], coords, order=1) for c in (0, 1)], 1)
 
 
+KERB_RAMP = 0.5
+"""Width (m) of the slope from the road up to a kerb top: wider than the raster cell, so the height field follows
+the curved kerb line smoothly instead of in raster steps."""
+
+
+def ground_height(sd_main: np.ndarray, sd_side: np.ndarray | None, side_range: tuple[float, float] | None,
+                  sidewalk: float, medians: list[tuple[float, float]]) -> np.ndarray:
+    """Ground height (N,) float32 of points with (s, d) on both roads: 0 on the road, a KERB_RAMP-wide slope up
+    to the sidewalk (0.15 m), a slope down to the verge (0.1 m); raised medians (0.15 m) with a 0.3 m slope."""
+
+    def profile(ad: np.ndarray, half_width: float) -> np.ndarray:
+        up = HEIGHT["sidewalk"] * np.clip((ad - half_width) / KERB_RAMP, 0.0, 1.0)
+        down = (HEIGHT["sidewalk"] - HEIGHT["terrain"]) * np.clip((ad - half_width - sidewalk) / KERB_RAMP, 0.0, 1.0)
+        return up - down
+
+    s, ad = sd_main[:, 0], np.abs(sd_main[:, 1])
+    h = profile(ad, MAIN_HALF_WIDTH)
+    if sd_side is not None:
+        inside = (sd_side[:, 0] >= side_range[0] - 0.01) & (sd_side[:, 0] <= side_range[1] + 0.01)
+        h = np.minimum(h, profile(np.where(inside, np.abs(sd_side[:, 1]), np.inf), SIDE_HALF_WIDTH))
+    for a, b in medians:
+        island = HEIGHT["median"] * np.clip((MEDIAN_HALF - ad) / 0.3, 0.0, 1.0)
+        h = np.where((s >= a) & (s <= b), np.maximum(h, island), h)
+    return h.astype(np.float32)
+
+
 def classify_ground(sd_main: np.ndarray, sd_side: np.ndarray | None, side_range: tuple[float, float] | None,
                     sidewalk: float, medians: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
     """(zone uint8, road index uint8: 0 main / 1 side) of ground points given their (s, d) on both roads (N, 2)."""
@@ -332,14 +358,11 @@ def build_world(seed: int, scene_index: int, n_frames: int) -> World:
     v_main = _curve_coords_grid(main, vx, vy)
     v_side = _curve_coords_grid(side, vx, vy) if side is not None else None
     side_range = (float(side.s[0]), float(side.s[-1])) if side is not None else None
-    vzone, _ = classify_ground(v_main, v_side, side_range, sidewalk, medians)
     sd = corner_mean(v_main)
     zone, road = classify_ground(sd, corner_mean(v_side) if side is not None else None, side_range, sidewalk,
                                  medians)
     zone = zone.reshape(ny, nx)
-    zone_height = np.array([0, HEIGHT["road"], HEIGHT["road"], HEIGHT["sidewalk"], HEIGHT["terrain"], HEIGHT["road"],
-                            HEIGHT["median"]], dtype=np.float32)
-    vertex_height = zone_height[vzone].reshape(ny + 1, nx + 1)
+    vertex_height = ground_height(v_main, v_side, side_range, sidewalk, medians).reshape(ny + 1, nx + 1)
     s_c, d_c = sd[:, 0].reshape(ny, nx), sd[:, 1].reshape(ny, nx)
     in_median = np.zeros_like(keep)
     for a, b in medians:
