@@ -23,7 +23,7 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
 @click.option("--no-baseline", is_flag=True, help="Skip the teacher-projection (MaskCLIP row) retrieval baseline.")
 @click.option("--no-ema", is_flag=True, help="Use the raw weights even if the checkpoint has EMA weights.")
 @click.option("--reducer", default=None, type=click.Path(dir_okay=False, exists=True),
-              help="Reducer file of a reduced cache (needed to embed the retrieval queries).")
+              help="Reducer of a reduced cache (default: the copy in the cache folder).")
 @click.option("--name", "method_name", default=None, help="Row name in the tables (default LangOcc (Full|Reduced)).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="EVAL_DIR for eval.json, results.md and pictures/.")
 def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, tau, taus, device, max_samples, every, bev_pictures,

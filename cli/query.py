@@ -14,7 +14,7 @@ from langocc.pipeline.query import run_query
 @click.option("--camera", default="CAM_FRONT", show_default=True, help="Camera of the perspective picture.")
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--reducer", default=None, type=click.Path(dir_okay=False, exists=True),
-              help="Reducer file of a reduced cache (the text is embedded through it).")
+              help="Reducer of a reduced cache (default: the copy in the cache folder).")
 @click.option("--no-mcap", is_flag=True, help="Skip the Foxglove MCAP.")
 @click.option("--out", "out_dir", default="query_out", show_default=True, type=click.Path(file_okay=False))
 @click.argument("texts", nargs=-1, required=True)

@@ -75,6 +75,14 @@ def retrieval_rows(result) -> list[list[str]]:
     return rows
 
 
+def _missing_note(result) -> str:
+    r = result.retrieval
+    if r is None or not r.n_without_positive:
+        return ""
+    return (f" {r.n_without_positive} of {r.n_queries} queries have no positive point inside the model's grid and are "
+            f"left out of the means ('-' when none is left).")
+
+
 def render_markdown(result) -> str:
     """The Markdown report of an :class:`~langocc.pipeline.evaluate.EvaluationResult`."""
     m = result.meta
@@ -107,7 +115,8 @@ def render_markdown(result) -> str:
         parts += [
             "## Open-vocabulary retrieval (POP-3D format), % AP",
             "",
-            "mAP over LiDAR points inside the grid; mAP (v) over the in-grid points visible in a camera.",
+            "mAP over LiDAR points inside the grid; mAP (v) over the in-grid points visible in a camera."
+            + _missing_note(result),
             "",
             markdown_table(["Method", "Mode", "mAP", "mAP (v)"], rows),
             "",

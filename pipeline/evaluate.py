@@ -149,9 +149,9 @@ class TextSpace:
     def teacher_text(self, texts: Sequence[str]) -> np.ndarray:
         """(Q, L) teacher-space embeddings of arbitrary texts (the cache's teacher, templates averaged)."""
         if self._teacher is None:
-            from langocc.pipeline.teachers import build_teacher
+            from langocc.pipeline.text_embed import teacher_for_cache
 
-            self._teacher = build_teacher(**dict(self.cache.meta.teacher_config))
+            self._teacher = teacher_for_cache(self.cache)  # built once: the teacher is slow to load
         return np.asarray(self._teacher.encode_text(list(texts)), dtype=np.float32)
 
     def to_cache(self, teacher_emb: np.ndarray) -> np.ndarray:
@@ -216,15 +216,14 @@ def _checkpoint_reducer(state: dict) -> Optional[Callable[[np.ndarray], np.ndarr
 
 
 def _cache_reducer(cache, reducer_path: Optional[Path]) -> Callable[[np.ndarray], np.ndarray]:
-    """The reducer a reduced cache was written with (needed to embed free text into the cache's space)."""
-    info = cache.manifest.get("reducer") or {}
-    path = reducer_path or info.get("path")
-    if not path or not Path(path).is_file():
-        raise DataError(
-            f"{cache.cache_dir}: the cache was written with reducer {cache.meta.reducer_id}; free-text queries "
-            f"need that reducer file: pass --reducer REDUCER.pt"
-        )
-    return _load_reducer_callable(Path(path), cache.meta.reducer_id)
+    """The reducer a reduced cache was written with (needed to embed free text into the cache's space): the copy
+    in the cache folder (:func:`langocc.pipeline.text_embed.cache_reducer`), or ``reducer_path``."""
+    if reducer_path is not None:
+        return _load_reducer_callable(Path(reducer_path), cache.meta.reducer_id)
+    from langocc.pipeline.text_embed import cache_reducer
+
+    reducer = cache_reducer(cache)
+    return lambda x: np.asarray(reducer.reduce(np.asarray(x, dtype=np.float32)), dtype=np.float32)
 
 
 # --------------------------------------------------------------------------------------------- model + ground truth

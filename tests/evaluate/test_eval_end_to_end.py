@@ -83,9 +83,13 @@ def test_evaluate_command_writes_metrics_tables_and_pictures(run_dir, tiny_cache
     assert 0.0 <= occ["geometric_iou"] <= 1.0 and 0.0 <= occ["miou"] <= 1.0
     assert len(occ["per_class_iou"]) == 17 and np.asarray(occ["confusion"]).shape == (18, 18)
     assert [s["tau"] for s in d["tau_sweep"]] == [0.05, 0.1, 0.5]
-    assert d["retrieval"]["n_queries"] >= 1 and d["retrieval"]["map_visible"] is not None
-    base = d["baseline_teacher_projection"]
-    assert base["map"] is None and base["map_visible"] is not None  # the teacher only scores visible points
+    ret, base = d["retrieval"], d["baseline_teacher_projection"]
+    assert ret["n_queries"] >= 1 and all(q["n_points"] > 0 for q in ret["per_query"])
+    # queries with positives inside the (small) tiny grid get an AP; the others are counted, not averaged
+    scored = [q for q in ret["per_query"] if q["n_positive_in_grid"] > 0]
+    assert ret["n_without_positive"] == ret["n_queries"] - len(scored)
+    assert (ret["map"] is not None) == bool(scored)
+    assert base["map"] is None  # the teacher only scores points a camera sees (the paper's '-')
     for key in ("bev_00", "feature_pca", "tau_sweep"):
         assert Path(d["files"][key]).stat().st_size > 1000, key
     md = (out / "results.md").read_text()
@@ -122,10 +126,24 @@ def test_query_command_writes_pngs_and_a_foxglove_mcap(run_dir, tiny_cache_dir, 
     assert res.exit_code == 2 and "no-such-token" in res.output
 
 
-def test_an_objects_own_description_ranks_its_points_first(run_dir, tiny_cache_dir, tiny_mcap_dir):
-    """On the trained tiny model, the largest object of a val keyframe (by LiDAR points in the grid) is retrieved
-    by its own free-text description: AP over the in-grid points closes at least 40% of the gap between the base
-    rate (random ranking) and 1, and its points score higher on average than the other points."""
+@pytest.fixture(scope="module")
+def trained_run_dir(tiny_cache_dir, tmp_path_factory):
+    """The tiny config trained for 20 steps (the session's tiny_run_dir has 3: plumbing only, it ranks at random)."""
+    from langocc.config import load_config
+    from langocc.pipeline.train.run import train_from_cache
+
+    out = tmp_path_factory.mktemp("run20") / "run"
+    train_from_cache(load_config("tiny", {"train": {"max_steps": 20, "checkpoint_every": 20, "num_threads": 2}}),
+                     Path(tiny_cache_dir), out)
+    return out
+
+
+@pytest.mark.slow
+def test_an_objects_own_description_ranks_its_points_first(trained_run_dir, tiny_cache_dir, tiny_mcap_dir):
+    """On the trained tiny model (20 steps), the largest object of a val keyframe (by LiDAR points in the grid) is
+    retrieved by its own free-text description: AP over the in-grid points closes at least 40% of the gap between
+    the base rate (random ranking) and 1, and its points score higher on average than the other points.
+    Measured: AP 0.89 / 0.94 at base rates 0.53 / 0.49 (2 keyframes); after 3 steps it is below the base rate."""
     from langocc.geometry import transform_points
     from langocc.metrics import average_precision, points_in_grid
     from langocc.pipeline.eval_scoring import text_similarity
@@ -133,7 +151,7 @@ def test_an_objects_own_description_ranks_its_points_first(run_dir, tiny_cache_d
     from langocc.pipeline.feature_cache import FeatureCache
     from langocc.pipeline.mcap_reader import list_scenes, open_scene
 
-    model, cfg, state = load_for_inference(_checkpoint(run_dir))
+    model, cfg, state = load_for_inference(_checkpoint(trained_run_dir))
     cache = FeatureCache(tiny_cache_dir)
     space = TextSpace(cache, state, model.feature_dim)
     val = {s.scene_name for s in cache.scenes() if s.split == "val"}

@@ -1,0 +1,186 @@
+"""``langocc quickstart``: every stage on the bundled synthetic world, resumable stage by stage.
+
+    synth -> ingest (--occ3d) -> extract-features (oracle) -> fit-reducer -> train (cpu config, reduced) -> evaluate
+
+Each stage runs through its own ``langocc`` command (the same code path a user runs by hand) with outputs under
+``OUT/``::
+
+    OUT/dataroot/   OUT/mcap/   OUT/cache/   OUT/reducer.pt   OUT/run/   OUT/eval/   OUT/quickstart.json
+
+A stage is skipped when its outputs are complete: its key output exists and ``OUT/.stages/<stage>.json`` (written
+after the stage returned successfully) records the same arguments. Changing an option reruns that stage and every
+stage after it. Each stage also resumes its own partial work (the stages' own resume logic).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class QuickstartOptions:
+    """The quickstart world and budgets (defaults: <= 15 minutes on 2 CPU cores)."""
+
+    out: Path
+    tiny: bool = False
+    """A 2-scene x 4-keyframe world and the ``tiny`` config: the CI version (about 2 minutes)."""
+    scenes: int = 6
+    frames: int = 20
+    seed: int = 0
+    image_scale: float = 0.25
+    config: str = "cpu"
+    train_minutes: Optional[float] = None
+    """Wall-clock budget of training (None = the config's ``train.max_minutes``)."""
+    reducer_dim: int = 128
+    """L' of the reducer (the paper: 128)."""
+    reduced: bool = True
+    """Train in the reduced space (the paper's Reduced model); False trains the Full model."""
+    eval_every: int = 2
+    """Evaluate every N-th validation keyframe (plus every keyframe of the retrieval benchmark)."""
+    device: str = "cpu"
+    workers: int = 2
+
+    def resolved(self) -> "QuickstartOptions":
+        if not self.tiny:
+            return self
+        return QuickstartOptions(out=self.out, tiny=True, scenes=2, frames=4, seed=self.seed, image_scale=0.1,
+                                 config="tiny", train_minutes=self.train_minutes, reducer_dim=min(self.reducer_dim, 32),
+                                 reduced=self.reduced, eval_every=1, device=self.device, workers=self.workers)
+
+
+@dataclass
+class Stage:
+    name: str
+    args: list[str]
+    output: Path
+    """The stage is complete when this exists (and the recorded arguments match)."""
+
+
+@dataclass
+class QuickstartReport:
+    out: Path
+    ran: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    eval_json: Optional[Path] = None
+    results_md: Optional[Path] = None
+
+
+def _model_image_size(config: str) -> str:
+    from langocc.config import load_config
+
+    h, w = load_config(config).model.image_size
+    return f"{h}x{w}"
+
+
+def plan(opts: QuickstartOptions) -> list[Stage]:
+    """The stages with their exact ``langocc`` arguments."""
+    o = opts.resolved()
+    out = Path(o.out)
+    dataroot, mcap, cache = out / "dataroot", out / "mcap", out / "cache"
+    reducer, run, ev = out / "reducer.pt", out / "run", out / "eval"
+    train = ["train", "--cache", str(cache), "--config", o.config, "--out", str(run)]
+    if o.reduced:
+        train += ["--reducer", str(reducer)]
+    if o.train_minutes is not None:
+        train += ["--set", f"train.max_minutes={o.train_minutes}"]
+    stages = [
+        Stage("synth", ["synth", "--out", str(dataroot), "--scenes", str(o.scenes), "--frames", str(o.frames),
+                        "--seed", str(o.seed), "--image-scale", str(o.image_scale), "--workers", str(o.workers)],
+              dataroot / "splits.json"),
+        Stage("ingest", ["ingest", "--dataroot", str(dataroot), "--version", "v1.0-synth", "--occ3d",
+                         str(dataroot / "gts"), "--out", str(mcap)], mcap / "manifest.json"),
+        Stage("extract-features", ["extract-features", "--mcap", str(mcap), "--out", str(cache), "--teacher", "oracle",
+                                   "--image-size", _model_image_size(o.config), "--device", o.device],
+              cache / "manifest.json"),
+        Stage("fit-reducer", ["fit-reducer", "--cache", str(cache), "--dim", str(o.reducer_dim), "--out", str(reducer)],
+              reducer),
+        Stage("train", train, run / "checkpoint.pt"),
+        Stage("evaluate", ["evaluate", "--checkpoint", str(run / "checkpoint.pt"), "--cache", str(cache), "--mcap",
+                           str(mcap), "--retrieval", str(dataroot / "retrieval"), "--split", "val", "--device",
+                           o.device, "--every", str(o.eval_every), "--out", str(ev)], ev / "eval.json"),
+    ]
+    return stages
+
+
+def _args_hash(args: list[str]) -> str:
+    return hashlib.sha256(json.dumps(args).encode()).hexdigest()[:16]
+
+
+def _marker(out: Path, stage: Stage) -> Path:
+    return Path(out) / ".stages" / f"{stage.name}.json"
+
+
+def stage_complete(out: Path, stage: Stage) -> bool:
+    """True when the stage's output exists and its marker records the same arguments."""
+    m = _marker(out, stage)
+    if not (stage.output.exists() and m.is_file()):
+        return False
+    try:
+        return json.loads(m.read_text()).get("args_hash") == _args_hash(stage.args)
+    except (OSError, ValueError):
+        return False
+
+
+def _write_marker(out: Path, stage: Stage, seconds: float) -> None:
+    m = _marker(out, stage)
+    m.parent.mkdir(parents=True, exist_ok=True)
+    tmp = m.with_name(f"{m.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps({"stage": stage.name, "args": stage.args, "args_hash": _args_hash(stage.args),
+                               "seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+                              indent=1) + "\n")
+    os.replace(tmp, m)
+
+
+def run_langocc(args: list[str]) -> None:
+    """Run one ``langocc`` command in this process (its errors propagate as exceptions)."""
+    from langocc.cli.main import cli
+
+    cli.main(args=list(args), prog_name="langocc", standalone_mode=False)
+
+
+def run_quickstart(opts: QuickstartOptions, runner: Callable[[list[str]], None] = run_langocc,
+                   echo: Callable[[str], None] = print) -> QuickstartReport:
+    """Run (or resume) every stage; returns what ran, what was skipped and where the results are."""
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stages = plan(opts)
+    report = QuickstartReport(out=out)
+    rerun_rest = False
+    t_all = time.time()
+    for i, stage in enumerate(stages, start=1):
+        if not rerun_rest and stage_complete(out, stage):
+            echo(f"[{i}/{len(stages)}] {stage.name}: complete, skipped ({stage.output})")
+            report.skipped.append(stage.name)
+            continue
+        rerun_rest = True  # later stages depend on this one's outputs
+        echo(f"[{i}/{len(stages)}] {stage.name}: langocc {' '.join(stage.args)}")
+        t0 = time.time()
+        runner(stage.args)
+        dt = time.time() - t0
+        if not stage.output.exists():
+            from langocc.errors import DataError
+
+            raise DataError(f"quickstart stage {stage.name} finished without writing {stage.output}")
+        _write_marker(out, stage, dt)
+        report.ran.append(stage.name)
+        report.seconds[stage.name] = round(dt, 1)
+        echo(f"[{i}/{len(stages)}] {stage.name}: done in {dt:.0f} s")
+    report.eval_json = out / "eval" / "eval.json"
+    report.results_md = out / "eval" / "results.md"
+    summary = {"options": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(opts.resolved()).items()},
+               "ran": report.ran, "skipped": report.skipped, "seconds": report.seconds,
+               "total_seconds": round(time.time() - t_all, 1), "eval_json": str(report.eval_json),
+               "results_md": str(report.results_md)}
+    tmp = out / f"quickstart.json.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(summary, indent=1) + "\n")
+    os.replace(tmp, out / "quickstart.json")
+    return report

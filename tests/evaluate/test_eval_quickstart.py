@@ -1,0 +1,36 @@
+"""``langocc quickstart --tiny``: every stage end to end, then a rerun that skips every stage."""
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from langocc.pipeline.quickstart import QuickstartOptions, plan, stage_complete
+
+
+def test_plan_chains_the_stages_through_their_outputs(tmp_path):
+    stages = plan(QuickstartOptions(out=tmp_path, tiny=True))
+    assert [s.name for s in stages] == ["synth", "ingest", "extract-features", "fit-reducer", "train", "evaluate"]
+    by = {s.name: s for s in stages}
+    assert str(tmp_path / "dataroot") in by["ingest"].args and str(tmp_path / "mcap") in by["extract-features"].args
+    assert str(tmp_path / "reducer.pt") in by["train"].args and "tiny" in by["train"].args
+    assert not any(stage_complete(tmp_path, s) for s in stages)
+    full = {s.name: s for s in plan(QuickstartOptions(out=tmp_path, reduced=False))}
+    assert "--reducer" not in full["train"].args and "cpu" in full["train"].args
+
+
+@pytest.mark.slow
+def test_quickstart_tiny_runs_every_stage_and_resumes(tmp_path):
+    from langocc.cli.main import cli
+
+    out = tmp_path / "qs"
+    res = CliRunner().invoke(cli, ["quickstart", "--out", str(out), "--tiny"])
+    assert res.exit_code == 0, res.output
+    assert "| Method | Mode | IoU | mIoU |" in res.output and "mAP (v)" in res.output
+    summary = json.loads((out / "quickstart.json").read_text())
+    assert summary["ran"] == ["synth", "ingest", "extract-features", "fit-reducer", "train", "evaluate"]
+    ev = json.loads((out / "eval" / "eval.json").read_text())
+    assert ev["meta"]["reduced"] is True and ev["occupancy"]["geometric_iou"] is not None
+    res2 = CliRunner().invoke(cli, ["quickstart", "--out", str(out), "--tiny"])
+    assert res2.exit_code == 0, res2.output
+    assert json.loads((out / "quickstart.json").read_text())["skipped"] == summary["ran"]
+    assert "| Method | Mode | IoU | mIoU |" in res2.output
