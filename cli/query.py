@@ -4,6 +4,7 @@ from __future__ import annotations
 import click
 
 from langocc.pipeline.query import run_query
+from langocc.pipeline.records import CAMERA_NAMES
 
 
 @click.command("query")
@@ -11,7 +12,8 @@ from langocc.pipeline.query import run_query
 @click.option("--cache", "cache_dir", required=True, type=click.Path(file_okay=False, exists=True), help="Feature cache holding the sample.")
 @click.option("--sample", "sample_token", required=True, help="Sample (keyframe) token.")
 @click.option("--tau", default=0.1, show_default=True, type=float, help="Voxels with density below tau are free (not drawn).")
-@click.option("--camera", default="CAM_FRONT", show_default=True, help="Camera of the perspective picture.")
+@click.option("--camera", default="CAM_FRONT", show_default=True, type=click.Choice(CAMERA_NAMES),
+              help="Camera of the perspective picture.")
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--reducer", default=None, type=click.Path(dir_okay=False, exists=True),
               help="Reducer of a reduced cache (default: the copy in the cache folder).")
