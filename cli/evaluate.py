@@ -13,6 +13,8 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
 @click.option("--retrieval", "retrieval_dir", default=None, type=click.Path(file_okay=False, exists=True),
               help="POP-3D-format benchmark folder (DATAROOT/retrieval); omit to skip retrieval.")
 @click.option("--split", default="val", show_default=True, help="Scenes of this split (and retrieval_anns_<split>.csv).")
+@click.option("--retrieval-split", default=None,
+              help="retrieval_anns_<this>.csv (default: --split if all/train/val/test, else all).")
 @click.option("--tau", default=0.1, show_default=True, type=float, help="Density threshold below which a voxel is free.")
 @click.option("--taus", default=",".join(f"{t:g}" for t in DEFAULT_TAUS), show_default=True, help="Thresholds of the sweep picture (comma-separated).")
 @click.option("--device", default="cpu", show_default=True, help="torch device (cpu, cuda, cuda:1).")
@@ -26,7 +28,7 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
               help="Reducer of a reduced cache (default: the copy in the cache folder).")
 @click.option("--name", "method_name", default=None, help="Row name in the tables (default LangOcc (Full|Reduced)).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="EVAL_DIR for eval.json, results.md and pictures/.")
-def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, tau, taus, device, max_samples, every, bev_pictures,
+def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, retrieval_split, tau, taus, device, max_samples, every, bev_pictures,
             no_baseline, no_ema, reducer, method_name, out_dir) -> None:
     """Score a checkpoint on Occ3D-format labels (IoU, mIoU, per class) and POP-3D retrieval (mAP, mAP(v))."""
     try:
@@ -34,7 +36,7 @@ def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, tau, taus, de
     except ValueError:
         raise click.BadParameter(f"--taus must be comma-separated numbers, got {taus!r}") from None
     opts = EvaluateOptions(checkpoint=checkpoint, cache_dir=cache_dir, mcap_dir=mcap_dir, out_dir=out_dir,
-                           retrieval_dir=retrieval_dir, split=split, tau=tau, taus=tau_list, device=device,
+                           retrieval_dir=retrieval_dir, split=split, retrieval_split=retrieval_split, tau=tau, taus=tau_list, device=device,
                            max_samples=max_samples, every=every, n_bev_pictures=bev_pictures, baseline=not no_baseline,
                            use_ema=not no_ema, reducer=reducer, method_name=method_name)
     result = evaluate(opts, progress=True)

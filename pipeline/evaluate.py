@@ -71,7 +71,10 @@ class EvaluateOptions:
     retrieval_dir: Optional[Path] = None
     """POP-3D-format benchmark folder (``DATAROOT/retrieval``); None skips retrieval."""
     split: str = "val"
-    """Cache split to evaluate (the scenes' split); also the retrieval CSV (``retrieval_anns_{split}.csv``)."""
+    """Cache split to evaluate (the scenes' split)."""
+    retrieval_split: Optional[str] = None
+    """Retrieval CSV to read (``retrieval_anns_{retrieval_split}.csv``); default: ``split`` when it is one of
+    all/train/val/test, else ``all`` (only entries of evaluated keyframes are scored either way)."""
     tau: float = 0.1
     """Density threshold: voxels below it are free (the paper: 0.1)."""
     taus: Sequence[float] = DEFAULT_TAUS
@@ -317,9 +320,10 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
 
     entries_by_token = defaultdict(list)
     if opts.retrieval_dir is not None:
-        from langocc.pipeline.pop3d import read_benchmark
+        from langocc.pipeline.pop3d import SPLITS, read_benchmark
 
-        for e in read_benchmark(Path(opts.retrieval_dir), opts.split):
+        rsplit = opts.retrieval_split or (opts.split if opts.split in SPLITS else "all")
+        for e in read_benchmark(Path(opts.retrieval_dir), rsplit):
             entries_by_token[e.token].append(e)
     query_cache: dict[str, np.ndarray] = {}
     baseline_query_cache: dict[str, np.ndarray] = {}
