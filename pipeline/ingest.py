@@ -392,7 +392,7 @@ class Ingest:
             w.register("occupancy")  # its chunks are built on the reader threads
 
         load = functools.partial(self._load, inputs, w, input_hash is not None)
-        for op, loaded in _prefetch(self._write_ops(inputs, has_occ), load, lookahead=PREFETCH):
+        for op, loaded in _prefetch(self._write_ops(inputs, has_occ), load, lookahead=PREFETCH, threads=READ_THREADS):
             kind, t_us, obj = op
             if loaded is not None:
                 digests, payload = loaded
@@ -505,25 +505,35 @@ def _read_labels(path: str, n: int, dtype, what: str) -> tuple[bytes, np.ndarray
 
 
 PREFETCH = 24
-"""Input files read ahead of the writer (threads: file reads, zlib and hashing release the GIL)."""
+"""Input files read ahead of the writer (threads: file reads, zlib, cv2, lz4 / zstd and hashing release the GIL)."""
+READ_THREADS = 2
+"""Prefetch threads per scene process (3 measured no faster on 2 cores)."""
+_LOADED_KINDS = frozenset({"image", "instance_image", "lidar", "occ"})
+"""Ops with input files; the others (tf, camera_info, sample) skip the thread pool."""
 
 
 def _prefetch(ops: Iterable, load: Callable, lookahead: int, threads: int = 2) -> Iterator[tuple]:
-    """Yield ``(op, load(op))`` in order while up to ``lookahead`` later loads run on a thread pool."""
+    """Yield ``(op, load(op))`` in order while up to ``lookahead`` later loads run on a thread pool (``load`` of
+    an op whose kind has no input file is None and is not submitted)."""
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="ingest-read") as pool:
         window: deque = deque()
+        n_loading = 0
         try:
             for op in ops:
-                window.append((op, pool.submit(load, op)))
-                if len(window) > lookahead:
-                    op0, fut = window.popleft()
-                    yield op0, fut.result()
+                fut = pool.submit(load, op) if op[0] in _LOADED_KINDS else None
+                window.append((op, fut))
+                n_loading += fut is not None
+                while n_loading > lookahead or (window and window[0][1] is None and n_loading >= lookahead):
+                    op0, fut0 = window.popleft()
+                    n_loading -= fut0 is not None
+                    yield op0, (fut0.result() if fut0 is not None else None)
             while window:
-                op0, fut = window.popleft()
-                yield op0, fut.result()
+                op0, fut0 = window.popleft()
+                yield op0, (fut0.result() if fut0 is not None else None)
         finally:
-            for _, fut in window:
-                fut.cancel()
+            for _, fut0 in window:
+                if fut0 is not None:
+                    fut0.cancel()
 
 
 _KIND_ORDER = {"tf": 0, "sensor": 1, "occ": 2, "sample": 3}

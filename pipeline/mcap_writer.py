@@ -275,32 +275,36 @@ def _record(*records: Any) -> bytes:
 
 
 class BackgroundSink:
-    """Writes output buffers and updates a sha256 digest on a worker thread (hashlib and file writes release the GIL).
+    """Writes output buffers on one worker thread and feeds them to a sha256 digest on another, in order (file
+    writes and hashlib both release the GIL, so the two run in parallel with each other and with the caller).
 
     ``output`` is the sha256 of every byte written; :attr:`n_bytes` counts the bytes handed over (= the file offset
-    of the next one). :meth:`close` waits for the queue and re-raises a worker error.
+    of the next one). :meth:`close` waits for both queues and re-raises a worker error.
     """
 
     def __init__(self, raw: IO[bytes], max_queued: int = 64):
         self.raw = raw
         self.output = hashlib.sha256()
         self.n_bytes = 0
-        self._queue: queue.Queue = queue.Queue(maxsize=max_queued)
         self._error: Optional[BaseException] = None
-        self._thread = threading.Thread(target=self._run, name="mcap-sink", daemon=True)
-        self._thread.start()
+        self._queues = [queue.Queue(maxsize=max_queued), queue.Queue(maxsize=max_queued)]
+        self._threads = [
+            threading.Thread(target=self._run, args=(self._queues[0], self.raw.write), name="mcap-write", daemon=True),
+            threading.Thread(target=self._run, args=(self._queues[1], self.output.update), name="mcap-hash", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
 
-    def _run(self) -> None:
+    def _run(self, q: queue.Queue, consume) -> None:
         while True:
-            pieces = self._queue.get()
+            pieces = q.get()
             if pieces is None:
                 return
             if self._error is not None:
                 continue
             try:
                 for p in pieces:
-                    self.raw.write(p)
-                    self.output.update(p)
+                    consume(p)
             except BaseException as exc:  # surfaced on the caller's thread
                 self._error = exc
 
@@ -308,7 +312,8 @@ class BackgroundSink:
         """Queue buffers to be written in order (the caller must not modify them afterwards)."""
         if self._error is not None:
             raise self._error
-        self._queue.put(pieces)
+        for q in self._queues:
+            q.put(pieces)
         self.n_bytes += sum(nbytes(p) for p in pieces)
 
     def write(self, data: Buffer) -> int:
@@ -319,9 +324,11 @@ class BackgroundSink:
         return self.n_bytes
 
     def close(self) -> None:
-        if self._thread.is_alive():
-            self._queue.put(None)
-            self._thread.join()
+        for q, t in zip(self._queues, self._threads):
+            if t.is_alive():
+                q.put(None)
+        for t in self._threads:
+            t.join()
         if self._error is not None:
             raise self._error
         self.raw.flush()
