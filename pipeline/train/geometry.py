@@ -29,7 +29,8 @@ log = logging.getLogger(__name__)
 
 OCC3D_BOUNDS = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
 OCC3D_SHAPE = (200, 200, 16)
-DEFAULT_TAUS = tuple(np.round(np.arange(0.05, 1.0, 0.05), 2).tolist())
+DEFAULT_TAUS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.07, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+"""Density thresholds of the sweep (log-spaced at the low end: a density that started transparent stays small)."""
 
 
 def occ3d_voxel_centres(bounds=OCC3D_BOUNDS, shape=OCC3D_SHAPE) -> np.ndarray:
