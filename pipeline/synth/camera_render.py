@@ -51,8 +51,9 @@ def render_camera(scenes: list[MeshScene], K: np.ndarray, width: int, height: in
         d_world[:, r] = R[r, 0] * d_cam[:, 0] + R[r, 1] * d_cam[:, 1] + R[r, 2] * d_cam[:, 2]
     origin = np.ascontiguousarray(np.broadcast_to(T_world_cam[:3, 3].astype(np.float32), d_world.shape))
     hits = cast_nearest(scenes, origin, d_world)
-    rgb = sky_colour(d_world)
     ok = hits.hit
+    rgb = np.empty((len(d_world), 3), np.float32)
+    rgb[~ok] = sky_colour(d_world[~ok])
     pts = origin[ok] + d_world[ok] * hits.distance[ok, None]
     normals = hits.normal[ok]
     # sun shadows: one occlusion ray towards the sun from every lit hit (offset 2 cm along the normal)
