@@ -7,12 +7,16 @@ Without ``--dataroot`` it writes a nuScenes-format dataroot into ``--workdir`` (
 ``--scenes`` scenes x ``--keyframes`` keyframes x 6 cameras at ``--width`` x ``--height`` (photo-like JPEGs),
 a 34,720-point LIDAR_TOP sweep with lidarseg and instance ids per keyframe, and Occ3D labels.
 
-Each repeat: ``cp -r`` of exactly the inputs ingest reads (tables, samples/, lidarseg/, synthetic/, splits.json,
-Occ3D gts/) to the same disk followed by ``sync``, then ``Ingest(...).run()`` (table loading, validation, MCAP
-writing with fsync, manifest) into a fresh folder on the same disk followed by ``sync``. Before each contender
-the inputs are either evicted from the page cache (``cold``: posix_fadvise DONTNEED, what a dataset larger than
-RAM sees) or read once (``warm``). Both throughputs use the same byte count (ratio = t_cp / t_ingest); the
-median ratio per mode is printed. Target: ratio >= 0.5.
+The set of input files is what one untimed ingest run opens (recorded with a ``sys.addaudithook`` "open" hook:
+the tables it loads, the keyframe JPEGs / PNGs / point files / label files, Occ3D labels.npz, splits.json,
+instances.json), so both contenders read exactly the same files and bytes. Each repeat: ``cp --parents`` of those
+files (one ``cp`` per input root) into a fresh folder on the same disk followed by ``sync``, and
+``Ingest(...).run()`` (table loading, validation, MCAP writing with fsync, manifest) into a fresh folder on the
+same disk followed by ``sync``; the order alternates between repeats (cp first in even repeats, ingest first in
+odd ones) so a drifting machine load biases neither. Before each contender the input files are either evicted
+from the page cache (``cold``: ``sync`` then posix_fadvise DONTNEED on each file, no root needed and nothing else
+dropped: what a dataset larger than RAM sees) or read once (``warm``). Both throughputs use the same byte count
+(ratio = t_cp / t_ingest); the median ratio per mode is printed with the load average. Target: ratio >= 0.5.
 """
 from __future__ import annotations
 
@@ -29,6 +33,40 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "tests", "ingest"))
+
+
+def _files_ingest_reads(cfg, roots: list[str]) -> dict[str, list[str]]:
+    """Files under ``roots`` that ``Ingest(cfg).run()`` opens: {root: sorted paths relative to it}.
+
+    Runs in a forked child with a ``sys.addaudithook`` "open" hook (hooks cannot be removed, so the timed
+    process never carries one).
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+        return pool.submit(_probe_reads, cfg, roots).result()
+
+
+def _probe_reads(cfg, roots: list[str]) -> dict[str, list[str]]:
+    from langocc.pipeline.ingest import Ingest
+
+    roots = [os.path.abspath(r) for r in roots]
+    seen: set[str] = set()
+
+    def hook(event, args) -> None:
+        if event == "open" and isinstance(args[0], str):
+            seen.add(os.path.abspath(args[0]))
+
+    sys.addaudithook(hook)
+    Ingest(cfg).run()
+    out: dict[str, list[str]] = {}
+    for path in sorted(seen):
+        root = max((r for r in roots if path.startswith(r + os.sep) or path == r), key=len, default=None)
+        if root is not None and os.path.isfile(path):
+            rel = os.path.relpath(path, root) if path != root else os.path.basename(path)
+            out.setdefault(root if path != root else os.path.dirname(root), []).append(rel)
+    return out
 
 
 def _input_paths(dataroot: str, version: str, occ3d: str | None) -> list[str]:
@@ -107,6 +145,7 @@ def main() -> None:
     ap.add_argument("--compression", default="lz4", choices=["none", "lz4", "zstd"])
     ap.add_argument("--workers", type=int, default=1, help="ingest --workers (scene processes)")
     ap.add_argument("--without-occ3d", action="store_true", help="ingest without --occ3d (cameras + LiDAR only)")
+    ap.add_argument("--hash-inputs", action="store_true", help="ingest with hash_inputs (sha256 of every input file in the manifest)")
     ap.add_argument("--cache", default="both", choices=["cold", "warm", "both"],
                     help="cold: evict the input files from the page cache before each contender (what a real, larger "
                          "than RAM dataset sees); warm: read once beforehand so both read from memory")
@@ -138,48 +177,74 @@ def main() -> None:
             occ3d = None
     else:
         dataroot, version, occ3d = args.dataroot, args.version, args.occ3d
-    inputs = _input_paths(dataroot, version, occ3d)
-    n_bytes = _du(inputs)
-    n_files = sum(len(f) for p in inputs if os.path.isdir(p) for _, _, f in os.walk(p))
-    print(f"input: {n_bytes / 1e6:.1f} MB in {n_files} files ({dataroot}, {version}, occ3d={'yes' if occ3d else 'no'}); "
-          f"ingest --workers {args.workers} --compression {args.compression}; {os.cpu_count()} CPUs, load average "
-          f"{os.getloadavg()[0]:.1f}")
+    def make_cfg(out: str) -> IngestConfig:
+        extra = {"hash_inputs": True} if args.hash_inputs else {}
+        return IngestConfig(dataroot=dataroot, version=version, out_dir=out, occ3d_dir=occ3d, compression=args.compression,
+                            workers=args.workers, **extra)
+
+    probe = os.path.join(work, "mcap_probe")
+    shutil.rmtree(probe, ignore_errors=True)
+    read_sets = _files_ingest_reads(make_cfg(probe), _input_paths(dataroot, version, occ3d))
+    shutil.rmtree(probe)
+    inputs = [os.path.join(root, rel) for root, rels in read_sets.items() for rel in rels]
+    n_bytes = sum(os.path.getsize(p) for p in inputs)
+    not_read = _du(_input_paths(dataroot, version, occ3d)) - n_bytes
+    print(f"input: {n_bytes / 1e6:.1f} MB in {len(inputs)} files, exactly those ingest opens ({dataroot}, {version}, "
+          f"occ3d={'yes' if occ3d else 'no'}; {not_read / 1e6:.1f} MB in those folders not read); ingest --workers "
+          f"{args.workers} --compression {args.compression}{' hash_inputs' if args.hash_inputs else ''}; "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+
+    def run_cp(r: int) -> tuple[float, float]:
+        dst = os.path.join(work, f"cp_{r}")
+        t = time.perf_counter()
+        children0 = _children_cpu()
+        for i, (root, rels) in enumerate(read_sets.items()):
+            os.makedirs(os.path.join(dst, str(i)))
+            subprocess.run(["cp", "--parents", *rels, os.path.join(dst, str(i))], cwd=root, check=True)
+        cpu = _children_cpu() - children0
+        _sync()
+        elapsed = time.perf_counter() - t
+        shutil.rmtree(dst)
+        return elapsed, cpu
+
+    def run_ingest(r: int) -> tuple[float, float, int]:
+        out = os.path.join(work, f"mcap_{r}")
+        t = time.perf_counter()
+        cpu0, children0 = time.process_time(), _children_cpu()
+        report = Ingest(make_cfg(out)).run()
+        _sync()
+        elapsed = time.perf_counter() - t
+        cpu = time.process_time() - cpu0 + _children_cpu() - children0
+        out_bytes = sum(res.entry["bytes"] for res in report.results)
+        shutil.rmtree(out)
+        return elapsed, cpu, out_bytes
 
     modes = ["cold", "warm"] if args.cache == "both" else [args.cache]
     for mode in modes:
         ratios, cpu_ms = [], []
+        load0 = os.getloadavg()[0]
         for r in range(args.repeats):
-            dst = os.path.join(work, f"cp_{r}")
-            _prepare(mode, inputs)
-            t = time.perf_counter()
-            children0 = _children_cpu()
-            os.makedirs(dst)
-            subprocess.run(["cp", "-r", *inputs, dst], check=True)
-            cpu_cp = _children_cpu() - children0
-            _sync()
-            t_cp = time.perf_counter() - t
-            shutil.rmtree(dst)
-
-            out = os.path.join(work, f"mcap_{r}")
-            _prepare(mode, inputs)
-            t = time.perf_counter()
-            cpu0, children0 = time.process_time(), _children_cpu()
-            report = Ingest(IngestConfig(dataroot=dataroot, version=version, out_dir=out, occ3d_dir=occ3d, compression=args.compression, workers=args.workers)).run()
-            _sync()
-            t_ing = time.perf_counter() - t
-            cpu_ing = time.process_time() - cpu0 + _children_cpu() - children0
-            out_bytes = sum(res.entry["bytes"] for res in report.results)
-            shutil.rmtree(out)
+            if r % 2 == 0:
+                _prepare(mode, inputs)
+                t_cp, cpu_cp = run_cp(r)
+                _prepare(mode, inputs)
+                t_ing, cpu_ing, out_bytes = run_ingest(r)
+            else:
+                _prepare(mode, inputs)
+                t_ing, cpu_ing, out_bytes = run_ingest(r)
+                _prepare(mode, inputs)
+                t_cp, cpu_cp = run_cp(r)
             cp_tp, ing_tp = n_bytes / t_cp, n_bytes / t_ing  # same bytes for both: ratio = t_cp / t_ingest
             ratios.append(ing_tp / cp_tp)
             cpu_ms.append((cpu_cp * 1e3 / (n_bytes / 1e6), cpu_ing * 1e3 / (n_bytes / 1e6)))
             print(
-                f"[{mode} cache] repeat {r}: cp {t_cp:.2f} s ({cp_tp / 1e6:.0f} MB/s, CPU {cpu_cp:.2f} s) | ingest {t_ing:.2f} s "
-                f"({ing_tp / 1e6:.0f} MB/s, CPU {cpu_ing:.2f} s, -> {out_bytes / 1e6:.1f} MB MCAP) | ratio {ratios[-1]:.2f}"
+                f"[{mode} cache] repeat {r} ({'cp first' if r % 2 == 0 else 'ingest first'}): cp {t_cp:.2f} s ({cp_tp / 1e6:.0f} MB/s, "
+                f"CPU {cpu_cp:.2f} s) | ingest {t_ing:.2f} s ({ing_tp / 1e6:.0f} MB/s, CPU {cpu_ing:.2f} s, -> {out_bytes / 1e6:.1f} MB MCAP) "
+                f"| ratio {ratios[-1]:.2f}"
             )
         print(f"[{mode} cache] ingest/cp throughput ratio (median of {args.repeats}): {statistics.median(ratios):.2f}  (target >= 0.50); "
               f"CPU per MB: cp {statistics.median(c for c, _ in cpu_ms):.2f} ms, ingest {statistics.median(i for _, i in cpu_ms):.2f} ms "
-              f"(all threads / processes)")
+              f"(all threads / processes); load average {load0:.1f} -> {os.getloadavg()[0]:.1f}")
     if args.workdir is None:
         shutil.rmtree(work)
 
