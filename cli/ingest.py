@@ -21,8 +21,9 @@ from langocc.pipeline.ingest import Ingest, IngestConfig
 @click.option("--shard-index", default=0, show_default=True, type=int, help="Which share this machine ingests (0-based).")
 @click.option("--compression", default="lz4", show_default=True, type=click.Choice(["none", "lz4", "zstd"]), help="MCAP chunk compression.")
 @click.option("--workers", default=1, show_default=True, type=int, help="Scenes ingested in parallel (processes).")
+@click.option("--hash-inputs", is_flag=True, help="Also record input_sha256 (sha256 of every input file's content) in the manifest.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder for <scene>.mcap + manifest.json.")
-def command(dataroot, version, occ3d_dir, scenes, sweeps, num_shards, shard_index, compression, workers, out_dir) -> None:
+def command(dataroot, version, occ3d_dir, scenes, sweeps, num_shards, shard_index, compression, workers, hash_inputs, out_dir) -> None:
     """Write one Foxglove-readable MCAP per nuScenes scene (resumable: finished scenes are skipped)."""
     if not 0 <= shard_index < num_shards:
         raise click.BadParameter(f"need 0 <= --shard-index < --num-shards, got {shard_index} / {num_shards}")
@@ -37,6 +38,7 @@ def command(dataroot, version, occ3d_dir, scenes, sweeps, num_shards, shard_inde
         shard_index=shard_index,
         compression=compression,
         workers=workers,
+        hash_inputs=hash_inputs,
     )
     stage = Ingest(cfg)
     selected = stage.selected_scenes()
