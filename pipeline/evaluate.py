@@ -407,8 +407,10 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
                             if e.query not in baseline_query_cache:
                                 baseline_query_cache[e.query] = space.cache_text([e.query])[0]
                             bcos = base_f @ baseline_query_cache[e.query]
+                            # same points as ours (in grid, visible); the rare visible point that no cached camera
+                            # image covers (resized borders) gets the lowest score
                             bscore = np.where(seen, similarity_to_score(bcos), 0.0)
-                            q = query_ap(labels, bscore, in_grid & seen, vis, e.token, e.query, e.split)
+                            q = query_ap(labels, bscore, in_grid, vis, e.token, e.query, e.split)
                             q.ap = float("nan")  # the teacher cannot score points no camera sees (paper: '-')
                             per_query_base.append(q)
                 n_done += 1
