@@ -1,0 +1,560 @@
+"""The paper's experiments on the quickstart synthetic world: train + evaluate one run per row, collect the tables.
+
+    .venv/bin/python benchmarks/run_experiments.py --work DIR [--minutes M] [--jobs 2] [--only ROW,...]
+                                                  [--no-start-after HH:MM] [--report PATH] [--png PATH]
+
+1. World: ``langocc quickstart --out DIR/qs --train-minutes M`` (synth -> ingest -> extract-features (oracle) ->
+   fit-reducer L'=128 -> train the Reduced model -> evaluate); its stages are resumable and it also gives the
+   quickstart numbers. The rows below wait only for its first four stages (world, MCAPs, cache, reducer).
+2. Rows: ``langocc train --config DIR/cpu_preset.yaml`` (a byte copy of ``langocc/configs/cpu.yaml`` taken at the
+   first start, its git commit recorded in ``DIR/preset.json``) plus the row's ``--set`` overrides and the same
+   wall-clock budget ``--set train.max_minutes=M`` for every row, then ``langocc evaluate ... --split val
+   --retrieval DIR/qs/dataroot/retrieval --every 2`` on the held-out val scenes. Rows that share a setting share a
+   run (the default row is loss=cos_guided_mse, the preset's horizon, the Full space). A row whose ``eval.json``
+   exists is skipped; a run folder without ``checkpoint.pt`` (interrupted) is started again from scratch so that
+   every row gets exactly its budget.
+3. Report: every figure is read from the rows' ``eval.json`` (and the run's ``metrics.jsonl`` for the steps
+   reached); written as Markdown (``--report``, default ``DIR/results_tables.md``) with the commands of each row,
+   and a PNG of the ablations (``--png``).
+
+With ``--jobs 2`` two rows run at a time, each with ``train.num_threads=1`` and ``OMP_NUM_THREADS=1`` for evaluate.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+REPO = Path(__file__).resolve().parents[1]
+LANGOCC = [str(Path(sys.executable).with_name("langocc"))] if Path(sys.executable).with_name("langocc").exists() \
+    else [sys.executable, "-m", "langocc.cli.main"]
+PRESET = REPO / "langocc" / "configs" / "cpu.yaml"
+EVAL_EVERY = 2  # as the quickstart: every 2nd val keyframe plus every keyframe of the retrieval benchmark
+
+
+@dataclass
+class Row:
+    """One training run + its evaluation."""
+
+    name: str
+    label: str
+    sets: list[str] = field(default_factory=list)
+    reducer_dim: Optional[int] = None
+    baseline: bool = False
+    """Also score the teacher-projection (MaskCLIP row) baseline in this row's evaluation."""
+
+
+def make_rows(default_horizon: int) -> dict[str, Row]:
+    """All distinct runs. Table cells refer to them by name (shared where the setting is the same)."""
+    rows = [
+        Row("full", "LangOcc (Full)", baseline=True),
+        Row("reduced128", "LangOcc (Reduced, L'=128)", reducer_dim=128, baseline=True),
+        Row("loss_mse", "loss = mse", ["loss.name=mse"]),
+        Row("loss_cosine", "loss = cosine", ["loss.name=cosine"]),
+    ]
+    for h in (0, 4, 8, 12):
+        if h != default_horizon:
+            rows.append(Row(f"horizon{h}", f"horizon = {h}", [f"data.horizon={h}"]))
+    for d in (16, 32, 64):
+        rows.append(Row(f"reduced{d}", f"LangOcc (Reduced, L'={d})", reducer_dim=d))
+    rows.append(Row("rgb", "RGB rendering (SH colour head, rgb_mse)", ["model.rgb_head=true", "loss.name=rgb_mse"]))
+    return {r.name: r for r in rows}
+
+
+def horizon_row(h: int, default_horizon: int) -> str:
+    return "full" if h == default_horizon else f"horizon{h}"
+
+
+# ----------------------------------------------------------------------------------------------------- helpers
+def now() -> str:
+    return dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def loadavg() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def git(*args: str) -> str:
+    return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=False).stdout.strip()
+
+
+def fmt_cmd(cmd: list[str]) -> str:
+    return " ".join(shlex.quote(c) for c in (["langocc"] + cmd[len(LANGOCC):] if cmd[:len(LANGOCC)] == LANGOCC else cmd))
+
+
+_print_lock = threading.Lock()
+
+
+def say(msg: str) -> None:
+    with _print_lock:
+        print(f"[{now()}] {msg}", flush=True)
+
+
+def run_logged(cmd: list[str], log: Path, env: Optional[dict] = None) -> float:
+    """Run a command with its output in ``log``; returns seconds; raises on a non-zero exit."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    with open(log, "a") as f:
+        f.write(f"\n$ {fmt_cmd(cmd)}\n")
+        f.flush()
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=REPO, env=env).returncode
+    if rc != 0:
+        raise RuntimeError(f"exit {rc}: {fmt_cmd(cmd)} (log {log})")
+    return time.time() - t0
+
+
+# ------------------------------------------------------------------------------------------------------- world
+class World:
+    def __init__(self, work: Path, minutes: float):
+        self.work = work
+        self.qs = work / "qs"
+        self.minutes = minutes
+        self.cache = self.qs / "cache"
+        self.mcap = self.qs / "mcap"
+        self.retrieval = self.qs / "dataroot" / "retrieval"
+        self.pid_file = work / "quickstart.pid"
+
+    def quickstart_cmd(self) -> list[str]:
+        return LANGOCC + ["quickstart", "--out", str(self.qs), "--train-minutes", str(self.minutes)]
+
+    def world_ready(self) -> bool:
+        from langocc.pipeline.quickstart import QuickstartOptions, plan, stage_complete
+
+        stages = plan(QuickstartOptions(out=self.qs, train_minutes=self.minutes))
+        return all(stage_complete(self.qs, s) for s in stages[:4])
+
+    def quickstart_done(self) -> bool:
+        return (self.qs / "eval" / "eval.json").is_file() and (self.qs / "quickstart.json").is_file()
+
+    def _running_pid(self) -> Optional[int]:
+        try:
+            pid = int(self.pid_file.read_text().split()[0])
+            os.kill(pid, 0)
+            return pid
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def start_quickstart(self) -> Optional[subprocess.Popen]:
+        """Start the quickstart unless it is complete or already running (pid file)."""
+        if self.quickstart_done():
+            say("quickstart: complete, skipped")
+            return None
+        pid = self._running_pid()
+        if pid is not None:
+            say(f"quickstart: already running (pid {pid})")
+            return None
+        self.work.mkdir(parents=True, exist_ok=True)
+        log = open(self.work / "quickstart.log", "a")
+        say(f"quickstart: {fmt_cmd(self.quickstart_cmd())}")
+        p = subprocess.Popen(self.quickstart_cmd(), stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+        atomic_write(self.pid_file, f"{p.pid}\n")
+        return p
+
+    def wait_world(self, poll: float = 10.0) -> None:
+        while not self.world_ready():
+            if self._running_pid() is None and not self.world_ready():
+                raise RuntimeError(f"the quickstart is not running and its world stages are incomplete ({self.qs}); "
+                                   f"see {self.work / 'quickstart.log'}")
+            time.sleep(poll)
+
+    def reducer(self, dim: int) -> Path:
+        return self.qs / "reducer.pt" if dim == 128 else self.work / "reducers" / f"reducer{dim}.pt"
+
+    def fit_reducer_cmd(self, dim: int) -> list[str]:
+        return LANGOCC + ["fit-reducer", "--cache", str(self.cache), "--dim", str(dim), "--out", str(self.reducer(dim))]
+
+
+def snapshot_preset(work: Path) -> Path:
+    """Copy the cpu preset once (first start) and record its git commit; later starts reuse the copy."""
+    copy, meta = work / "cpu_preset.yaml", work / "preset.json"
+    if copy.is_file() and meta.is_file():
+        return copy
+    text = PRESET.read_text()
+    commit = git("log", "-1", "--format=%H", "--", str(PRESET.relative_to(REPO)))
+    clean = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", str(PRESET.relative_to(REPO))], cwd=REPO).returncode == 0
+    atomic_write(copy, text)
+    atomic_write(meta, json.dumps({"preset": str(PRESET.relative_to(REPO)), "commit": commit,
+                                   "working_tree_equals_commit": clean, "head": git("rev-parse", "HEAD"),
+                                   "copied": now()}, indent=1) + "\n")
+    return copy
+
+
+# -------------------------------------------------------------------------------------------------------- rows
+class Runner:
+    def __init__(self, world: World, rows: dict[str, Row], jobs: int, no_start_after: Optional[dt.datetime]):
+        self.world = world
+        self.rows = rows
+        self.jobs = jobs
+        self.no_start_after = no_start_after
+        self.preset = snapshot_preset(world.work)
+        self._reducer_lock = threading.Lock()
+
+    def row_dir(self, row: Row) -> Path:
+        return self.world.work / "rows" / row.name
+
+    def commands(self, row: Row) -> dict[str, list[str]]:
+        w, d = self.world, self.row_dir(row)
+        train = LANGOCC + ["train", "--cache", str(w.cache), "--config", str(self.preset), "--out", str(d / "run")]
+        if row.reducer_dim is not None:
+            train += ["--reducer", str(w.reducer(row.reducer_dim))]
+        sets = list(row.sets) + [f"train.max_minutes={w.minutes}"]
+        if self.jobs > 1:
+            sets.append("train.num_threads=1")
+        for s in sets:
+            train += ["--set", s]
+        ev = LANGOCC + ["evaluate", "--checkpoint", str(d / "run" / "checkpoint.pt"), "--cache", str(w.cache),
+                        "--mcap", str(w.mcap), "--retrieval", str(w.retrieval), "--split", "val",
+                        "--every", str(EVAL_EVERY), "--name", row.label, "--out", str(d / "eval")]
+        if not row.baseline:
+            ev.append("--no-baseline")
+        cmds = {}
+        if row.reducer_dim is not None and row.reducer_dim != 128:
+            cmds["fit-reducer"] = w.fit_reducer_cmd(row.reducer_dim)
+        cmds["train"], cmds["evaluate"] = train, ev
+        return cmds
+
+    def run_row(self, row: Row) -> str:
+        d = self.row_dir(row)
+        if (d / "eval" / "eval.json").is_file():
+            say(f"{row.name}: eval.json exists, skipped")
+            return "skipped"
+        if self.no_start_after is not None and dt.datetime.now(dt.timezone.utc) > self.no_start_after:
+            say(f"{row.name}: not started (after --no-start-after)")
+            return "late"
+        self.world.wait_world()
+        cmds = self.commands(row)
+        env = dict(os.environ)
+        if self.jobs > 1:
+            env["OMP_NUM_THREADS"] = "1"
+        rec = {"row": row.name, "label": row.label, "commands": {k: fmt_cmd(v) for k, v in cmds.items()},
+               "minutes": self.world.minutes, "jobs": self.jobs, "started": now(), "loadavg_start": loadavg()}
+        if "fit-reducer" in cmds:
+            with self._reducer_lock:
+                if not self.world.reducer(row.reducer_dim).is_file():
+                    rec["fit_reducer_s"] = round(run_logged(cmds["fit-reducer"], d / "fit_reducer.log", env), 1)
+        if not (d / "run" / "checkpoint.pt").is_file():
+            if (d / "run").exists():
+                shutil.rmtree(d / "run")  # interrupted: start again so the row gets exactly its budget
+            say(f"{row.name}: train ({self.world.minutes} min)")
+            rec["train_s"] = round(run_logged(cmds["train"], d / "train.log", env), 1)
+        rec["loadavg_after_train"] = loadavg()
+        say(f"{row.name}: evaluate")
+        rec["evaluate_s"] = round(run_logged(cmds["evaluate"], d / "evaluate.log", env), 1)
+        rec["finished"], rec["loadavg_end"] = now(), loadavg()
+        atomic_write(d / "row.json", json.dumps(rec, indent=1) + "\n")
+        say(f"{row.name}: done")
+        return "done"
+
+    def run(self, names: list[str]) -> dict[str, str]:
+        status: dict[str, str] = {}
+
+        def one(name: str) -> None:
+            try:
+                status[name] = self.run_row(self.rows[name])
+            except Exception as e:  # one failed row must not stop the others
+                say(f"{name}: FAILED {e}")
+                status[name] = f"failed: {e}"
+
+        with ThreadPoolExecutor(max_workers=self.jobs) as pool:
+            list(pool.map(one, names))
+        return status
+
+
+# ------------------------------------------------------------------------------------------------------ report
+def load_eval(path: Path) -> Optional[dict]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def pct(x, digits: int = 2) -> str:
+    if x is None or (isinstance(x, float) and x != x):
+        return "-"
+    return f"{100.0 * x:.{digits}f}"
+
+
+def train_steps(run_dir: Path) -> Optional[int]:
+    steps = None
+    try:
+        for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+            if line.strip():
+                steps = json.loads(line).get("step", steps)
+    except (OSError, ValueError):
+        pass
+    return steps
+
+
+def best_tau(ev: dict) -> tuple[Optional[float], Optional[float]]:
+    sweep = ev.get("tau_sweep") or []
+    if not sweep:
+        return None, None
+    b = max(sweep, key=lambda s: s.get("geometric_iou") or 0.0)
+    return b.get("geometric_iou"), b.get("tau")
+
+
+class Report:
+    def __init__(self, work: Path, rows: dict[str, Row], default_horizon: int, runner: Runner):
+        self.work, self.rows, self.h0, self.runner = work, rows, default_horizon, runner
+        self.evals = {n: load_eval(work / "rows" / n / "eval" / "eval.json") for n in rows}
+        self.qs = load_eval(work / "qs" / "eval" / "eval.json")
+
+    def ev(self, name: str) -> Optional[dict]:
+        return self.evals.get(name)
+
+    def metric(self, name: str, key: str):
+        e = self.ev(name)
+        if e is None:
+            return None
+        if key == "iou":
+            return e["occupancy"]["geometric_iou"]
+        if key == "miou":
+            return e["occupancy"]["miou"]
+        if key == "best_iou":
+            return best_tau(e)[0]
+        if key in ("map", "map_visible"):
+            return (e.get("retrieval") or {}).get(key)
+        if key.startswith("base_"):
+            return (e.get("baseline_teacher_projection") or {}).get(key[5:])
+        raise KeyError(key)
+
+    def steps(self, name: str) -> str:
+        e = self.ev(name)
+        if e is None:
+            return "-"
+        s = e.get("meta", {}).get("checkpoint_step")
+        return str(s) if s is not None else str(train_steps(self.work / "rows" / name / "run"))
+
+    def table(self, header: list[str], body: list[list[str]]) -> str:
+        out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        out += ["| " + " | ".join(r) + " |" for r in body]
+        return "\n".join(out)
+
+    def transposed(self, title: str, cols: list[tuple[str, str]], metrics: list[tuple[str, str]]) -> str:
+        """Paper layout: one column per setting, one line per metric (% values); cols = (header, row name)."""
+        header = [title] + [h for h, _ in cols]
+        body = [[m] + [pct(self.metric(r, k)) for _, r in cols] for m, k in metrics]
+        body.append(["training steps reached"] + [self.steps(r) for _, r in cols])
+        body.append(["run"] + [f"`{r}`" for _, r in cols])
+        return self.table(header, body)
+
+    def markdown(self) -> str:
+        preset = json.loads((self.work / "preset.json").read_text())
+        minutes = {json.loads(p.read_text()).get("minutes") for p in (self.work / "rows").glob("*/row.json")}
+        L = []
+        L.append(f"Generated by `benchmarks/run_experiments.py --work {self.work}` at {now()} from the rows' eval.json "
+                 f"files. Every row: `--config` = the cpu preset `{preset['preset']}` at commit `{preset['commit'][:10]}` "
+                 f"(copied to `{self.work / 'cpu_preset.yaml'}`; working tree equal to that commit: "
+                 f"{preset['working_tree_equals_commit']}), training budget `train.max_minutes` = "
+                 f"{', '.join(str(m) for m in sorted(x for x in minutes if x is not None)) or '-'} min wall clock, "
+                 f"evaluation on the val split (every {EVAL_EVERY}nd keyframe + all retrieval keyframes). "
+                 f"Values in %.\n")
+        # quickstart
+        if self.qs is not None:
+            q = self.qs
+            bi, bt = best_tau(q)
+            L.append("### Quickstart numbers\n")
+            L.append(f"`langocc quickstart --out {self.work / 'qs'} --train-minutes {self.runner.world.minutes}` "
+                     f"({q['method']}, {q['meta'].get('n_keyframes')} val keyframes, "
+                     f"checkpoint step {q['meta'].get('checkpoint_step')}):\n")
+            L.append(self.table(["Method", "IoU (tau=%g)" % q["tau"], "mIoU", "best IoU of the tau sweep", "mAP", "mAP (v)"],
+                                [["Teacher projected onto LiDAR (MaskCLIP row)", "-", "-", "-",
+                                  pct((q.get("baseline_teacher_projection") or {}).get("map"), 1),
+                                  pct((q.get("baseline_teacher_projection") or {}).get("map_visible"), 1)],
+                                 [q["method"], pct(q["occupancy"]["geometric_iou"]), pct(q["occupancy"]["miou"]),
+                                  f"{pct(bi)} (tau={bt})", pct((q.get("retrieval") or {}).get("map"), 1),
+                                  pct((q.get("retrieval") or {}).get("map_visible"), 1)]]))
+            L.append("")
+        # open vocabulary
+        L.append("### Open-vocabulary retrieval (paper Table 1)\n")
+        body = [["Teacher projected onto LiDAR (MaskCLIP row)", "L", pct(self.metric("full", "base_map"), 1),
+                 pct(self.metric("full", "base_map_visible"), 1), "-", "`full` (baseline of its evaluation)"]]
+        for n in ("full", "reduced128"):
+            body.append([self.rows[n].label, "C", pct(self.metric(n, "map"), 1), pct(self.metric(n, "map_visible"), 1),
+                         self.steps(n), f"`{n}`"])
+        L.append(self.table(["Method", "Mode", "mAP", "mAP (v)", "steps", "run"], body))
+        e = self.ev("full")
+        if e is not None and e.get("retrieval"):
+            r = e["retrieval"]
+            L.append(f"\n{r.get('n_queries')} val queries; {r.get('n_without_positive')} without an in-grid positive.\n")
+        # occ3d
+        L.append("### Zero-shot semantic occupancy, Occ3D format (paper Table 2)\n")
+        body = []
+        for n in ("full", "reduced128"):
+            bi, bt = best_tau(self.ev(n)) if self.ev(n) else (None, None)
+            body.append([self.rows[n].label, "C", pct(self.metric(n, "iou")), pct(self.metric(n, "miou")),
+                         f"{pct(bi)} (tau={bt})", self.steps(n), f"`{n}`"])
+        L.append(self.table(["Method", "Mode", "IoU (tau=0.1)", "mIoU", "best IoU of the tau sweep", "steps", "run"], body))
+        L.append("\nPer class (% IoU, tau = 0.1, mask_camera; '-' = class absent from the val GT and never predicted):\n")
+        classes = None
+        body = []
+        for n in ("full", "reduced128"):
+            e = self.ev(n)
+            if e is None:
+                continue
+            pc = e["occupancy"]["per_class_iou"]
+            classes = classes or list(pc)
+            body.append([self.rows[n].label, pct(self.metric(n, "iou")), pct(self.metric(n, "miou"))]
+                        + [pct(pc.get(c)) for c in classes])
+        if classes:
+            L.append(self.table(["Method", "IoU", "mIoU"] + classes, body))
+        L.append("")
+        # ablations
+        m3 = [("IoU", "iou"), ("mIoU", "miou"), ("mAP (v)", "map_visible")]
+        L.append("### Ablation: loss (paper Table 3)\n")
+        L.append(self.transposed("Loss", [("MSE", "loss_mse"), ("CosSim", "loss_cosine"), ("Cos-guided MSE", "full")],
+                                 m3 + [("best IoU of the tau sweep", "best_iou")]))
+        L.append("\n### Ablation: temporal horizon (paper Table 4)\n")
+        L.append(self.transposed("Horizon", [(str(h), horizon_row(h, self.h0)) for h in (0, 4, 8, 12)],
+                                 m3 + [("best IoU of the tau sweep", "best_iou")]))
+        L.append("\n### Ablation: subspace dimension L' (paper Table 5; full = the teacher's L = "
+                 f"{(self.ev('full') or {}).get('meta', {}).get('cache_feature_dim', '?')})\n")
+        L.append(self.transposed("L'", [("16", "reduced16"), ("32", "reduced32"), ("64", "reduced64"),
+                                        ("128", "reduced128"), ("full", "full")],
+                                 m3 + [("best IoU of the tau sweep", "best_iou")]))
+        L.append("\n### Geometry supervision: RGB rendering vs feature rendering (paper Sec. 4.5)\n")
+        L.append(self.transposed("Supervision", [("RGB (SH head, rgb_mse)", "rgb"), ("features (cos-guided MSE)", "full")],
+                                 [("IoU", "iou"), ("best IoU of the tau sweep", "best_iou")]))
+        # targets
+        L.append("\n### Targets (held-out val scenes)\n")
+        iou = self.metric("full", "iou")
+        ours_v, base_v = self.metric("full", "map_visible"), self.metric("full", "base_map_visible")
+        red_v = self.metric("reduced128", "map_visible")
+        L.append(f"- geometric IoU >= 50 (Full, tau = 0.1): {pct(iou)} -> "
+                 f"{'met' if iou is not None and iou >= 0.5 else 'NOT met'}; "
+                 f"best over the tau sweep: {pct(self.metric('full', 'best_iou'))}; "
+                 f"Reduced: {pct(self.metric('reduced128', 'iou'))}.")
+        L.append(f"- ours > teacher projection on mAP (v): Full {pct(ours_v, 1)}, Reduced {pct(red_v, 1)} vs "
+                 f"teacher {pct(base_v, 1)} -> "
+                 f"{'met' if None not in (ours_v, base_v) and ours_v > base_v else 'NOT met'}.\n")
+        # budgets + commands
+        L.append("### Runs: budget, steps, times, commands\n")
+        body = []
+        for n, row in self.rows.items():
+            rj = load_eval(self.work / "rows" / n / "row.json") or {}
+            body.append([f"`{n}`", row.label, str(rj.get("minutes", "-")), self.steps(n), str(rj.get("train_s", "-")),
+                         str(rj.get("evaluate_s", "-")), str(rj.get("started", "-")),
+                         "/".join(str(x) for x in rj.get("loadavg_start", [])[:1] + rj.get("loadavg_end", [])[:1]) or "-"])
+        L.append(self.table(["run", "setting", "train.max_minutes", "steps reached", "train s", "evaluate s", "started",
+                             "load avg start/end"], body))
+        L.append("\nExact commands of each run (`langocc` = `.venv/bin/langocc`):\n")
+        for n, row in self.rows.items():
+            L.append(f"`{n}` ({row.label}):\n```")
+            for cmd in self.runner.commands(row).values():
+                L.append(fmt_cmd(cmd))
+            L.append("```")
+        return "\n".join(L) + "\n"
+
+    def png(self, path: Path) -> Path:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        import numpy as np
+
+        groups = [
+            ("loss", [("MSE", "loss_mse"), ("CosSim", "loss_cosine"), ("Cos-guided MSE", "full")]),
+            ("horizon", [(str(h), horizon_row(h, self.h0)) for h in (0, 4, 8, 12)]),
+            ("L'", [("16", "reduced16"), ("32", "reduced32"), ("64", "reduced64"), ("128", "reduced128"), ("full", "full")]),
+            ("geometry supervision", [("RGB", "rgb"), ("features", "full")]),
+        ]
+        metrics = [("IoU (tau=0.1)", "iou"), ("best-tau IoU", "best_iou"), ("mIoU", "miou"), ("mAP (v)", "map_visible")]
+        fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 4.2))
+        for ax, (title, cols) in zip(axes, groups):
+            x = np.arange(len(cols))
+            wbar = 0.8 / len(metrics)
+            for i, (mname, key) in enumerate(metrics):
+                vals = [self.metric(r, key) for _, r in cols]
+                if title == "geometry supervision" and key in ("miou", "map_visible"):
+                    vals = [v if r != "rgb" else None for v, (_, r) in zip(vals, cols)]
+                y = [100.0 * v if v is not None else np.nan for v in vals]
+                ax.bar(x + (i - (len(metrics) - 1) / 2) * wbar, y, wbar, label=mname)
+            ax.set_xticks(x, [c for c, _ in cols])
+            ax.set_title(f"ablation: {title}")
+            ax.set_ylabel("%")
+            ax.grid(axis="y", alpha=0.3)
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"LangOcc on the synthetic world, held-out val scenes, {self.runner.world.minutes} min of CPU "
+                     "training per run (values from each run's eval.json)", fontsize=10)
+        fig.tight_layout()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}{path.suffix}")
+        fig.savefig(tmp, dpi=110)
+        plt.close(fig)
+        os.replace(tmp, path)
+        return path
+
+
+# -------------------------------------------------------------------------------------------------------- main
+def main(argv: Optional[list[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, required=True, help="Work folder (world, runs, evaluations; rerun to resume).")
+    ap.add_argument("--minutes", type=float, default=3.0, help="train.max_minutes of every run (and of the quickstart).")
+    ap.add_argument("--jobs", type=int, default=1, choices=(1, 2), help="Rows at a time (2: one thread each).")
+    ap.add_argument("--only", default=None, help="Comma-separated rows (default all; see --list).")
+    ap.add_argument("--list", action="store_true", help="Print the rows and their commands, run nothing.")
+    ap.add_argument("--report-only", action="store_true", help="Only write the report from existing eval.json files.")
+    ap.add_argument("--no-quickstart", action="store_true", help="Do not start the quickstart (world must exist).")
+    ap.add_argument("--no-start-after", default=None, help="HH:MM (UTC, today): start no row after this time.")
+    ap.add_argument("--report", type=Path, default=None, help="Markdown tables (default WORK/results_tables.md).")
+    ap.add_argument("--png", type=Path, default=None, help="Ablation bar charts (default WORK/results_ablations.png).")
+    a = ap.parse_args(argv)
+
+    from langocc.config import load_config
+
+    work = a.work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    world = World(work, a.minutes)
+    preset = snapshot_preset(work)
+    h0 = load_config(str(preset)).data.horizon
+    rows = make_rows(h0)
+    names = list(rows) if not a.only else [n.strip() for n in a.only.split(",") if n.strip()]
+    unknown = [n for n in names if n not in rows]
+    if unknown:
+        ap.error(f"unknown rows {unknown}; rows: {', '.join(rows)}")
+    deadline = None
+    if a.no_start_after:
+        hh, mm = (int(x) for x in a.no_start_after.split(":"))
+        deadline = dt.datetime.now(dt.timezone.utc).replace(hour=hh, minute=mm, second=0, microsecond=0)
+    runner = Runner(world, rows, a.jobs, deadline)
+    if a.list:
+        for n in names:
+            print(f"{n}: {rows[n].label}")
+            for c in runner.commands(rows[n]).values():
+                print("    " + fmt_cmd(c))
+        return 0
+    if not a.report_only:
+        say(f"work {work}, {a.minutes} min per run, jobs {a.jobs}, load {loadavg()}, rows {names}")
+        qs_proc = None if a.no_quickstart else world.start_quickstart()
+        status = runner.run(names)
+        if qs_proc is not None:
+            qs_proc.wait()
+        say(f"status: {json.dumps(status)}")
+    rep = Report(work, rows, h0, runner)
+    md_path = a.report or work / "results_tables.md"
+    atomic_write(md_path, rep.markdown())
+    png_path = rep.png(a.png or work / "results_ablations.png")
+    say(f"report: {md_path}, {png_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
