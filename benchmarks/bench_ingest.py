@@ -21,6 +21,7 @@ dropped: what a dataset larger than RAM sees) or read once (``warm``). Both thro
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -59,7 +60,7 @@ def _probe_reads(cfg, roots: list[str]) -> dict[str, list[str]]:
             seen.add(os.path.abspath(args[0]))
 
     sys.addaudithook(hook)
-    Ingest(cfg).run()
+    Ingest(dataclasses.replace(cfg, workers=1)).run()  # same files with any --workers; opened in this process
     out: dict[str, list[str]] = {}
     for path in sorted(seen):
         root = max((r for r in roots if path.startswith(r + os.sep) or path == r), key=len, default=None)
