@@ -214,6 +214,7 @@ class FeatureExtraction:
         self.out = Path(cfg.out_dir)
         self.on_images = on_images
         self.cache_config = _cache_config(cfg, self.teacher, self.reducer, self.vocab)
+        self._verified: set = set()
 
     # -- setup -------------------------------------------------------------------------------------------------
     def _prepare_dir(self) -> None:
@@ -246,15 +247,20 @@ class FeatureExtraction:
             write_json_atomic(text_path.with_name(TEXT_FILE + ".json"), rec)
 
     def _done(self, name: str) -> Optional[dict]:
-        """The sidecar of a complete shard (checked by size and sha256), else None."""
+        """The sidecar of a complete shard (checked by size and sha256, once per run and file state), else None."""
         side = sidecar_path(self.out, name)
         shard = shard_path(self.out, name)
         if not (side.is_file() and shard.is_file()):
             return None
         rec = json.loads(side.read_text())
-        if rec.get("bytes") != shard.stat().st_size or rec.get("sha256") != sha256_file(shard):
+        st = shard.stat()
+        key = (name, st.st_size, st.st_mtime_ns, rec.get("sha256"))
+        if key in self._verified:
+            return rec
+        if rec.get("bytes") != st.st_size or rec.get("sha256") != sha256_file(shard):
             log.warning("%s: shard differs from its sidecar; re-extracting", shard)
             return None
+        self._verified.add(key)
         return rec
 
     # -- stages ------------------------------------------------------------------------------------------------

@@ -107,17 +107,19 @@ def load_clip(cfg: MaskCLIPConfig):
         model = open_clip.create_model(cfg.model_name, pretrained=cfg.checkpoint)
         tag = f"tag-{cfg.checkpoint}"
     else:
+        sd = None
+        if cfg.checkpoint is not None:  # read the file first: a broken file fails before building the model
+            try:
+                sd = _load_state_dict(cfg.checkpoint)
+            except Exception as exc:  # noqa: BLE001 - any unreadable file is a data error
+                raise DataError(f"{cfg.checkpoint}: not a readable checkpoint ({type(exc).__name__}: {exc})"[:300]) \
+                    from exc
         torch.manual_seed(cfg.seed)
         model = open_clip.create_model(cfg.model_name, pretrained=None)
         if cfg.checkpoint is None:
             tag = f"random-seed{cfg.seed}"
             log.warning("maskclip teacher with RANDOM weights (no --checkpoint): features carry no meaning")
         else:
-            try:
-                sd = _load_state_dict(cfg.checkpoint)
-            except Exception as exc:  # noqa: BLE001 - any unreadable file is a data error
-                raise DataError(f"{cfg.checkpoint}: not a readable checkpoint ({type(exc).__name__}: {exc})"[:300]) \
-                    from exc
             try:
                 result = model.load_state_dict(sd, strict=False)
             except RuntimeError as exc:  # shape mismatches

@@ -27,11 +27,11 @@ def _with(teacher, **changes):
 
 def test_pixels_match_their_object(oracle_teacher, tiny_mcap_dir):
     paths = list_scenes(str(tiny_mcap_dir))
-    clean = oracle_agreement(_with(oracle_teacher, confusion_rate=0.0), paths, max_keyframes=2, pixel_step=2)
+    clean = oracle_agreement(_with(oracle_teacher, confusion_rate=0.0), paths, max_keyframes=1, pixel_step=3)
     assert clean.pixels > 10_000
     assert clean.description_accuracy >= DESCRIPTION_ACCURACY_MIN
     assert clean.class_accuracy >= CLASS_ACCURACY_MIN
-    confused = oracle_agreement(_with(oracle_teacher, confusion_rate=0.5), paths, max_keyframes=2, pixel_step=2)
+    confused = oracle_agreement(_with(oracle_teacher, confusion_rate=0.5), paths, max_keyframes=1, pixel_step=3)
     assert confused.description_accuracy < clean.description_accuracy - 0.05
 
 

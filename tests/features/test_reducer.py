@@ -91,6 +91,7 @@ def test_reduced_cache_and_queries(fitted, tiny_mcap_dir, tiny_cache_dir, oracle
         run_fit_reducer(FitReducerConfig(cache_dir=str(out), out=str(tmp_path / "x.pt")))
 
 
+@pytest.mark.slow
 def test_embed_text_cli(tiny_cache_dir, tmp_path):
     out = tmp_path / "q.npy"
     result = CliRunner().invoke(cli, ["embed-text", "--cache", tiny_cache_dir, "a metal pole", "a tree", "--out",

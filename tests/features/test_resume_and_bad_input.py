@@ -122,7 +122,21 @@ def test_other_schema_version_is_refused(tiny_cache_dir, tmp_path):
         FeatureCache(out)
 
 
-def test_reducer_of_another_space_is_refused(tiny_mcap_dir, tmp_path):
+def test_reducer_of_another_space_is_refused(tiny_mcap_dir, oracle_teacher, tmp_path):
+    wrong = Reducer(U=np.eye(512, 16, dtype=np.float32), teacher_id="maskclip:ViT-B-16:x", vocabulary_hash="v")
+    path = wrong.save(tmp_path / "r512.pt")
+    out = tmp_path / "cache"
+    with pytest.raises(ConfigError, match="L=512"):
+        run_extraction(_cfg(tiny_mcap_dir, out, reducer=str(path)), teacher=oracle_teacher)
+    assert not out.exists()
+    right_dim = Reducer(U=np.eye(384, 16, dtype=np.float32), teacher_id="maskclip:ViT-B-16:x", vocabulary_hash="v")
+    with pytest.raises(ConfigError, match="fitted on teacher maskclip"):
+        run_extraction(_cfg(tiny_mcap_dir, out, reducer=str(right_dim.save(tmp_path / "r384.pt"))),
+                       teacher=oracle_teacher)
+
+
+@pytest.mark.slow
+def test_reducer_of_another_space_cli(tiny_mcap_dir, tmp_path):
     wrong = Reducer(U=np.eye(512, 16, dtype=np.float32), teacher_id="maskclip:ViT-B-16:x", vocabulary_hash="v")
     path = wrong.save(tmp_path / "r512.pt")
     out = tmp_path / "cache"
