@@ -53,6 +53,8 @@ class Row:
     reducer_dim: Optional[int] = None
     baseline: bool = False
     """Also score the teacher-projection (MaskCLIP row) baseline in this row's evaluation."""
+    geometry_only: bool = False
+    """No language head (RGB rendering): scored by :func:`evaluate_geometry` (geometric IoU only)."""
 
 
 def make_rows(default_horizon: int) -> dict[str, Row]:
@@ -68,7 +70,8 @@ def make_rows(default_horizon: int) -> dict[str, Row]:
             rows.append(Row(f"horizon{h}", f"horizon = {h}", [f"data.horizon={h}"]))
     for d in (16, 32, 64):
         rows.append(Row(f"reduced{d}", f"LangOcc (Reduced, L'={d})", reducer_dim=d))
-    rows.append(Row("rgb", "RGB rendering (SH colour head, rgb_mse)", ["model.rgb_head=true", "loss.name=rgb_mse"]))
+    rows.append(Row("rgb", "RGB rendering (SH colour head, rgb_mse)", ["model.rgb_head=true", "loss.name=rgb_mse"],
+                    geometry_only=True))
     return {r.name: r for r in rows}
 
 
@@ -97,7 +100,12 @@ def git(*args: str) -> str:
 
 
 def fmt_cmd(cmd: list[str]) -> str:
-    return " ".join(shlex.quote(c) for c in (["langocc"] + cmd[len(LANGOCC):] if cmd[:len(LANGOCC)] == LANGOCC else cmd))
+    """The command as a user types it in the repository root."""
+    if cmd[:len(LANGOCC)] == LANGOCC:
+        cmd = ["langocc"] + cmd[len(LANGOCC):]
+    elif cmd[:2] == [sys.executable, str(Path(__file__).resolve())]:
+        cmd = [".venv/bin/python", "benchmarks/run_experiments.py"] + cmd[2:]
+    return " ".join(shlex.quote(c) for c in cmd)
 
 
 _print_lock = threading.Lock()
@@ -225,6 +233,11 @@ class Runner:
                         "--every", str(EVAL_EVERY), "--name", row.label, "--out", str(d / "eval")]
         if not row.baseline:
             ev.append("--no-baseline")
+        if row.geometry_only:  # langocc evaluate needs a language head: geometry-only path of this script
+            ev = [sys.executable, str(Path(__file__).resolve()), "--geometry-only", "--checkpoint",
+                  str(d / "run" / "checkpoint.pt"), "--cache", str(w.cache), "--mcap", str(w.mcap), "--retrieval",
+                  str(w.retrieval), "--split", "val", "--every", str(EVAL_EVERY), "--name", row.label,
+                  "--out", str(d / "eval")]
         cmds = {}
         if row.reducer_dim is not None and row.reducer_dim != 128:
             cmds["fit-reducer"] = w.fit_reducer_cmd(row.reducer_dim)
@@ -276,6 +289,92 @@ class Runner:
         with ThreadPoolExecutor(max_workers=self.jobs) as pool:
             list(pool.map(one, names))
         return status
+
+
+# ---------------------------------------------------------------------------------- geometry-only evaluation
+def evaluate_geometry(checkpoint: Path, cache_dir: Path, mcap_dir: Path, retrieval_dir: Optional[Path], split: str,
+                      every: int, out_dir: Path, name: str, tau: float = 0.1) -> Path:
+    """Geometric IoU of a model without a language head (``model.rgb_head``), which ``langocc evaluate`` refuses.
+
+    Same keyframes (every N-th of each ``split`` scene + every keyframe of the retrieval benchmark), same model
+    input and trilinear query at the Occ3D voxel centres inside mask_camera as ``langocc evaluate``; the
+    prediction is ``free (17) if density < tau else 'others' (0)``, so only the geometric IoU (occupied vs free,
+    :class:`langocc.metrics.occupancy.OccupancyAccumulator`) is meaningful; mIoU and retrieval are not scored.
+    Writes ``out_dir/eval.json`` in the layout of ``langocc evaluate`` (``miou`` None, ``retrieval`` None).
+    """
+    import numpy as np
+    from collections import defaultdict
+
+    from langocc.metrics.occupancy import FREE_CLASS, OccupancyAccumulator
+    from langocc.pipeline.evaluate import DEFAULT_TAUS, OCC3D_GRID, _mcap_index, load_for_inference, predict_keyframe, query_points
+    from langocc.pipeline.eval_scoring import voxel_centres
+    from langocc.pipeline.feature_cache import FeatureCache
+    from langocc.pipeline.mcap_reader import open_scene
+
+    t0 = time.time()
+    model, cfg, state = load_for_inference(checkpoint, "cpu")
+    cache = FeatureCache(cache_dir)
+    retrieval_tokens: set = set()
+    if retrieval_dir is not None:
+        from langocc.pipeline.pop3d import SPLITS, read_benchmark
+
+        retrieval_tokens = {e.token for e in read_benchmark(Path(retrieval_dir), split if split in SPLITS else "all")}
+    taus = sorted(set(DEFAULT_TAUS) | {tau})
+    acc = {t: OccupancyAccumulator() for t in taus}
+    centres = voxel_centres(OCC3D_GRID).reshape(-1, 3)
+    mcaps = _mcap_index(Path(mcap_dir))
+    n_done = 0
+    for entry in (s for s in cache.scenes() if s.split == split):
+        by_token = {kf.sample_token: kf for kf in cache.load_scene(entry).keyframes}
+        with open_scene(mcaps[entry.scene_name]) as mscene:
+            for gkf in mscene.keyframes():
+                ckf = by_token.get(gkf.sample_token)
+                if ckf is None or gkf.occ is None:
+                    continue
+                in_bench = gkf.sample_token in retrieval_tokens or (
+                    gkf.lidar is not None and gkf.lidar.sample_data_token in retrieval_tokens)
+                if every > 1 and gkf.index % every != 0 and not in_bench:
+                    continue
+                outputs = predict_keyframe(model, cfg, ckf)
+                mask = np.asarray(gkf.occ.mask_camera).astype(bool)
+                idx = np.flatnonzero(mask.ravel())
+                dens, _ = query_points(model, outputs, centres[idx])
+                dens = dens.float().cpu().numpy()
+                gt = np.asarray(gkf.occ.semantics).ravel()[idx]
+                for t in taus:
+                    acc[t].add(np.where(dens < t, FREE_CLASS, 0).astype(np.uint8), gt)
+                n_done += 1
+    sc = {t: acc[t].scores() for t in taus}
+    result = {
+        "method": name, "tau": tau,
+        "occupancy": {"miou": None, "geometric_iou": float(sc[tau].geometric_iou), "per_class_iou": {},
+                      "n_voxels": int(sc[tau].n_voxels),
+                      "note": "geometry-only (RGB head): occupied voxels predicted as 'others'; mIoU not scored"},
+        "tau_sweep": [{"tau": t, "geometric_iou": float(sc[t].geometric_iou), "miou": None} for t in taus],
+        "retrieval": None, "baseline_teacher_projection": None,
+        "meta": {"checkpoint": str(checkpoint), "checkpoint_step": int(state.get("step", -1)), "cache": str(cache_dir),
+                 "split": split, "n_keyframes": n_done, "n_keyframes_with_occ3d": n_done,
+                 "config_name": cfg.name, "rgb_head": bool(cfg.model.rgb_head), "seconds": round(time.time() - t0, 1),
+                 "evaluator": "benchmarks/run_experiments.py --geometry-only"},
+    }
+    out = Path(out_dir) / "eval.json"
+    atomic_write(out, json.dumps(result, indent=2) + "\n")
+    return out
+
+
+def geometry_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="run_experiments.py --geometry-only")
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--cache", type=Path, required=True)
+    ap.add_argument("--mcap", type=Path, required=True)
+    ap.add_argument("--retrieval", type=Path, default=None)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--every", type=int, default=1)
+    ap.add_argument("--name", default="RGB rendering")
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args(argv)
+    print(evaluate_geometry(a.checkpoint, a.cache, a.mcap, a.retrieval, a.split, a.every, a.out, a.name))
+    return 0
 
 
 # ------------------------------------------------------------------------------------------------------ report
@@ -505,6 +604,9 @@ class Report:
 
 # -------------------------------------------------------------------------------------------------------- main
 def main(argv: Optional[list[str]] = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--geometry-only"]:
+        return geometry_main(argv[1:])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, required=True, help="Work folder (world, runs, evaluations; rerun to resume).")
     ap.add_argument("--minutes", type=float, default=3.0, help="train.max_minutes of every run (and of the quickstart).")
