@@ -22,7 +22,11 @@ above 64 KiB is its own mmap, returned to the OS on free); the peak resident set
 ``/proc/self/clear_refs`` right before the step and read after it, minus the resident set before the step. So the
 number is the extra memory the step needs on top of the volumes (activations, saved tensors, gradients).
 
-Usage: python benchmarks/bench_render.py [--config cpu] [--volume scene] [--repeats 3] [--threads 2] [--json out.json]
+On CUDA (``--device cuda``, not measured in the session that wrote this) the peak is
+``torch.cuda.max_memory_allocated`` during the step minus the memory allocated before it, and rays/s are printed.
+
+Usage: python benchmarks/bench_render.py [--config cpu] [--volume scene] [--rays N] [--repeats 3] [--threads 2]
+                                         [--device cpu] [--json out.json]
 """
 from __future__ import annotations
 
@@ -156,9 +160,14 @@ def _leaf_and_step(which, data, cfg):
     return step, clear, density, leaf
 
 
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
 def child(args):
     torch.set_num_threads(args.threads)
-    data = torch.load(args.data, weights_only=False)
+    data = {k: v.to(args.device) for k, v in torch.load(args.data, weights_only=False).items()}
     cfg = load_config(args.config)
     if args.child == "time":  # both renderers in one process, steps interleaved: load changes hit both alike
         runs = {w: _leaf_and_step(w, data, cfg) for w in ("reference", "fast")}
@@ -168,8 +177,10 @@ def child(args):
             clear()
         for _ in range(args.repeats):
             for w, (step, clear, _, _) in runs.items():
+                _sync(args.device)
                 t0 = time.perf_counter()
                 step()
+                _sync(args.device)
                 times[w].append(time.perf_counter() - t0)
                 clear()
         print("RESULT " + json.dumps({w: {"step_s": statistics.median(t), "times": t} for w, t in times.items()}))
@@ -183,14 +194,23 @@ def child(args):
 
     step()  # warm-up
     clear()
-    base = status()["VmRSS"]
-    with open("/proc/self/clear_refs", "w") as fh:
-        fh.write("5")
-    res, loss = step()
-    peak = status()["VmHWM"] - base
+    if args.device.startswith("cuda"):  # CUDA: the caching allocator's own peak counter
+        _sync(args.device)
+        base = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        res, loss = step()
+        _sync(args.device)
+        peak = torch.cuda.max_memory_allocated() - base
+    else:
+        base = status()["VmRSS"]
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        res, loss = step()
+        peak = status()["VmHWM"] - base
     out = {"renderer": args.child, "peak_bytes": peak, "n_feature_samples": res.n_feature_samples, "loss": loss.item()}
     g_features = leaf.grad if args.child == "fast" else leaf.grad.permute(1, 2, 3, 0)
-    torch.save({"features": res.features.detach(), "g_density": density.grad, "g_features": g_features},
+    torch.save({"features": res.features.detach().cpu(), "g_density": density.grad.cpu(),
+                "g_features": g_features.cpu()},
                args.data + f".{args.child}.out")
     print("RESULT " + json.dumps(out))
 
@@ -204,6 +224,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--device", default="cpu", help="cpu | cuda (CUDA: peak = torch.cuda.max_memory_allocated)")
     ap.add_argument("--child", choices=["fast", "reference", "time"], help=argparse.SUPPRESS)
     ap.add_argument("--data", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -225,7 +246,7 @@ def main():
         env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", OMP_NUM_THREADS=str(args.threads))
         for which in ("reference", "fast", "time"):
             cmd = [sys.executable, __file__, "--child", which, "--data", data, "--config", args.config,
-                   "--repeats", str(args.repeats), "--threads", str(args.threads)]
+                   "--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
             proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
             line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
             if proc.returncode != 0 or not line:
@@ -243,11 +264,13 @@ def main():
     work_ratio = (fast["peak_bytes"] - grad_bytes) / (ref["peak_bytes"] - grad_bytes)
     X, Y, Z = cfg.grid.shape
     print(f"config={args.config} grid={X}x{Y}x{Z} L={L} rays={n_rays} samples/ray={cfg.render.n_samples} "
-          f"volume={args.volume} threads={args.threads} torch={torch.__version__}")
+          f"volume={args.volume} device={args.device} threads={args.threads} torch={torch.__version__}")
     print(f"{'renderer':<10} {'step [s]':>9} {'peak extra [MiB]':>17} {'w/o feature grad':>17} {'feature lookups':>16}")
     for r in (ref, fast):
         print(f"{r['renderer']:<10} {r['step_s']:>9.3f} {r['peak_bytes'] / 2**20:>17.1f} "
               f"{(r['peak_bytes'] - grad_bytes) / 2**20:>17.1f} {r['n_feature_samples']:>16d}")
+    if args.device.startswith("cuda"):
+        print(f"rays/s: reference {n_rays / ref['step_s']:.0f}, fast {n_rays / fast['step_s']:.0f} ({torch.cuda.get_device_name()})")
     print(f"speed-up (reference / fast step time): {speedup:.2f}x")
     print(f"peak memory ratio (fast / reference):  {mem_ratio:.3f}   (the step's whole extra memory)")
     print(f"working memory ratio (fast / reference, without the {grad_bytes / 2**20:.0f} MiB L x X x Y x Z feature "
