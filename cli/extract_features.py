@@ -28,7 +28,7 @@ def parse_hw(value: str | None, what: str) -> tuple[int, int] | None:
 @click.option("--checkpoint", default=None, help="maskclip: local CLIP weights (e.g. ViT-B-16.pt) or open_clip tag.")
 @click.option("--random-weights", is_flag=True, help="maskclip without weights (tests/benchmarks only).")
 @click.option("--teacher-size", default=None, help="Teacher input HxW (maskclip default 416x736; oracle: original).")
-@click.option("--stride", type=int, default=None, help="oracle: input pixels per map cell (default 32).")
+@click.option("--stride", type=int, default=None, help="oracle: input pixels per map cell (default: image width // 50).")
 @click.option("--confusion-rate", type=float, default=None, help="oracle: rate of confusions between close classes.")
 @click.option("--teacher-option", "teacher_option", multiple=True, metavar="KEY=VALUE",
               help="Any other teacher config option (YAML value), repeatable.")

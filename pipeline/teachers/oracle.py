@@ -61,9 +61,10 @@ CONFUSABLE: dict[str, tuple[str, ...]] = {
 class OracleConfig:
     """Degradation knobs of the oracle teacher (see the module docstring for what each does)."""
 
-    stride: int = 32
-    """Input pixels per map cell (the native map is (H // stride, W // stride)); 32 on a 1600 x 900 image gives a
-    28 x 50 map, the size of a ViT-B/16 MaskCLIP map at 448 x 800."""
+    stride: Optional[int] = None
+    """Input pixels per map cell (the native map is (H // stride, W // stride)). None: ``W // 50`` (at least 1), so
+    the map is ~50 cells wide at any world scale, like a ViT-B/16 MaskCLIP map at 448 x 800 (32 at 1600 x 900:
+    28 x 50)."""
     input_size: Optional[tuple[int, int]] = None
     """(H, W) the instance image is resized to (nearest) before pooling; None = original size."""
     bleed_sigma: float = 0.7
@@ -114,7 +115,7 @@ class OracleTeacher(Teacher):
 
     def __init__(self, config: Optional[OracleConfig] = None, device: str = "cpu"):
         self.config = config or OracleConfig()
-        if self.config.stride < 1:
+        if self.config.stride is not None and self.config.stride < 1:
             raise ValueError("oracle stride must be >= 1")
         from sentence_transformers import SentenceTransformer
         from transformers.utils import logging as hf_logging
@@ -141,7 +142,7 @@ class OracleTeacher(Teacher):
     @property
     def version(self) -> str:
         c = self.config
-        return (f"{self.IMPL_VERSION}:s{c.stride}:b{c.bleed_sigma}:n{c.noise_std}:v{c.view_bias}"
+        return (f"{self.IMPL_VERSION}:s{c.stride or 'auto'}:b{c.bleed_sigma}:n{c.noise_std}:v{c.view_bias}"
                 f":c{c.confusion_rate}:seed{c.seed}")
 
     @property
@@ -187,7 +188,7 @@ class OracleTeacher(Teacher):
     # -- images ---------------------------------------------------------------------------------------------------
     def map_size(self, image_hw: tuple[int, int]) -> tuple[int, int]:
         H, W = self.config.input_size or image_hw
-        s = self.config.stride
+        s = self.config.stride or max(1, W // 50)
         return max(1, H // s), max(1, W // s)
 
     def prepare(self, view: TeacherView) -> Any:
