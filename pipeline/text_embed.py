@@ -18,7 +18,13 @@ from langocc.pipeline.teachers import Teacher, build_teacher
 
 def teacher_for_cache(cache) -> Teacher:
     """The teacher of a :class:`~langocc.pipeline.feature_cache.FeatureCache` (DataError if the space changed)."""
-    teacher = build_teacher(**dict(cache.meta.teacher_config))
+    config = dict(cache.meta.teacher_config)
+    if str(config.get("device", "cpu")).startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():  # a cache extracted on a GPU machine, queried on a CPU one
+            config["device"] = "cpu"
+    teacher = build_teacher(**config)
     if teacher.teacher_id != cache.meta.teacher_id:
         raise DataError(f"{cache.cache_dir}: written by teacher {cache.meta.teacher_id}, but its config now builds "
                         f"{teacher.teacher_id} (other weights?); embed with the original checkpoint")
