@@ -28,6 +28,7 @@ train:
   min_lr: 1.0e-5
   grad_clip: 5.0
   ema: false
+  density_init: 0.03
   checkpoint_every: 100
   log_every: 10
   num_threads: 2
