@@ -19,7 +19,7 @@ import os
 import queue
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
@@ -29,10 +29,10 @@ import numpy as np
 from langocc.errors import ConfigError, DataError
 from langocc.geometry import scale_intrinsics
 from langocc.pipeline.feature_cache.encoding import quantize_int8
-from langocc.pipeline.feature_cache.io import remove_stale_tmp, sha256_file, tmp_name, write_json_atomic
+from langocc.pipeline.feature_cache.io import sha256_file, write_json_atomic
 from langocc.pipeline.feature_cache.rays import lidar_rays
 from langocc.pipeline.feature_cache.schema import (
-    CACHE_CONFIG, MANIFEST, PROGRESS_DIR, SCHEMA_VERSION, SHARD_DIR, TEXT_FILE,
+    CACHE_CONFIG, PROGRESS_DIR, SCHEMA_VERSION, SHARD_DIR, TEXT_FILE,
 )
 from langocc.pipeline.feature_cache.writer import (
     ShardWriter, shard_path, sidecar_path, write_manifest, write_text_table,

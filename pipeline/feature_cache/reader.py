@@ -14,7 +14,7 @@ import pyarrow as pa
 from langocc.errors import DataError, SchemaMismatchError
 from langocc.pipeline.feature_cache.encoding import dequantize_int8, sample_int8_map
 from langocc.pipeline.feature_cache.schema import (
-    MANIFEST, SCHEMA_NAME, SCHEMA_VERSION, SHARD_DIR, check_shard_schema,
+    MANIFEST, SCHEMA_NAME, SCHEMA_VERSION, check_shard_schema,
 )
 from langocc.pipeline.feature_cache.io import sha256_file
 

@@ -15,7 +15,7 @@ import pyarrow as pa
 
 from langocc.pipeline.feature_cache.io import sha256_file, tmp_name, write_json_atomic
 from langocc.pipeline.feature_cache.schema import (
-    FEATURE_ENCODING, IPC_OPTIONS, MANIFEST, PROGRESS_DIR, SCHEMA_NAME, SCHEMA_VERSION, SHARD_DIR, TEXT_FILE, row_schema,
+    FEATURE_ENCODING, IPC_OPTIONS, MANIFEST, PROGRESS_DIR, SCHEMA_NAME, SCHEMA_VERSION, SHARD_DIR, row_schema,
     shard_metadata, text_schema,
 )
 
