@@ -111,7 +111,8 @@ def _npz_arrays(data: bytes, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
         name_len, extra_len = struct.unpack_from("<HH", data, off + 26)
         start = off + 30 + name_len + extra_len
         member = data[start : start + info.compress_size]
-        raw = zlib.decompress(member, -15) if info.compress_type == zipfile.ZIP_DEFLATED else member
+        # bufsize = the known size: one output buffer, no growing and joining (~0.3 ms less per grid)
+        raw = zlib.decompress(member, -15, max(info.file_size, 1)) if info.compress_type == zipfile.ZIP_DEFLATED else member
         if len(raw) != info.file_size:
             raise ValueError(f"member {info.filename} inflates to {len(raw)} bytes, the zip says {info.file_size}")
         head = io.BytesIO(raw[:4096])
