@@ -110,15 +110,17 @@ class LangOccNet(nn.Module):
         density = self.density_head(hidden)  # (B, X, Y, Z)
         features = self.feature_head(hidden).permute(0, 4, 1, 2, 3)  # (B, L, X, Y, Z) view of channels-last
         out = VoxelOutputs(density=density, features=features)
-        self._last = out
+        # kept for query() only at inference: in training it would hold the volumes (and their graph) of the
+        # previous step alive during the next forward
+        self._last = None if torch.is_grad_enabled() else out
         return out
 
     def query(self, points: torch.Tensor, outputs: Optional[VoxelOutputs] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Trilinear (density [B, P], features [B, P, L]) at points [B, P, 3] in ego(t0), from ``outputs`` or the
-        last :meth:`forward`'s outputs (see :func:`query_volume`)."""
+        outputs of the last :meth:`forward` run without gradients (see :func:`query_volume`)."""
         outputs = outputs if outputs is not None else self._last
         if outputs is None:
-            raise ValueError("query() needs outputs: call forward() first or pass outputs=")
+            raise ValueError("query() needs outputs: pass outputs=, or call forward() under torch.no_grad() first")
         return query_volume(outputs, points, self.grid)
 
     def features_to_rgb(self, rendered_sh: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:

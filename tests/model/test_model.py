@@ -107,6 +107,11 @@ def test_query_trilinear_at_voxel_centres_and_zero_density_outside():
     assert torch.all(d_out == 0) and f_out.shape == (1, 2, 5)
     with pytest.raises(ValueError):
         net.query(torch.zeros(1, 3, 3))  # no forward yet
+    K, T = _cams(1, 1, 64, 176)
+    with torch.no_grad():
+        last = net.eval()(torch.rand(1, 1, 3, 64, 176), K, T)
+    d_last, _ = net.query(centres)  # the outputs of the last inference forward
+    assert torch.allclose(d_last[0, 0], last.density[0, 0, 0, 0])
 
 
 def test_encoder_is_pluggable():
