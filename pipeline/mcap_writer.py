@@ -133,26 +133,46 @@ def pack_lidar(pcd_bin: bytes, labels: Optional[dict[str, np.ndarray]] = None) -
     return PackedPoints(memoryview(rec.view(np.uint8)), point_stride, fields)
 
 
-def occupancy_payload(arrays: dict[str, np.ndarray]) -> memoryview:
+class _Scratch(threading.local):
+    """Per-thread buffers of :func:`occupancy_payload` (reused: fresh 2 MB buffers per grid cost page faults)."""
+
+    buffers: Optional[dict] = None
+
+
+_SCRATCH = _Scratch()
+
+
+def occupancy_payload(arrays: dict[str, np.ndarray], reuse: bool = False) -> memoryview:
     """VoxelGrid data of Occ3D arrays ([x, y, z] uint8 each): cells of interleaved fields in [z, y, x] order.
 
     ``data[((z * Y + y) * X + x) * cell_stride + offset(field)] = arrays[field][x, y, z]`` (Foxglove's order:
     depth slices of rows of cells). Built as: per field, the (X, Y * Z) matrix transposed to [y, z, x] (cv2, SIMD),
     the fields interleaved (cv2.merge), then the y and z axes swapped (rows of X cells stay contiguous): ~3x
-    faster than numpy's strided [x, y, z] -> [z, y, x] copy.
+    faster than numpy's strided [x, y, z] -> [z, y, x] copy. ``reuse``: build in this thread's scratch buffers
+    (the result is overwritten by the thread's next call; for callers that consume it at once).
     """
     spec = layout()["topics"]["occupancy"]
     X, Y, Z = spec["grid_shape"]
     names = [f["name"] for f in sorted(spec["fields"], key=lambda f: f["offset"])]
     assert [f["offset"] for f in sorted(spec["fields"], key=lambda f: f["offset"])] == list(range(len(names))) == list(range(spec["cell_stride"])), "dense cells"
-    yzx = []
-    for name in names:
+    F = len(names)
+    buf = _SCRATCH.buffers if reuse else None
+    if buf is None or buf["shape"] != (X, Y, Z, F):
+        buf = {"shape": (X, Y, Z, F), "yzx": [np.empty((Y * Z, X), np.uint8) for _ in names],
+               "cells": np.empty((Y * Z, X, F), np.uint8), "zyxf": np.empty((Z, Y, X, F), np.uint8)}
+        if reuse:
+            _SCRATCH.buffers = buf
+    for name, dst in zip(names, buf["yzx"]):
         a = arrays[name]
         assert a.shape == (X, Y, Z), f"{name} has shape {a.shape}, expected {(X, Y, Z)}"
-        yzx.append(cv2.transpose(np.ascontiguousarray(a, dtype=np.uint8).reshape(X, Y * Z)))  # (Y * Z, X)
-    cells = cv2.merge(yzx) if len(yzx) > 1 else yzx[0]
-    zyxf = np.ascontiguousarray(cells.reshape(Y, Z, X, len(names)).transpose(1, 0, 2, 3))
-    return memoryview(zyxf.reshape(-1))
+        cv2.transpose(np.ascontiguousarray(a, dtype=np.uint8).reshape(X, Y * Z), dst=dst)  # (Y * Z, X)
+    if F > 1:
+        cv2.merge(buf["yzx"], dst=buf["cells"])
+        cells = buf["cells"]
+    else:
+        cells = buf["yzx"][0]
+    np.copyto(buf["zyxf"], cells.reshape(Y, Z, X, F).transpose(1, 0, 2, 3))
+    return memoryview(buf["zyxf"].reshape(-1))
 
 
 # ---------------------------------------------------------------------------- protobuf wire format
@@ -614,7 +634,7 @@ class SceneMcapWriter:
         """
         topic = self.topics["occupancy"]["topic"]
         assert topic in self._channel_ids, "register('occupancy') first"
-        pieces = self._voxel_grid_pieces(t_us, occupancy_payload(arrays))
+        pieces = self._voxel_grid_pieces(t_us, occupancy_payload(arrays, reuse=True))  # compressed before returning
         return single_message_chunk(self._channel_ids[topic], int(t_us) * 1000, pieces, self._compression["packed"])
 
     def write_chunk(self, built: BuiltChunk) -> None:

@@ -58,6 +58,10 @@ def test_occupancy_payload_cell_order():
     for x, y, z in [(0, 0, 0), (199, 0, 3), (5, 177, 15), (123, 45, 7)]:
         for f, k in enumerate(("semantics", "mask_lidar", "mask_camera")):
             assert data[((z * Y + y) * X + x) * 3 + f] == arrays[k][x, y, z]
+    other = {k: rng.integers(0, 18, (200, 200, 16), dtype=np.uint8) for k in arrays}
+    stacked = [np.stack([a[k] for k in ("semantics", "mask_lidar", "mask_camera")], -1).transpose(2, 1, 0, 3).tobytes() for a in (arrays, other)]
+    assert bytes(mw.occupancy_payload(arrays, reuse=True)) == stacked[0] == data.tobytes()
+    assert bytes(mw.occupancy_payload(other, reuse=True)) == stacked[1]  # the thread's scratch buffers, reused
 
 
 def test_file_is_valid_mcap_and_deterministic():
