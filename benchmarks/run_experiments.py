@@ -40,6 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 LANGOCC = [str(Path(sys.executable).with_name("langocc"))] if Path(sys.executable).with_name("langocc").exists() \
     else [sys.executable, "-m", "langocc.cli.main"]
 PRESET = REPO / "langocc" / "configs" / "cpu.yaml"
+LONG_MINUTES = 30.0  # the supplementary Full run: how far the default setting gets with 10x the row budget
 EVAL_EVERY = 2  # as the quickstart: every 2nd val keyframe plus every keyframe of the retrieval benchmark
 
 
@@ -53,6 +54,8 @@ class Row:
     reducer_dim: Optional[int] = None
     baseline: bool = False
     """Also score the teacher-projection (MaskCLIP row) baseline in this row's evaluation."""
+    minutes: Optional[float] = None
+    """This row's own training budget (None = --minutes); only the supplementary long run has one."""
     geometry_only: bool = False
     """No language head (RGB rendering): scored by :func:`evaluate_geometry` (geometric IoU only)."""
 
@@ -72,6 +75,7 @@ def make_rows(default_horizon: int) -> dict[str, Row]:
         rows.append(Row(f"reduced{d}", f"LangOcc (Reduced, L'={d})", reducer_dim=d))
     rows.append(Row("rgb", "RGB rendering (SH colour head, rgb_mse)", ["model.rgb_head=true", "loss.name=rgb_mse"],
                     geometry_only=True))
+    rows.append(Row("full_long", "LangOcc (Full), 30 min", baseline=True, minutes=LONG_MINUTES))
     return {r.name: r for r in rows}
 
 
@@ -223,7 +227,7 @@ class Runner:
         train = LANGOCC + ["train", "--cache", str(w.cache), "--config", str(self.preset), "--out", str(d / "run")]
         if row.reducer_dim is not None:
             train += ["--reducer", str(w.reducer(row.reducer_dim))]
-        sets = list(row.sets) + [f"train.max_minutes={w.minutes}"]
+        sets = list(row.sets) + [f"train.max_minutes={row.minutes or w.minutes}"]
         if self.jobs > 1:
             sets.append("train.num_threads=1")
         for s in sets:
@@ -258,7 +262,7 @@ class Runner:
         if self.jobs > 1:
             env["OMP_NUM_THREADS"] = "1"
         rec = {"row": row.name, "label": row.label, "commands": {k: fmt_cmd(v) for k, v in cmds.items()},
-               "minutes": self.world.minutes, "jobs": self.jobs, "started": now(), "loadavg_start": loadavg()}
+               "minutes": row.minutes or self.world.minutes, "jobs": self.jobs, "started": now(), "loadavg_start": loadavg()}
         if "fit-reducer" in cmds:
             with self._reducer_lock:
                 if not self.world.reducer(row.reducer_dim).is_file():
@@ -266,7 +270,7 @@ class Runner:
         if not (d / "run" / "checkpoint.pt").is_file():
             if (d / "run").exists():
                 shutil.rmtree(d / "run")  # interrupted: start again so the row gets exactly its budget
-            say(f"{row.name}: train ({self.world.minutes} min)")
+            say(f"{row.name}: train ({row.minutes or self.world.minutes} min)")
             rec["train_s"] = round(run_logged(cmds["train"], d / "train.log", env), 1)
         rec["loadavg_after_train"] = loadavg()
         say(f"{row.name}: evaluate")
@@ -410,6 +414,23 @@ def best_tau(ev: dict) -> tuple[Optional[float], Optional[float]]:
     return b.get("geometric_iou"), b.get("tau")
 
 
+def all_occupied_iou(ev: dict) -> Optional[float]:
+    """Geometric IoU of predicting every scored voxel occupied: GT-occupied / scored voxels (from the confusion)."""
+    conf = (ev.get("occupancy") or {}).get("confusion")
+    if not conf:
+        return None
+    total = sum(sum(r) for r in conf)
+    return sum(sum(r) for r in conf[:17]) / total if total else None
+
+
+def chance_map(ev: dict, visible: bool) -> Optional[float]:
+    """Expected AP of a random scorer = mean over queries of the positive rate (in-grid, or visible in-grid)."""
+    qs = (ev.get("retrieval") or {}).get("per_query") or []
+    kp, kn = ("n_positive_visible", "n_visible") if visible else ("n_positive_in_grid", "n_in_grid")
+    rates = [q[kp] / q[kn] for q in qs if q.get(kn)]
+    return sum(rates) / len(rates) if rates else None
+
+
 class Report:
     def __init__(self, work: Path, rows: dict[str, Row], default_horizon: int, runner: Runner):
         self.work, self.rows, self.h0, self.runner = work, rows, default_horizon, runner
@@ -431,6 +452,10 @@ class Report:
             return best_tau(e)[0]
         if key in ("map", "map_visible"):
             return (e.get("retrieval") or {}).get(key)
+        if key == "all_occupied_iou":
+            return all_occupied_iou(e)
+        if key in ("chance_map", "chance_map_visible"):
+            return chance_map(e, key.endswith("visible"))
         if key.startswith("base_"):
             return (e.get("baseline_teacher_projection") or {}).get(key[5:])
         raise KeyError(key)
@@ -457,13 +482,12 @@ class Report:
 
     def markdown(self) -> str:
         preset = json.loads((self.work / "preset.json").read_text())
-        minutes = {json.loads(p.read_text()).get("minutes") for p in (self.work / "rows").glob("*/row.json")}
         L = []
         L.append(f"Generated by `benchmarks/run_experiments.py --work {self.work}` at {now()} from the rows' eval.json "
                  f"files. Every row: `--config` = the cpu preset `{preset['preset']}` at commit `{preset['commit'][:10]}` "
                  f"(copied to `{self.work / 'cpu_preset.yaml'}`; working tree equal to that commit: "
                  f"{preset['working_tree_equals_commit']}), training budget `train.max_minutes` = "
-                 f"{', '.join(str(m) for m in sorted(x for x in minutes if x is not None)) or '-'} min wall clock, "
+                 f"{self.runner.world.minutes:g} min wall clock (the supplementary `full_long`: {LONG_MINUTES:g}), "
                  f"evaluation on the val split (every {EVAL_EVERY}nd keyframe + all retrieval keyframes). "
                  f"Values in %.\n")
         # quickstart
@@ -486,6 +510,9 @@ class Report:
         L.append("### Open-vocabulary retrieval (paper Table 1)\n")
         body = [["Teacher projected onto LiDAR (MaskCLIP row)", "L", pct(self.metric("full", "base_map"), 1),
                  pct(self.metric("full", "base_map_visible"), 1), "-", "`full` (baseline of its evaluation)"]]
+        body.append(["Chance (random scores = mean positive rate of the queries)", "-",
+                     pct(self.metric("full", "chance_map"), 1), pct(self.metric("full", "chance_map_visible"), 1), "-",
+                     "`full` (from its per-query counts)"])
         for n in ("full", "reduced128"):
             body.append([self.rows[n].label, "C", pct(self.metric(n, "map"), 1), pct(self.metric(n, "map_visible"), 1),
                          self.steps(n), f"`{n}`"])
@@ -501,6 +528,8 @@ class Report:
             bi, bt = best_tau(self.ev(n)) if self.ev(n) else (None, None)
             body.append([self.rows[n].label, "C", pct(self.metric(n, "iou")), pct(self.metric(n, "miou")),
                          f"{pct(bi)} (tau={bt})", self.steps(n), f"`{n}`"])
+        body.append(["All voxels occupied (trivial reference)", "-", pct(self.metric("full", "all_occupied_iou")), "-", "-",
+                     "-", "`full` (from its confusion matrix)"])
         L.append(self.table(["Method", "Mode", "IoU (tau=0.1)", "mIoU", "best IoU of the tau sweep", "steps", "run"], body))
         L.append("\nPer class (% IoU, tau = 0.1, mask_camera; '-' = class absent from the val GT and never predicted):\n")
         classes = None
@@ -518,6 +547,9 @@ class Report:
         L.append("")
         # ablations
         m3 = [("IoU", "iou"), ("mIoU", "miou"), ("mAP (v)", "map_visible")]
+        L.append(f"In every ablation table: IoU of 'all voxels occupied' = {pct(self.metric('full', 'all_occupied_iou'))}, "
+                 f"chance mAP (v) = {pct(self.metric('full', 'chance_map_visible'))} (same val keyframes and queries "
+                 "for every run).\n")
         L.append("### Ablation: loss (paper Table 3)\n")
         L.append(self.transposed("Loss", [("MSE", "loss_mse"), ("CosSim", "loss_cosine"), ("Cos-guided MSE", "full")],
                                  m3 + [("best IoU of the tau sweep", "best_iou")]))
@@ -532,18 +564,33 @@ class Report:
         L.append("\n### Geometry supervision: RGB rendering vs feature rendering (paper Sec. 4.5)\n")
         L.append(self.transposed("Supervision", [("RGB (SH head, rgb_mse)", "rgb"), ("features (cos-guided MSE)", "full")],
                                  [("IoU", "iou"), ("best IoU of the tau sweep", "best_iou")]))
+        # supplementary long run
+        L.append(f"\n### Supplementary: the default setting (Full) with {LONG_MINUTES:g} instead of "
+                 f"{self.runner.world.minutes:g} minutes\n")
+        L.append(self.transposed("Budget", [(f"{self.runner.world.minutes:g} min", "full"),
+                                            (f"{LONG_MINUTES:g} min", "full_long")],
+                                 [("IoU", "iou"), ("best IoU of the tau sweep", "best_iou"), ("mIoU", "miou"),
+                                  ("mAP", "map"), ("mAP (v)", "map_visible"),
+                                  ("teacher projection mAP (v)", "base_map_visible")]))
         # targets
         L.append("\n### Targets (held-out val scenes)\n")
         iou = self.metric("full", "iou")
         ours_v, base_v = self.metric("full", "map_visible"), self.metric("full", "base_map_visible")
+        long_iou, long_v = self.metric("full_long", "iou"), self.metric("full_long", "map_visible")
         red_v = self.metric("reduced128", "map_visible")
         L.append(f"- geometric IoU >= 50 (Full, tau = 0.1): {pct(iou)} -> "
                  f"{'met' if iou is not None and iou >= 0.5 else 'NOT met'}; "
                  f"best over the tau sweep: {pct(self.metric('full', 'best_iou'))}; "
-                 f"Reduced: {pct(self.metric('reduced128', 'iou'))}.")
+                 f"Reduced: {pct(self.metric('reduced128', 'iou'))}; all voxels occupied: "
+                 f"{pct(self.metric('full', 'all_occupied_iou'))}.")
         L.append(f"- ours > teacher projection on mAP (v): Full {pct(ours_v, 1)}, Reduced {pct(red_v, 1)} vs "
                  f"teacher {pct(base_v, 1)} -> "
-                 f"{'met' if None not in (ours_v, base_v) and ours_v > base_v else 'NOT met'}.\n")
+                 f"{'met' if None not in (ours_v, base_v) and ours_v > base_v else 'NOT met'} "
+                 f"(chance: {pct(self.metric('full', 'chance_map_visible'), 1)}).")
+        L.append(f"- with {LONG_MINUTES:g} minutes (`full_long`): IoU {pct(long_iou)} -> "
+                 f"{'met' if long_iou is not None and long_iou >= 0.5 else 'NOT met'}; mAP (v) {pct(long_v, 1)} vs teacher "
+                 f"{pct(self.metric('full_long', 'base_map_visible'), 1)} -> "
+                 f"{'met' if None not in (long_v, base_v) and long_v > base_v else 'NOT met'}.\n")
         # budgets + commands
         L.append("### Runs: budget, steps, times, commands\n")
         body = []
@@ -586,6 +633,11 @@ class Report:
                     vals = [v if r != "rgb" else None for v, (_, r) in zip(vals, cols)]
                 y = [100.0 * v if v is not None else np.nan for v in vals]
                 ax.bar(x + (i - (len(metrics) - 1) / 2) * wbar, y, wbar, label=mname)
+            ref_iou, ref_map = self.metric("full", "all_occupied_iou"), self.metric("full", "chance_map_visible")
+            if ref_iou is not None:
+                ax.axhline(100.0 * ref_iou, color="C0", ls="--", lw=0.8, label="IoU of 'all occupied'")
+            if ref_map is not None:
+                ax.axhline(100.0 * ref_map, color="C3", ls=":", lw=0.8, label="chance mAP (v)")
             ax.set_xticks(x, [c for c, _ in cols])
             ax.set_title(f"ablation: {title}")
             ax.set_ylabel("%")
