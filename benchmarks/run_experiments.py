@@ -76,6 +76,7 @@ def make_rows(default_horizon: int) -> dict[str, Row]:
     rows.append(Row("rgb", "RGB rendering (SH colour head, rgb_mse)", ["model.rgb_head=true", "loss.name=rgb_mse"],
                     geometry_only=True))
     rows.append(Row("full_long", "LangOcc (Full), 30 min", baseline=True, minutes=LONG_MINUTES))
+    rows.append(Row("reduced128_long", "LangOcc (Reduced, L'=128), 25 min", reducer_dim=128, minutes=25.0))
     return {r.name: r for r in rows}
 
 
@@ -487,7 +488,8 @@ class Report:
                  f"files. Every row: `--config` = the cpu preset `{preset['preset']}` at commit `{preset['commit'][:10]}` "
                  f"(copied to `{self.work / 'cpu_preset.yaml'}`; working tree equal to that commit: "
                  f"{preset['working_tree_equals_commit']}), training budget `train.max_minutes` = "
-                 f"{self.runner.world.minutes:g} min wall clock (the supplementary `full_long`: {LONG_MINUTES:g}), "
+                 f"{self.runner.world.minutes:g} min wall clock (the supplementary `full_long` / `reduced128_long`: "
+                 f"{LONG_MINUTES:g} / {self.rows['reduced128_long'].minutes:g}), "
                  f"evaluation on the val split (every {EVAL_EVERY}nd keyframe + all retrieval keyframes). "
                  f"Values in %.\n")
         # quickstart
@@ -565,10 +567,11 @@ class Report:
         L.append(self.transposed("Supervision", [("RGB (SH head, rgb_mse)", "rgb"), ("features (cos-guided MSE)", "full")],
                                  [("IoU", "iou"), ("best IoU of the tau sweep", "best_iou")]))
         # supplementary long run
-        L.append(f"\n### Supplementary: the default setting (Full) with {LONG_MINUTES:g} instead of "
-                 f"{self.runner.world.minutes:g} minutes\n")
-        L.append(self.transposed("Budget", [(f"{self.runner.world.minutes:g} min", "full"),
-                                            (f"{LONG_MINUTES:g} min", "full_long")],
+        L.append("\n### Supplementary: Full and Reduced with about 10x the row budget\n")
+        L.append(self.transposed("Run", [(f"Full, {self.runner.world.minutes:g} min", "full"),
+                                         (f"Full, {LONG_MINUTES:g} min", "full_long"),
+                                         (f"Reduced, {self.runner.world.minutes:g} min", "reduced128"),
+                                         (f"Reduced, {self.rows['reduced128_long'].minutes:g} min", "reduced128_long")],
                                  [("IoU", "iou"), ("best IoU of the tau sweep", "best_iou"), ("mIoU", "miou"),
                                   ("mAP", "map"), ("mAP (v)", "map_visible"),
                                   ("teacher projection mAP (v)", "base_map_visible")]))
