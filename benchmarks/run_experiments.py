@@ -267,6 +267,7 @@ class Runner:
         if "fit-reducer" in cmds:
             with self._reducer_lock:
                 if not self.world.reducer(row.reducer_dim).is_file():
+                    self.world.reducer(row.reducer_dim).parent.mkdir(parents=True, exist_ok=True)  # fit-reducer needs it
                     rec["fit_reducer_s"] = round(run_logged(cmds["fit-reducer"], d / "fit_reducer.log", env), 1)
         if not (d / "run" / "checkpoint.pt").is_file():
             if (d / "run").exists():
