@@ -1,6 +1,8 @@
 """Resume after an interrupted run, shard splitting, and every bad-input path: one-line errors, nothing half-written."""
 from __future__ import annotations
 
+import hashlib
+
 import json
 import shutil
 from pathlib import Path
@@ -24,8 +26,17 @@ def _cfg(mcap, out, **kw) -> ExtractConfig:
                          image_size=TINY_CACHE_IMAGE_SIZE, **kw)
 
 
-def _shard_bytes(cache_dir) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted((Path(cache_dir) / "shards").glob("*.arrow"))}
+def _shard_digests(cache_dir) -> dict[str, str]:
+    """sha256 of every shard (digests, not bytes: a failing comparison stays readable and fast)."""
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted((Path(cache_dir) / "shards").glob("*.arrow"))}
+
+
+def _reference_digests(mcap, tmp_path) -> dict[str, str]:
+    """Shards of one uninterrupted extraction made in this test's own process state (float results of the
+    teacher can depend on torch's thread count, which other tests in the session may have changed)."""
+    ref = tmp_path / "reference"
+    assert run_extraction(_cfg(mcap, ref)).manifest
+    return _shard_digests(ref)
 
 
 class _Crash(RuntimeError):
@@ -77,7 +88,7 @@ def test_interrupted_run_resumes_to_identical_shards(tiny_mcap_dir, tiny_cache_d
         FeatureCache(out)
     report = run_extraction(_cfg(tiny_mcap_dir, out), teacher=oracle_teacher)
     assert len(report.skipped) == 1 and len(report.written) == 1 and report.manifest
-    assert _shard_bytes(out) == _shard_bytes(tiny_cache_dir)
+    assert _shard_digests(out) == _reference_digests(tiny_mcap_dir, tmp_path)
     again = run_extraction(_cfg(tiny_mcap_dir, out), teacher=oracle_teacher)  # nothing left to do
     assert not again.written and len(again.skipped) == 2
     FeatureCache(out, verify=True)
@@ -89,7 +100,7 @@ def test_shards_split_across_workers(tiny_mcap_dir, tiny_cache_dir, oracle_teach
     second = run_extraction(_cfg(tiny_mcap_dir, out, num_shards=2, shard_index=1), teacher=oracle_teacher)
     assert sorted(first.written + second.written) == sorted(e.scene_name for e in FeatureCache(tiny_cache_dir).scenes())
     assert (first.manifest is None) != (second.manifest is None) or not first.written
-    assert second.manifest and _shard_bytes(out) == _shard_bytes(tiny_cache_dir)
+    assert second.manifest and _shard_digests(out) == _reference_digests(tiny_mcap_dir, tmp_path)
 
 
 def test_nan_features_write_nothing(tiny_mcap_dir, oracle_teacher, tmp_path):
