@@ -642,7 +642,7 @@ class Report:
                 ax.axhline(100.0 * ref_iou, color="C0", ls="--", lw=0.8, label="IoU of 'all occupied'")
             if ref_map is not None:
                 ax.axhline(100.0 * ref_map, color="C3", ls=":", lw=0.8, label="chance mAP (v)")
-            ax.set_xticks(x, [c for c, _ in cols])
+            ax.set_xticks(x, [f"{c}\n({self.steps(r)} steps)" for c, r in cols])
             ax.set_title(f"ablation: {title}")
             ax.set_ylabel("%")
             ax.grid(axis="y", alpha=0.3)
