@@ -162,6 +162,7 @@ class Reducer:
     def save(self, path: Union[str, Path]) -> Path:
         """Write ``path`` (torch: U + metadata) and ``path.json`` (metadata), atomically."""
         path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
         torch.save({"format": "langocc-reducer", "version": 1, "U": torch.from_numpy(np.ascontiguousarray(self.U)),
                     **self.to_json()}, tmp)

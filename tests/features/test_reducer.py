@@ -110,3 +110,10 @@ def test_tampered_reducer_is_refused(fitted, tmp_path):
     torch.save(d, bad)
     with pytest.raises(DataError, match="does not match its U"):
         Reducer.load(bad)
+
+
+def test_save_creates_the_output_folder(tmp_path):
+    U = np.linalg.qr(np.random.default_rng(0).normal(size=(8, 4)))[0]
+    path = Reducer(U, teacher_id="oracle", vocabulary_hash="abc").save(tmp_path / "new" / "dir" / "r.pt")
+    again = Reducer.load(path)
+    assert np.allclose(again.U, U) and path.with_name("r.pt.json").is_file()
