@@ -29,9 +29,9 @@ def test_wheel_has_only_langocc_at_top(tmp_path):
     assert "langocc/pipeline/records.py" in names
     assert "langocc/cli/main.py" in names
     assert "langocc/configs/paper.yaml" in names
-    assert any(n.startswith("langocc/schemas/") and n.endswith(".json") for n in names) or not list(
-        (ROOT / "schemas").glob("*.json")
-    )
+    for schema in (ROOT / "schemas").glob("*.json"):
+        assert f"langocc/schemas/{schema.name}" in names, schema.name
+    assert "langocc/configs/cpu.yaml" in names and "langocc/data/vocabulary.yaml" in names
 
 
 def test_config_presets_and_errors(tmp_path):
