@@ -1,7 +1,16 @@
 """Shared by the feature benchmarks: a synthetic world ingested to MCAP in a work folder (reused when present)."""
 from __future__ import annotations
 
+import argparse
 import os
+
+
+def add_world_args(ap: argparse.ArgumentParser, scenes: int, frames: int, image_scale: float) -> None:
+    """The world options every feature benchmark takes (``--workdir`` reuses a world built there before)."""
+    ap.add_argument("--workdir", default=None)
+    ap.add_argument("--scenes", type=int, default=scenes)
+    ap.add_argument("--frames", type=int, default=frames)
+    ap.add_argument("--image-scale", type=float, default=image_scale)
 
 
 def world_mcap(workdir: str, scenes: int = 2, frames: int = 4, image_scale: float = 0.5, seed: int = 0) -> str:

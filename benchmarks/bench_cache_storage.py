@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _features_world import world_mcap  # noqa: E402
+from _features_world import add_world_args, world_mcap  # noqa: E402
 
 from langocc.pipeline.extract_features import ExtractConfig, run_extraction  # noqa: E402
 from langocc.pipeline.feature_cache import FeatureCache  # noqa: E402
@@ -89,10 +89,7 @@ def measure(mcap: str, out: str, teacher_name: str, options: dict, image_size, m
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--workdir", default=None)
-    ap.add_argument("--scenes", type=int, default=1)
-    ap.add_argument("--frames", type=int, default=3)
-    ap.add_argument("--image-scale", type=float, default=0.5)
+    add_world_args(ap, scenes=1, frames=3, image_scale=0.5)
     ap.add_argument("--cache-size", default="256x704")
     ap.add_argument("--maskclip", action="store_true")
     ap.add_argument("--maskclip-keyframes", type=int, default=1, help="keyframes whose cosines maskclip checks")

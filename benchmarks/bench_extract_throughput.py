@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _features_world import world_mcap  # noqa: E402
+from _features_world import add_world_args, world_mcap  # noqa: E402
 from bench_cache_storage import SMALL_VOCABULARY  # noqa: E402
 
 from langocc.pipeline.extract_features import ExtractConfig, run_extraction  # noqa: E402
@@ -58,10 +58,7 @@ def bare_forward_seconds(teacher, mcap: str) -> tuple[float, int]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--workdir", default=None)
-    ap.add_argument("--scenes", type=int, default=1)
-    ap.add_argument("--frames", type=int, default=3)
-    ap.add_argument("--image-scale", type=float, default=0.5)
+    add_world_args(ap, scenes=1, frames=3, image_scale=0.5)
     ap.add_argument("--teacher", default="both", choices=["oracle", "maskclip", "both"])
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--cache-size", default="256x704")

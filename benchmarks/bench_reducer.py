@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _features_world import world_mcap  # noqa: E402
+from _features_world import add_world_args, world_mcap  # noqa: E402
 
 from langocc.pipeline.extract_features import ExtractConfig, run_extraction  # noqa: E402
 from langocc.pipeline.feature_cache import FeatureCache  # noqa: E402
@@ -45,10 +45,7 @@ def ray_features(cache: FeatureCache, n: int, seed: int = 0) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", default=None)
-    ap.add_argument("--workdir", default=None)
-    ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=3)
-    ap.add_argument("--image-scale", type=float, default=0.25)
+    add_world_args(ap, scenes=2, frames=3, image_scale=0.25)
     ap.add_argument("--dims", default="16,32,64,128")
     ap.add_argument("--rays", type=int, default=20000)
     args = ap.parse_args()

@@ -16,7 +16,7 @@ import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _features_world import world_mcap  # noqa: E402
+from _features_world import add_world_args, world_mcap  # noqa: E402
 
 from langocc.pipeline.mcap_reader import list_scenes  # noqa: E402
 from langocc.pipeline.teachers.oracle import OracleConfig, OracleTeacher  # noqa: E402
@@ -25,10 +25,7 @@ from langocc.pipeline.teachers.oracle_check import oracle_agreement  # noqa: E40
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--workdir", default=None)
-    ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=4)
-    ap.add_argument("--image-scale", type=float, default=0.1)
+    add_world_args(ap, scenes=2, frames=4, image_scale=0.1)
     ap.add_argument("--stride", type=int, default=8)
     ap.add_argument("--confusion", default="0,0.1")
     args = ap.parse_args()
