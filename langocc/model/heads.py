@@ -26,6 +26,16 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
 
+    def hidden(self, x: torch.Tensor) -> torch.Tensor:
+        """The activations before the output layer, ``z = MLP[:-1](x)`` [..., K] (K = ``hidden``, or ``c_in``
+        without hidden layers), so that ``forward(x) == projection(z)``."""
+        return self.net[:-1](x)
+
+    @property
+    def projection(self) -> nn.Linear:
+        """The output layer ``psi = W z + b`` (affine, so it commutes with any weighted sum over voxels)."""
+        return self.net[-1]
+
 
 class DensityHead(MLP):
     """``V_sigma = sigmoid(MLP(x))`` in [0, 1]: [..., C] -> [...]."""

@@ -4,6 +4,9 @@
     H   = Decoder3D(V_f)                     (3D CNN)
     V_sigma = sigmoid(Phi_sigma(H)),  V_psi = Phi_psi(H)     (per-voxel MLP heads)
 
+V_psi is returned factored (:class:`VoxelOutputs`): the head's last hidden activations plus a constant channel and
+its affine output layer; ``outputs.features`` forms the dense volume on demand, the training renderer never does.
+
 With ``model.rgb_head`` the language head is replaced by a spherical-harmonics colour head (the paper's RGB
 geometry baseline); ``features`` then holds 3 (sh_degree + 1)^2 SH coefficients per voxel.
 
@@ -12,7 +15,6 @@ Input images of another size than ``model.image_size`` are resized (bilinear) an
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Optional, Union
 
 import torch
@@ -28,13 +30,65 @@ from langocc.rendering.sampling import grid_sample_coords, inside_grid
 __all__ = ["VoxelOutputs", "LangOccNet", "query_volume", "resize_inputs"]
 
 
-@dataclass
 class VoxelOutputs:
-    """density [B, X, Y, Z] in [0, 1]; features [B, L, X, Y, Z] (a channels-last view: ``features.permute(0, 2, 3,
-    4, 1)`` is contiguous)."""
+    """Network outputs on the voxel grid: ``density`` [B, X, Y, Z] in [0, 1] and ``features`` [B, L, X, Y, Z] (a
+    channels-last view: ``features.permute(0, 2, 3, 4, 1)`` is contiguous).
 
-    density: torch.Tensor
-    features: torch.Tensor
+    ``VoxelOutputs(density, features)`` holds a dense feature volume. :class:`LangOccNet` returns the feature volume
+    *factored* instead: ``basis`` [B, K + 1, X, Y, Z] (channels-last view) = the feature head's last hidden
+    activations ``z`` (K channels) and a constant 1, ``projection`` = the head's output layer (``W`` [L, K], ``b``
+    [L]), so ``psi = W z + b = [W | b] basis``. ``features`` is then computed densely on first access (and kept).
+    Since ``psi`` is affine in the basis and the rendering weights sum over voxels, rendering commutes with it:
+    ``sum_i w_i psi(p_i) = [W | b] sum_i w_i basis(p_i)``; :func:`langocc.rendering.render_outputs` renders the K + 1
+    basis channels and applies :meth:`project` per ray, so the dense [L, X, Y, Z] volume and its gradient never
+    exist in training. Assigning ``features`` replaces the factored form.
+    """
+
+    def __init__(self, density: torch.Tensor, features: Optional[torch.Tensor] = None, *,
+                 basis: Optional[torch.Tensor] = None, projection: Optional[nn.Linear] = None):
+        if features is None and (basis is None or projection is None):
+            raise ValueError("VoxelOutputs needs features, or basis and projection")
+        self.density = density
+        self._features = features
+        self.basis = None if features is not None else basis
+        self.projection = None if features is not None else projection
+        self._grad_enabled = torch.is_grad_enabled()  # the lazy dense features follow the mode of the forward
+
+    @property
+    def features(self) -> torch.Tensor:
+        if self._features is None:
+            W = self.projection.weight
+            with torch.set_grad_enabled(self._grad_enabled):
+                z = self.basis.permute(0, 2, 3, 4, 1)[..., :-1]  # (B, X, Y, Z, K)
+                self._features = self.projection(z.to(W.dtype)).permute(0, 4, 1, 2, 3)
+        return self._features
+
+    @features.setter
+    def features(self, value: torch.Tensor) -> None:
+        self._features, self.basis, self.projection = value, None, None
+
+    @property
+    def factored(self) -> bool:
+        """True while the features are held as basis + projection (not yet replaced by a dense volume)."""
+        return self.basis is not None
+
+    def project(self, rendered_basis: torch.Tensor) -> torch.Tensor:
+        """Rendered basis [R, K + 1] -> rendered features [R, L]: ``W f[:K] + f[K] b`` (``f[K]`` = the summed
+        rendering weights that met the volume)."""
+        W, b = self.projection.weight, self.projection.bias
+        out = F.linear(rendered_basis[:, :-1], W.to(rendered_basis.dtype))
+        if b is not None:
+            out = out + rendered_basis[:, -1:] * b.to(rendered_basis.dtype)
+        return out
+
+    def is_finite(self) -> bool:
+        """No NaN / inf in the density and the feature volume (the basis and the projection when factored)."""
+        with torch.no_grad():
+            if not bool(torch.isfinite(self.density).all()):
+                return False
+            if not self.factored:
+                return bool(torch.isfinite(self._features).all())
+            return all(bool(torch.isfinite(t).all()) for t in (self.basis, *self.projection.parameters()))
 
 
 def resize_inputs(images: torch.Tensor, K: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,8 +162,9 @@ class LangOccNet(nn.Module):
         vox = self.encoder(images, K, T_ego_cam.float())  # (B, C, X, Y, Z)
         hidden = self.decoder(vox).permute(0, 2, 3, 4, 1)  # (B, X, Y, Z, C) channels-last
         density = self.density_head(hidden)  # (B, X, Y, Z)
-        features = self.feature_head(hidden).permute(0, 4, 1, 2, 3)  # (B, L, X, Y, Z) view of channels-last
-        out = VoxelOutputs(density=density, features=features)
+        z = self.feature_head.hidden(hidden)  # (B, X, Y, Z, K): the feature head up to its output layer
+        basis = torch.cat([z, z.new_ones(z.shape[:-1] + (1,))], dim=-1).permute(0, 4, 1, 2, 3)  # (B, K+1, X, Y, Z)
+        out = VoxelOutputs(density, basis=basis, projection=self.feature_head.projection)  # features: lazy, dense
         # kept for query() only at inference: in training it would hold the volumes (and their graph) of the
         # previous step alive during the next forward
         self._last = None if torch.is_grad_enabled() else out

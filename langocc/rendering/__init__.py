@@ -4,9 +4,12 @@
 * :func:`render_rays` - fast path used in training (``fast.py``); :func:`render_rays_reference` - dense
   reference (``reference.py``); both return a :class:`RenderResult`.
 * :func:`render_rays_batched` - either renderer over a batch of volumes.
+* :func:`render_outputs` - the network's outputs (:class:`langocc.model.VoxelOutputs`) at per-sample rays, as the
+  trainer renders them (fast: from the factored feature volume, never forming the dense one).
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Optional, Sequence
 
 import torch
@@ -23,6 +26,7 @@ __all__ = [
     "render_rays_reference",
     "render_rays_batched",
     "render_with_config",
+    "render_outputs",
     "rays_from_pixels",
     "rays_from_cameras",
     "camera_to_reference",
@@ -51,3 +55,25 @@ def render_rays_batched(density: torch.Tensor, features: torch.Tensor, origins: 
                          f"{tuple(density.shape)}, {tuple(features.shape)}, {len(origins)}, {len(directions)}")
     return [render_with_config(density[b], features[b], origins[b], directions[b], grid, render, training, generator)
             for b in range(density.shape[0])]
+
+
+def render_outputs(outputs, origins: Sequence[torch.Tensor], directions: Sequence[torch.Tensor], grid: GridConfig,
+                   render: RenderConfig, training: bool = True,
+                   generator: Optional[torch.Generator] = None) -> list[RenderResult]:
+    """Render network outputs (a :class:`langocc.model.VoxelOutputs`: density [B, X, Y, Z] and a feature volume) at
+    per-sample rays; one :class:`RenderResult` (features [R_b, L]) per batch element. What the trainer calls.
+
+    ``render.fast`` and factored outputs (``outputs.basis`` [B, K+1, X, Y, Z], ``outputs.project``, as
+    :class:`~langocc.model.LangOccNet` returns them): the fast renderer renders the K + 1 basis channels and each
+    ray's result is projected to L, ``F_r = [W | b] sum_i w_i basis(p_i) = sum_i w_i psi(p_i)`` (the output layer is
+    affine and the trilinear weights sum to 1), so the dense L-channel volume and its gradient are never formed.
+    Otherwise (``render.fast: false``, the dense reference, or a dense ``features``): ``outputs.features`` (the head
+    evaluated at every voxel) rendered by :func:`render_rays_batched`.
+    """
+    density = outputs.density.float()
+    if render.fast and getattr(outputs, "factored", False):
+        results = render_rays_batched(density, outputs.basis.float(), origins, directions, grid, render, training,
+                                      generator)
+        return [replace(r, features=outputs.project(r.features)) for r in results]
+    return render_rays_batched(density, outputs.features.float(), origins, directions, grid, render, training,
+                               generator)

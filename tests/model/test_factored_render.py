@@ -1,0 +1,110 @@
+"""Training-step rendering from the factored feature volume (render.fast) == the dense reference (the head at every
+voxel, render_rays_reference): rendered features, depth, opacity, loss and every parameter gradient within 1e-4."""
+import copy
+
+import pytest
+import torch
+
+from langocc.config import load_config
+from langocc.losses import cos_guided_mse, ray_weights_from_opacity
+from langocc.model import LangOccNet, VoxelOutputs
+from langocc.rendering import render_outputs
+
+torch.set_num_threads(2)
+
+
+def _cams(N, H, W):
+    K = torch.tensor([[0.8 * W, 0.0, W / 2 - 0.5], [0.0, 0.8 * W, H / 2 - 0.5], [0.0, 0.0, 1.0]])
+    T = torch.eye(4).repeat(1, N, 1, 1)
+    base = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    for n in range(N):
+        a = torch.tensor(2 * torch.pi * n / N)
+        Rz = torch.tensor([[torch.cos(a), -torch.sin(a), 0.0], [torch.sin(a), torch.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        T[:, n, :3, :3] = Rz @ base
+        T[:, n, :3, 3] = torch.tensor([1.0, 0.0, 1.6])
+    return K.repeat(1, N, 1, 1), T
+
+
+def _step(net, cfg, fast, images, K, T, origins, dirs, target):
+    """What Trainer.loss_of does for one sample, then backward: (rendered result, loss, {param: grad})."""
+    cfg = copy.deepcopy(cfg)
+    cfg.render.fast = fast
+    net.zero_grad(set_to_none=True)
+    out = net(images, K, T)
+    res = render_outputs(out, [origins], [dirs], cfg.grid, cfg.render, training=True,
+                         generator=torch.Generator().manual_seed(3))[0]
+    loss = cos_guided_mse(res.features, target, ray_weights_from_opacity(res.opacity))
+    (loss + 0.01 * res.depth.mean()).backward()
+    return res, loss, {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize("rgb", [False, True])
+def test_factored_fast_step_matches_dense_reference(rgb):
+    cfg = load_config("tiny")
+    cfg.model.feature_dim = 12
+    cfg.model.rgb_head = rgb
+    cfg.render.n_samples = 24
+    torch.manual_seed(0)
+    net = LangOccNet(cfg)
+    with torch.no_grad():  # a mostly transparent volume, so rays travel and many samples carry features
+        net.density_head.net[-1].bias.fill_(-2.0)
+    H, W = cfg.model.image_size
+    K, T = _cams(3, H, W)
+    g = torch.Generator().manual_seed(1)
+    images = torch.rand(1, 3, 3, H, W, generator=g)
+    R = 200
+    origins = torch.zeros(R, 3)
+    origins[:, 2] = 1.5
+    dirs = torch.randn(R, 3, generator=g)
+    dirs[:, 2] = dirs[:, 2] * 0.2 - 0.1
+    dirs = dirs / dirs.norm(dim=1, keepdim=True)
+    L = net.feature_dim
+    target = torch.nn.functional.normalize(torch.randn(R, L, generator=g), dim=-1)
+
+    ref, loss_ref, g_ref = _step(net, cfg, False, images, K, T, origins, dirs, target)
+    fast, loss_fast, g_fast = _step(net, cfg, True, images, K, T, origins, dirs, target)
+    assert ref.n_feature_samples == R * cfg.render.n_samples and fast.n_feature_samples < ref.n_feature_samples
+    assert fast.features.shape == ref.features.shape == (R, L)
+    for a, b in [(ref.features, fast.features), (ref.depth, fast.depth), (ref.opacity, fast.opacity),
+                 (loss_ref, loss_fast)]:
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4), (a - b).abs().max().item()
+    assert g_ref.keys() == g_fast.keys() and "feature_head.net.2.weight" in g_fast
+    for name in g_ref:
+        a, b = g_ref[name], g_fast[name]
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4), (name, (a - b).abs().max().item())
+    assert g_fast["feature_head.net.2.weight"].abs().sum() > 0
+
+
+def test_voxel_outputs_factored_features_and_projection():
+    g = torch.Generator().manual_seed(0)
+    proj = torch.nn.Linear(4, 6)
+    z = torch.randn(2, 3, 5, 2, 4, generator=g)  # (B, X, Y, Z, K)
+    basis = torch.cat([z, torch.ones(2, 3, 5, 2, 1)], -1).permute(0, 4, 1, 2, 3)
+    out = VoxelOutputs(torch.rand(2, 3, 5, 2, generator=g), basis=basis, projection=proj)
+    assert out.factored and out.is_finite()
+    dense = proj(z).permute(0, 4, 1, 2, 3)
+    assert torch.allclose(out.features, dense) and out.features.permute(0, 2, 3, 4, 1).is_contiguous()
+    # projecting a weighted sum of basis rows == the weighted sum of the dense features (weights need not sum to 1)
+    w = torch.rand(7, 30, generator=g)
+    rows = basis[0].permute(1, 2, 3, 0).reshape(30, 5)
+    assert torch.allclose(out.project(w @ rows), w @ dense[0].permute(1, 2, 3, 0).reshape(30, 6), atol=1e-5)
+    out.features = dense * 2  # assigning features replaces the factored form
+    assert not out.factored and torch.equal(out.features, dense * 2)
+    bad = VoxelOutputs(out.density, basis=basis * float("nan"), projection=proj)
+    assert not bad.is_finite()
+    with pytest.raises(ValueError):
+        VoxelOutputs(out.density)
+
+
+def test_lazy_features_follow_the_grad_mode_of_the_forward():
+    cfg = load_config("tiny")
+    cfg.model.feature_dim = 5
+    net = LangOccNet(cfg).eval()
+    H, W = cfg.model.image_size
+    K, T = _cams(2, H, W)
+    with torch.no_grad():
+        out = net(torch.rand(1, 2, 3, H, W), K, T)
+    assert not out.features.requires_grad  # accessed outside no_grad, still no graph
+    assert out.features.shape == (1, 5, 20, 20, 4)
+    dens, feats = net.query(torch.zeros(1, 3, 3))
+    assert feats.shape == (1, 3, 5)
