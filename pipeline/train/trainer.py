@@ -5,7 +5,7 @@ One step (per rank):
 1. the next ``batch_size`` samples of the epoch plan (:mod:`.stream`, :mod:`.batch`);
 2. ``LangOccNet(images, K, T_ego_cam) -> density [B, X, Y, Z], features [B, L, X, Y, Z]`` (autocast bf16 on CUDA
    when ``train.amp``);
-3. volume rendering of each sample's rays in fp32 (:func:`langocc.rendering.render_rays_batched`), loss by name
+3. volume rendering of each sample's rays in fp32 (:func:`langocc.rendering.render_outputs`), loss by name
    (:mod:`langocc.losses`) with zero weight for rays that never hit the volume, averaged over the batch;
 4. non-finite loss -> :class:`TrainingDiverged` (names the step and sample tokens; no checkpoint is written after
    it, so the last good one stays); else backward, gradient clipping, AdamW, LR schedule, EMA;
@@ -36,7 +36,7 @@ import torch.distributed as dist
 from langocc.config import ExperimentConfig, config_to_dict
 from langocc.errors import ConfigError, LangOccError
 from langocc.losses import get_loss, ray_weights_from_opacity
-from langocc.rendering import render_rays_batched
+from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_sample, collate
 from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint, atomic_torch_save
@@ -354,9 +354,11 @@ class Trainer:
         """Forward + render + loss for one batch; returns the scalar loss and per-batch statistics."""
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
             out = self.net(batch.images, batch.K, batch.T_ego_cam)
-        density, features = out.density.float(), out.features.float()
-        results = render_rays_batched(density, features, list(batch.origins), list(batch.directions),
-                                      self.cfg.grid, self.cfg.render, training=training, generator=self.generator)
+        density = out.density.float()
+        # render.fast: from the factored feature volume (the dense [L, X, Y, Z] one is never formed); else the dense
+        # reference (the head at every voxel, render_rays_reference)
+        results = render_outputs(out, list(batch.origins), list(batch.directions), self.cfg.grid, self.cfg.render,
+                                 training=training, generator=self.generator)
         losses, opacity = [], []
         for b, rr in enumerate(results):
             w = ray_weights_from_opacity(rr.opacity)
@@ -368,8 +370,7 @@ class Trainer:
         loss = torch.stack(losses).mean()
         # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
         # check the network outputs too
-        finite = bool(torch.isfinite(loss.detach())) and bool(torch.isfinite(density.detach()).all()) and bool(
-            torch.isfinite(features.detach()).all())
+        finite = bool(torch.isfinite(loss.detach())) and out.is_finite()
         stats = {"opacity": float(torch.stack(opacity).mean()), "density_mean": float(density.detach().mean()),
                  "finite": finite}
         return loss, stats
