@@ -6,8 +6,9 @@ For each selected scene (``--scenes``, then this shard's share):
    (a missing file is a DataError before anything is written);
 2. skip it when ``manifest.json`` already lists it with the same input fingerprint, schema and options and the
    MCAP is on disk with the recorded size;
-3. otherwise write ``<scene>.mcap.tmp-<pid>`` in time order (file bytes read, checked and passed through),
-   ``os.replace`` it to ``<scene>.mcap`` and update the manifest atomically.
+3. otherwise write ``<scene>.mcap.tmp-<pid>`` in time order (file bytes read, checked and passed through), then
+   fsync it, ``os.replace`` it to ``<scene>.mcap`` and update the manifest atomically (with ``workers`` = 1 this
+   last step runs on a background thread while the next scene is written; :meth:`Ingest.run` waits for it).
 
 A DataError in a scene removes that scene's temp file and stops the run; scenes written before stay listed.
 Shard assignment: ``int(sha1(scene_name)) % num_shards == shard_index`` (independent of the scene selection).
@@ -214,11 +215,17 @@ class Ingest:
         scenes = self.selected_scenes()
         report = IngestReport()
         if self.cfg.workers <= 1 or len(scenes) <= 1:
-            for scene in scenes:
-                result = self.ingest_scene(scene)
-                report.results.append(result)
-                if on_scene is not None:
-                    on_scene(result)
+            with _Finisher() as finisher:
+                for scene in scenes:
+                    finisher.add(self.ingest_scene(scene, finisher))
+                    for result in finisher.finished():
+                        report.results.append(result)
+                        if on_scene is not None:
+                            on_scene(result)
+                for result in finisher.finished(wait=True):
+                    report.results.append(result)
+                    if on_scene is not None:
+                        on_scene(result)
             return report
         global _FORKED_STAGE
         _FORKED_STAGE = self  # inherited by the forked workers (tables are shared copy-on-write)
@@ -299,7 +306,10 @@ class Ingest:
             "instances": inputs.instances,
         }
 
-    def ingest_scene(self, scene: dict) -> SceneResult:
+    def ingest_scene(self, scene: dict, finisher: Optional["_Finisher"] = None) -> SceneResult:
+        """Write one scene (or skip it when finished and unchanged). The temp file is fsync'ed, renamed and listed
+        in the manifest before this returns, or, with a ``finisher``, by it on its thread (the result is then
+        final once the finisher reports it)."""
         plan = plan_scene(self.index, scene, sweeps=self.cfg.sweeps)
         inputs = self._resolve_inputs(plan)
         description = _canonical(self._description(inputs))
@@ -328,8 +338,6 @@ class Ingest:
                 input_hash = hashlib.sha256(description) if self.cfg.hash_inputs else None
                 self._write_scene(writer, inputs, input_hash)
                 writer.finish()
-                os.fsync(f.fileno())
-            os.replace(tmp_path, out_path)
         except BaseException:
             if writer is not None:
                 writer.abort()
@@ -339,7 +347,7 @@ class Ingest:
         entry = {
             "file": out_name,
             "bytes": writer.n_bytes,
-            "sha256": writer.sha256,
+            "blake3": writer.blake3,
             **({"input_sha256": input_hash.hexdigest()} if input_hash is not None else {}),
             "input_fingerprint": fingerprint,
             "input_bytes": int(sum(s[1] for s in inputs.stats)),
@@ -352,9 +360,13 @@ class Ingest:
             "sweeps": self.cfg.sweeps,
             "occ3d": self.cfg.occ3d_dir is not None,
         }
-        update_manifest(self.cfg.out_dir, plan.scene_name, entry, self.cfg.version)
-        log.info("wrote %s (%d keyframes, %.1f MB)", out_path, len(plan.keyframes), writer.n_bytes / 1e6)
-        return SceneResult(plan.scene_name, "written", entry)
+        result = SceneResult(plan.scene_name, "written", entry)
+        finish = functools.partial(_finish_scene, tmp_path, out_path, self.cfg.out_dir, entry, self.cfg.version)
+        if finisher is None:
+            finish()
+        else:
+            finisher.submit(result, finish)
+        return result
 
     def _write_scene(self, w: SceneMcapWriter, inputs: _SceneInputs, input_hash) -> None:
         """Write the scene's records and messages; ``input_hash`` (None: not computed) receives the sha256 of every
@@ -385,7 +397,8 @@ class Ingest:
                 "has_occ": int(has_occ),
             },
         )
-        w.add_metadata("keyframes", {"json": json.dumps(entries, sort_keys=True)})
+        entry_json = [json.dumps(e, sort_keys=True) for e in entries]  # = json.dumps(entries, sort_keys=True) joined
+        w.add_metadata("keyframes", {"json": "[" + ", ".join(entry_json) + "]"})
         if inputs.instances is not None:
             w.add_attachment("instances", json.dumps(inputs.instances, sort_keys=True).encode())
         if has_occ:
@@ -413,7 +426,7 @@ class Ingest:
             elif kind == "occ":
                 w.write_chunk(payload)
             elif kind == "sample":
-                w.write_sample(t_us, entries[obj.index])
+                w.write_sample(t_us, entry_json[obj.index].encode())
 
     def _write_ops(self, inputs: _SceneInputs, has_occ: bool) -> Iterator[tuple[str, int, object]]:
         """The scene's messages in file order: per window, the packed ones in time order, then the images."""
@@ -569,6 +582,63 @@ def _events(plan: ScenePlan, has_occ: bool) -> Iterator[tuple[int, str, object]]
     events.sort(key=lambda e: e[:4])
     for w, t, _, _, kind, obj in events:
         yield w, t, kind, obj
+
+
+def _finish_scene(tmp_path: str, out_path: str, out_dir: str, entry: dict, version: str) -> None:
+    """fsync the finished temp file, rename it into place, merge its manifest entry (the temp file is removed
+    when any step fails)."""
+    try:
+        fd = os.open(tmp_path, os.O_RDONLY)
+        try:
+            os.fsync(fd)  # fsync flushes the file's pages whichever descriptor asks
+        finally:
+            os.close(fd)
+        os.replace(tmp_path, out_path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(tmp_path)
+        raise
+    update_manifest(out_dir, entry["file"].rsplit(".mcap", 1)[0], entry, version)
+    log.info("wrote %s (%d keyframes, %.1f MB)", out_path, entry["n_keyframes"], entry["bytes"] / 1e6)
+
+
+class _Finisher:
+    """Finishes written scenes (:func:`_finish_scene`: fsync, rename, manifest) on one background thread, in
+    order, while the caller writes the next scene (an fsync waits ~15-35 ms for the disk per scene; the manifest's
+    as long again). Results come out of :meth:`finished` in the order they were added, each once its scene is
+    final. Leaving the ``with`` block waits for every submitted scene, so scenes written before an error stay
+    listed; the first error of a finishing step is raised by :meth:`finished` (or on leaving, when nothing else
+    is being raised)."""
+
+    def __init__(self) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ingest-finish")
+        self._queue: deque = deque()  # (SceneResult, Future or None)
+
+    def submit(self, result: SceneResult, finish: Callable[[], None]) -> None:
+        """Queue a written scene's result with its finishing step."""
+        self._queue.append((result, self._pool.submit(finish)))
+
+    def add(self, result: SceneResult) -> None:
+        """Queue the result of :meth:`Ingest.ingest_scene` (a no-op for one queued by :meth:`submit`)."""
+        if not self._queue or self._queue[-1][0] is not result:
+            self._queue.append((result, None))
+
+    def finished(self, wait: bool = False) -> Iterator[SceneResult]:
+        while self._queue and (wait or self._queue[0][1] is None or self._queue[0][1].done()):
+            result, fut = self._queue.popleft()
+            if fut is not None:
+                fut.result()
+            yield result
+
+    def __enter__(self) -> "_Finisher":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self._pool.shutdown(wait=True)
+        if exc_type is None:
+            for _, fut in self._queue:
+                if fut is not None:
+                    fut.result()
 
 
 def _remove_stale_temp_files(out_path: str) -> None:

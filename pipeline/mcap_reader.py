@@ -1,4 +1,4 @@
-"""Read the per-scene MCAPs written by ``langocc ingest`` (layout: ``schemas/mcap_topics.v1.json``).
+"""Read the per-scene MCAPs written by ``langocc ingest`` (layouts ``schemas/mcap_topics.v2.json`` and ``.v1``).
 
 Every stage after ingest reads scenes only through this module::
 
@@ -14,6 +14,8 @@ Every stage after ingest reads scenes only through this module::
 Poses come from ``/tf`` at each sensor's own timestamp (T_world_ego: world -> base_link, T_ego_sensor:
 base_link -> channel), intrinsics from ``/<camera>/camera_info``. Messages are streamed in log-time order and
 grouped into keyframes by the ``keyframes`` metadata record, so memory holds about one keyframe at a time.
+Each file is read with the layout it names (its ``scene`` metadata ``schema``): v2, which ingest writes now, or
+v1 (the same topics; only the order of the /occupancy/gt cells differs).
 """
 from __future__ import annotations
 
@@ -36,7 +38,10 @@ from langocc.geometry import make_transform
 from langocc.pipeline.records import CAMERA_NAMES, LIDAR_NAME, CameraView, Keyframe, LidarSweep, Occ3DLabels, SceneInfo
 from langocc.schemas import load_schema
 
-LAYOUT_NAME = "mcap_topics.v1"
+LAYOUT_NAME = "mcap_topics.v2"
+"""The layout ingest writes."""
+READABLE_LAYOUTS = ("mcap_topics.v1", "mcap_topics.v2")
+"""Layouts this reader reads (a folder or file written with another one is a SchemaMismatchError)."""
 MANIFEST = "manifest.json"
 
 _PROTO_CLASSES = {
@@ -59,8 +64,8 @@ def list_scenes(mcap_dir: str) -> list[str]:
         raise DataError(f"no {MANIFEST} in {mcap_dir}: run `langocc ingest --out {mcap_dir}` first") from None
     except json.JSONDecodeError as exc:
         raise DataError(f"malformed manifest {path}: {exc}") from None
-    if manifest.get("schema") != LAYOUT_NAME:
-        raise SchemaMismatchError(f"{path} was written with layout {manifest.get('schema')!r}; this reader reads {LAYOUT_NAME}")
+    if manifest.get("schema") not in READABLE_LAYOUTS:
+        raise SchemaMismatchError(f"{path} was written with layout {manifest.get('schema')!r}; this reader reads {', '.join(READABLE_LAYOUTS)}")
     scenes = sorted(manifest.get("scenes", {}).items(), key=lambda kv: (kv[1].get("order", 0), kv[0]))
     out = []
     for name, entry in scenes:
@@ -101,8 +106,6 @@ class SceneReader:
 
     def __init__(self, path: str):
         self.path = path
-        self.layout = load_schema(LAYOUT_NAME)
-        self._topics = self.layout["topics"]
         try:
             self._file: IO[bytes] = open(path, "rb")
         except FileNotFoundError:
@@ -114,13 +117,15 @@ class SceneReader:
         except (McapError, ValueError, EOFError) as exc:
             self._file.close()
             raise DataError(f"unreadable MCAP {path}: {exc}") from None
-        scene_meta = metadata.get(self.layout["metadata"]["scene"]["name"])
+        scene_meta = metadata.get(load_schema(LAYOUT_NAME)["metadata"]["scene"]["name"])
         if scene_meta is None or "keyframes" not in metadata:
             self._file.close()
             raise DataError(f"{path} has no scene / keyframes metadata: not written by langocc ingest")
-        if scene_meta.get("schema") != self.layout["id"]:
+        if scene_meta.get("schema") not in READABLE_LAYOUTS:
             self._file.close()
-            raise SchemaMismatchError(f"{path} was written with layout {scene_meta.get('schema')!r}; this reader reads {self.layout['id']}")
+            raise SchemaMismatchError(f"{path} was written with layout {scene_meta.get('schema')!r}; this reader reads {', '.join(READABLE_LAYOUTS)}")
+        self.layout = load_schema(scene_meta["schema"])
+        self._topics = self.layout["topics"]
         self._entries: list[dict] = json.loads(metadata[self.layout["metadata"]["keyframes"]["name"]]["json"])
         instances = attachments.get(self.layout["attachments"]["instances"]["name"])
         self.info = SceneInfo(
@@ -211,7 +216,7 @@ class SceneReader:
             return json.loads(data)
         cls = _PROTO_CLASSES.get(schema.name if schema is not None else "")
         if cls is None:
-            raise SchemaMismatchError(f"{self.path}: topic {channel.topic} has schema {schema.name if schema else None}, not in {LAYOUT_NAME}")
+            raise SchemaMismatchError(f"{self.path}: topic {channel.topic} has schema {schema.name if schema else None}, not in {self.layout['id']}")
         return cls.FromString(data)
 
     def _tf(self, buf: dict, t_us: int, child: str) -> np.ndarray:
@@ -290,11 +295,36 @@ def _decode_lidar(pc: PointCloud, spec: dict) -> tuple[np.ndarray, dict[str, np.
 
 
 def _decode_occupancy(grid: VoxelGrid, spec: dict) -> Occ3DLabels:
-    """VoxelGrid (data [z, y, x] interleaved fields) -> Occ3D arrays [x, y, z] uint8."""
+    """VoxelGrid -> Occ3D arrays [x, y, z] uint8, for the occupancy spec of the file's layout (see
+    :func:`occupancy_arrays`); the grid's shape and strides must be the layout's."""
     X, Y, Z = spec["grid_shape"]
-    if (grid.column_count, grid.row_count, grid.cell_stride) != (X, Y, spec["cell_stride"]) or len(grid.data) != X * Y * Z * spec["cell_stride"]:
-        raise SchemaMismatchError(f"/occupancy/gt grid is {grid.column_count}x{grid.row_count} stride {grid.cell_stride}, expected {X}x{Y}x{Z}")
-    zyxf = np.frombuffer(grid.data, dtype=np.uint8).reshape(Z, Y, X, grid.cell_stride)
+    cs = spec["cell_stride"]
+    columns, rows = (Z, Y) if spec.get("data_order") == "x_desc_y_z" else (X, Y)
+    if (grid.column_count, grid.row_count, grid.cell_stride, grid.row_stride, grid.slice_stride) != (columns, rows, cs, columns * cs, columns * rows * cs) \
+            or len(grid.data) != X * Y * Z * cs:
+        raise SchemaMismatchError(f"/occupancy/gt grid is {grid.column_count} columns x {grid.row_count} rows, stride {grid.cell_stride}, "
+                                  f"{len(grid.data)} bytes; layout {spec.get('data_order', 'z_y_x')} expects {columns} x {rows} x {X * Y * Z // (columns * rows)} cells of {cs}")
     offsets = {f.name: f.offset for f in grid.fields}
-    arrays = {name: np.ascontiguousarray(zyxf[..., offsets[name]].transpose(2, 1, 0)) for name in ("semantics", "mask_lidar", "mask_camera")}
-    return Occ3DLabels(**arrays)
+    missing = [n for n in ("semantics", "mask_lidar", "mask_camera") if n not in offsets]
+    if missing:
+        raise SchemaMismatchError(f"/occupancy/gt grid lacks fields {missing}")
+    arrays = occupancy_arrays(grid.data, spec, offsets)
+    return Occ3DLabels(**{n: arrays[n] for n in ("semantics", "mask_lidar", "mask_camera")})
+
+
+def occupancy_arrays(data: bytes, spec: dict, offsets: Optional[dict[str, int]] = None) -> dict[str, np.ndarray]:
+    """VoxelGrid data -> field name -> Occ3D [x, y, z] uint8 array (contiguous), for a layout's occupancy spec.
+
+    v2 (``data_order`` "x_desc_y_z"): ``data[(((X - 1 - x) * Y + y) * Z + z) * cell_stride + offset] = a[x, y, z]``
+    (a reversed view, no transpose); v1: ``data[((z * Y + y) * X + x) * cell_stride + offset] = a[x, y, z]``.
+    ``offsets``: field offsets (default: the spec's).
+    """
+    X, Y, Z = spec["grid_shape"]
+    F = spec["cell_stride"]
+    if offsets is None:
+        offsets = {f["name"]: f["offset"] for f in spec["fields"]}
+    if spec.get("data_order") == "x_desc_y_z":
+        xyzf = np.frombuffer(data, dtype=np.uint8).reshape(X, Y, Z, F)[::-1]
+    else:
+        xyzf = np.frombuffer(data, dtype=np.uint8).reshape(Z, Y, X, F).transpose(2, 1, 0, 3)
+    return {name: np.ascontiguousarray(xyzf[..., off]) for name, off in offsets.items()}

@@ -1,17 +1,17 @@
-"""Write one scene's messages into an MCAP file with the Foxglove protobuf schemas (layout: mcap_topics.v1).
+"""Write one scene's messages into an MCAP file with the Foxglove protobuf schemas (layout: mcap_topics.v2).
 
 :class:`SceneMcapWriter` owns the topic names, frame ids, field layouts and message types, all taken from
-``schemas/mcap_topics.v1.json`` (the reader loads the same file). Inputs are nuScenes values (metres,
+``schemas/mcap_topics.v2.json`` (the reader loads the same file, and still reads v1 files). Inputs are nuScenes values (metres,
 quaternions w, x, y, z, microseconds); log times are written as nanoseconds. Image and point payloads are passed
 through without copies: their protobuf messages are written as the serialised fields before the payload, the
 payload buffer itself and the fields after it (byte-identical to ``SerializeToString`` of the whole message), and the
 MCAP records are built by :class:`McapFile` (the format's records, written as a list of buffers) instead of the
 ``mcap`` package's writer, which copies every payload three times. The output stream is written and hashed on a
-worker thread as it is produced (:attr:`SceneMcapWriter.sha256`).
+worker thread as it is produced (:attr:`SceneMcapWriter.blake3`).
 """
 from __future__ import annotations
 
-import hashlib
+import functools
 import json
 import queue
 import struct
@@ -19,6 +19,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import IO, Any, Optional, Sequence, Union
 
+import blake3
 import cv2
 import lz4.frame
 import numpy as np
@@ -55,14 +56,14 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from langocc.schemas import load_schema
 
-LAYOUT_NAME = "mcap_topics.v1"
+LAYOUT_NAME = "mcap_topics.v2"
 COMPRESSIONS = {"none": "", "lz4": "lz4", "zstd": "zstd"}
 """--compression name -> MCAP chunk compression string."""
 ZSTD_LEVEL = 1
 """zstd level of compressed chunks (level 1: the Occ3D grids shrink ~280x at ~1 GB/s; level 3 gains <20 % more)."""
 MAGIC = b"\x89MCAP0\r\n"
 Buffer = Union[bytes, bytearray, memoryview]
-LIBRARY = "langocc ingest (mcap_topics.v1)"  # fixed header string: same input -> same bytes
+LIBRARY = "langocc ingest (mcap_topics.v2)"  # fixed header string: same input -> same bytes
 
 _NUMERIC = {
     "UINT8": (PackedElementField.UINT8, np.uint8),
@@ -84,6 +85,18 @@ def topic_name(key: str, **fmt: str) -> str:
 def stamp(t_us: int) -> Timestamp:
     """protobuf Timestamp of integer microseconds."""
     return Timestamp(seconds=t_us // 1_000_000, nanos=(t_us % 1_000_000) * 1000)
+
+
+@functools.lru_cache(maxsize=4096)
+def timestamp_field(t_us: int) -> bytes:
+    """Field 1 (``timestamp``) of a Foxglove message serialised: tag, length, Timestamp of ``t_us``.
+
+    Every Foxglove message here has its timestamp as field 1, so this followed by the message's other fields
+    serialised equals ``SerializeToString`` of the whole message (protobuf writes fields in number order; tested).
+    Cached: the tf, camera_info, image and point messages of one sensor time share it.
+    """
+    body = stamp(t_us).SerializeToString()
+    return b"\x0a" + _varint(len(body)) + body
 
 
 @dataclass
@@ -140,39 +153,40 @@ class _Scratch(threading.local):
 
 
 _SCRATCH = _Scratch()
+_EMPTY = CompressedImage()  # a message serialising to b"" (the "before" of a payload after a cached timestamp field)
 
 
 def occupancy_payload(arrays: dict[str, np.ndarray], reuse: bool = False) -> memoryview:
-    """VoxelGrid data of Occ3D arrays ([x, y, z] uint8 each): cells of interleaved fields in [z, y, x] order.
+    """VoxelGrid data of Occ3D arrays ([x, y, z] uint8 each), layout v2: cells of interleaved fields, x reversed.
 
-    ``data[((z * Y + y) * X + x) * cell_stride + offset(field)] = arrays[field][x, y, z]`` (Foxglove's order:
-    depth slices of rows of cells). Built as: per field, the (X, Y * Z) matrix transposed to [y, z, x] (cv2, SIMD),
-    the fields interleaved (cv2.merge), then the y and z axes swapped (rows of X cells stay contiguous): ~3x
-    faster than numpy's strided [x, y, z] -> [z, y, x] copy. ``reuse``: build in this thread's scratch buffers
-    (the result is overwritten by the thread's next call; for callers that consume it at once).
+    ``data[(((X - 1 - x) * Y + y) * Z + z) * cell_stride + offset(field)] = arrays[field][x, y, z]``: the arrays
+    keep their own memory order (Foxglove's columns / rows / slices are Occ3D's z / y / -x, and the grid's pose
+    rotates them into place, see the layout), so building it is one interleave (cv2.merge) and one reversal of
+    the X slabs (cv2.flip), ~3x cheaper than v1's transpose to [z, y, x]. ``reuse``: build in this thread's
+    scratch buffers (the result is overwritten by the thread's next call; for callers that consume it at once).
     """
     spec = layout()["topics"]["occupancy"]
     X, Y, Z = spec["grid_shape"]
-    names = [f["name"] for f in sorted(spec["fields"], key=lambda f: f["offset"])]
-    assert [f["offset"] for f in sorted(spec["fields"], key=lambda f: f["offset"])] == list(range(len(names))) == list(range(spec["cell_stride"])), "dense cells"
-    F = len(names)
+    fields = sorted(spec["fields"], key=lambda f: f["offset"])
+    assert [f["offset"] for f in fields] == list(range(spec["cell_stride"])), "dense cells"
+    F = len(fields)
     buf = _SCRATCH.buffers if reuse else None
     if buf is None or buf["shape"] != (X, Y, Z, F):
-        buf = {"shape": (X, Y, Z, F), "yzx": [np.empty((Y * Z, X), np.uint8) for _ in names],
-               "cells": np.empty((Y * Z, X, F), np.uint8), "zyxf": np.empty((Z, Y, X, F), np.uint8)}
+        buf = {"shape": (X, Y, Z, F), "cells": np.empty((X, Y * Z * F), np.uint8), "out": np.empty((X, Y * Z * F), np.uint8)}
         if reuse:
             _SCRATCH.buffers = buf
-    for name, dst in zip(names, buf["yzx"]):
-        a = arrays[name]
-        assert a.shape == (X, Y, Z), f"{name} has shape {a.shape}, expected {(X, Y, Z)}"
-        cv2.transpose(np.ascontiguousarray(a, dtype=np.uint8).reshape(X, Y * Z), dst=dst)  # (Y * Z, X)
+    planes = []
+    for f in fields:
+        a = arrays[f["name"]]
+        assert a.shape == (X, Y, Z), f"{f['name']} has shape {a.shape}, expected {(X, Y, Z)}"
+        planes.append(np.ascontiguousarray(a, dtype=np.uint8).reshape(X, Y * Z))
     if F > 1:
-        cv2.merge(buf["yzx"], dst=buf["cells"])
+        cv2.merge(planes, dst=buf["cells"].reshape(X, Y * Z, F))
         cells = buf["cells"]
     else:
-        cells = buf["yzx"][0]
-    np.copyto(buf["zyxf"], cells.reshape(Y, Z, X, F).transpose(1, 0, 2, 3))
-    return memoryview(buf["zyxf"].reshape(-1))
+        cells = planes[0]
+    cv2.flip(cells, 0, dst=buf["out"])  # rows (x) reversed
+    return memoryview(buf["out"].reshape(-1))
 
 
 # ---------------------------------------------------------------------------- protobuf wire format
@@ -266,7 +280,7 @@ class ChunkBuilder:
         self.size += 9 + _MESSAGE_FIXED + n
 
     def build(self, compression: str) -> BuiltChunk:
-        """The Chunk record (``compression``: "" | "lz4" | "zstd"); CRCs are 0 (the manifest's sha256 covers the file)."""
+        """The Chunk record (``compression``: "" | "lz4" | "zstd"); CRCs are 0 (the manifest's blake3 covers the file)."""
         if compression:
             body: list[Buffer] = [_compress(self.pieces, compression, self.size)]
             csize = len(body[0])
@@ -295,27 +309,25 @@ def _record(*records: Any) -> bytes:
 
 
 class BackgroundSink:
-    """Writes output buffers on one worker thread and feeds them to a sha256 digest on another, in order (file
-    writes and hashlib both release the GIL, so the two run in parallel with each other and with the caller).
+    """Writes output buffers on a worker thread and feeds them to a BLAKE3 digest right after, in order (file
+    writes and blake3 both release the GIL, so they run in parallel with the caller).
 
-    ``output`` is the sha256 of every byte written; :attr:`n_bytes` counts the bytes handed over (= the file offset
-    of the next one). :meth:`close` waits for both queues and re-raises a worker error.
+    ``output`` is the BLAKE3 hash of every byte written (BLAKE3: a cryptographic hash, ~4x faster than sha256
+    here: ~3.6 against ~0.7-1.1 GB/s); :attr:`n_bytes` counts the bytes handed over (= the file offset of the next
+    one). :meth:`close` waits for the queue and re-raises a worker error.
     """
 
     def __init__(self, raw: IO[bytes], max_queued: int = 64):
         self.raw = raw
-        self.output = hashlib.sha256()
+        self.output = blake3.blake3()
         self.n_bytes = 0
         self._error: Optional[BaseException] = None
-        self._queues = [queue.Queue(maxsize=max_queued), queue.Queue(maxsize=max_queued)]
-        self._threads = [
-            threading.Thread(target=self._run, args=(self._queues[0], self.raw.write), name="mcap-write", daemon=True),
-            threading.Thread(target=self._run, args=(self._queues[1], self.output.update), name="mcap-hash", daemon=True),
-        ]
-        for t in self._threads:
-            t.start()
+        self._queue: queue.Queue = queue.Queue(maxsize=max_queued)
+        self._thread = threading.Thread(target=self._run, name="mcap-write", daemon=True)
+        self._thread.start()
 
-    def _run(self, q: queue.Queue, consume) -> None:
+    def _run(self) -> None:
+        write, update, q = self.raw.write, self.output.update, self._queue
         while True:
             pieces = q.get()
             if pieces is None:
@@ -324,7 +336,9 @@ class BackgroundSink:
                 continue
             try:
                 for p in pieces:
-                    consume(p)
+                    write(p)
+                for p in pieces:
+                    update(p)
             except BaseException as exc:  # surfaced on the caller's thread
                 self._error = exc
 
@@ -332,8 +346,7 @@ class BackgroundSink:
         """Queue buffers to be written in order (the caller must not modify them afterwards)."""
         if self._error is not None:
             raise self._error
-        for q in self._queues:
-            q.put(pieces)
+        self._queue.put(pieces)
         self.n_bytes += sum(nbytes(p) for p in pieces)
 
     def write(self, data: Buffer) -> int:
@@ -344,11 +357,9 @@ class BackgroundSink:
         return self.n_bytes
 
     def close(self) -> None:
-        for q, t in zip(self._queues, self._threads):
-            if t.is_alive():
-                q.put(None)
-        for t in self._threads:
-            t.join()
+        if self._thread.is_alive():
+            self._queue.put(None)
+        self._thread.join()
         if self._error is not None:
             raise self._error
         self.raw.flush()
@@ -484,7 +495,7 @@ class SceneMcapWriter:
     points, never compressed); a chunk is closed whenever the group changes, so callers write each window's packed
     messages, then its raw ones (see the layout's ``chunk_groups``). An Occ3D grid goes in a chunk of its own,
     which :meth:`occupancy_chunk` builds and compresses on the caller's (reader) thread. Chunk CRCs are not
-    computed: the whole file's sha256 (:attr:`sha256`, computed on a worker thread as bytes are written) is
+    computed: the whole file's BLAKE3 hash (:attr:`blake3`, computed on a worker thread as bytes are written) is
     recorded in the manifest instead.
     """
 
@@ -500,6 +511,9 @@ class SceneMcapWriter:
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
         self._tails: dict[tuple[str, str], Any] = {}
+        self._tf_rest: dict[tuple, bytes] = {}
+        self._info_rest: dict[tuple, bytes] = {}
+        self._head_rest: dict[tuple, bytes] = {}
         self._finished = False
 
     # ------------------------------------------------------------ plumbing
@@ -511,7 +525,7 @@ class SceneMcapWriter:
             name = message_class.DESCRIPTOR.full_name
             assert name == spec["schema"], f"layout says {spec['schema']} for {key}, writer has {name}"
             if name not in self._schema_ids:
-                fds = build_file_descriptor_set(message_class).SerializeToString()
+                fds = _descriptor_set(message_class)
                 self._schema_ids[name] = self._file.register_schema(name=name, encoding="protobuf", data=fds)
             schema_id = self._schema_ids[name]
         else:
@@ -537,39 +551,52 @@ class SceneMcapWriter:
 
     # ------------------------------------------------------------ messages
     def write_tf(self, t_us: int, transforms: Sequence[tuple[str, str, Sequence[float], Sequence[float]]]) -> None:
-        """One FrameTransforms at t: each entry (parent, child, translation xyz, rotation wxyz) is T_parent_child."""
-        msg = FrameTransforms()
-        ts = stamp(t_us)
+        """One FrameTransforms at t: each entry (parent, child, translation xyz, rotation wxyz) is T_parent_child.
+
+        Serialised by hand from cached parts: each FrameTransform is its timestamp field followed by its other
+        fields (parent, child, translation, rotation; the same for every time of a calibrated sensor, so cached),
+        each a length-delimited field 1 of FrameTransforms (= ``SerializeToString``, tested).
+        """
+        ts = timestamp_field(t_us)
+        out = []
         for parent, child, t, q in transforms:
-            w, x, y, z = (float(v) for v in q)
-            msg.transforms.append(
-                FrameTransform(
-                    timestamp=ts,
+            key = (parent, child, tuple(t), tuple(q))
+            rest = self._tf_rest.get(key)
+            if rest is None:
+                w, x, y, z = (float(v) for v in q)
+                rest = FrameTransform(
                     parent_frame_id=parent,
                     child_frame_id=child,
                     translation=Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
                     rotation=Quaternion(x=x, y=y, z=z, w=w),
-                )
-            )
-        self._write("tf", self.topics["tf"]["topic"], t_us, msg)
+                ).SerializeToString()
+                if len(self._tf_rest) < 4096:
+                    self._tf_rest[key] = rest
+            out += [b"\x0a", _varint(len(ts) + len(rest)), ts, rest]
+        self._write_pieces("tf", self.topics["tf"]["topic"], t_us, FrameTransforms, [b"".join(out)])
 
     def write_camera_info(self, camera: str, t_us: int, K: Sequence[Sequence[float]], width: int, height: int) -> None:
-        """camera_info at t: K, P = [K | 0], R = I, size, zero plumb_bob distortion (nuScenes images are undistorted)."""
+        """camera_info at t: K, P = [K | 0], R = I, size, zero plumb_bob distortion (nuScenes images are undistorted).
+
+        The fields after the timestamp are the same at every time of a calibrated camera: serialised once.
+        """
         info_spec = self.topics["camera_info"]
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-        P = np.hstack([K, np.zeros((3, 1))])
-        info = CameraCalibration(
-            timestamp=stamp(t_us),
-            frame_id=info_spec["frame_id"].format(camera=camera),
-            width=int(width),
-            height=int(height),
-            distortion_model=info_spec["distortion_model"],
-            D=[0.0] * 5,
-            K=K.ravel().tolist(),
-            R=np.eye(3).ravel().tolist(),
-            P=P.ravel().tolist(),
-        )
-        self._write("camera_info", info_spec["topic"].format(camera=camera), t_us, info)
+        key = (camera, K.tobytes(), int(width), int(height))
+        rest = self._info_rest.get(key)
+        if rest is None:
+            P = np.hstack([K, np.zeros((3, 1))])
+            rest = self._info_rest[key] = CameraCalibration(
+                frame_id=info_spec["frame_id"].format(camera=camera),
+                width=int(width),
+                height=int(height),
+                distortion_model=info_spec["distortion_model"],
+                D=[0.0] * 5,
+                K=K.ravel().tolist(),
+                R=np.eye(3).ravel().tolist(),
+                P=P.ravel().tolist(),
+            ).SerializeToString()
+        self._write_pieces("camera_info", info_spec["topic"].format(camera=camera), t_us, CameraCalibration, [timestamp_field(t_us) + rest])
 
     def write_camera_image(self, camera: str, t_us: int, jpeg: Buffer) -> None:
         """The JPEG bytes as a CompressedImage (passed through, not copied)."""
@@ -583,15 +610,19 @@ class SceneMcapWriter:
         tail = self._tails.get((key, camera))
         if tail is None:  # CompressedImage fields: timestamp 1, data 2, format 3, frame_id 4
             tail = self._tails[(key, camera)] = CompressedImage(format=spec["format"], frame_id=spec["frame_id"].format(camera=camera))
-        pieces = bytes_field_pieces(CompressedImage(timestamp=stamp(t_us)), 2, data, tail)
+        pieces = [timestamp_field(t_us)] + bytes_field_pieces(_EMPTY, 2, data, tail)[1:]
         self._write_pieces(key, spec["topic"].format(camera=camera), t_us, CompressedImage, pieces)
 
     def write_lidar(self, t_us: int, points: "PackedPoints") -> None:
         """A LIDAR_TOP PointCloud in the sensor frame (:func:`pack_lidar` builds ``points``; data, field 6, not copied)."""
         spec = self.topics["lidar"]
-        fields = [PackedElementField(name=n, offset=o, type=_NUMERIC[t][0]) for n, o, t in points.fields]
-        head = PointCloud(timestamp=stamp(t_us), frame_id=spec["frame_id"], pose=_identity_pose(), point_stride=points.stride, fields=fields)
-        self._write_pieces("lidar", spec["topic"], t_us, PointCloud, bytes_field_pieces(head, 6, points.data))
+        key = ("lidar", points.stride, tuple(points.fields))
+        rest = self._head_rest.get(key)
+        if rest is None:  # PointCloud fields 2-5 (frame_id, pose, point_stride, fields): the same for every sweep
+            fields = [PackedElementField(name=n, offset=o, type=_NUMERIC[t][0]) for n, o, t in points.fields]
+            rest = self._head_rest[key] = PointCloud(frame_id=spec["frame_id"], pose=_identity_pose(), point_stride=points.stride, fields=fields).SerializeToString()
+        pieces = [timestamp_field(t_us) + rest] + bytes_field_pieces(_EMPTY, 6, points.data)[1:]
+        self._write_pieces("lidar", spec["topic"], t_us, PointCloud, pieces)
 
     def write_occupancy(self, t_us: int, arrays: dict[str, np.ndarray]) -> None:
         """Occ3D arrays ([x, y, z] uint8) as one VoxelGrid (see :func:`occupancy_payload`)."""
@@ -603,25 +634,27 @@ class SceneMcapWriter:
         self._channel(self.topics[key]["topic"], key, cls)
 
     def _voxel_grid_pieces(self, t_us: int, data: Buffer) -> list[Buffer]:
+        """VoxelGrid of :func:`occupancy_payload`'s bytes: the layout's pose, X slices of Y rows of Z cells."""
         spec = self.topics["occupancy"]
         X, Y, Z = spec["grid_shape"]
         cs = spec["cell_stride"]
         assert nbytes(data) == X * Y * Z * cs, nbytes(data)
-        x0, y0, z0 = spec["grid_bounds"][:3]
-        s = float(spec["cell_size"])
-        head = VoxelGrid(
-            timestamp=stamp(t_us),
-            frame_id=spec["frame_id"],
-            pose=Pose(position=Vector3(x=x0, y=y0, z=z0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
-            row_count=Y,
-            column_count=X,
-            cell_size=Vector3(x=s, y=s, z=s),
-            slice_stride=X * Y * cs,
-            row_stride=X * cs,
-            cell_stride=cs,
-            fields=[PackedElementField(name=f["name"], offset=f["offset"], type=_NUMERIC[f["type"]][0]) for f in spec["fields"]],
-        )
-        return bytes_field_pieces(head, 11, data)  # VoxelGrid.data is field 11, the last one
+        rest = self._head_rest.get("occupancy")
+        if rest is None:  # fields 2-10: the same for every grid (thread-safe: any thread computes the same bytes)
+            s = float(spec["cell_size"])
+            (px, py, pz), (qx, qy, qz, qw) = spec["pose"]["position"], spec["pose"]["orientation_xyzw"]
+            rest = self._head_rest["occupancy"] = VoxelGrid(
+                frame_id=spec["frame_id"],
+                pose=Pose(position=Vector3(x=px, y=py, z=pz), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw)),
+                row_count=Y,
+                column_count=Z,
+                cell_size=Vector3(x=s, y=s, z=s),
+                slice_stride=Y * Z * cs,
+                row_stride=Z * cs,
+                cell_stride=cs,
+                fields=[PackedElementField(name=f["name"], offset=f["offset"], type=_NUMERIC[f["type"]][0]) for f in spec["fields"]],
+            ).SerializeToString()
+        return [timestamp_field(t_us) + rest] + bytes_field_pieces(_EMPTY, 11, data)[1:]  # data is field 11, the last
 
     def write_occupancy_payload(self, t_us: int, data: Buffer) -> None:
         """A VoxelGrid whose data is :func:`occupancy_payload`'s bytes; pose = grid origin in the ego frame."""
@@ -640,9 +673,11 @@ class SceneMcapWriter:
     def write_chunk(self, built: BuiltChunk) -> None:
         self._file.add_chunk(built)
 
-    def write_sample(self, t_us: int, entry: dict) -> None:
-        """The keyframe entry as a JSON message on /sample."""
-        self._write("sample", self.topics["sample"]["topic"], t_us, json.dumps(entry, sort_keys=True).encode())
+    def write_sample(self, t_us: int, entry: Union[dict, bytes]) -> None:
+        """The keyframe entry as a JSON message on /sample (``entry``: a dict, or its ``json.dumps(sort_keys=True)``
+        bytes when the caller has them already)."""
+        data = entry if isinstance(entry, bytes) else json.dumps(entry, sort_keys=True).encode()
+        self._write("sample", self.topics["sample"]["topic"], t_us, data)
 
     # ------------------------------------------------------------ records
     def add_metadata(self, key: str, values: dict[str, str]) -> None:
@@ -667,7 +702,8 @@ class SceneMcapWriter:
             pass
 
     @property
-    def sha256(self) -> str:
+    def blake3(self) -> str:
+        """BLAKE3 (hex) of the whole file (after :meth:`finish`)."""
         return self.stream.output.hexdigest()
 
     @property
@@ -677,6 +713,12 @@ class SceneMcapWriter:
     @property
     def n_bytes(self) -> int:
         return self.stream.n_bytes
+
+
+@functools.lru_cache(maxsize=None)
+def _descriptor_set(message_class: type) -> bytes:
+    """The serialised FileDescriptorSet of a protobuf class (the MCAP schema data; built once per process)."""
+    return build_file_descriptor_set(message_class).SerializeToString()
 
 
 def _identity_pose() -> Pose:

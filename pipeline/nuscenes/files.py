@@ -4,12 +4,14 @@ Nothing here decodes an image: JPEG / PNG bytes are checked by their markers and
 """
 from __future__ import annotations
 
+import functools
 import io
 import os
 import struct
 import zipfile
 import zlib
 
+import deflate
 import numpy as np
 
 from langocc.errors import DataError
@@ -91,11 +93,12 @@ def read_occ3d(path: str) -> tuple[bytes, dict[str, np.ndarray]]:
 
 
 def _npz_arrays(data: bytes, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """Arrays of an .npz held in memory, each member inflated in one zlib call (about 2x faster than np.load).
+    """Arrays of an .npz held in memory, each member inflated in one libdeflate call into a buffer of the size
+    the zip records (about 2x faster than zlib, 4x faster than np.load).
 
     The zip central directory gives each member's offset and compressed size; the member's .npy header gives
-    dtype and shape; the array is a read-only view of the inflated bytes. Anything but stored / deflated
-    members falls back to np.load.
+    dtype and shape (parsed once per distinct header); the array is a read-only view of the inflated bytes.
+    Anything but stored / deflated members falls back to np.load.
     """
     with zipfile.ZipFile(io.BytesIO(data)) as zf:
         infos = {i.filename: i for i in zf.infolist()}
@@ -111,17 +114,41 @@ def _npz_arrays(data: bytes, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
         name_len, extra_len = struct.unpack_from("<HH", data, off + 26)
         start = off + 30 + name_len + extra_len
         member = data[start : start + info.compress_size]
-        # bufsize = the known size: one output buffer, no growing and joining (~0.3 ms less per grid)
-        raw = zlib.decompress(member, -15, max(info.file_size, 1)) if info.compress_type == zipfile.ZIP_DEFLATED else member
+        if info.compress_type == zipfile.ZIP_DEFLATED:
+            try:  # raises when the stream does not inflate to exactly file_size bytes
+                raw = deflate.deflate_decompress(member, info.file_size) if info.file_size else b""
+            except deflate.DeflateError as exc:
+                raise ValueError(f"member {info.filename} does not inflate to the {info.file_size} bytes the zip records: {exc}") from None
+        else:
+            raw = member
         if len(raw) != info.file_size:
-            raise ValueError(f"member {info.filename} inflates to {len(raw)} bytes, the zip says {info.file_size}")
-        head = io.BytesIO(raw[:4096])
-        version = np.lib.format.read_magic(head)
-        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, fortran, dtype = read_header(head)
-        arr = np.frombuffer(raw, dtype=dtype, offset=head.tell())
+            raise ValueError(f"member {info.filename} holds {len(raw)} bytes, the zip says {info.file_size}")
+        shape, fortran, dtype, offset = _npy_header(bytes(raw[:_npy_header_size(raw)]))
+        arr = np.frombuffer(raw, dtype=dtype, offset=offset)
         out[key] = arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
     return out
+
+
+def _npy_header_size(raw) -> int:
+    """Bytes of the .npy header at the start of ``raw`` (magic, version, header length, header)."""
+    if len(raw) < 10 or bytes(raw[:6]) != b"\x93NUMPY":
+        raise ValueError("not an .npy member (bad magic)")
+    if raw[6] == 1:
+        return 10 + struct.unpack_from("<H", raw, 8)[0]
+    if len(raw) < 12:
+        raise ValueError("truncated .npy header")
+    return 12 + struct.unpack_from("<I", raw, 8)[0]
+
+
+@functools.lru_cache(maxsize=256)
+def _npy_header(head: bytes) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+    """(shape, fortran_order, dtype, data offset) of an .npy header (numpy parses it with ast.literal_eval,
+    ~0.1 ms; every labels.npz member of a dataset has one of a few headers, so they are parsed once)."""
+    f = io.BytesIO(head)
+    version = np.lib.format.read_magic(f)
+    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read_header(f)
+    return shape, fortran, dtype, f.tell()
 
 
 def file_stat(path: str) -> tuple[int, int]:
