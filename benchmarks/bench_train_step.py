@@ -144,7 +144,7 @@ def _compare(ref, fast):
         rel = d / max(a.abs().max().item(), 1e-30)
         gmax = max(gmax, d)
         if rel > grel:
-            grel, worst = rel, name
+            grel, worst = rel, f"{name}, max |grad| {a.abs().max().item():.2e}"
     if set(ref["grads"]) != set(fast["grads"]):
         raise SystemExit("the two paths produced gradients for different parameters")
     diff.update(param_grads=gmax, param_grads_rel=grel)
