@@ -145,6 +145,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compression", default="lz4", choices=["none", "lz4", "zstd"])
     ap.add_argument("--workers", type=int, default=1, help="ingest --workers (scene processes)")
+    ap.add_argument("--read-threads", type=int, default=None, help="IngestConfig.read_threads (default: its default)")
     ap.add_argument("--without-occ3d", action="store_true", help="ingest without --occ3d (cameras + LiDAR only)")
     ap.add_argument("--hash-inputs", action="store_true", help="ingest with hash_inputs (sha256 of every input file in the manifest)")
     ap.add_argument("--cache", default="both", choices=["cold", "warm", "both"],
@@ -180,6 +181,8 @@ def main() -> None:
         dataroot, version, occ3d = args.dataroot, args.version, args.occ3d
     def make_cfg(out: str) -> IngestConfig:
         extra = {"hash_inputs": True} if args.hash_inputs else {}
+        if args.read_threads is not None:
+            extra["read_threads"] = args.read_threads
         return IngestConfig(dataroot=dataroot, version=version, out_dir=out, occ3d_dir=occ3d, compression=args.compression,
                             workers=args.workers, **extra)
 
@@ -192,7 +195,7 @@ def main() -> None:
     not_read = _du(_input_paths(dataroot, version, occ3d)) - n_bytes
     print(f"input: {n_bytes / 1e6:.1f} MB in {len(inputs)} files, exactly those ingest opens ({dataroot}, {version}, "
           f"occ3d={'yes' if occ3d else 'no'}; {not_read / 1e6:.1f} MB in those folders not read); ingest --workers "
-          f"{args.workers} --compression {args.compression}{' hash_inputs' if args.hash_inputs else ''}; "
+          f"{args.workers} --compression {args.compression} read_threads {make_cfg(probe).read_threads}{' hash_inputs' if args.hash_inputs else ''}; "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
 
     def run_cp(r: int) -> tuple[float, float]:

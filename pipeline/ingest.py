@@ -43,6 +43,7 @@ from langocc.pipeline.records import LIDAR_NAME
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
+READ_THREADS_DEFAULT = 1
 SYNTHETIC_DIR = "synthetic"
 INSTANCE_TABLE = os.path.join(SYNTHETIC_DIR, "instances.json")
 
@@ -70,7 +71,13 @@ class IngestConfig:
     chunk_size: int = 1024 * 1024
     """MCAP chunk size in bytes (1 MiB: cheaper to build in Python than larger chunks, measured)."""
     workers: int = 1
-    """Scenes ingested in parallel (forked processes); each also uses 2 reader threads and 1 writer thread."""
+    """Scenes ingested in parallel (forked processes); each also uses ``read_threads`` reader threads, 1 writer
+    thread and 1 thread that fsyncs finished scenes."""
+    read_threads: int = READ_THREADS_DEFAULT
+    """Threads that read and decode input files ahead of the writer (0: on the writer's own thread, with the
+    kernel reading the next windows' files ahead: posix_fadvise WILLNEED). More threads overlap more work on idle
+    cores but cost CPU in contention (GIL hand-offs, caches): measured on 2 busy cores, 0 / 1 / 2 threads took
+    0.174 / 0.181 / 0.214 s CPU for the benchmark input."""
     hash_inputs: bool = False
     """Also record ``input_sha256`` (sha256 over the content of every input file): reads nothing extra but costs
     ~0.9 ms of CPU per input MB, as much as ``cp`` spends in all, so it is opt-in. The skip check never needed
@@ -82,6 +89,8 @@ class IngestConfig:
             raise ValueError(f"need 0 <= shard_index < num_shards, got {self.shard_index} / {self.num_shards}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.read_threads < 0:
+            raise ValueError(f"read_threads must be >= 0, got {self.read_threads}")
         if self.compression not in mcap_writer.COMPRESSIONS:
             raise ValueError(f"compression must be one of {sorted(mcap_writer.COMPRESSIONS)}")
 
@@ -347,7 +356,7 @@ class Ingest:
         entry = {
             "file": out_name,
             "bytes": writer.n_bytes,
-            "blake3": writer.blake3,
+            "xxh3_128": writer.xxh3_128,
             **({"input_sha256": input_hash.hexdigest()} if input_hash is not None else {}),
             "input_fingerprint": fingerprint,
             "input_bytes": int(sum(s[1] for s in inputs.stats)),
@@ -405,7 +414,9 @@ class Ingest:
             w.register("occupancy")  # its chunks are built on the reader threads
 
         load = functools.partial(self._load, inputs, w, input_hash is not None)
-        for op, loaded in _prefetch(self._write_ops(inputs, has_occ), load, lookahead=PREFETCH, threads=READ_THREADS):
+        advise = functools.partial(self._advise, inputs)
+        windows = self._write_windows(inputs, has_occ)
+        for op, loaded in _prefetch(windows, load, lookahead=PREFETCH, threads=self.cfg.read_threads, advise=advise):
             kind, t_us, obj = op
             if loaded is not None:
                 digests, payload = loaded
@@ -428,25 +439,54 @@ class Ingest:
             elif kind == "sample":
                 w.write_sample(t_us, entry_json[obj.index].encode())
 
-    def _write_ops(self, inputs: _SceneInputs, has_occ: bool) -> Iterator[tuple[str, int, object]]:
-        """The scene's messages in file order: per window, the packed ones in time order, then the images."""
+    def _write_windows(self, inputs: _SceneInputs, has_occ: bool) -> Iterator[list[tuple[str, int, object]]]:
+        """The scene's messages in file order, one list per keyframe window: the packed ones in time order, then
+        the images and points."""
+        ops: list[tuple[str, int, object]] = []
         pending_raw: list[tuple[str, int, object]] = []
         current_window = 0
         for window, t_us, kind, obj in _events(inputs.plan, has_occ):
             if window != current_window:
-                yield from pending_raw
-                pending_raw.clear()
+                yield ops + pending_raw
+                ops, pending_raw = [], []
                 current_window = window
             if kind == "sensor" and obj.modality == "camera":
-                yield ("camera_info", t_us, obj)
+                ops.append(("camera_info", t_us, obj))
                 pending_raw.append(("image", t_us, obj))
                 if obj.sample_data_token in inputs.instance_paths:
                     pending_raw.append(("instance_image", t_us, obj))
             elif kind == "sensor":
                 pending_raw.append(("lidar", t_us, obj))
             else:
-                yield (kind, t_us, obj)
-        yield from pending_raw
+                ops.append((kind, t_us, obj))
+        yield ops + pending_raw
+
+    def _input_files(self, inputs: _SceneInputs, op: tuple[str, int, object]) -> list[str]:
+        """The input files an op reads (none for tf, camera_info, sample)."""
+        kind, _, obj = op
+        if kind == "image":
+            return [os.path.join(self.tables.dataroot, obj.filename)]
+        if kind == "instance_image":
+            return [inputs.instance_paths[obj.sample_data_token]]
+        if kind == "lidar":
+            token = obj.sample_data_token
+            return [os.path.join(self.tables.dataroot, obj.filename)] + [
+                paths[token] for paths in (inputs.lidarseg_paths, inputs.instance_paths) if token in paths]
+        if kind == "occ":
+            return [inputs.occ_paths[obj.sample_token]]
+        return []
+
+    def _advise(self, inputs: _SceneInputs, ops: list) -> None:
+        """Ask the kernel to start reading these ops' files now (posix_fadvise WILLNEED: asynchronous readahead,
+        a no-op for files in the page cache), so a cold read overlaps the work on the windows before them."""
+        for op in ops:
+            for path in self._input_files(inputs, op):
+                with contextlib.suppress(OSError):  # a missing file is reported by the read itself
+                    fd = os.open(path, os.O_RDONLY)
+                    try:
+                        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
+                    finally:
+                        os.close(fd)
 
     def _load(self, inputs: _SceneInputs, w: SceneMcapWriter, hash_inputs: bool, op: tuple[str, int, object]):
         """Read, check and decode the inputs of one op on a prefetch thread.
@@ -517,36 +557,53 @@ def _read_labels(path: str, n: int, dtype, what: str) -> tuple[bytes, np.ndarray
     return data, labels
 
 
-PREFETCH = 24
-"""Input files read ahead of the writer (threads: file reads, zlib, cv2, lz4 / zstd and hashing release the GIL)."""
-READ_THREADS = 2
-"""Prefetch threads per scene process (3 measured no faster on 2 cores)."""
+PREFETCH = 3
+"""Keyframe windows read ahead of the writer (threads: file reads, libdeflate, cv2, lz4 / zstd and hashing
+release the GIL; without threads: the kernel's readahead of those windows' files)."""
 _LOADED_KINDS = frozenset({"image", "instance_image", "lidar", "occ"})
-"""Ops with input files; the others (tf, camera_info, sample) skip the thread pool."""
+"""Ops with input files; the others (tf, camera_info, sample) need no loading."""
 
 
-def _prefetch(ops: Iterable, load: Callable, lookahead: int, threads: int = 2) -> Iterator[tuple]:
-    """Yield ``(op, load(op))`` in order while up to ``lookahead`` later loads run on a thread pool (``load`` of
-    an op whose kind has no input file is None and is not submitted)."""
+def _prefetch(windows: Iterable[list], load: Callable, lookahead: int, threads: int = 1,
+              advise: Optional[Callable[[list], None]] = None) -> Iterator[tuple]:
+    """Yield ``(op, load(op))`` in order (None for ops without input files).
+
+    ``threads`` > 0: the loads of up to ``lookahead`` later windows run on a thread pool, one task per window
+    (one future per window, not per file: ~30 instead of ~420 hand-offs per 30 keyframes). ``threads`` = 0: each
+    window is loaded on the caller's thread, after ``advise`` (kernel readahead) was called on the window
+    ``lookahead`` ahead.
+    """
+
+    def load_window(ops: list) -> list:
+        return [load(op) if op[0] in _LOADED_KINDS else None for op in ops]
+
+    if threads == 0:
+        ahead: deque = deque()
+        for ops in windows:
+            if advise is not None:
+                advise(ops)
+            ahead.append(ops)
+            if len(ahead) > lookahead:
+                ops0 = ahead.popleft()
+                yield from zip(ops0, load_window(ops0))
+        while ahead:
+            ops0 = ahead.popleft()
+            yield from zip(ops0, load_window(ops0))
+        return
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="ingest-read") as pool:
-        window: deque = deque()
-        n_loading = 0
+        pending: deque = deque()
         try:
-            for op in ops:
-                fut = pool.submit(load, op) if op[0] in _LOADED_KINDS else None
-                window.append((op, fut))
-                n_loading += fut is not None
-                while n_loading > lookahead or (window and window[0][1] is None and n_loading >= lookahead):
-                    op0, fut0 = window.popleft()
-                    n_loading -= fut0 is not None
-                    yield op0, (fut0.result() if fut0 is not None else None)
-            while window:
-                op0, fut0 = window.popleft()
-                yield op0, (fut0.result() if fut0 is not None else None)
+            for ops in windows:
+                pending.append((ops, pool.submit(load_window, ops)))
+                while len(pending) > lookahead:
+                    ops0, fut0 = pending.popleft()
+                    yield from zip(ops0, fut0.result())
+            while pending:
+                ops0, fut0 = pending.popleft()
+                yield from zip(ops0, fut0.result())
         finally:
-            for _, fut0 in window:
-                if fut0 is not None:
-                    fut0.cancel()
+            for _, fut0 in pending:
+                fut0.cancel()
 
 
 _KIND_ORDER = {"tf": 0, "sensor": 1, "occ": 2, "sample": 3}

@@ -7,20 +7,22 @@ through without copies: their protobuf messages are written as the serialised fi
 payload buffer itself and the fields after it (byte-identical to ``SerializeToString`` of the whole message), and the
 MCAP records are built by :class:`McapFile` (the format's records, written as a list of buffers) instead of the
 ``mcap`` package's writer, which copies every payload three times. The output stream is written and hashed on a
-worker thread as it is produced (:attr:`SceneMcapWriter.blake3`).
+worker thread as it is produced (:attr:`SceneMcapWriter.xxh3_128`).
 """
 from __future__ import annotations
 
 import functools
+import io
 import json
+import os
 import queue
 import struct
 import threading
 from dataclasses import dataclass, field
 from typing import IO, Any, Optional, Sequence, Union
 
-import blake3
 import cv2
+import xxhash
 import lz4.frame
 import numpy as np
 import zstandard
@@ -172,7 +174,8 @@ def occupancy_payload(arrays: dict[str, np.ndarray], reuse: bool = False) -> mem
     F = len(fields)
     buf = _SCRATCH.buffers if reuse else None
     if buf is None or buf["shape"] != (X, Y, Z, F):
-        buf = {"shape": (X, Y, Z, F), "cells": np.empty((X, Y * Z * F), np.uint8), "out": np.empty((X, Y * Z * F), np.uint8)}
+        full = np.empty(OCC_PREFIX + X * Y * Z * F, np.uint8)  # room in front for the record's other bytes
+        buf = {"shape": (X, Y, Z, F), "cells": np.empty((X, Y * Z * F), np.uint8), "full": full, "out": full[OCC_PREFIX:].reshape(X, Y * Z * F)}
         if reuse:
             _SCRATCH.buffers = buf
     planes = []
@@ -187,6 +190,11 @@ def occupancy_payload(arrays: dict[str, np.ndarray], reuse: bool = False) -> mem
         cells = planes[0]
     cv2.flip(cells, 0, dst=buf["out"])  # rows (x) reversed
     return memoryview(buf["out"].reshape(-1))
+
+
+OCC_PREFIX = 256
+"""Bytes kept free before each scratch grid payload, where :meth:`SceneMcapWriter.occupancy_chunk` puts the
+message record and VoxelGrid head so the chunk's records are one contiguous buffer for one compressor call."""
 
 
 # ---------------------------------------------------------------------------- protobuf wire format
@@ -228,17 +236,31 @@ _MESSAGE_FIXED = 2 + 4 + 8 + 8
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start, end, uncompressed size, uncompressed crc
 
 
+class _Compressors(threading.local):
+    """Per-thread zstd context, reused across chunks (a fresh one per chunk costs more than a packed chunk's
+    compression)."""
+
+    zstd: Optional[zstandard.ZstdCompressor] = None
+
+
+_COMPRESSORS = _Compressors()
+
+
 def _compress(pieces: Sequence[Buffer], compression: str, size: int) -> bytes:
-    """One compressed stream of the concatenated pieces (streaming: the pieces are not joined first)."""
-    if compression == "lz4":
-        c = lz4.frame.LZ4FrameCompressor()
-        parts = [c.begin(size)] + [c.compress(p) for p in pieces] + [c.flush()]
-    elif compression == "zstd":
-        c = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compressobj(size=size)
-        parts = [c.compress(p) for p in pieces] + [c.flush()]
-    else:
-        raise ValueError(f"unknown chunk compression {compression!r}")
-    return b"".join(parts)
+    """One compressed frame of the concatenated pieces, made by one call into the compressor: the small pieces
+    of a packed chunk are joined first (~10 kB), so each chunk costs one GIL release and re-acquisition, not one
+    per piece (each of those waits for whichever thread holds the GIL; ~0.15-0.6 ms each under load, measured
+    with cProfile). Large payloads reach here as one contiguous piece (see :meth:`SceneMcapWriter.occupancy_chunk`)."""
+    data = pieces[0] if len(pieces) == 1 else b"".join(pieces)
+    assert nbytes(data) == size, (nbytes(data), size)
+    if compression == "lz4":  # LZ4 frame: 64 KB linked blocks, level 0, content size stored, no checksums
+        return lz4.frame.compress(data, store_size=True)
+    if compression == "zstd":
+        z = _COMPRESSORS.zstd
+        if z is None:
+            z = _COMPRESSORS.zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        return z.compress(data)
+    raise ValueError(f"unknown chunk compression {compression!r}")
 
 
 @dataclass
@@ -280,7 +302,7 @@ class ChunkBuilder:
         self.size += 9 + _MESSAGE_FIXED + n
 
     def build(self, compression: str) -> BuiltChunk:
-        """The Chunk record (``compression``: "" | "lz4" | "zstd"); CRCs are 0 (the manifest's blake3 covers the file)."""
+        """The Chunk record (``compression``: "" | "lz4" | "zstd"); CRCs are 0 (the manifest's xxh3_128 covers the file)."""
         if compression:
             body: list[Buffer] = [_compress(self.pieces, compression, self.size)]
             csize = len(body[0])
@@ -309,17 +331,19 @@ def _record(*records: Any) -> bytes:
 
 
 class BackgroundSink:
-    """Writes output buffers on a worker thread and feeds them to a BLAKE3 digest right after, in order (file
-    writes and blake3 both release the GIL, so they run in parallel with the caller).
+    """Writes output buffers on a worker thread (one ``writev`` per list of buffers) and feeds them to an
+    XXH3-128 digest right after, in order.
 
-    ``output`` is the BLAKE3 hash of every byte written (BLAKE3: a cryptographic hash, ~4x faster than sha256
-    here: ~3.6 against ~0.7-1.1 GB/s); :attr:`n_bytes` counts the bytes handed over (= the file offset of the next
-    one). :meth:`close` waits for the queue and re-raises a worker error.
+    ``output`` is the XXH3-128 hash of every byte written (the content hash rsync uses by default; ~8 GB/s here
+    against sha256's ~0.7-1.1 GB/s, which cost more CPU than ``cp`` spends copying the same bytes);
+    :attr:`n_bytes` counts the bytes handed over (= the file offset of the next one). :meth:`close` waits for the
+    queue and re-raises a worker error.
     """
 
     def __init__(self, raw: IO[bytes], max_queued: int = 64):
         self.raw = raw
-        self.output = blake3.blake3()
+        self._fd = _file_descriptor(raw)
+        self.output = xxhash.xxh3_128()
         self.n_bytes = 0
         self._error: Optional[BaseException] = None
         self._queue: queue.Queue = queue.Queue(maxsize=max_queued)
@@ -327,7 +351,7 @@ class BackgroundSink:
         self._thread.start()
 
     def _run(self) -> None:
-        write, update, q = self.raw.write, self.output.update, self._queue
+        write, update, q, fd = self.raw.write, self.output.update, self._queue, self._fd
         while True:
             pieces = q.get()
             if pieces is None:
@@ -335,8 +359,11 @@ class BackgroundSink:
             if self._error is not None:
                 continue
             try:
-                for p in pieces:
-                    write(p)
+                if fd is not None:
+                    _writev_all(fd, pieces)  # one syscall (one GIL release) per list, not one per piece
+                else:
+                    for p in pieces:
+                        write(p)
                 for p in pieces:
                     update(p)
             except BaseException as exc:  # surfaced on the caller's thread
@@ -363,6 +390,34 @@ class BackgroundSink:
         if self._error is not None:
             raise self._error
         self.raw.flush()
+
+
+def _file_descriptor(raw: IO[bytes]) -> Optional[int]:
+    """The OS file descriptor under ``raw`` (flushed, so direct writes follow its buffered ones), or None."""
+    try:
+        fd = raw.fileno()
+    except (AttributeError, OSError, io.UnsupportedOperation):
+        return None
+    raw.flush()
+    return fd
+
+
+_IOV_MAX = 1024
+
+
+def _writev_all(fd: int, pieces: Sequence[Buffer]) -> None:
+    """Write every buffer, in order, with as few ``writev`` calls as the kernel allows (short writes resumed)."""
+    views = [p for p in pieces if nbytes(p)]
+    while views:
+        n = os.writev(fd, views[:_IOV_MAX])
+        while n:
+            k = nbytes(views[0])
+            if n >= k:
+                n -= k
+                views.pop(0)
+            else:
+                views[0] = memoryview(views[0]).cast("B")[n:]
+                n = 0
 
 
 class McapFile:
@@ -495,7 +550,7 @@ class SceneMcapWriter:
     points, never compressed); a chunk is closed whenever the group changes, so callers write each window's packed
     messages, then its raw ones (see the layout's ``chunk_groups``). An Occ3D grid goes in a chunk of its own,
     which :meth:`occupancy_chunk` builds and compresses on the caller's (reader) thread. Chunk CRCs are not
-    computed: the whole file's BLAKE3 hash (:attr:`blake3`, computed on a worker thread as bytes are written) is
+    computed: the whole file's XXH3-128 hash (:attr:`xxh3_128`, computed on a worker thread as bytes are written) is
     recorded in the manifest instead.
     """
 
@@ -667,8 +722,19 @@ class SceneMcapWriter:
         """
         topic = self.topics["occupancy"]["topic"]
         assert topic in self._channel_ids, "register('occupancy') first"
-        pieces = self._voxel_grid_pieces(t_us, occupancy_payload(arrays, reuse=True))  # compressed before returning
-        return single_message_chunk(self._channel_ids[topic], int(t_us) * 1000, pieces, self._compression["packed"])
+        compression = self._compression["packed"]
+        # compressed: built in this thread's scratch buffers and compressed before returning; uncompressed: the
+        # chunk keeps the payload, so it gets buffers of its own
+        data = occupancy_payload(arrays, reuse=bool(compression))
+        b = ChunkBuilder()
+        b.add(self._channel_ids[topic], int(t_us) * 1000, self._voxel_grid_pieces(t_us, data))
+        if compression:  # the bytes before the payload go in the scratch buffer's free prefix: one contiguous record
+            head = b"".join(b.pieces[:-1])
+            full = _SCRATCH.buffers["full"]
+            assert b.pieces[-1] is data and len(head) <= OCC_PREFIX
+            full[OCC_PREFIX - len(head):OCC_PREFIX] = np.frombuffer(head, np.uint8)
+            b.pieces = [memoryview(full)[OCC_PREFIX - len(head):]]
+        return b.build(compression)
 
     def write_chunk(self, built: BuiltChunk) -> None:
         self._file.add_chunk(built)
@@ -702,8 +768,8 @@ class SceneMcapWriter:
             pass
 
     @property
-    def blake3(self) -> str:
-        """BLAKE3 (hex) of the whole file (after :meth:`finish`)."""
+    def xxh3_128(self) -> str:
+        """XXH3-128 (hex) of the whole file (after :meth:`finish`; ``xxhash.xxh3_128(data).hexdigest()``)."""
         return self.stream.output.hexdigest()
 
     @property

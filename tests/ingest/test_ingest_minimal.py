@@ -148,20 +148,20 @@ def test_rerun_skips_finished_and_redoes_changed(minimal_copy, tmp_path):
     e = manifest["scenes"]["scene-0001"]
     assert e["n_keyframes"] == 3 and e["bytes"] == os.path.getsize(tmp_path / "scene-0001.mcap")
     assert e["input_sha256"] != first.results[1].entry["input_sha256"]
-    import blake3
+    import xxhash
 
-    assert e["blake3"] == blake3.blake3((tmp_path / "scene-0001.mcap").read_bytes()).hexdigest()
+    assert e["xxh3_128"] == xxhash.xxh3_128((tmp_path / "scene-0001.mcap").read_bytes()).hexdigest()
 
 
 def test_input_content_hash_is_opt_in(minimal_copy, tmp_path):
     d = minimal_copy
     first = _ingest(d, tmp_path, occ3d=None)
-    assert all("input_sha256" not in r.entry and r.entry["blake3"] for r in first.results)
+    assert all("input_sha256" not in r.entry and r.entry["xxh3_128"] for r in first.results)
     assert _ingest(d, tmp_path, occ3d=None).skipped == d.scene_names
     hashed = _ingest(d, tmp_path, occ3d=None, hash_inputs=True)  # asked for now: the entries lack it, so rewrite
     assert hashed.written == d.scene_names and all(len(r.entry["input_sha256"]) == 64 for r in hashed.results)
     for a, b in zip(first.results, hashed.results):
-        assert a.entry["blake3"] == b.entry["blake3"]  # same MCAP bytes either way
+        assert a.entry["xxh3_128"] == b.entry["xxh3_128"]  # same MCAP bytes either way
 
 
 def test_shards_partition_scenes_and_share_one_manifest(minimal_root, tmp_path):

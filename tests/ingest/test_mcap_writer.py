@@ -148,3 +148,24 @@ def test_file_is_valid_mcap_and_deterministic():
         summary = reader.get_summary()
         assert summary.statistics.message_count == 14 and len(summary.metadata_indexes) == 1
         assert {c.compression for c in summary.chunk_indexes} == ({"", compression} if compression != "none" else {""})
+
+
+def test_occupancy_chunks_keep_their_own_grid_with_every_compression():
+    """Grid chunks are built in per-thread scratch buffers: each written grid must still read back as its own."""
+    rng = np.random.default_rng(3)
+    names = ("semantics", "mask_lidar", "mask_camera")
+    grids = [{k: rng.integers(0, 18, (200, 200, 16), dtype=np.uint8) for k in names} for _ in range(3)]
+    spec = load_schema("mcap_topics.v2")["topics"]["occupancy"]
+    for compression in ("lz4", "zstd", "none"):
+        out = _Keep()
+        w = mw.SceneMcapWriter(out, compression=compression)
+        w.register("occupancy")
+        chunks = [w.occupancy_chunk(10 + i, g) for i, g in enumerate(grids)]  # all built before any is written
+        for c in chunks:
+            w.write_chunk(c)
+        w.finish()
+        msgs = list(make_reader(io.BytesIO(out.getvalue())).iter_messages(log_time_order=True))
+        assert len(msgs) == 3
+        for (_, _, m), g in zip(msgs, grids):
+            back = occupancy_arrays(VoxelGrid.FromString(m.data).data, spec)
+            assert all(np.array_equal(back[k], g[k]) for k in names), compression
