@@ -181,6 +181,15 @@ def _scene_instances(table: Optional[list[dict]], plan: ScenePlan) -> Optional[l
     return [r for r in table if not any(k in r for k in keys) or any(r.get(k) in (plan.scene_name, plan.scene_token) for k in keys)]
 
 
+def _relative(path: str, root: str) -> str:
+    """``os.path.relpath(path, root)`` for a path joined under root, without relpath's cost (abspath of both)."""
+    prefix = root.rstrip(os.sep) + os.sep
+    rel = path[len(prefix):]
+    if not path.startswith(prefix) or "//" in rel or f"{os.sep}." in os.sep + rel:
+        return os.path.relpath(path, root)
+    return rel
+
+
 def _all_samples(plan: ScenePlan) -> list[SensorSample]:
     return [s for kf in plan.keyframes for s in kf.sensors.values()] + list(plan.sweeps)
 
@@ -272,7 +281,7 @@ class Ingest:
                 size, mtime = files.file_stat(path)
             except DataError:
                 raise DataError(f"missing {what} {path}") from None
-            stats.append((os.path.relpath(path, rel_root), size, mtime))
+            stats.append((_relative(path, rel_root), size, mtime))
 
         keyframe_tokens = {s.sample_data_token for kf in plan.keyframes for s in kf.sensors.values()}
         for s in _all_samples(plan):

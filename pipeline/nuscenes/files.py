@@ -26,13 +26,33 @@ OCC3D_KEYS = ("semantics", "mask_lidar", "mask_camera")
 
 
 def read_bytes(path: str, what: str) -> bytes:
+    """The whole file, in as few system calls as possible (open, fstat, one read, close: each gives up the GIL,
+    and Python's buffered ``open().read()`` makes seven)."""
     try:
-        with open(path, "rb") as f:
-            return f.read()
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        try:
+            size = os.fstat(fd).st_size
+            data = os.read(fd, size + 1)  # one byte more: a file that grew since the stat is still read whole
+            if len(data) > size:
+                data += _read_rest(fd)
+            elif len(data) < size:  # short read (or the file shrank): read on to EOF
+                data += _read_rest(fd)
+            return data
+        finally:
+            os.close(fd)
     except FileNotFoundError:
         raise DataError(f"missing {what} {path}") from None
     except OSError as exc:
         raise DataError(f"cannot read {what} {path}: {exc}") from None
+
+
+def _read_rest(fd: int) -> bytes:
+    parts = []
+    while True:
+        chunk = os.read(fd, 1 << 20)
+        if not chunk:
+            return b"".join(parts)
+        parts.append(chunk)
 
 
 def check_jpeg(data: bytes, path: str) -> None:
