@@ -47,7 +47,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -238,7 +237,8 @@ def bytes_field_pieces(before: Any, field_number: int, payload: Buffer, after: O
 # ---------------------------------------------------------------------------- MCAP records
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
-_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start, end, uncompressed size, uncompressed crc
+_CHUNK_HEAD = struct.Struct("<BQQQQI")
+_MESSAGE_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, byte length of the (time, offset) pairs  # opcode, record length, start, end, uncompressed size, uncompressed crc
 
 
 class _Compressors(threading.local):
@@ -486,14 +486,16 @@ class McapFile:
         offset = self.sink.n_bytes
         self.sink.write_pieces(built.pieces)
         index_start = offset + built.length
-        rb = RecordBuilder()
         index_offsets = {}
-        for cid, records in built.index.items():
-            index_offsets[cid] = index_start + rb.count
-            MessageIndex(channel_id=cid, records=records).write(rb)
+        parts, index_length = [], 0
+        for cid, records in built.index.items():  # MessageIndex records, packed here (the mcap record classes are slow)
+            index_offsets[cid] = index_start + index_length
+            n = 16 * len(records)
+            parts.append(_MESSAGE_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 2 + 4 + n, cid, n))
+            parts.append(struct.pack(f"<{2 * len(records)}Q", *(v for rec in records for v in rec)))
+            index_length += 9 + 2 + 4 + n
             self._counts[cid] = self._counts.get(cid, 0) + len(records)
-        index_length = rb.count
-        self.sink.write_pieces([rb.end()])
+        self.sink.write_pieces([b"".join(parts)])
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=built.start, message_end_time=built.end, chunk_start_offset=offset, chunk_length=built.length,
             message_index_offsets=index_offsets, message_index_length=index_length, compression=built.compression,
@@ -668,11 +670,14 @@ class SceneMcapWriter:
 
     def _write_image(self, key: str, camera: str, t_us: int, data: Buffer) -> None:
         spec = self.topics[key]
-        tail = self._tails.get((key, camera))
-        if tail is None:  # CompressedImage fields: timestamp 1, data 2, format 3, frame_id 4
-            tail = self._tails[(key, camera)] = CompressedImage(format=spec["format"], frame_id=spec["frame_id"].format(camera=camera))
-        pieces = [timestamp_field(t_us)] + bytes_field_pieces(_EMPTY, 2, data, tail)[1:]
-        self._write_pieces(key, spec["topic"].format(camera=camera), t_us, CompressedImage, pieces)
+        cached = self._tails.get((key, camera))
+        if cached is None:  # CompressedImage fields: timestamp 1, data 2, format 3, frame_id 4
+            tail = CompressedImage(format=spec["format"], frame_id=spec["frame_id"].format(camera=camera)).SerializeToString()
+            cached = self._tails[(key, camera)] = (spec["topic"].format(camera=camera), tail)
+        topic, tail = cached
+        n = nbytes(data)
+        pieces = [timestamp_field(t_us), _varint(0x12) + _varint(n), data, tail] if n else [timestamp_field(t_us), tail]
+        self._write_pieces(key, topic, t_us, CompressedImage, pieces)
 
     def write_lidar(self, t_us: int, points: "PackedPoints") -> None:
         """A LIDAR_TOP PointCloud in the sensor frame (:func:`pack_lidar` builds ``points``; data, field 6, not copied)."""
