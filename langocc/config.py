@@ -69,6 +69,11 @@ class ModelConfig:
     """Geometry baseline: replace the language head by an RGB head (spherical harmonics)."""
     sh_degree: int = 2
     """Spherical-harmonics degree of the RGB head."""
+    unit_features: bool = False
+    """Bound every voxel's language feature to norm <= 1 (= 1 when head_hidden <= L): the head's last hidden
+    activations are L2-normalised and its output layer is a bias-free semi-orthogonal matrix. With
+    ``loss.normalize_pred: false`` a ray can then only match a unit teacher feature by becoming opaque, which
+    removes the "transparent" solutions of the normalised loss (docs/training.md). Not in the paper."""
 
 
 @dataclass
@@ -98,6 +103,10 @@ class LossConfig:
     name: str = "cos_guided_mse"
     """cos_guided_mse | mse | cosine | rgb_mse."""
     weight: float = 1.0
+    normalize_pred: bool = True
+    """L2-normalise the rendered feature before the loss (the anchor). False compares ``sum_i w_i psi_i`` itself
+    with the unit teacher feature; with ``model.unit_features`` a ray must then be opaque (``sum_i w_i = 1``) and
+    its weight sit on features of the target's direction to reach zero loss (ignored by rgb_mse)."""
 
 
 @dataclass

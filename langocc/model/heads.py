@@ -48,10 +48,27 @@ class DensityHead(MLP):
 
 
 class LanguageHead(MLP):
-    """``V_psi = MLP(x)`` in R^L (unnormalised): [..., C] -> [..., L]."""
+    """``V_psi = MLP(x)`` in R^L (unnormalised): [..., C] -> [..., L].
 
-    def __init__(self, c_in: int, hidden: int, n_hidden: int, feature_dim: int):
+    ``bounded=True`` (``model.unit_features``): ``psi = W z / |z|`` with ``z = MLP[:-1](x)`` and a bias-free
+    semi-orthogonal ``W`` [L, K] (``torch.nn.utils.parametrizations.orthogonal``), so ``|psi| = 1`` when K <= L
+    (orthonormal columns) and ``|psi| <= 1`` otherwise (orthonormal rows). The output layer stays linear, so the
+    factored rendering of :class:`~langocc.model.VoxelOutputs` still applies (the normalised ``z`` is its basis).
+    """
+
+    def __init__(self, c_in: int, hidden: int, n_hidden: int, feature_dim: int, bounded: bool = False):
         super().__init__(c_in, hidden, n_hidden, feature_dim)
+        self.bounded = bool(bounded)
+        if self.bounded:
+            last = nn.Linear(self.net[-1].in_features, feature_dim, bias=False)
+            self.net[-1] = nn.utils.parametrizations.orthogonal(last)
+
+    def hidden(self, x: torch.Tensor) -> torch.Tensor:
+        z = self.net[:-1](x)
+        return nn.functional.normalize(z, dim=-1) if self.bounded else z
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.projection(self.hidden(x)) if self.bounded else self.net(x)
 
 
 def sh_n_coeffs(degree: int) -> int:

@@ -145,7 +145,8 @@ class LangOccNet(nn.Module):
             self.feature_head = SHColorHead(c, model_cfg.head_hidden, model_cfg.head_layers, model_cfg.sh_degree)
             self.feature_dim = 3 * sh_n_coeffs(model_cfg.sh_degree)
         else:
-            self.feature_head = LanguageHead(c, model_cfg.head_hidden, model_cfg.head_layers, model_cfg.feature_dim)
+            self.feature_head = LanguageHead(c, model_cfg.head_hidden, model_cfg.head_layers, model_cfg.feature_dim,
+                                             bounded=model_cfg.unit_features)
             self.feature_dim = model_cfg.feature_dim
         self._last: Optional[VoxelOutputs] = None
 

@@ -20,6 +20,7 @@ CPU, nccl on CUDA), every rank streams its own scenes and only rank 0 writes fil
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import logging
 import math
@@ -234,6 +235,8 @@ class Trainer:
             torch.cuda.set_device(self.device)
         self.amp = bool(tc.amp and self.device.type == "cuda")
         self.loss_fn = get_loss(cfg.loss.name)
+        if cfg.loss.name != "rgb_mse":
+            self.loss_fn = functools.partial(self.loss_fn, normalize_pred=cfg.loss.normalize_pred)
         self.target = "rgb" if cfg.loss.name == "rgb_mse" else "features"
         if cfg.data.ray_source not in ("lidar", "grid"):
             raise ConfigError(f"data.ray_source must be lidar or grid, got {cfg.data.ray_source!r}")

@@ -1,0 +1,78 @@
+"""model.unit_features: every voxel feature has norm 1 (head_hidden <= L), a rendered feature's norm is at most the
+ray's opacity, and the factored fast path still equals the dense reference (values and gradients)."""
+import pytest
+import torch
+
+from langocc.config import load_config
+from langocc.losses import mse, ray_weights_from_opacity
+from langocc.model import LangOccNet
+from langocc.rendering import render_outputs
+
+
+
+def _cams(N, H, W):
+    """N cameras on a ring at 1.6 m height looking outwards (intrinsics for H x W)."""
+    K = torch.tensor([[0.8 * W, 0.0, W / 2 - 0.5], [0.0, 0.8 * W, H / 2 - 0.5], [0.0, 0.0, 1.0]])
+    T = torch.eye(4).repeat(1, N, 1, 1)
+    base = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    for n in range(N):
+        a = torch.tensor(2 * torch.pi * n / N)
+        Rz = torch.tensor([[torch.cos(a), -torch.sin(a), 0.0], [torch.sin(a), torch.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        T[:, n, :3, :3] = Rz @ base
+        T[:, n, :3, 3] = torch.tensor([1.0, 0.0, 1.6])
+    return K.repeat(1, N, 1, 1), T
+
+
+def _setup(hidden, L):
+    cfg = load_config("tiny")
+    cfg.model.feature_dim = L
+    cfg.model.head_hidden = hidden
+    cfg.model.unit_features = True
+    cfg.render.n_samples = 24
+    torch.manual_seed(0)
+    net = LangOccNet(cfg)
+    with torch.no_grad():
+        net.density_head.net[-1].bias.fill_(-1.0)
+    H, W = cfg.model.image_size
+    K, T = _cams(3, H, W)
+    g = torch.Generator().manual_seed(1)
+    images = torch.rand(1, 3, 3, H, W, generator=g)
+    R = 150
+    origins = torch.zeros(R, 3)
+    origins[:, 2] = 1.5
+    dirs = torch.randn(R, 3, generator=g)
+    dirs[:, 2] = dirs[:, 2] * 0.2 - 0.1
+    dirs = dirs / dirs.norm(dim=1, keepdim=True)
+    target = torch.nn.functional.normalize(torch.randn(R, L, generator=g), dim=-1)
+    return cfg, net, (images, K, T), origins, dirs, target
+
+
+@pytest.mark.parametrize("hidden,L,exact", [(16, 24, True), (32, 12, False)])
+def test_voxel_feature_norm_is_bounded(hidden, L, exact):
+    cfg, net, inputs, *_ = _setup(hidden, L)
+    with torch.no_grad():
+        norms = net(*inputs).features.norm(dim=1)
+    assert norms.max() <= 1.0 + 1e-5
+    if exact:
+        assert torch.allclose(norms, torch.ones_like(norms), atol=1e-5)
+    else:
+        assert norms.min() < 0.99  # K > L: a projection, not an isometry
+
+
+def test_rendered_norm_at_most_opacity_and_fast_equals_reference():
+    cfg, net, inputs, origins, dirs, target = _setup(16, 24)
+    res, grads = {}, {}
+    for fast in (False, True):
+        cfg.render.fast = fast
+        net.zero_grad(set_to_none=True)
+        r = render_outputs(net(*inputs), [origins], [dirs], cfg.grid, cfg.render, training=True,
+                           generator=torch.Generator().manual_seed(3))[0]
+        mse(r.features, target, ray_weights_from_opacity(r.opacity), normalize_pred=False).backward()
+        res[fast] = r
+        grads[fast] = {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
+    for r in res.values():
+        assert (r.features.detach().norm(dim=1) <= r.opacity.detach() + 1e-5).all()
+    assert torch.allclose(res[True].features, res[False].features, atol=1e-4)
+    assert grads[True].keys() == grads[False].keys()
+    for n in grads[True]:
+        assert torch.allclose(grads[True][n], grads[False][n], atol=1e-4, rtol=1e-4), n
