@@ -755,6 +755,13 @@ def read_manifest(out_dir: str) -> dict:
         raise DataError(f"malformed manifest {path}: {exc}; delete it to re-ingest") from None
 
 
+def _manifest_text(schema: str, version: str, scenes: dict) -> str:
+    """manifest.json with one line per scene (json.dump with indent falls back to the pure-Python encoder, whose
+    cost grows with the scene count on every update)."""
+    lines = ",\n".join(f"  {json.dumps(name)}: {json.dumps(entry)}" for name, entry in scenes.items())
+    return f'{{"schema": {json.dumps(schema)}, "dataroot_version": {json.dumps(version)}, "scenes": {{\n{lines}\n}}}}\n'
+
+
 def update_manifest(out_dir: str, scene_name: str, entry: dict, version: str) -> None:
     """Merge one scene's entry into manifest.json under a file lock (shards may share out_dir), atomically."""
     path = os.path.join(out_dir, MANIFEST)
@@ -765,10 +772,9 @@ def update_manifest(out_dir: str, scene_name: str, entry: dict, version: str) ->
             scenes = dict(manifest.get("scenes", {}))
             scenes[scene_name] = entry
             ordered = dict(sorted(scenes.items(), key=lambda kv: (kv[1].get("order", 0), kv[0])))
-            manifest = {"schema": mcap_writer.LAYOUT_NAME, "dataroot_version": version, "scenes": ordered}
             tmp = f"{path}.tmp-{os.getpid()}"
             with open(tmp, "w") as f:
-                json.dump(manifest, f, indent=1, sort_keys=False)
+                f.write(_manifest_text(mcap_writer.LAYOUT_NAME, version, ordered))
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)

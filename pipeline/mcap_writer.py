@@ -137,6 +137,15 @@ def pack_lidar(pcd_bin: bytes, labels: Optional[dict[str, np.ndarray]] = None) -
             fields.append((f["name"], offset, f["type"]))
             offset += size
     point_stride = -(-offset // 4) * 4
+    for name, _, _ in fields[len(base):]:
+        assert labels[name].shape == (n,), f"{name} has shape {labels[name].shape}, expected ({n},)"
+    if stride == 20 and point_stride == 24:  # the labels fill one 32-bit word after the 5 floats: one cv2.merge
+        word = np.zeros(n, np.uint32)
+        for name, off, _ in fields[len(base):]:
+            word |= labels[name].astype(np.uint32) << np.uint32(8 * (off - stride))
+        out = np.empty((n, 6), np.float32)  # the float32 dtype only carries bits: merge copies them unchanged
+        cv2.merge([np.frombuffer(pcd_bin, np.float32).reshape(n, 1, 5), word.view(np.float32).reshape(n, 1, 1)], dst=out.reshape(n, 1, 6))
+        return PackedPoints(memoryview(out.view(np.uint8).reshape(-1)), point_stride, fields)
     dtype = np.dtype({
         "names": ["base"] + [name for name, _, _ in fields[len(base):]],
         "formats": [np.dtype((np.uint8, stride))] + [np.dtype(_NUMERIC[t][1]).newbyteorder("<") for _, _, t in fields[len(base):]],
