@@ -195,7 +195,7 @@ def main() -> None:
     not_read = _du(_input_paths(dataroot, version, occ3d)) - n_bytes
     print(f"input: {n_bytes / 1e6:.1f} MB in {len(inputs)} files, exactly those ingest opens ({dataroot}, {version}, "
           f"occ3d={'yes' if occ3d else 'no'}; {not_read / 1e6:.1f} MB in those folders not read); ingest --workers "
-          f"{args.workers} --compression {args.compression} read_threads {make_cfg(probe).read_threads}{' hash_inputs' if args.hash_inputs else ''}; "
+          f"{args.workers} --compression {args.compression} read_threads {getattr(make_cfg(probe), 'read_threads', 'n/a')}{' hash_inputs' if args.hash_inputs else ''}; "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
 
     def run_cp(r: int) -> tuple[float, float]:
