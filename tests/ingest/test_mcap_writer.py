@@ -6,6 +6,7 @@ import io
 
 import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.VoxelGrid_pb2 import VoxelGrid
 from mcap.reader import make_reader
@@ -169,3 +170,24 @@ def test_occupancy_chunks_keep_their_own_grid_with_every_compression():
         for (_, _, m), g in zip(msgs, grids):
             back = occupancy_arrays(VoxelGrid.FromString(m.data).data, spec)
             assert all(np.array_equal(back[k], g[k]) for k in names), compression
+
+
+def test_reader_decodes_v1_grids_and_rejects_mismatched_ones():
+    """Files written before layout v2 (grid data [z, y, x], 200 columns) still decode; a grid whose shape does not
+    match its file's layout is a SchemaMismatchError."""
+    import pytest
+
+    from langocc.errors import SchemaMismatchError
+    from langocc.pipeline.mcap_reader import READABLE_LAYOUTS, _decode_occupancy
+
+    assert READABLE_LAYOUTS == ("mcap_topics.v1", "mcap_topics.v2")
+    rng = np.random.default_rng(4)
+    names = ("semantics", "mask_lidar", "mask_camera")
+    arrays = {k: rng.integers(0, 18, (200, 200, 16), dtype=np.uint8) for k in names}
+    fields = [PackedElementField(name=k, offset=i, type=PackedElementField.UINT8) for i, k in enumerate(names)]
+    v1 = VoxelGrid(column_count=200, row_count=200, cell_stride=3, row_stride=600, slice_stride=120000, fields=fields,
+                   data=np.stack([arrays[k] for k in names], -1).transpose(2, 1, 0, 3).tobytes())
+    occ = _decode_occupancy(v1, load_schema("mcap_topics.v1")["topics"]["occupancy"])
+    assert all(np.array_equal(getattr(occ, k), arrays[k]) for k in names)
+    with pytest.raises(SchemaMismatchError):
+        _decode_occupancy(v1, load_schema("mcap_topics.v2")["topics"]["occupancy"])
