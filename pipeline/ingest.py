@@ -43,7 +43,9 @@ from langocc.pipeline.records import LIDAR_NAME
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
-READ_THREADS_DEFAULT = 1
+READ_THREADS_DEFAULT = 2 if (os.cpu_count() or 1) > 2 else 1
+"""Reader threads per scene process: 1 on a 2-core machine (a second one costs more CPU in contention than it
+overlaps, measured), 2 where cores are to spare."""
 SYNTHETIC_DIR = "synthetic"
 INSTANCE_TABLE = os.path.join(SYNTHETIC_DIR, "instances.json")
 
@@ -67,7 +69,8 @@ class IngestConfig:
     num_shards: int = 1
     shard_index: int = 0
     compression: str = "lz4"
-    """MCAP chunk compression: none | lz4 | zstd."""
+    """Chunk compression (none | lz4 | zstd) of the Occ3D grid chunks and of packed chunks over 64 KiB (images
+    and points are never compressed)."""
     chunk_size: int = 1024 * 1024
     """MCAP chunk size in bytes (1 MiB: cheaper to build in Python than larger chunks, measured)."""
     workers: int = 1
@@ -82,7 +85,7 @@ class IngestConfig:
     """Also record ``input_sha256`` (sha256 over the content of every input file): reads nothing extra but costs
     ~0.9 ms of CPU per input MB, as much as ``cp`` spends in all, so it is opt-in. The skip check never needed
     it (it compares ``input_fingerprint``: table rows, options, each file's path, size and mtime) and the MCAP's
-    own ``sha256`` is always recorded."""
+    own ``xxh3_128`` content hash is always recorded."""
 
     def __post_init__(self) -> None:
         if self.num_shards < 1 or not 0 <= self.shard_index < self.num_shards:
