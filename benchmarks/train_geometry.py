@@ -59,7 +59,8 @@ def main() -> None:
         (run / "geometry.json").write_text(json.dumps(d, indent=1))
         print(f"H={cfg.data.horizon:2d} steps={steps} train={train_s:.0f}s  IoU@tau={args.tau}: {d['iou_at_tau']:.3f}  "
               f"best IoU {d['best_iou']:.3f} (tau {d['best_tau']})  best baseline {d['best_baseline']} "
-              f"{d['best_baseline_iou']:.3f}  baselines {json.dumps({k: round(v['iou'], 3) for k, v in d['baselines'].items()})}",
+              f"{d['best_baseline_iou']:.3f}  baselines {json.dumps({k: round(v['iou'], 3) for k, v in d['baselines'].items()})}"
+              f"  depth {json.dumps({k: round(v, 3) for k, v in d['depth'].items()})}",
               flush=True)
     (out / "geometry.json").write_text(json.dumps(rows, indent=1))
 

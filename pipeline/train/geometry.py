@@ -12,6 +12,12 @@ Baselines that never look at the images (so the model must beat them to show it 
   constant (the best input-independent predictor of the 3D layout in ego(t0)).
 
 The best of the three is "the best constant-threshold baseline".
+
+Depth (a diagnostic of where rays stop; the LiDAR is used for scoring only, never in training): for every scored
+keyframe, ``depth_rays`` LiDAR-projected rays of its own cameras are rendered from the model's outputs and the
+expected termination distance ``d = (sum_i w_i t_i) / (sum_i w_i)`` is compared with the LiDAR distance ``d*``:
+``abs_rel = |d - d*| / d*`` (median over rays) and ``delta_1.25`` = share of rays with ``max(d / d*, d* / d) < 1.25``
+(the usual depth-accuracy threshold), plus the mean opacity ``sum_i w_i``.
 """
 from __future__ import annotations
 
@@ -70,6 +76,7 @@ class GeometryReport:
     tau: float
     iou_at_tau: float
     baselines: dict[str, dict] = field(default_factory=dict)
+    depth: dict = field(default_factory=dict)
 
     @property
     def best_model(self) -> tuple[float, float]:
@@ -86,7 +93,19 @@ class GeometryReport:
         name, base = self.best_baseline
         return {"split": self.split, "n_keyframes": self.n_keyframes, "tau": self.tau, "iou_at_tau": self.iou_at_tau,
                 "best_tau": bt, "best_iou": bi, "sweep": dict(zip(self.taus, self.model_iou)),
-                "baselines": self.baselines, "best_baseline": name, "best_baseline_iou": base}
+                "baselines": self.baselines, "best_baseline": name, "best_baseline_iou": base, "depth": self.depth}
+
+
+def depth_errors(expected_depth: np.ndarray, opacity: np.ndarray, lidar_distance: np.ndarray) -> dict:
+    """Rendered vs LiDAR distance along the rays: median ``|d - d*| / d*`` and the share with
+    ``max(d / d*, d* / d) < 1.25``, where ``d = expected_depth / opacity`` (rays with opacity 0 count as wrong)."""
+    d = expected_depth / np.maximum(opacity, 1e-12)
+    ok = (opacity > 0) & np.isfinite(lidar_distance) & (lidar_distance > 0)
+    rel = np.where(ok, np.abs(d - lidar_distance) / np.where(ok, lidar_distance, 1.0), np.inf)
+    ratio = np.where(ok, np.maximum(d / np.where(ok, lidar_distance, 1.0), lidar_distance / np.maximum(d, 1e-12)), np.inf)
+    return {"abs_rel_median": float(np.median(rel)) if rel.size else float("nan"),
+            "delta_1.25": float((ratio < 1.25).mean()) if rel.size else float("nan"),
+            "opacity_mean": float(opacity.mean()) if rel.size else float("nan"), "n_rays": int(rel.size)}
 
 
 def _gt_by_token(mcap_dir: Path, scene_names: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -119,11 +138,13 @@ def _train_prior(mcap_dir: Path, train_scenes: Sequence[str]) -> Optional[np.nda
 @torch.no_grad()
 def geometry_report(checkpoint: Path, cache_dir: Path, mcap_dir: Path, split: str = "val",
                     taus: Sequence[float] = DEFAULT_TAUS, tau: float = 0.5, device: str = "cpu",
-                    use_ema: bool = True, max_keyframes: Optional[int] = None) -> GeometryReport:
+                    use_ema: bool = True, max_keyframes: Optional[int] = None, depth_rays: int = 1024,
+                    seed: int = 0) -> GeometryReport:
     """Score a checkpoint's density on the keyframes of ``split`` (see the module docstring)."""
     from langocc.pipeline.feature_cache import FeatureCache
-    from langocc.pipeline.train.batch import model_inputs
+    from langocc.pipeline.train.batch import draw_rays, model_inputs
     from langocc.pipeline.train.checkpoint import load_model
+    from langocc.rendering import render_outputs
 
     model, cfg, _ = load_model(Path(checkpoint), use_ema=use_ema)
     model.to(device)
@@ -141,6 +162,8 @@ def geometry_report(checkpoint: Path, cache_dir: Path, mcap_dir: Path, split: st
     prior = _train_prior(mcap_dir, train_scenes)
     prior_levels = np.round(np.arange(0.05, 1.0, 0.05), 2)
     prior_counts = [IoUCounts() for _ in prior_levels]
+    rng = np.random.default_rng(seed)
+    depth_parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     n = 0
     for entry in scenes:
         for kf in cache.load_scene(entry).keyframes:
@@ -151,6 +174,13 @@ def geometry_report(checkpoint: Path, cache_dir: Path, mcap_dir: Path, split: st
             out = model(torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None].to(device),
                         torch.from_numpy(K)[None].to(device), torch.from_numpy(T)[None].to(device))
             dens = model.query(centres[None], out)[0][0].float().cpu().numpy().reshape(OCC3D_SHAPE)
+            if depth_rays > 0 and any(c.ray_uv is not None and len(c.ray_uv) for c in kf.cameras):
+                r = draw_rays([kf], kf, 0, depth_rays, "lidar", rng)
+                rr = render_outputs(out, [torch.from_numpy(r["origins"]).to(device)],
+                                    [torch.from_numpy(r["directions"]).to(device)], cfg.grid, cfg.render,
+                                    training=False)[0]
+                depth_parts.append((rr.depth.float().cpu().numpy(), rr.opacity.float().cpu().numpy(),
+                                    np.asarray(r["ray_distance"], np.float64)))
             g, m = gt_occ[mask], mask
             for c, t in zip(counts, taus):
                 c.add(dens[m] >= t, g)
@@ -168,4 +198,5 @@ def geometry_report(checkpoint: Path, cache_dir: Path, mcap_dir: Path, split: st
     if prior is not None:
         pbest = int(np.nanargmax([c.iou for c in prior_counts]))
         baselines["train_prior"] = {"iou": prior_counts[pbest].iou, "threshold": float(prior_levels[pbest])}
-    return GeometryReport(split, n, taus, [c.iou for c in counts], tau, at_tau.iou, baselines)
+    depth = depth_errors(*(np.concatenate(p) for p in zip(*depth_parts))) if depth_parts else {}
+    return GeometryReport(split, n, taus, [c.iou for c in counts], tau, at_tau.iou, baselines, depth)

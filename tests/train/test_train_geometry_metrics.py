@@ -28,3 +28,16 @@ def test_report_picks_best_tau_and_best_baseline():
     assert r.best_baseline == ("height", 0.5)
     d = r.to_dict()
     assert d["best_baseline"] == "height" and d["sweep"] == {0.1: 0.4, 0.5: 0.6}
+
+
+def test_depth_errors_on_hand_made_rays():
+    from langocc.pipeline.train.geometry import depth_errors
+
+    lidar = np.array([10.0, 10.0, 20.0, 5.0])
+    opacity = np.array([1.0, 0.5, 1.0, 0.0])  # the last ray never stops: counted as wrong
+    expected = np.array([10.0, 0.5 * 12.0, 30.0, 0.0])  # terminations 10 (exact), 12 (+20 %), 30 (+50 %)
+    d = depth_errors(expected, opacity, lidar)
+    assert d["n_rays"] == 4
+    assert np.isclose(d["delta_1.25"], 2 / 4)
+    assert np.isclose(d["abs_rel_median"], (0.2 + 0.5) / 2)
+    assert np.isclose(d["opacity_mean"], 0.625)
