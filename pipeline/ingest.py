@@ -43,9 +43,11 @@ from langocc.pipeline.records import LIDAR_NAME
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
-READ_THREADS_DEFAULT = 2 if (os.cpu_count() or 1) > 2 else 1
-"""Reader threads per scene process: 1 on a 2-core machine (a second one costs more CPU in contention than it
-overlaps, measured), 2 where cores are to spare."""
+READ_THREADS_DEFAULT = 2 if (os.cpu_count() or 1) > 2 else 0
+"""Reader threads per scene process: none on a machine of 1-2 cores (inputs read on the writer's thread, the
+kernel reading the next windows' files ahead: reader threads cost more CPU in contention than they overlap there;
+benchmark, warm, 2 busy cores: ratio 0.50 / 0.55 with 2.8 / 2.4 ms CPU per MB for 0 threads against 0.50 / 0.45
+with 3.2 / 3.3 ms for 1), 2 where cores are to spare (not measured: this project's machine has 2)."""
 SYNTHETIC_DIR = "synthetic"
 INSTANCE_TABLE = os.path.join(SYNTHETIC_DIR, "instances.json")
 
@@ -80,7 +82,7 @@ class IngestConfig:
     """Threads that read and decode input files ahead of the writer (0: on the writer's own thread, with the
     kernel reading the next windows' files ahead: posix_fadvise WILLNEED). More threads overlap more work on idle
     cores but cost CPU in contention (GIL hand-offs, caches): measured on 2 busy cores, 0 / 1 / 2 threads took
-    0.174 / 0.181 / 0.214 s CPU for the benchmark input."""
+    0.174 / 0.181 / 0.214 s CPU for the benchmark input (default: :data:`READ_THREADS_DEFAULT`)."""
     hash_inputs: bool = False
     """Also record ``input_sha256`` (sha256 over the content of every input file): reads nothing extra but costs
     ~0.9 ms of CPU per input MB, as much as ``cp`` spends in all, so it is opt-in. The skip check never needed

@@ -122,9 +122,11 @@ def test_sweeps_only_with_flag(minimal_root, tmp_path):
         assert len(kfs) == 3 and kfs[0].occ is None
 
 
-def test_deterministic_bytes(minimal_root, ingested, tmp_path):
+@pytest.mark.parametrize("read_threads", [0, 1, 3])
+def test_deterministic_bytes(minimal_root, ingested, tmp_path, read_threads):
+    """Same input, same bytes, whether inputs are read on the writer's thread or by 1 or 3 reader threads."""
     _, out, _ = ingested
-    _ingest(minimal_root, tmp_path)
+    _ingest(minimal_root, tmp_path, read_threads=read_threads)
     for name in minimal_root.scene_names:
         with open(os.path.join(out, f"{name}.mcap"), "rb") as a, open(tmp_path / f"{name}.mcap", "rb") as b:
             assert a.read() == b.read()
