@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-__all__ = ["MLP", "DensityHead", "LanguageHead", "SHColorHead", "sh_basis", "sh_to_rgb", "sh_n_coeffs"]
+__all__ = ["MLP", "DensityHead", "LanguageHead", "SemiOrthogonalLinear", "SHColorHead", "sh_basis", "sh_to_rgb", "sh_n_coeffs"]
 
 
 class MLP(nn.Module):
@@ -47,21 +47,45 @@ class DensityHead(MLP):
         return torch.sigmoid(self.net(x)).squeeze(-1)
 
 
+class SemiOrthogonalLinear(nn.Module):
+    """Bias-free ``y = W z`` with ``W`` [c_out, c_in] semi-orthogonal: the Q factor of the QR decomposition of a free
+    matrix (of its transpose when c_in > c_out), signs fixed by ``diag(R) > 0``. So ``W^T W = I`` when
+    c_in <= c_out (``|W z| = |z|``) and ``W W^T = I`` otherwise (``|W z| <= |z|``). (QR rather than
+    ``torch.nn.utils.parametrizations.orthogonal``, whose Householder map for non-square matrices returned W = 0
+    after one optimizer step with torch 2.14.)"""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.in_features, self.out_features = c_in, c_out
+        self.raw = nn.Parameter(torch.empty(c_out, c_in))
+        nn.init.orthogonal_(self.raw)
+        self.bias = None
+
+    @property
+    def weight(self) -> torch.Tensor:
+        tall = self.out_features >= self.in_features
+        q, r = torch.linalg.qr(self.raw if tall else self.raw.T)
+        q = q * torch.sign(torch.diagonal(r)).where(torch.diagonal(r) != 0, torch.ones_like(torch.diagonal(r)))
+        return q if tall else q.T
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return nn.functional.linear(z, self.weight)
+
+
 class LanguageHead(MLP):
     """``V_psi = MLP(x)`` in R^L (unnormalised): [..., C] -> [..., L].
 
     ``bounded=True`` (``model.unit_features``): ``psi = W z / |z|`` with ``z = MLP[:-1](x)`` and a bias-free
-    semi-orthogonal ``W`` [L, K] (``torch.nn.utils.parametrizations.orthogonal``), so ``|psi| = 1`` when K <= L
-    (orthonormal columns) and ``|psi| <= 1`` otherwise (orthonormal rows). The output layer stays linear, so the
-    factored rendering of :class:`~langocc.model.VoxelOutputs` still applies (the normalised ``z`` is its basis).
+    :class:`SemiOrthogonalLinear` ``W`` [L, K], so ``|psi| = 1`` when K <= L and ``|psi| <= 1`` otherwise. The
+    output layer stays linear, so the factored rendering of :class:`~langocc.model.VoxelOutputs` still applies
+    (the normalised ``z`` is its basis).
     """
 
     def __init__(self, c_in: int, hidden: int, n_hidden: int, feature_dim: int, bounded: bool = False):
         super().__init__(c_in, hidden, n_hidden, feature_dim)
         self.bounded = bool(bounded)
         if self.bounded:
-            last = nn.Linear(self.net[-1].in_features, feature_dim, bias=False)
-            self.net[-1] = nn.utils.parametrizations.orthogonal(last)
+            self.net[-1] = SemiOrthogonalLinear(self.net[-1].in_features, feature_dim)
 
     def hidden(self, x: torch.Tensor) -> torch.Tensor:
         z = self.net[:-1](x)

@@ -76,3 +76,25 @@ def test_rendered_norm_at_most_opacity_and_fast_equals_reference():
     assert grads[True].keys() == grads[False].keys()
     for n in grads[True]:
         assert torch.allclose(grads[True][n], grads[False][n], atol=1e-4, rtol=1e-4), n
+
+
+@pytest.mark.parametrize("c_in,c_out", [(8, 20), (20, 8)])
+def test_semi_orthogonal_layer_stays_semi_orthogonal_under_adamw(c_in, c_out):
+    from langocc.model.heads import SemiOrthogonalLinear
+
+    torch.manual_seed(0)
+    layer = SemiOrthogonalLinear(c_in, c_out)
+    opt = torch.optim.AdamW(layer.parameters(), lr=1e-2, weight_decay=1e-2)
+    z = torch.nn.functional.normalize(torch.randn(64, c_in), dim=-1)
+    target = torch.nn.functional.normalize(torch.randn(64, c_out), dim=-1)
+    first = None
+    for _ in range(30):
+        opt.zero_grad()
+        loss = ((layer(z) - target) ** 2).sum(-1).mean()
+        loss.backward()
+        opt.step()
+        first = float(loss) if first is None else first
+    W = layer.weight.detach()
+    gram = W.T @ W if c_in <= c_out else W @ W.T
+    assert torch.allclose(gram, torch.eye(min(c_in, c_out)), atol=1e-5)
+    assert float(loss) < first  # it learns (and W never collapses to 0)
