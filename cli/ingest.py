@@ -19,7 +19,7 @@ from langocc.pipeline.ingest import Ingest, IngestConfig
 @click.option("--sweeps", is_flag=True, help="Also write the non-keyframe camera and LiDAR sweeps.")
 @click.option("--num-shards", default=1, show_default=True, type=int, help="Split the scenes across this many machines.")
 @click.option("--shard-index", default=0, show_default=True, type=int, help="Which share this machine ingests (0-based).")
-@click.option("--compression", default="lz4", show_default=True, type=click.Choice(["none", "lz4", "zstd"]), help="MCAP chunk compression.")
+@click.option("--compression", default="lz4", show_default=True, type=click.Choice(["none", "lz4", "zstd"]), help="MCAP chunk compression of the Occ3D grid chunks and of packed chunks over 64 KiB (smaller packed chunks are stored uncompressed).")
 @click.option("--workers", default=1, show_default=True, type=int, help="Scenes ingested in parallel (processes).")
 @click.option("--hash-inputs", is_flag=True, help="Also record input_sha256 (sha256 of every input file's content) in the manifest.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder for <scene>.mcap + manifest.json.")
