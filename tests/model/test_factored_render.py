@@ -10,19 +10,10 @@ from langocc.losses import cos_guided_mse, ray_weights_from_opacity
 from langocc.model import LangOccNet, VoxelOutputs
 from langocc.rendering import render_outputs
 
+from fixtures.model import ring_cameras
+
 torch.set_num_threads(2)
 
-
-def _cams(N, H, W):
-    K = torch.tensor([[0.8 * W, 0.0, W / 2 - 0.5], [0.0, 0.8 * W, H / 2 - 0.5], [0.0, 0.0, 1.0]])
-    T = torch.eye(4).repeat(1, N, 1, 1)
-    base = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    for n in range(N):
-        a = torch.tensor(2 * torch.pi * n / N)
-        Rz = torch.tensor([[torch.cos(a), -torch.sin(a), 0.0], [torch.sin(a), torch.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        T[:, n, :3, :3] = Rz @ base
-        T[:, n, :3, 3] = torch.tensor([1.0, 0.0, 1.6])
-    return K.repeat(1, N, 1, 1), T
 
 
 def _step(net, cfg, fast, images, K, T, origins, dirs, target):
@@ -49,7 +40,7 @@ def test_factored_fast_step_matches_dense_reference(rgb):
     with torch.no_grad():  # a mostly transparent volume, so rays travel and many samples carry features
         net.density_head.net[-1].bias.fill_(-2.0)
     H, W = cfg.model.image_size
-    K, T = _cams(3, H, W)
+    K, T = ring_cameras(3, H, W)
     g = torch.Generator().manual_seed(1)
     images = torch.rand(1, 3, 3, H, W, generator=g)
     R = 200
@@ -101,7 +92,7 @@ def test_lazy_features_follow_the_grad_mode_of_the_forward():
     cfg.model.feature_dim = 5
     net = LangOccNet(cfg).eval()
     H, W = cfg.model.image_size
-    K, T = _cams(2, H, W)
+    K, T = ring_cameras(2, H, W)
     with torch.no_grad():
         out = net(torch.rand(1, 2, 3, H, W), K, T)
     assert not out.features.requires_grad  # accessed outside no_grad, still no graph

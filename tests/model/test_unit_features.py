@@ -8,19 +8,9 @@ from langocc.losses import mse, ray_weights_from_opacity
 from langocc.model import LangOccNet
 from langocc.rendering import render_outputs
 
+from fixtures.model import ring_cameras
 
 
-def _cams(N, H, W):
-    """N cameras on a ring at 1.6 m height looking outwards (intrinsics for H x W)."""
-    K = torch.tensor([[0.8 * W, 0.0, W / 2 - 0.5], [0.0, 0.8 * W, H / 2 - 0.5], [0.0, 0.0, 1.0]])
-    T = torch.eye(4).repeat(1, N, 1, 1)
-    base = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    for n in range(N):
-        a = torch.tensor(2 * torch.pi * n / N)
-        Rz = torch.tensor([[torch.cos(a), -torch.sin(a), 0.0], [torch.sin(a), torch.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        T[:, n, :3, :3] = Rz @ base
-        T[:, n, :3, 3] = torch.tensor([1.0, 0.0, 1.6])
-    return K.repeat(1, N, 1, 1), T
 
 
 def _setup(hidden, L):
@@ -34,7 +24,7 @@ def _setup(hidden, L):
     with torch.no_grad():
         net.density_head.net[-1].bias.fill_(-1.0)
     H, W = cfg.model.image_size
-    K, T = _cams(3, H, W)
+    K, T = ring_cameras(3, H, W)
     g = torch.Generator().manual_seed(1)
     images = torch.rand(1, 3, 3, H, W, generator=g)
     R = 150
