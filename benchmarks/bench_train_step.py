@@ -16,13 +16,14 @@ samples (same generator seed) for both. Rays: as ``bench_render.py`` (the six nu
 ``model.image_size``, random pixels over the horizon's frames). Images: uniform noise. Targets: random unit vectors.
 
 Time: both paths in one subprocess (one model copy each), steps interleaved (reference, fast, reference, ...)
-after one warm-up step each; median. Peak memory: each path in its own subprocess with ``MALLOC_MMAP_THRESHOLD_=
+after one warm-up step each; median of wall time (and of the process CPU time, which a loaded machine inflates
+less). Peak memory: each path in its own subprocess with ``MALLOC_MMAP_THRESHOLD_=
 65536``; VmHWM reset through ``/proc/self/clear_refs`` right before the measured step (after a warm-up step), read
 after it, minus the resident set before it: the extra memory of the step (activations, saved tensors, the
 gradients; the parameter gradients are freed before each step, as ``zero_grad(set_to_none=True)`` does).
 ``--device cuda``: ``torch.cuda.max_memory_allocated`` during the step minus the memory allocated before it.
 
-Usage: python benchmarks/bench_train_step.py [--config cpu] [--rays N] [--feature-dim L] [--repeats 3]
+Usage: python benchmarks/bench_train_step.py [--config cpu] [--rays N] [--feature-dim L] [--repeats 5]
                                              [--threads 2] [--device cpu] [--json out.json]
 """
 from __future__ import annotations
@@ -98,16 +99,20 @@ def child(args):
     if args.child == "time":
         steps = {w: _make_step(w, data, args)[0] for w in PATHS}
         times = {w: [] for w in PATHS}
+        cpu = {w: [] for w in PATHS}
         for w in PATHS:  # warm-up
             steps[w]()
         for _ in range(args.repeats):
             for w in PATHS:
                 _sync(args.device)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 steps[w]()
                 _sync(args.device)
                 times[w].append(time.perf_counter() - t0)
-        print("RESULT " + json.dumps({w: {"step_s": statistics.median(t), "times": t} for w, t in times.items()}))
+                cpu[w].append(time.process_time() - c0)
+        print("RESULT " + json.dumps({w: {"step_s": statistics.median(t), "times": t,
+                                          "cpu_s": statistics.median(cpu[w]), "cpu_times": cpu[w]}
+                                      for w, t in times.items()}))
         return
 
     step, net = _make_step(args.child, data, args)
@@ -156,7 +161,7 @@ def main():
     ap.add_argument("--config", default="cpu")
     ap.add_argument("--rays", type=int, default=None, help="rays per step (default: rays_per_sample x batch_size)")
     ap.add_argument("--feature-dim", type=int, default=None, help="L (default: model.feature_dim)")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None, help="also write the results here")
     ap.add_argument("--device", default="cpu")
@@ -214,14 +219,15 @@ def main():
           f"backbone={cfg.model.backbone} image={H}x{W}x{len(Ks)} params={n_params / 1e6:.2f}M "
           f"density_init={cfg.train.density_init} device={args.device} threads={args.threads} "
           f"torch={torch.__version__} load={os.getloadavg()[0]:.2f}")
-    print(f"{'path':<10} {'step [s]':>9} {'peak extra [MiB]':>17} {'feature lookups':>16} {'loss':>10}")
+    print(f"{'path':<10} {'step [s]':>9} {'CPU [s]':>8} {'peak extra [MiB]':>17} {'feature lookups':>16} {'loss':>10}")
     for which, r in results.items():
-        print(f"{which:<10} {r['step_s']:>9.3f} {r['peak_bytes'] / 2**20:>17.1f} {r['n_feature_samples']:>16d} "
-              f"{r['loss']:>10.6f}")
+        print(f"{which:<10} {r['step_s']:>9.3f} {r['cpu_s']:>8.3f} {r['peak_bytes'] / 2**20:>17.1f} "
+              f"{r['n_feature_samples']:>16d} {r['loss']:>10.6f}")
     if args.device.startswith("cuda"):
         print(f"rays/s: reference {n_rays / ref['step_s']:.0f}, fast {n_rays / fast['step_s']:.0f} "
               f"({torch.cuda.get_device_name()})")
-    print(f"speed-up (reference / fast step time): {speedup:.2f}x   (target >= 3)")
+    print(f"speed-up (reference / fast step time): {speedup:.2f}x   (target >= 3; process CPU time: "
+          f"{ref['cpu_s'] / fast['cpu_s']:.2f}x)")
     print(f"peak memory ratio (fast / reference):  {mem_ratio:.3f}   (target <= 0.5)")
     print(f"max |fast - reference|: rendered features {diff['features']:.2e}, depth {diff['depth']:.2e}, "
           f"loss {diff['loss']:.2e}, parameter gradients {diff['param_grads']:.2e} (largest relative to the "
