@@ -10,7 +10,7 @@
    first start, its git commit recorded in ``DIR/preset.json``) plus the row's ``--set`` overrides and the same
    wall-clock budget ``--set train.max_minutes=M`` for every row, then ``langocc evaluate ... --split val
    --retrieval DIR/qs/dataroot/retrieval --every 2`` on the held-out val scenes. Rows that share a setting share a
-   run (the default row is loss=cos_guided_mse, the preset's horizon, the Full space). A row whose ``eval.json``
+   run (the default row is the preset's loss (mse, unit voxel features), the preset's horizon, the Full space). A row whose ``eval.json``
    exists is skipped; a run folder without ``checkpoint.pt`` (interrupted) is started again from scratch so that
    every row gets exactly its budget.
 3. Report: every figure is read from the rows' ``eval.json`` (and the run's ``metrics.jsonl`` for the steps
@@ -65,8 +65,13 @@ def make_rows(default_horizon: int) -> dict[str, Row]:
     rows = [
         Row("full", "LangOcc (Full)", baseline=True),
         Row("reduced128", "LangOcc (Reduced, L'=128)", reducer_dim=128, baseline=True),
-        Row("loss_mse", "loss = mse", ["loss.name=mse"]),
+        # the preset's loss is mse on the unnormalised rendered feature with unit voxel features (docs/training.md);
+        # the other two losses of the paper on the same model, and the anchor's formulation (normalised rendered
+        # feature, cos-guided MSE, unbounded voxel features)
+        Row("loss_cos_guided", "loss = cos_guided_mse", ["loss.name=cos_guided_mse"]),
         Row("loss_cosine", "loss = cosine", ["loss.name=cosine"]),
+        Row("anchor_loss", "anchor formulation (normalised, cos-guided)",
+            ["model.unit_features=false", "loss.name=cos_guided_mse", "loss.normalize_pred=true"]),
     ]
     for h in (0, 4, 8, 12):
         if h != default_horizon:
@@ -563,7 +568,7 @@ class Report:
                  f"chance mAP (v) = {pct(self.metric('full', 'chance_map_visible'))} (same val keyframes and queries "
                  "for every run).\n")
         L.append("### Ablation: loss (paper Table 3)\n")
-        L.append(self.transposed("Loss", [("MSE", "loss_mse"), ("CosSim", "loss_cosine"), ("Cos-guided MSE", "full")],
+        L.append(self.transposed("Loss", [("MSE", "full"), ("CosSim", "loss_cosine"), ("Cos-guided MSE", "loss_cos_guided"), ("Cos-guided MSE, normalised, unbounded (anchor)", "anchor_loss")],
                                  m3 + [("best IoU of the tau sweep", "best_iou")]))
         L.append("\n### Ablation: temporal horizon (paper Table 4)\n")
         L.append(self.transposed("Horizon", [(str(h), horizon_row(h, self.h0)) for h in (0, 4, 8, 12)],
@@ -630,7 +635,7 @@ class Report:
         import numpy as np
 
         groups = [
-            ("loss", [("MSE", "loss_mse"), ("CosSim", "loss_cosine"), ("Cos-guided MSE", "full")]),
+            ("loss", [("MSE", "full"), ("CosSim", "loss_cosine"), ("Cos-guided", "loss_cos_guided"), ("anchor", "anchor_loss")]),
             ("horizon", [(str(h), horizon_row(h, self.h0)) for h in (0, 4, 8, 12)]),
             ("L'", [("16", "reduced16"), ("32", "reduced32"), ("64", "reduced64"), ("128", "reduced128"), ("full", "full")]),
             ("geometry supervision", [("RGB", "rgb"), ("features", "full")]),

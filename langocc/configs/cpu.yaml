@@ -15,8 +15,12 @@ model:
   decoder_out: 32
   head_hidden: 32
   head_layers: 2
+  unit_features: true
 render: {near: 0.05, far: 40.0, n_samples: 48, stratified: true}
-loss: {name: cos_guided_mse}
+# |psi| = 1 per voxel and MSE on the unnormalised rendered feature: rays must become opaque to match the teacher
+# (the anchor's normalised cos-guided loss, loss {name: cos_guided_mse, normalize_pred: true} with
+# unit_features false, left the density without geometry at this budget; docs/training.md has both measured)
+loss: {name: mse, normalize_pred: false}
 data: {horizon: 4, rays_per_sample: 1024, ray_source: lidar, shuffle_buffer: 8}
 train:
   epochs: 6
