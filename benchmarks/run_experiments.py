@@ -283,7 +283,8 @@ class Runner:
         if not (d / "run" / "checkpoint.pt").is_file():
             if (d / "run").exists():
                 shutil.rmtree(d / "run")  # interrupted: start again so the row gets exactly its budget
-            say(f"{row.name}: train ({row.minutes or self.world.minutes} min)")
+            say(f"{row.name}: train ({self.steps} steps)" if self.steps is not None and row.minutes is None
+                else f"{row.name}: train ({row.minutes or self.world.minutes} min)")
             rec["train_s"] = round(run_logged(cmds["train"], d / "train.log", env), 1)
         rec["loadavg_after_train"] = loadavg()
         say(f"{row.name}: evaluate")
