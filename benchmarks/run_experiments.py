@@ -580,13 +580,14 @@ class Report:
                                         ("128", "reduced128"), ("full", "full")],
                                  m3 + [("best IoU of the tau sweep", "best_iou")]))
         L.append("\n### Geometry supervision: RGB rendering vs feature rendering (paper Sec. 4.5)\n")
-        L.append(self.transposed("Supervision", [("RGB (SH head, rgb_mse)", "rgb"), ("features (cos-guided MSE)", "full")],
+        L.append(self.transposed("Supervision", [("RGB (SH head, rgb_mse)", "rgb"), ("features (the preset's loss)", "full")],
                                  [("IoU", "iou"), ("best IoU of the tau sweep", "best_iou")]))
         # supplementary long run
         L.append("\n### Supplementary: Full and Reduced with about 10x the row budget\n")
-        L.append(self.transposed("Run", [(f"Full, {self.runner.world.minutes:g} min", "full"),
+        budget = f"{self.runner.steps} steps" if self.runner.steps is not None else f"{self.runner.world.minutes:g} min"
+        L.append(self.transposed("Run", [(f"Full, {budget}", "full"),
                                          (f"Full, {LONG_MINUTES:g} min", "full_long"),
-                                         (f"Reduced, {self.runner.world.minutes:g} min", "reduced128"),
+                                         (f"Reduced, {budget}", "reduced128"),
                                          (f"Reduced, {self.rows['reduced128_long'].minutes:g} min", "reduced128_long")],
                                  [("IoU", "iou"), ("best IoU of the tau sweep", "best_iou"), ("mIoU", "miou"),
                                   ("mAP", "map"), ("mAP (v)", "map_visible"),
