@@ -663,8 +663,10 @@ class Report:
             ax.set_ylabel("%")
             ax.grid(axis="y", alpha=0.3)
         axes[0].legend(fontsize=8)
-        fig.suptitle(f"LangOcc on the synthetic world, held-out val scenes, {self.runner.world.minutes} min of CPU "
-                     "training per run (values from each run's eval.json)", fontsize=10)
+        budget = (f"{self.runner.steps} optimizer steps" if self.runner.steps is not None
+                  else f"{self.runner.world.minutes} min of CPU training")
+        fig.suptitle(f"LangOcc on the synthetic world, held-out val scenes, {budget} per run "
+                     "(values from each run's eval.json)", fontsize=10)
         fig.tight_layout()
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}{path.suffix}")
