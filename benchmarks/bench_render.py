@@ -165,6 +165,38 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def proc_status() -> dict:
+    """Resident set now and its high-water mark (bytes), from /proc/self/status."""
+    s = open("/proc/self/status").read()
+    return {k: int(re.search(rf"{k}:\s+(\d+)", s).group(1)) * 1024 for k in ("VmRSS", "VmHWM")}
+
+
+def peak_extra_memory(step, device: str):
+    """``(step(), peak extra bytes)``: on CUDA the allocator's peak above what was allocated before the call; on the
+    CPU the resident high-water mark (reset through /proc/self/clear_refs) minus the resident set before it."""
+    if device.startswith("cuda"):
+        _sync(device)
+        base = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        out = step()
+        _sync(device)
+        return out, torch.cuda.max_memory_allocated() - base
+    base = proc_status()["VmRSS"]
+    with open("/proc/self/clear_refs", "w") as fh:
+        fh.write("5")
+    out = step()
+    return out, proc_status()["VmHWM"] - base
+
+
+def run_child(cmd: list, env: dict, which: str) -> dict:
+    """Run one measurement subprocess and return the JSON of its ``RESULT`` line (exit with its stderr if none)."""
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode != 0 or not line:
+        sys.exit(f"{which} run failed:\n{proc.stderr[-3000:]}")
+    return json.loads(line[0][7:])
+
+
 def child(args):
     torch.set_num_threads(args.threads)
     data = {k: v.to(args.device) for k, v in torch.load(args.data, weights_only=False).items()}
@@ -188,25 +220,9 @@ def child(args):
 
     step, clear, density, leaf = _leaf_and_step(args.child, data, cfg)
 
-    def status():
-        s = open("/proc/self/status").read()
-        return {k: int(re.search(rf"{k}:\s+(\d+)", s).group(1)) * 1024 for k in ("VmRSS", "VmHWM")}
-
     step()  # warm-up
     clear()
-    if args.device.startswith("cuda"):  # CUDA: the caching allocator's own peak counter
-        _sync(args.device)
-        base = torch.cuda.memory_allocated()
-        torch.cuda.reset_peak_memory_stats()
-        res, loss = step()
-        _sync(args.device)
-        peak = torch.cuda.max_memory_allocated() - base
-    else:
-        base = status()["VmRSS"]
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-        res, loss = step()
-        peak = status()["VmHWM"] - base
+    (res, loss), peak = peak_extra_memory(step, args.device)
     out = {"renderer": args.child, "peak_bytes": peak, "n_feature_samples": res.n_feature_samples, "loss": loss.item()}
     g_features = leaf.grad if args.child == "fast" else leaf.grad.permute(1, 2, 3, 0)
     torch.save({"features": res.features.detach().cpu(), "g_density": density.grad.cpu(),
@@ -247,11 +263,7 @@ def main():
         for which in ("reference", "fast", "time"):
             cmd = [sys.executable, __file__, "--child", which, "--data", data, "--config", args.config,
                    "--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
-            proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-            line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-            if proc.returncode != 0 or not line:
-                sys.exit(f"{which} run failed:\n{proc.stderr[-3000:]}")
-            results[which] = json.loads(line[0][7:])
+            results[which] = run_child(cmd, env, which)
         timing = results.pop("time")
         for which in ("reference", "fast"):
             results[which].update(timing[which])

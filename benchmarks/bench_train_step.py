@@ -32,9 +32,7 @@ import argparse
 import copy
 import json
 import os
-import re
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -43,7 +41,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_render import camera_rig, make_rays  # noqa: E402
+from bench_render import _sync, camera_rig, make_rays, peak_extra_memory, run_child  # noqa: E402
 
 from langocc.config import load_config  # noqa: E402
 from langocc.losses import get_loss, ray_weights_from_opacity  # noqa: E402
@@ -82,16 +80,6 @@ def _make_step(which, data, args):
     return step, net
 
 
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def _status():
-    s = open("/proc/self/status").read()
-    return {k: int(re.search(rf"{k}:\s+(\d+)", s).group(1)) * 1024 for k in ("VmRSS", "VmHWM")}
-
-
 def child(args):
     torch.set_num_threads(args.threads)
     data = torch.load(args.data, weights_only=False)
@@ -118,19 +106,7 @@ def child(args):
     step, net = _make_step(args.child, data, args)
     step()  # warm-up
     net.zero_grad(set_to_none=True)
-    if args.device.startswith("cuda"):
-        _sync(args.device)
-        base = torch.cuda.memory_allocated()
-        torch.cuda.reset_peak_memory_stats()
-        res, loss = step()
-        _sync(args.device)
-        peak = torch.cuda.max_memory_allocated() - base
-    else:
-        base = _status()["VmRSS"]
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-        res, loss = step()
-        peak = _status()["VmHWM"] - base
+    (res, loss), peak = peak_extra_memory(step, args.device)
     grads = {n: p.grad.detach().cpu() for n, p in net.named_parameters() if p.grad is not None}
     torch.save({"features": res.features.detach().cpu(), "depth": res.depth.detach().cpu(), "loss": loss.item(),
                 "grads": grads}, args.data + f".{args.child}.out")
@@ -202,11 +178,7 @@ def main():
                    "--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
             if args.feature_dim:
                 cmd += ["--feature-dim", str(args.feature_dim)]
-            proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-            line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-            if proc.returncode != 0 or not line:
-                sys.exit(f"{which} run failed:\n{proc.stderr[-3000:]}")
-            results[which] = json.loads(line[0][7:])
+            results[which] = run_child(cmd, env, which)
         timing = results.pop("time")
         for which in PATHS:
             results[which].update(timing[which])
