@@ -10,7 +10,7 @@ from langocc.losses import cos_guided_mse, ray_weights_from_opacity
 from langocc.model import LangOccNet, VoxelOutputs
 from langocc.rendering import render_outputs
 
-from fixtures.model import ring_cameras
+from fixtures.model import rig_inputs_and_rays, ring_cameras
 
 torch.set_num_threads(2)
 
@@ -40,17 +40,8 @@ def test_factored_fast_step_matches_dense_reference(rgb):
     with torch.no_grad():  # a mostly transparent volume, so rays travel and many samples carry features
         net.density_head.net[-1].bias.fill_(-2.0)
     H, W = cfg.model.image_size
-    K, T = ring_cameras(3, H, W)
-    g = torch.Generator().manual_seed(1)
-    images = torch.rand(1, 3, 3, H, W, generator=g)
-    R = 200
-    origins = torch.zeros(R, 3)
-    origins[:, 2] = 1.5
-    dirs = torch.randn(R, 3, generator=g)
-    dirs[:, 2] = dirs[:, 2] * 0.2 - 0.1
-    dirs = dirs / dirs.norm(dim=1, keepdim=True)
-    L = net.feature_dim
-    target = torch.nn.functional.normalize(torch.randn(R, L, generator=g), dim=-1)
+    R, L = 200, net.feature_dim
+    (images, K, T), origins, dirs, target = rig_inputs_and_rays(H, W, 3, R, L)
 
     ref, loss_ref, g_ref = _step(net, cfg, False, images, K, T, origins, dirs, target)
     fast, loss_fast, g_fast = _step(net, cfg, True, images, K, T, origins, dirs, target)

@@ -8,7 +8,7 @@ from langocc.losses import mse, ray_weights_from_opacity
 from langocc.model import LangOccNet
 from langocc.rendering import render_outputs
 
-from fixtures.model import ring_cameras
+from fixtures.model import rig_inputs_and_rays
 
 
 
@@ -24,17 +24,8 @@ def _setup(hidden, L):
     with torch.no_grad():
         net.density_head.net[-1].bias.fill_(-1.0)
     H, W = cfg.model.image_size
-    K, T = ring_cameras(3, H, W)
-    g = torch.Generator().manual_seed(1)
-    images = torch.rand(1, 3, 3, H, W, generator=g)
-    R = 150
-    origins = torch.zeros(R, 3)
-    origins[:, 2] = 1.5
-    dirs = torch.randn(R, 3, generator=g)
-    dirs[:, 2] = dirs[:, 2] * 0.2 - 0.1
-    dirs = dirs / dirs.norm(dim=1, keepdim=True)
-    target = torch.nn.functional.normalize(torch.randn(R, L, generator=g), dim=-1)
-    return cfg, net, (images, K, T), origins, dirs, target
+    inputs, origins, dirs, target = rig_inputs_and_rays(H, W, 3, 150, L)
+    return cfg, net, inputs, origins, dirs, target
 
 
 @pytest.mark.parametrize("hidden,L,exact", [(16, 24, True), (32, 12, False)])
