@@ -65,7 +65,8 @@ class SemiOrthogonalLinear(nn.Module):
     def weight(self) -> torch.Tensor:
         tall = self.out_features >= self.in_features
         q, r = torch.linalg.qr(self.raw if tall else self.raw.T)
-        q = q * torch.sign(torch.diagonal(r)).where(torch.diagonal(r) != 0, torch.ones_like(torch.diagonal(r)))
+        sign = torch.sign(torch.diagonal(r))
+        q = q * torch.where(sign == 0, torch.ones_like(sign), sign)
         return q if tall else q.T
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:

@@ -99,13 +99,16 @@ class GeometryReport:
 def depth_errors(expected_depth: np.ndarray, opacity: np.ndarray, lidar_distance: np.ndarray) -> dict:
     """Rendered vs LiDAR distance along the rays: median ``|d - d*| / d*`` and the share with
     ``max(d / d*, d* / d) < 1.25``, where ``d = expected_depth / opacity`` (rays with opacity 0 count as wrong)."""
-    d = expected_depth / np.maximum(opacity, 1e-12)
+    if expected_depth.size == 0:
+        return {"abs_rel_median": float("nan"), "delta_1.25": float("nan"), "opacity_mean": float("nan"), "n_rays": 0}
     ok = (opacity > 0) & np.isfinite(lidar_distance) & (lidar_distance > 0)
-    rel = np.where(ok, np.abs(d - lidar_distance) / np.where(ok, lidar_distance, 1.0), np.inf)
-    ratio = np.where(ok, np.maximum(d / np.where(ok, lidar_distance, 1.0), lidar_distance / np.maximum(d, 1e-12)), np.inf)
-    return {"abs_rel_median": float(np.median(rel)) if rel.size else float("nan"),
-            "delta_1.25": float((ratio < 1.25).mean()) if rel.size else float("nan"),
-            "opacity_mean": float(opacity.mean()) if rel.size else float("nan"), "n_rays": int(rel.size)}
+    d, ref = expected_depth[ok] / opacity[ok], lidar_distance[ok]
+    rel = np.full(expected_depth.shape, np.inf)
+    ratio = np.full(expected_depth.shape, np.inf)
+    rel[ok] = np.abs(d - ref) / ref
+    ratio[ok] = np.maximum(d / ref, ref / np.maximum(d, 1e-12))
+    return {"abs_rel_median": float(np.median(rel)), "delta_1.25": float((ratio < 1.25).mean()),
+            "opacity_mean": float(opacity.mean()), "n_rays": int(rel.size)}
 
 
 def _gt_by_token(mcap_dir: Path, scene_names: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
