@@ -73,7 +73,8 @@ def child(cache: str, config: str, mode: str, overrides: str) -> None:
         def build(key, frames):
             return build_sample(key, frames, horizon=cfg.data.horizon, n_rays=cfg.data.rays_per_sample,
                                 source=cfg.data.ray_source, image_size=tuple(cfg.model.image_size),
-                                rng=np.random.default_rng(derive_seed(0, key.scene_name, key.index)))
+                                rng=np.random.default_rng(derive_seed(0, key.scene_name, key.index)),
+                                **ray_limits(cfg))
 
         n, group = 0, []
         for s in stream_samples(plan, src.iter_keyframes, build, cfg.data.horizon):

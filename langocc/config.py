@@ -74,6 +74,11 @@ class ModelConfig:
     activations are L2-normalised and its output layer is a bias-free semi-orthogonal matrix. With
     ``loss.normalize_pred: false`` a ray can then only match a unit teacher feature by becoming opaque, which
     removes the "transparent" solutions of the normalised loss (docs/training.md). Not in the paper."""
+    position_channels: bool = False
+    """Append each voxel's normalised centre coordinates (x, y, z in [-1, 1]) to the lifted volume before the 3D
+    decoder (CoordConv-style positional input, as voxel/BEV query embeddings give other occupancy networks), so
+    the decoder can carry what rays taught it about the layout (e.g. the ground height) to voxels few rays reach.
+    Not in the paper."""
 
 
 @dataclass
@@ -119,6 +124,13 @@ class DataConfig:
     """Rays per training sample, spread at random over all frames in the horizon."""
     ray_source: str = "lidar"
     """lidar (LiDAR-projected pixels, as the paper's code) | grid (camera pixel grid)."""
+    rays_inside_grid: bool = True
+    """lidar rays: draw only among LiDAR points inside the grid bounds (in ego(t0)) and within render.far of the
+    camera, as the anchor keeps only in-range points (a surface outside the volume can only be matched by density
+    in free space)."""
+    ray_distance_power: float = 0.0
+    """lidar rays: draw each LiDAR point with probability ~ d^p (d its distance along the ray) instead of uniformly
+    (0, the anchor); 2 gives the ground about equal rays per square metre. Not in the paper."""
     shuffle_buffer: int = 16
     """Cross-scene shuffle buffer size in samples."""
     num_input_frames: int = 1

@@ -1,6 +1,7 @@
 """LangOccNet: images -> voxel density V_sigma [B, X, Y, Z] in [0, 1] and features V_psi [B, L, X, Y, Z].
 
     V_f = encoder(I, K, T_ego_cam)           (LSS lifting into the 3D grid; pluggable, ``model.encoder``)
+    V_f <- [V_f | x, y, z]                   (with model.position_channels: normalised voxel-centre coordinates)
     H   = Decoder3D(V_f)                     (3D CNN)
     V_sigma = sigmoid(Phi_sigma(H)),  V_psi = Phi_psi(H)     (per-voxel MLP heads)
 
@@ -27,7 +28,7 @@ from langocc.model.heads import DensityHead, LanguageHead, SHColorHead, sh_n_coe
 from langocc.model.lifting import build_encoder
 from langocc.rendering.sampling import grid_sample_coords, inside_grid
 
-__all__ = ["VoxelOutputs", "LangOccNet", "query_volume", "resize_inputs"]
+__all__ = ["VoxelOutputs", "LangOccNet", "query_volume", "resize_inputs", "voxel_positions"]
 
 
 class VoxelOutputs:
@@ -109,6 +110,12 @@ def resize_inputs(images: torch.Tensor, K: torch.Tensor, size: tuple[int, int]) 
     return out.view(B, N, 3, Hn, Wn), K
 
 
+def voxel_positions(shape) -> torch.Tensor:
+    """[1, 3, X, Y, Z] normalised voxel-centre coordinates: ``(2 idx + 1) / n - 1`` per axis, in (-1, 1)."""
+    axes = [(2 * torch.arange(n, dtype=torch.float32) + 1) / n - 1 for n in shape]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"))[None]
+
+
 def query_volume(outputs: VoxelOutputs, points: torch.Tensor, grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Trilinear density [B, P] and features [B, P, L] at points [B, P, 3] (grid frame).
 
@@ -138,7 +145,10 @@ class LangOccNet(nn.Module):
                 raise ValueError("LangOccNet(ModelConfig, GridConfig): the grid is required")
         self.cfg, self.grid = model_cfg, grid
         self.encoder = build_encoder(model_cfg, grid)
-        self.decoder = Decoder3D(self.encoder.out_channels, tuple(model_cfg.decoder_channels), model_cfg.decoder_out)
+        n_pos = 3 if model_cfg.position_channels else 0
+        self.decoder = Decoder3D(self.encoder.out_channels + n_pos, tuple(model_cfg.decoder_channels),
+                                 model_cfg.decoder_out)
+        self.register_buffer("positions", voxel_positions(grid.shape) if n_pos else None, persistent=False)
         c = model_cfg.decoder_out
         self.density_head = DensityHead(c, model_cfg.head_hidden, model_cfg.head_layers)
         if model_cfg.rgb_head:
@@ -161,6 +171,8 @@ class LangOccNet(nn.Module):
                              f"{tuple(T_ego_cam.shape)}")
         images, K = resize_inputs(images.float(), K.float(), tuple(self.cfg.image_size))
         vox = self.encoder(images, K, T_ego_cam.float())  # (B, C, X, Y, Z)
+        if self.positions is not None:
+            vox = torch.cat([vox, self.positions.to(vox.dtype).expand(vox.shape[0], -1, -1, -1, -1)], dim=1)
         hidden = self.decoder(vox).permute(0, 2, 3, 4, 1)  # (B, X, Y, Z, C) channels-last
         density = self.density_head(hidden)  # (B, X, Y, Z)
         z = self.feature_head.hidden(hidden)  # (B, X, Y, Z, K): the feature head up to its output layer

@@ -15,6 +15,12 @@ To behave like a real dense CLIP teacher the map is degraded; every knob is in :
    car <-> truck, ...), so a whole object is mislabelled consistently in that view, as CLIP does;
 4. per-view noise: i.i.d. Gaussian noise of ``noise_std`` per dimension and cell, plus one random offset of norm
    ``view_bias`` shared by all cells of a view;
+5. appearance (off by default): ``appearance * a(cell)`` is added, where ``a`` is a unit vector computed from the
+   cell's own pixels (mean colour and luminance contrast) through fixed random Fourier features and a fixed random
+   projection to L. A real dense CLIP feature also moves with local appearance inside one class (paint, shadow,
+   texture); since the synthetic world's patterns, light and shadows live in world space, this term is consistent
+   between views and frames and carries the multi-view parallax that the piecewise-constant description
+   embeddings lack over large uniform regions such as the ground;
 
 then every cell is L2-normalised. Randomness is seeded by (``seed``, view key): reruns give identical maps.
 """
@@ -75,6 +81,9 @@ class OracleConfig:
     """Norm of a random offset shared by all cells of one view."""
     confusion_rate: float = 0.1
     """Probability that an instance takes a confusable class's embedding in a view."""
+    appearance: float = 0.0
+    """Weight of the view-consistent appearance term (0 = off; the term has unit norm, the description embedding
+    too, so 0.5 tilts a feature by at most arcsin(0.5) = 30 degrees)."""
     seed: int = 0
     """Seed of all randomness (combined with the view key)."""
 
@@ -142,8 +151,9 @@ class OracleTeacher(Teacher):
     @property
     def version(self) -> str:
         c = self.config
+        app = f":a{c.appearance}" if c.appearance else ""
         return (f"{self.IMPL_VERSION}:s{c.stride or 'auto'}:b{c.bleed_sigma}:n{c.noise_std}:v{c.view_bias}"
-                f":c{c.confusion_rate}:seed{c.seed}")
+                f":c{c.confusion_rate}{app}:seed{c.seed}")
 
     @property
     def feature_dim(self) -> int:
@@ -209,7 +219,13 @@ class OracleTeacher(Teacher):
         if unknown.any():
             bad = int(ids[unknown].flat[0])
             raise DataError(f"{view.key}: instance id {bad} is not in the scene's instance table")
-        return {"rows": rows.astype(np.int32), "key": view.key, "table": table}
+        out = {"rows": rows.astype(np.int32), "key": view.key, "table": table}
+        if self.config.appearance:
+            img = view.image
+            if tuple(img.shape[:2]) != tuple(ids.shape[:2]):
+                img = cv2.resize(img, (ids.shape[1], ids.shape[0]), interpolation=cv2.INTER_AREA)
+            out["image"] = img
+        return out
 
     def _view_embeddings(self, table: "_SceneTable", rng: np.random.Generator) -> np.ndarray:
         """(n_inst, L) embeddings for one view with confusions applied."""
@@ -240,6 +256,8 @@ class OracleTeacher(Teacher):
         frac = counts.reshape(h * w, len(uniq)).astype(np.float32)
         frac /= np.maximum(frac.sum(1, keepdims=True), 1)
         fmap = (frac @ emb[uniq]).reshape(h, w, -1)
+        if c.appearance:
+            fmap = fmap + c.appearance * self._appearance(prepared["image"], cell, h * w).reshape(h, w, -1)
         if c.bleed_sigma > 0:
             fmap = gaussian_filter(fmap, sigma=(c.bleed_sigma, c.bleed_sigma, 0), mode="nearest")
         L = fmap.shape[-1]
@@ -249,6 +267,22 @@ class OracleTeacher(Teacher):
             d = rng.normal(size=L)
             fmap = fmap + (c.view_bias * d / np.linalg.norm(d)).astype(np.float32)
         return l2_normalize(fmap).astype(np.float32)
+
+    def _appearance(self, image: np.ndarray, cell: np.ndarray, n_cells: int) -> np.ndarray:
+        """(n_cells, L) unit appearance vectors: per cell the mean RGB and the luminance std (in [0, 1]) ->
+        ``cos(x W + b)`` (64 random Fourier features, W ~ N(0, 4^2)) -> a fixed N(0, 1) projection to L, L2-normalised.
+        W, b and the projection depend on ``seed`` only, so equal-looking cells get equal vectors in every view."""
+        rng = np.random.default_rng(stable_seed(self.config.seed, "oracle-appearance", self._dim))
+        W, b = rng.normal(0.0, 4.0, (4, 64)), rng.uniform(0.0, 2 * np.pi, 64)
+        P = rng.normal(0.0, 1.0, (64, self._dim))
+        px = image.reshape(-1, 3).astype(np.float64) / 255.0
+        lum = px @ np.array([0.299, 0.587, 0.114])
+        n = np.maximum(np.bincount(cell, minlength=n_cells), 1)
+        mean = np.stack([np.bincount(cell, px[:, k], n_cells) for k in range(3)], 1) / n[:, None]
+        lum_mean = np.bincount(cell, lum, n_cells) / n
+        lum_std = np.sqrt(np.maximum(np.bincount(cell, lum * lum, n_cells) / n - lum_mean ** 2, 0.0))
+        x = np.concatenate([mean, lum_std[:, None]], 1)
+        return l2_normalize(np.cos(x @ W + b) @ P).astype(np.float32)
 
     def forward(self, prepared: Sequence[Any]) -> np.ndarray:
         return np.stack([self._one(p) for p in prepared], 0)

@@ -39,7 +39,7 @@ from langocc.errors import ConfigError, LangOccError
 from langocc.losses import get_loss, ray_weights_from_opacity
 from langocc.rendering import render_outputs
 
-from .batch import Batch, TrainSample, build_sample, collate
+from .batch import Batch, TrainSample, build_sample, collate, ray_limits
 from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint, atomic_torch_save
 from .schedule import make_scheduler
 from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch, stream_samples
@@ -298,7 +298,7 @@ class Trainer:
             rng = np.random.default_rng(derive_seed(tc.seed, epoch, key.scene_name, key.index, "rays"))
             return build_sample(key, frames, horizon=dc.horizon, n_rays=dc.rays_per_sample, source=dc.ray_source,
                                 image_size=tuple(self.cfg.model.image_size), rng=rng, reduce=self.reduce,
-                                target=self.target)
+                                target=self.target, **ray_limits(self.cfg))
 
         return build
 

@@ -78,3 +78,36 @@ def test_refuses_data_without_instances(oracle_teacher, tiny_mcap_dir):
     with pytest.raises(DataError, match="not in the scene's instance table"):
         oracle_teacher.prepare(TeacherView(rgb, "k", instance_ids=np.full(rgb.shape[:2], 60000, np.uint16)))
     assert isinstance(info, SceneInfo)
+
+
+def test_appearance_term_follows_the_pixels_not_the_view(oracle_teacher, tiny_mcap_dir):
+    info, rgb, ids = _first_view(tiny_mcap_dir)
+    clean = dict(bleed_sigma=0.0, noise_std=0.0, view_bias=0.0, confusion_rate=0.0)
+    plain = _with(oracle_teacher, **clean)
+    looks = _with(oracle_teacher, appearance=0.5, **clean)
+    assert looks.version != plain.version and plain.version == _with(oracle_teacher, appearance=0.0, **clean).version
+    looks.begin_scene(info)
+    plain.begin_scene(info)
+    view = TeacherView(rgb, "scene/sample/CAM_FRONT", instance_ids=ids)
+    p = plain.encode_images([view])[0]
+    a = looks.encode_images([view])[0]
+    H, W = ids.shape
+    cell = ids[:8 * (H // 8), :8 * (W // 8)].reshape(H // 8, 8, W // 8, 8).transpose(0, 2, 1, 3).reshape(
+        H // 8, W // 8, 64)
+    pure = (cell == cell[..., :1]).all(-1) & (cell[..., 0] != 0)
+    # inside one instance the plain map is constant; with appearance it varies with the pixels
+    iid = np.bincount(cell[..., 0][pure]).argmax()
+    same = pure & (cell[..., 0] == iid)
+    assert same.sum() >= 4
+    # (cells are 8x8 blocks only approximately when H, W are not multiples of 8)
+    assert np.abs(p[same] - p[same][0]).max() < 0.01
+    assert np.abs(a[same] - a[same][0]).max() > 0.05
+    # it tilts the feature by at most arcsin(0.5) = 30 degrees: the description still dominates
+    cos = (p[pure] * a[pure]).sum(-1)
+    assert cos.min() > np.cos(np.pi / 6) - 1e-4 and cos.mean() < 0.999
+    # a function of the pixels only: another view key with the same pixels gives the same map (no per-view draw)
+    b = looks.encode_images([TeacherView(rgb, "other/key/CAM_BACK", instance_ids=ids)])[0]
+    assert np.allclose(a, b, atol=1e-6)
+    # and other pixels give another map for the same instance ids
+    c = looks.encode_images([TeacherView(255 - rgb, "scene/sample/CAM_FRONT", instance_ids=ids)])[0]
+    assert np.abs(c[same] - a[same]).max() > 0.01

@@ -171,3 +171,27 @@ def test_paper_config_forward_shapes():
     with torch.no_grad():
         out = net(torch.rand(1, 2, 3, 256, 704), K, T)
     assert out.density.shape == (1, 200, 200, 16) and out.features.shape == (1, 512, 200, 200, 16)
+
+
+def test_position_channels_reach_the_decoder_and_let_the_output_depend_on_position():
+    from langocc.model.langocc_net import voxel_positions
+
+    pos = voxel_positions((4, 2, 5))
+    assert pos.shape == (1, 3, 4, 2, 5)
+    assert torch.allclose(pos[0, 0, :, 0, 0], torch.tensor([-0.75, -0.25, 0.25, 0.75]))
+    assert torch.allclose(pos[0, 2, 0, 0], torch.tensor([-0.8, -0.4, 0.0, 0.4, 0.8]))
+    grid = GridConfig(bounds=(-24.0, -24.0, -1.0, 24.0, 24.0, 2.2), shape=(48, 48, 8))
+    K, T = _cams(1, 1, 64, 176)
+    spread = {}
+    for on in (False, True):
+        torch.manual_seed(0)
+        net = LangOccNet(_cpu_like(position_channels=on, decoder_channels=(8, 16)), grid).eval()
+        first = next(p for p in net.decoder.parameters() if p.ndim == 5)
+        assert first.shape[1] == net.encoder.out_channels + (3 if on else 0)
+        assert "positions" not in net.state_dict()  # a buffer computed from the grid, not a weight
+        # a constant lifted volume: without positions a z level is constant in x, y away from the padded borders
+        net.encoder.forward = lambda images, K, T, c=net.encoder.out_channels: torch.ones(1, c, 48, 48, 8)
+        with torch.no_grad():
+            d = net(torch.zeros(1, 1, 3, 64, 176), K, T).density[0, 18:30, 18:30, 4]
+        spread[on] = float(d.max() - d.min())
+    assert spread[False] < 1e-6 and spread[True] > 1e-5

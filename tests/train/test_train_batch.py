@@ -42,6 +42,33 @@ def test_lidar_rays_land_on_the_lidar_points_in_ego_t0(H):
         assert set(rays["ray_offset"].tolist()) == {0}
 
 
+def test_rays_inside_grid_keep_only_lidar_points_inside_the_bounds_and_the_far_plane():
+    scene = make_scene("inside", n_keyframes=4, seed=4)
+    H = 1
+    frames = _windows(scene, H)[1]
+    center = frames[H]
+    every = draw_rays(frames, center, H, 4000, "lidar", np.random.default_rng(0))
+    end = every["origins"] + every["directions"] * every["ray_distance"][:, None]
+    # bounds that cut the drawn points roughly in half, and a far plane that cuts more
+    x_cut = float(np.median(end[:, 0]))
+    bounds = (x_cut, -1e3, -1e3, 1e3, 1e3, 1e3)
+    far = float(np.percentile(every["ray_distance"], 80))
+    inside = (end[:, 0] >= x_cut) & (every["ray_distance"] <= far)
+    assert 0.2 < inside.mean() < 0.8  # the cut is a real one
+    rays = draw_rays(frames, center, H, 1500, "lidar", np.random.default_rng(1), keep_inside=bounds, max_distance=far)
+    end = rays["origins"] + rays["directions"] * rays["ray_distance"][:, None]
+    assert len(rays["origins"]) == 1500
+    assert (end[:, 0] >= x_cut - 1e-3).all() and (rays["ray_distance"] <= far + 1e-3).all()
+    # the kept rays still land on their own LiDAR points and carry their own features
+    world = _world_point_of_ray(frames, rays)
+    np.testing.assert_allclose(end, transform_points(invert_transform(center.T_world_ego_lidar), world), atol=2e-3)
+    for r in range(0, 1500, 97):
+        cam = frames[rays["ray_slot"][r]].cameras[rays["ray_cam"][r]]
+        np.testing.assert_allclose(rays["targets"][r], cam.ray_features[rays["ray_index"][r]], atol=2e-3)
+    with pytest.raises(DataError, match="inside the grid"):
+        draw_rays(frames, center, H, 10, "lidar", np.random.default_rng(0), keep_inside=(1e4, 1e4, 1e4, 2e4, 2e4, 2e4))
+
+
 def test_rays_spread_over_frames_and_cameras_and_clamp_at_scene_ends():
     scene = make_scene("spread", n_keyframes=5, seed=2)
     H = 3
