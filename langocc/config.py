@@ -128,9 +128,6 @@ class DataConfig:
     """lidar rays: draw only among LiDAR points inside the grid bounds (in ego(t0)) and within render.far of the
     camera, as the anchor keeps only in-range points (a surface outside the volume can only be matched by density
     in free space)."""
-    ray_distance_power: float = 0.0
-    """lidar rays: draw each LiDAR point with probability ~ d^p (d its distance along the ray) instead of uniformly
-    (0, the anchor); 2 gives the ground about equal rays per square metre. Not in the paper."""
     shuffle_buffer: int = 16
     """Cross-scene shuffle buffer size in samples."""
     num_input_frames: int = 1

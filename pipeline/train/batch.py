@@ -101,18 +101,15 @@ def model_inputs(keyframe, image_size: tuple[int, int]) -> tuple[np.ndarray, np.
     return (np.stack(images).astype(np.uint8), np.stack(Ks).astype(np.float32), np.stack(Ts).astype(np.float32))
 
 
-def _split_counts(total_per_slot: np.ndarray, n_rays: int, rng: np.random.Generator,
-                  weights: Optional[np.ndarray] = None) -> np.ndarray:
+def _split_counts(total_per_slot: np.ndarray, n_rays: int, rng: np.random.Generator) -> np.ndarray:
     """Draw ``n_rays`` flat indices into the concatenation of slots of the given sizes.
 
-    Uniform (or proportional to ``weights``, one per entry) over all entries, without replacement when there are
-    enough, with replacement otherwise.
+    Uniform over all entries without replacement when there are enough, with replacement otherwise.
     """
     total = int(total_per_slot.sum())
     if total == 0:
         return np.zeros(0, dtype=np.int64)
-    p = None if weights is None else weights / weights.sum()
-    return np.sort(rng.choice(total, size=n_rays, replace=total < n_rays, p=p))
+    return np.sort(rng.choice(total, size=n_rays, replace=total < n_rays))
 
 
 def sample_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -130,14 +127,12 @@ def sample_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
             + fx * fy * img[y1, x1]).astype(np.float32)
 
 
-def _lidar_rays_kept(cam, center, keep_inside: Optional[Sequence[float]], max_distance: Optional[float],
-                     with_distance: bool = False) -> tuple[np.ndarray, Optional[np.ndarray]]:
+def _lidar_rays_kept(cam, center, keep_inside: Optional[Sequence[float]], max_distance: Optional[float]) -> np.ndarray:
     """Rows of ``cam.ray_uv`` whose LiDAR point ``T_ref_cam (K^-1 [u, v, 1] z)`` lies inside ``keep_inside`` in
-    ego(``center``) and within ``max_distance`` of the camera (all rows when both are None), and (when
-    ``with_distance`` or a limit is set) their distances along the ray."""
+    ego(``center``) and within ``max_distance`` of the camera (all rows when both are None)."""
     n = len(cam.ray_uv)
-    if keep_inside is None and max_distance is None and not with_distance:
-        return np.arange(n), None
+    if keep_inside is None and max_distance is None:
+        return np.arange(n)
     uv = np.asarray(cam.ray_uv, dtype=np.float64)
     z = np.asarray(cam.ray_depth, dtype=np.float64)
     T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
@@ -150,8 +145,7 @@ def _lidar_rays_kept(cam, center, keep_inside: Optional[Sequence[float]], max_di
         b = np.asarray(keep_inside, dtype=np.float64)
         p = o + d * dist[:, None]
         keep &= np.all((p >= b[:3]) & (p <= b[3:]), axis=1)
-    idx = np.nonzero(keep)[0]
-    return idx, dist[idx]
+    return np.nonzero(keep)[0]
 
 
 def draw_rays(
@@ -164,7 +158,6 @@ def draw_rays(
     target: str = "features",
     keep_inside: Optional[Sequence[float]] = None,
     max_distance: Optional[float] = None,
-    distance_power: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Draw ``n_rays`` rays over the temporal window ``frames`` (2H+1 keyframes, clamped), in ego(``center``).
 
@@ -172,10 +165,6 @@ def draw_rays(
     points that lie inside these bounds in ego(``center``) and within ``max_distance`` of the camera, as the
     anchor keeps only in-range points: a ray whose surface lies outside the volume (or beyond the renderer's far
     plane) can only be matched by density put in front of it, in free space.
-
-    ``distance_power`` p > 0 (LiDAR rays only): draw each point with probability proportional to ``d^p`` (d its
-    distance, clipped to [1 m, max_distance]) instead of uniformly; p = 2 gives every square metre of ground about
-    the same number of rays, where uniform LiDAR points crowd near the car (their density falls as 1 / d^2).
 
     ``target``: ``features`` (teacher features, L) or ``rgb`` (the pixel's colour in [0, 1], for the RGB-rendering
     geometry baseline). Returns a dict of origins (R, 3), directions (R, 3), targets (R, L or 3), ray_offset (R,),
@@ -192,14 +181,9 @@ def draw_rays(
         raise ValueError(f"expected {2 * horizon + 1} frames for horizon {horizon}, got {len(frames)}")
     slots = [(s, c) for s in range(len(frames)) for c in range(len(frames[s].cameras))]
     if source == "lidar":
-        kept, dists = zip(*[_lidar_rays_kept(frames[s].cameras[c], center, keep_inside, max_distance,
-                                             with_distance=distance_power > 0) for s, c in slots])
+        kept = [_lidar_rays_kept(frames[s].cameras[c], center, keep_inside, max_distance) for s, c in slots]
         sizes = np.array([len(k) for k in kept], dtype=np.int64)
-        if distance_power > 0:
-            w = np.clip(np.concatenate(dists), 1.0, max_distance or np.inf) ** distance_power
-            flat = _split_counts(sizes, n_rays, rng, weights=w)
-        else:
-            flat = _split_counts(sizes, n_rays, rng)
+        flat = _split_counts(sizes, n_rays, rng)
         if flat.size == 0:
             raise DataError(f"sample {center.sample_token}: no LiDAR-projected rays in any camera of frames "
                             f"t-{horizon}..t+{horizon}" + (" inside the grid" if keep_inside is not None else "")
@@ -263,7 +247,6 @@ def build_sample(
     target: str = "features",
     keep_inside: Optional[Sequence[float]] = None,
     max_distance: Optional[float] = None,
-    distance_power: float = 0.0,
 ) -> TrainSample:
     """A :class:`TrainSample` for the centre keyframe of ``frames`` (a temporal window of length 2H+1).
 
@@ -273,7 +256,7 @@ def build_sample(
     center = frames[horizon]
     images, K, T = model_inputs(center, image_size)
     rays = draw_rays(frames, center, horizon, n_rays, source, rng, target=target, keep_inside=keep_inside,
-                     max_distance=max_distance, distance_power=distance_power)
+                     max_distance=max_distance)
     targets = rays["targets"]
     if reduce is not None and target == "features":
         targets = np.asarray(reduce(targets.astype(np.float32))).astype(np.float16)
@@ -285,13 +268,11 @@ def build_sample(
 
 
 def ray_limits(cfg) -> dict:
-    """``keep_inside`` / ``max_distance`` / ``distance_power`` for :func:`draw_rays` from an experiment config: the
-    grid bounds and the renderer's far plane when ``data.rays_inside_grid`` (else no limits), and
-    ``data.ray_distance_power``."""
-    p = float(cfg.data.ray_distance_power)
+    """``keep_inside`` / ``max_distance`` for :func:`draw_rays` from an experiment config: the grid bounds and
+    the renderer's far plane when ``data.rays_inside_grid``, else no limits."""
     if not cfg.data.rays_inside_grid:
-        return {"keep_inside": None, "max_distance": None, "distance_power": p}
-    return {"keep_inside": tuple(cfg.grid.bounds), "max_distance": float(cfg.render.far), "distance_power": p}
+        return {"keep_inside": None, "max_distance": None}
+    return {"keep_inside": tuple(cfg.grid.bounds), "max_distance": float(cfg.render.far)}
 
 
 def collate(samples: Sequence[TrainSample]) -> Batch:
