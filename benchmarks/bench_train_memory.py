@@ -50,7 +50,7 @@ def child(cache: str, config: str, mode: str, overrides: str) -> None:
     from langocc.cli.train import parse_overrides
     from langocc.config import load_config
     from langocc.pipeline.feature_cache import FeatureCache
-    from langocc.pipeline.train.batch import build_sample, collate
+    from langocc.pipeline.train.batch import build_sample, collate, ray_limits
     from langocc.pipeline.train.run import fit_config_to_cache, train_from_cache
     from langocc.pipeline.train.source import CacheSource
     from langocc.pipeline.train.stream import derive_seed, plan_epoch, stream_samples
