@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from langocc.errors import DataError
-from langocc.geometry import scale_intrinsics
+from langocc.geometry import scale_intrinsics, transform_points
 from langocc.rendering.rays import camera_to_reference, rays_from_pixels
 
 from .stream import SampleKey
@@ -135,15 +135,13 @@ def _lidar_rays_kept(cam, center, keep_inside: Optional[Sequence[float]], max_di
         return np.arange(n)
     uv = np.asarray(cam.ray_uv, dtype=np.float64)
     z = np.asarray(cam.ray_depth, dtype=np.float64)
-    T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
-    o, d, z_to_distance = rays_from_pixels(uv, cam.K, T_ref_cam)
-    dist = z * z_to_distance
-    keep = np.isfinite(dist)
+    p_cam = np.linalg.solve(np.asarray(cam.K, dtype=np.float64), np.stack([uv[:, 0], uv[:, 1], np.ones(n)]) * z).T
+    keep = np.isfinite(z)
     if max_distance is not None:
-        keep &= dist <= max_distance
+        keep &= np.einsum("ij,ij->i", p_cam, p_cam) <= max_distance ** 2
     if keep_inside is not None:
         b = np.asarray(keep_inside, dtype=np.float64)
-        p = o + d * dist[:, None]
+        p = transform_points(camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam), p_cam)
         keep &= np.all((p >= b[:3]) & (p <= b[3:]), axis=1)
     return np.nonzero(keep)[0]
 
