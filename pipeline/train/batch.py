@@ -135,7 +135,7 @@ def _lidar_rays_kept(cam, center, keep_inside: Optional[Sequence[float]], max_di
         return np.arange(n)
     uv = np.asarray(cam.ray_uv, dtype=np.float64)
     z = np.asarray(cam.ray_depth, dtype=np.float64)
-    p_cam = np.linalg.solve(np.asarray(cam.K, dtype=np.float64), np.stack([uv[:, 0], uv[:, 1], np.ones(n)]) * z).T
+    p_cam = (np.stack([uv[:, 0], uv[:, 1], np.ones(n)], 1) * z[:, None]) @ np.linalg.inv(np.asarray(cam.K, np.float64)).T
     keep = np.isfinite(z)
     if max_distance is not None:
         keep &= np.einsum("ij,ij->i", p_cam, p_cam) <= max_distance ** 2
