@@ -40,7 +40,8 @@ class ModelConfig:
     """Image backbone, neck, 2D-to-3D lifting, 3D decoder and heads."""
 
     encoder: str = "lss"
-    """2D-to-3D encoder from langocc.model.lifting.ENCODERS (lss: LSS depth distribution x context, 3D pooling)."""
+    """2D-to-3D encoder from langocc.model.lifting.ENCODERS (lss: LSS depth distribution x context, 3D pooling;
+    voxel_sampling: voxel centres projected into the cameras, features sampled there and averaged)."""
     backbone: str = "resnet50"
     """torchvision model name (resnet50 as in the paper; resnet18 for CPU)."""
     pretrained: bool = True

@@ -152,3 +152,12 @@ def build_encoder(model: ModelConfig, grid: GridConfig) -> nn.Module:
         return ENCODERS[model.encoder](model, grid)
     except KeyError:
         raise ValueError(f"unknown encoder {model.encoder!r} (known: {', '.join(sorted(ENCODERS))})") from None
+
+
+def _voxel_sampling(model: ModelConfig, grid: GridConfig) -> nn.Module:
+    from langocc.model.voxel_sampling import VoxelSamplingEncoder
+
+    return VoxelSamplingEncoder(model, grid)
+
+
+register_encoder("voxel_sampling", _voxel_sampling)

@@ -1,0 +1,108 @@
+"""2D-to-3D lifting by projecting voxel centres into the cameras and sampling the image features there.
+
+The parameter-free lifting of Simple-BEV (Harley et al., ICRA 2023) in 3D, without a depth distribution: for every
+voxel centre ``x`` (ego frame) and camera n,
+
+    [u, v, 1]^T z = K_n T_cam_ego,n x,     f_n(x) = bilinear sample of the camera's feature map at (u, v),
+
+valid where ``z > min_depth`` and (u, v) lies inside the image; the voxel feature is the mean over the valid
+cameras, plus one channel holding the number of cameras that see the voxel:
+
+    V_f[x] = [ sum_n valid_n(x) f_n(x) / max(1, sum_n valid_n(x)),  sum_n valid_n(x) ]
+
+Every voxel in view gets a feature (an LSS volume at a coarse feature stride leaves most far voxels empty and
+its values scale with the depth probabilities), and where along a ray the surface lies is left to the 3D decoder.
+Selected with ``model.encoder: voxel_sampling``; the same backbone and neck as the LSS encoder, whose 1 x 1 output
+conv here makes ``lift_channels`` context channels (no depth bins).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from langocc.config import GridConfig, ModelConfig
+from langocc.model.backbone import ResNetBackbone
+from langocc.model.neck import FPNNeck
+
+__all__ = ["voxel_centres", "project_to_cameras", "sample_camera_features", "VoxelSamplingEncoder"]
+
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def voxel_centres(grid: GridConfig) -> torch.Tensor:
+    """[X*Y*Z, 3] ego-frame centres ``min + (idx + 0.5) * voxel_size``, x-major (the grid's flat voxel order)."""
+    lo = torch.tensor(grid.bounds[:3], dtype=torch.float32)
+    size = (torch.tensor(grid.bounds[3:], dtype=torch.float32) - lo) / torch.tensor(grid.shape, dtype=torch.float32)
+    axes = [lo[i] + (torch.arange(n, dtype=torch.float32) + 0.5) * size[i] for i, n in enumerate(grid.shape)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+
+
+def project_to_cameras(points: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int, int],
+                       min_depth: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel coordinates of ego points in every camera.
+
+    points [P, 3]; K [B, N, 3, 3]; T_ego_cam [B, N, 4, 4] (camera -> ego). Returns uv [B, N, P, 2] (pixels, pixel
+    centres at integers) and valid [B, N, P] (``z > min_depth`` and ``-0.5 <= u < W - 0.5``, same for v).
+    """
+    H, W = image_hw
+    T_cam_ego = torch.linalg.inv(T_ego_cam)
+    p = points.to(K.dtype)
+    cam = torch.einsum("bnij,pj->bnpi", T_cam_ego[..., :3, :3], p) + T_cam_ego[..., None, :3, 3]
+    z = cam[..., 2]
+    pix = torch.einsum("bnij,bnpj->bnpi", K, cam)
+    uv = pix[..., :2] / z.clamp_min(1e-6)[..., None]
+    valid = (z > min_depth) & (uv[..., 0] >= -0.5) & (uv[..., 0] < W - 0.5) & (uv[..., 1] >= -0.5) & \
+        (uv[..., 1] < H - 0.5)
+    return uv, valid
+
+
+def sample_camera_features(feat: torch.Tensor, uv: torch.Tensor, valid: torch.Tensor,
+                           image_hw: tuple[int, int]) -> torch.Tensor:
+    """Mean over cameras of the bilinearly sampled features, and the count of cameras: [B, C + 1, P].
+
+    feat [B, N, C, h, w] (a map covering the whole H x W image); uv [B, N, P, 2] image pixels; valid [B, N, P].
+    A pixel (u, v) maps to the normalised coordinate ``(u + 0.5) / W * 2 - 1`` (align_corners=False).
+    """
+    B, N, C, h, w = feat.shape
+    H, W = image_hw
+    g = torch.stack([(uv[..., 0] + 0.5) / W * 2 - 1, (uv[..., 1] + 0.5) / H * 2 - 1], dim=-1)  # (B, N, P, 2)
+    s = F.grid_sample(feat.reshape(B * N, C, h, w), g.reshape(B * N, 1, -1, 2).to(feat.dtype), mode="bilinear",
+                      padding_mode="border", align_corners=False)  # (B N, C, 1, P)
+    s = s.view(B, N, C, -1) * valid[:, :, None, :].to(feat.dtype)
+    count = valid.to(feat.dtype).sum(dim=1)  # (B, P)
+    mean = s.sum(dim=1) / count.clamp_min(1.0)[:, None, :]
+    return torch.cat([mean, count[:, None, :]], dim=1)
+
+
+class VoxelSamplingEncoder(nn.Module):
+    """ResNet + FPN neck + 1x1 context conv, sampled at the projected voxel centres (see the module docstring)."""
+
+    def __init__(self, model: ModelConfig, grid: GridConfig):
+        super().__init__()
+        self.grid = grid
+        self.backbone = ResNetBackbone(model.backbone, model.pretrained)
+        self.neck = FPNNeck(self.backbone.out_channels, self.backbone.strides, model.neck_channels, model.feature_stride)
+        c = model.neck_channels
+        self.context = nn.Sequential(
+            nn.Conv2d(c, c, 3, padding=1, bias=False),
+            nn.BatchNorm2d(c),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c, model.lift_channels, 1),
+        )
+        self.out_channels = model.lift_channels + 1
+        self.register_buffer("centres", voxel_centres(grid), persistent=False)
+        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:
+        B, N, _, H, W = images.shape
+        x = (images.reshape(B * N, 3, H, W) - self.mean) / self.std
+        ctx = self.context(self.neck(self.backbone(x)))  # (B N, C, h, w)
+        ctx = ctx.view(B, N, *ctx.shape[1:])
+        with torch.no_grad():
+            uv, valid = project_to_cameras(self.centres, K, T_ego_cam, (H, W))
+        vol = sample_camera_features(ctx, uv, valid, (H, W))  # (B, C + 1, P)
+        X, Y, Z = self.grid.shape
+        return vol.view(B, -1, X, Y, Z)
