@@ -12,8 +12,8 @@ cameras, plus one channel holding the number of cameras that see the voxel:
 
 Every voxel in view gets a feature (an LSS volume at a coarse feature stride leaves most far voxels empty and
 its values scale with the depth probabilities), and where along a ray the surface lies is left to the 3D decoder.
-Selected with ``model.encoder: voxel_sampling``; the same backbone and neck as the LSS encoder, whose 1 x 1 output
-conv here makes ``lift_channels`` context channels (no depth bins).
+Selected with ``model.encoder: voxel_sampling``. Backbone and neck are the LSS encoder's; the head after the neck
+(3x3 conv-BN-ReLU, 1x1 conv) predicts ``lift_channels`` context channels and no depth bins.
 """
 from __future__ import annotations
 
@@ -23,13 +23,10 @@ import torch.nn.functional as F
 
 from langocc.config import GridConfig, ModelConfig
 from langocc.model.backbone import ResNetBackbone
+from langocc.model.lifting import _IMAGENET_MEAN, _IMAGENET_STD
 from langocc.model.neck import FPNNeck
 
 __all__ = ["voxel_centres", "project_to_cameras", "sample_camera_features", "VoxelSamplingEncoder"]
-
-_IMAGENET_MEAN = (0.485, 0.456, 0.406)
-_IMAGENET_STD = (0.229, 0.224, 0.225)
-
 
 def voxel_centres(grid: GridConfig) -> torch.Tensor:
     """[X*Y*Z, 3] ego-frame centres ``min + (idx + 0.5) * voxel_size``, x-major (the grid's flat voxel order)."""
