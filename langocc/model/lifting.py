@@ -29,7 +29,8 @@ from langocc.model.backbone import ResNetBackbone
 from langocc.model.neck import FPNNeck
 from langocc.rendering.fast import weighted_voxel_sum
 
-__all__ = ["depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "LSSEncoder",
+__all__ = ["depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "CameraEncoderBase",
+           "LSSEncoder",
            "ENCODERS", "register_encoder", "build_encoder"]
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -106,33 +107,43 @@ def pool_frustum_to_voxels(depth_prob: torch.Tensor, context: torch.Tensor, poin
     return pooled.view(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
 
 
-class LSSEncoder(nn.Module):
-    """ResNet + FPN neck + LSS depth/context head + voxel pooling (BEVDet/BEVStereo-style, single frame)."""
+class CameraEncoderBase(nn.Module):
+    """What every built-in encoder shares: ImageNet normalisation, a torchvision ResNet and the FPN neck
+    (:meth:`neck_features`), and the per-camera head shape ``3x3 conv-BN-ReLU -> 1x1 conv`` (:meth:`make_head`)."""
 
     def __init__(self, model: ModelConfig, grid: GridConfig):
         super().__init__()
         self.grid = grid
         self.backbone = ResNetBackbone(model.backbone, model.pretrained)
         self.neck = FPNNeck(self.backbone.out_channels, self.backbone.strides, model.neck_channels, model.feature_stride)
-        self.register_buffer("depths", depth_bin_centres(model.depth_bins), persistent=False)
-        self.n_depth = int(self.depths.numel())
-        self.out_channels = model.lift_channels
-        c = model.neck_channels
-        self.depth_net = nn.Sequential(
-            nn.Conv2d(c, c, 3, padding=1, bias=False),
-            nn.BatchNorm2d(c),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(c, self.n_depth + model.lift_channels, 1),
-        )
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
+    def make_head(self, model: ModelConfig, out_channels: int) -> nn.Sequential:
+        c = model.neck_channels
+        return nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
+                             nn.Conv2d(c, out_channels, 1))
+
+    def neck_features(self, images: torch.Tensor) -> torch.Tensor:
+        """images [B, N, 3, H, W] in [0, 1] -> neck maps [B N, neck_channels, h, w]."""
+        B, N, _, H, W = images.shape
+        return self.neck(self.backbone((images.reshape(B * N, 3, H, W) - self.mean) / self.std))
+
+
+class LSSEncoder(CameraEncoderBase):
+    """ResNet + FPN neck + LSS depth/context head + voxel pooling (BEVDet/BEVStereo-style, single frame)."""
+
+    def __init__(self, model: ModelConfig, grid: GridConfig):
+        super().__init__(model, grid)
+        self.register_buffer("depths", depth_bin_centres(model.depth_bins), persistent=False)
+        self.n_depth = int(self.depths.numel())
+        self.out_channels = model.lift_channels
+        self.depth_net = self.make_head(model, self.n_depth + model.lift_channels)
+
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:
         B, N, _, H, W = images.shape
-        x = (images.reshape(B * N, 3, H, W) - self.mean) / self.std
-        feat = self.neck(self.backbone(x))  # (B N, c, h, w)
-        h, w = feat.shape[-2:]
-        out = self.depth_net(feat)
+        out = self.depth_net(self.neck_features(images))  # (B N, D + C, h, w)
+        h, w = out.shape[-2:]
         depth_prob = out[:, : self.n_depth].softmax(dim=1).view(B, N, self.n_depth, h, w)
         context = out[:, self.n_depth:].reshape(B, N, self.out_channels, h, w)
         points = frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)

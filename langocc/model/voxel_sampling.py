@@ -18,13 +18,10 @@ Selected with ``model.encoder: voxel_sampling``. Backbone and neck are the LSS e
 from __future__ import annotations
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
 
 from langocc.config import GridConfig, ModelConfig
-from langocc.model.backbone import ResNetBackbone
-from langocc.model.lifting import _IMAGENET_MEAN, _IMAGENET_STD
-from langocc.model.neck import FPNNeck
+from langocc.model.lifting import CameraEncoderBase
 
 __all__ = ["voxel_centres", "project_to_cameras", "sample_camera_features", "VoxelSamplingEncoder"]
 
@@ -73,30 +70,18 @@ def sample_camera_features(feat: torch.Tensor, uv: torch.Tensor, valid: torch.Te
     return torch.cat([mean, count[:, None, :]], dim=1)
 
 
-class VoxelSamplingEncoder(nn.Module):
-    """ResNet + FPN neck + 1x1 context conv, sampled at the projected voxel centres (see the module docstring)."""
+class VoxelSamplingEncoder(CameraEncoderBase):
+    """ResNet + FPN neck + context head, sampled at the projected voxel centres (see the module docstring)."""
 
     def __init__(self, model: ModelConfig, grid: GridConfig):
-        super().__init__()
-        self.grid = grid
-        self.backbone = ResNetBackbone(model.backbone, model.pretrained)
-        self.neck = FPNNeck(self.backbone.out_channels, self.backbone.strides, model.neck_channels, model.feature_stride)
-        c = model.neck_channels
-        self.context = nn.Sequential(
-            nn.Conv2d(c, c, 3, padding=1, bias=False),
-            nn.BatchNorm2d(c),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(c, model.lift_channels, 1),
-        )
+        super().__init__(model, grid)
+        self.context = self.make_head(model, model.lift_channels)
         self.out_channels = model.lift_channels + 1
         self.register_buffer("centres", voxel_centres(grid), persistent=False)
-        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:
         B, N, _, H, W = images.shape
-        x = (images.reshape(B * N, 3, H, W) - self.mean) / self.std
-        ctx = self.context(self.neck(self.backbone(x)))  # (B N, C, h, w)
+        ctx = self.context(self.neck_features(images))  # (B N, C, h, w)
         ctx = ctx.view(B, N, *ctx.shape[1:])
         with torch.no_grad():
             uv, valid = project_to_cameras(self.centres, K, T_ego_cam, (H, W))
