@@ -97,13 +97,10 @@ def main() -> None:
     scenes = [e for e in cache.scenes() if e.split == args.split]
     if not scenes:
         raise SystemExit(f"{args.cache}: no scenes in split {args.split!r}")
-    names = {e.scene_name for e in scenes}
-    gt = {}
-    for path in list_scenes(args.mcap):
-        if Path(path).stem in names:
-            with open_scene(path) as scene:
-                for k in scene.keyframes():
-                    gt[k.sample_token] = (k.occ.semantics.copy(), k.occ.mask_camera.astype(bool))
+    mcap_of = {Path(p).stem: p for p in list_scenes(args.mcap)}
+    missing = [e.scene_name for e in scenes if e.scene_name not in mcap_of]
+    if missing:
+        raise SystemExit(f"{args.mcap}: no MCAP for scene {missing[0]}")
     centres = torch.from_numpy(occ3d_voxel_centres())
     nx, ny, nz = OCC3D_SHAPE
     vx = (OCC3D_BOUNDS[3] - OCC3D_BOUNDS[0]) / nx
@@ -113,37 +110,43 @@ def main() -> None:
     total, layers = _Counts(), [_Counts() for _ in range(nz)]
     ranges, classes = [_Counts() for _ in RANGES], [_Counts() for _ in range(FREE)]
     occ_d, free_d = [], []
-    keyframes = [kf for e in scenes for kf in cache.load_scene(e).keyframes[:: args.every]]
-    for kf in keyframes:
-        sem, m = gt[kf.sample_token]
-        d = _density(model, cfg, kf, centres)
-        g, p = (sem != FREE) & m, (d >= args.tau) & m
-        total.add(p, g)
-        for k, c in enumerate(layers):
-            c.add(p & (z_index == k), g & (z_index == k))
-        for (a, b), c in zip(RANGES, ranges):
-            s = (radius >= a) & (radius < b)
-            c.add(p & s, g & s)
-        for k, c in enumerate(classes):
-            c.add(p & (sem == k), g & (sem == k))
-        occ_d.append(d[g])
-        free_d.append(d[m & ~g])
+    n_keyframes, kf_a, kf_b = 0, None, None
+    for i, entry in enumerate(scenes):  # one scene in memory at a time (plus the two image-dependence keyframes)
+        kfs = cache.load_scene(entry).keyframes
+        with open_scene(mcap_of[entry.scene_name]) as scene:  # this scene's GT only
+            gt = {k.sample_token: (k.occ.semantics.copy(), k.occ.mask_camera.astype(bool)) for k in scene.keyframes()}
+        if i == 0:
+            kf_a = kfs[len(kfs) // 2]
+        if i == len(scenes) - 1:
+            kf_b = kfs[len(kfs) // 4]  # another scene when the split has more than one
+        for kf in kfs[:: args.every]:
+            n_keyframes += 1
+            sem, m = gt[kf.sample_token]
+            d = _density(model, cfg, kf, centres)
+            g, p = (sem != FREE) & m, (d >= args.tau) & m
+            total.add(p, g)
+            for k, c in enumerate(layers):
+                c.add(p & (z_index == k), g & (z_index == k))
+            for (a, b), c in zip(RANGES, ranges):
+                s = (radius >= a) & (radius < b)
+                c.add(p & s, g & s)
+            for k, c in enumerate(classes):
+                c.add(p & (sem == k), g & (sem == k))
+            occ_d.append(d[g])
+            free_d.append(d[m & ~g])
     from sklearn.metrics import roc_auc_score
 
     occ, free = np.concatenate(occ_d), np.concatenate(free_d)
     rng = np.random.default_rng(0)
     o, f = rng.choice(occ, min(len(occ), 200_000), replace=False), rng.choice(free, min(len(free), 200_000), replace=False)
     auc = float(roc_auc_score(np.r_[np.ones(len(o)), np.zeros(len(f))], np.r_[o, f]))
-    first = cache.load_scene(scenes[0]).keyframes
-    last = cache.load_scene(scenes[-1]).keyframes
-    kf_a, kf_b = first[len(first) // 2], last[len(last) // 4]  # two scenes when the split has more than one
     d_a = _density(model, cfg, kf_a, centres).ravel()
     d_b = _density(model, cfg, kf_b, centres).ravel()
     d_g = _density(model, cfg, kf_a, centres, grey=True).ravel()
     dep = {"corr_A_B": float(np.corrcoef(d_a, d_b)[0, 1]), "mean_abs_A_B": float(np.abs(d_a - d_b).mean()),
            "mean_abs_A_grey": float(np.abs(d_a - d_g).mean()), "std_A": float(d_a.std())}
     coverage = lss_coverage(cfg, kf_a) if cfg.model.encoder == "lss" else None
-    table = {"checkpoint": args.checkpoint, "split": args.split, "tau": args.tau, "n_keyframes": len(keyframes),
+    table = {"checkpoint": args.checkpoint, "split": args.split, "tau": args.tau, "n_keyframes": n_keyframes,
              "all": total.row(), "auc_occupied_vs_free": auc,
              "density_quantiles": {"occupied_p10_p50_p90": np.quantile(occ, [0.1, 0.5, 0.9]).round(4).tolist(),
                                    "free_p50_p90_p99": np.quantile(free, [0.5, 0.9, 0.99]).round(4).tolist()},
@@ -152,7 +155,7 @@ def main() -> None:
              "range_m": {f"{a}-{b}": c.row() for (a, b), c in zip(RANGES, ranges)},
              "gt_class": {OCC3D_NAMES[k]: {"gt": c.gt, "recall": c.row()["recall"]} for k, c in enumerate(classes) if c.gt}}
     fmt = lambda r: f"gt {r['gt']:8d} pred {r['pred']:8d}  recall {r['recall']:.2f} precision {r['precision']:.2f} IoU {r['iou']:.3f}"
-    print(f"{args.split}: {len(keyframes)} keyframes, tau {args.tau}:  {fmt(total.row())}")
+    print(f"{args.split}: {n_keyframes} keyframes, tau {args.tau}:  {fmt(total.row())}")
     print(f"density AUC (GT occupied vs free) {auc:.3f}; image dependence: corr(d_A, d_B) {dep['corr_A_B']:.4f}, "
           f"mean |d_A - d_B| {dep['mean_abs_A_B']:.4f}, mean |d_A - d_grey| {dep['mean_abs_A_grey']:.4f} (std d_A {dep['std_A']:.4f})")
     if coverage is not None:
