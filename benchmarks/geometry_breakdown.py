@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from langocc.vocabulary import OCC3D_CLASS_NAMES as OCC3D_NAMES
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.mcap_reader import list_scenes, open_scene
 from langocc.pipeline.train.batch import model_inputs
 from langocc.pipeline.train.checkpoint import load_model
-from langocc.pipeline.train.geometry import OCC3D_BOUNDS, OCC3D_SHAPE, occ3d_voxel_centres
+from langocc.pipeline.train.geometry import OCC3D_BOUNDS, OCC3D_SHAPE, IoUCounts, forward_keyframe, occ3d_voxel_centres
+from langocc.vocabulary import OCC3D_CLASS_NAMES
 
 FREE = 17
 RANGES = ((0, 10), (10, 20), (20, 30), (30, 40), (40, 60))
@@ -57,29 +57,14 @@ def lss_coverage(cfg, kf) -> dict:
 
 
 def _density(model, cfg, kf, centres: torch.Tensor, grey: bool = False) -> np.ndarray:
-    images, K, T = model_inputs(kf, tuple(cfg.model.image_size))
-    x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None]
-    if grey:
-        x = torch.full_like(x, 0.5)
     with torch.no_grad():
-        out = model(x, torch.from_numpy(K)[None], torch.from_numpy(T)[None])
+        out = forward_keyframe(model, cfg, kf, grey=grey)
         return model.query(centres[None], out)[0][0].float().numpy().reshape(OCC3D_SHAPE)
 
 
-class _Counts:
-    def __init__(self):
-        self.tp = self.pred = self.gt = 0
-
-    def add(self, p: np.ndarray, g: np.ndarray) -> None:
-        self.tp += int((p & g).sum())
-        self.pred += int(p.sum())
-        self.gt += int(g.sum())
-
-    def row(self) -> dict:
-        union = self.pred + self.gt - self.tp
-        return {"gt": self.gt, "pred": self.pred, "recall": self.tp / self.gt if self.gt else float("nan"),
-                "precision": self.tp / self.pred if self.pred else float("nan"),
-                "iou": self.tp / union if union else float("nan")}
+def _row(c: IoUCounts) -> dict:
+    return {"gt": int(c.tp + c.fn), "pred": int(c.tp + c.fp), "recall": c.recall, "precision": c.precision,
+            "iou": c.iou}
 
 
 def main() -> None:
@@ -107,8 +92,8 @@ def main() -> None:
     xs = OCC3D_BOUNDS[0] + (np.arange(nx) + 0.5) * vx
     radius = np.broadcast_to(np.hypot(xs[:, None], xs[None, :])[..., None], OCC3D_SHAPE)
     z_index = np.broadcast_to(np.arange(nz), OCC3D_SHAPE)
-    total, layers = _Counts(), [_Counts() for _ in range(nz)]
-    ranges, classes = [_Counts() for _ in RANGES], [_Counts() for _ in range(FREE)]
+    total, layers = IoUCounts(), [IoUCounts() for _ in range(nz)]
+    ranges, classes = [IoUCounts() for _ in RANGES], [IoUCounts() for _ in range(FREE)]
     occ_d, free_d = [], []
     n_keyframes, kf_a, kf_b = 0, None, None
     for i, entry in enumerate(scenes):  # one scene in memory at a time (plus the two image-dependence keyframes)
@@ -147,15 +132,16 @@ def main() -> None:
            "mean_abs_A_grey": float(np.abs(d_a - d_g).mean()), "std_A": float(d_a.std())}
     coverage = lss_coverage(cfg, kf_a) if cfg.model.encoder == "lss" else None
     table = {"checkpoint": args.checkpoint, "split": args.split, "tau": args.tau, "n_keyframes": n_keyframes,
-             "all": total.row(), "auc_occupied_vs_free": auc,
+             "all": _row(total), "auc_occupied_vs_free": auc,
              "density_quantiles": {"occupied_p10_p50_p90": np.quantile(occ, [0.1, 0.5, 0.9]).round(4).tolist(),
                                    "free_p50_p90_p99": np.quantile(free, [0.5, 0.9, 0.99]).round(4).tolist()},
              "image_dependence": dep, "lss_voxel_coverage": coverage,
-             "z_layer": {str(k): c.row() for k, c in enumerate(layers) if c.gt or c.pred},
-             "range_m": {f"{a}-{b}": c.row() for (a, b), c in zip(RANGES, ranges)},
-             "gt_class": {OCC3D_NAMES[k]: {"gt": c.gt, "recall": c.row()["recall"]} for k, c in enumerate(classes) if c.gt}}
+             "z_layer": {str(k): _row(c) for k, c in enumerate(layers) if c.tp + c.fn + c.fp},
+             "range_m": {f"{a}-{b}": _row(c) for (a, b), c in zip(RANGES, ranges)},
+             "gt_class": {OCC3D_CLASS_NAMES[k]: {"gt": int(c.tp + c.fn), "recall": c.recall} for k, c in enumerate(classes)
+                          if c.tp + c.fn}}
     fmt = lambda r: f"gt {r['gt']:8d} pred {r['pred']:8d}  recall {r['recall']:.2f} precision {r['precision']:.2f} IoU {r['iou']:.3f}"
-    print(f"{args.split}: {n_keyframes} keyframes, tau {args.tau}:  {fmt(total.row())}")
+    print(f"{args.split}: {n_keyframes} keyframes, tau {args.tau}:  {fmt(_row(total))}")
     print(f"density AUC (GT occupied vs free) {auc:.3f}; image dependence: corr(d_A, d_B) {dep['corr_A_B']:.4f}, "
           f"mean |d_A - d_B| {dep['mean_abs_A_B']:.4f}, mean |d_A - d_grey| {dep['mean_abs_A_grey']:.4f} (std d_A {dep['std_A']:.4f})")
     if coverage is not None:

@@ -75,3 +75,12 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     K2[1, 1] *= sy
     K2[1, 2] = sy * (K2[1, 2] + 0.5) - 0.5
     return K2
+
+
+def voxel_centres(bounds, shape) -> np.ndarray:
+    """Voxel centres (X, Y, Z, 3) float64 of a grid over ``bounds`` = [x_min, y_min, z_min, x_max, y_max, z_max]
+    with ``shape`` = (X, Y, Z) voxels: ``min + (idx + 0.5) * size``, ``size = (max - min) / shape`` per axis."""
+    lo, hi = np.asarray(bounds[:3], dtype=np.float64), np.asarray(bounds[3:], dtype=np.float64)
+    size = (hi - lo) / np.asarray(shape)
+    axes = [lo[a] + (np.arange(shape[a]) + 0.5) * size[a] for a in range(3)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)

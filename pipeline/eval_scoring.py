@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from langocc.config import GridConfig
 from langocc.geometry import invert_transform, project_points, transform_points
+from langocc.geometry import voxel_centres as geometry_voxel_centres
 from langocc.metrics.occupancy import FREE_CLASS
 from langocc.vocabulary import OCC3D_CLASS_NAMES, Vocabulary, load_vocabulary
 
@@ -30,10 +31,7 @@ BACKGROUND_CLASSES = ("background", "sky")
 
 def voxel_centres(grid: GridConfig) -> np.ndarray:
     """Centres ``min + (idx + 0.5) * voxel_size`` of every voxel, (X, Y, Z, 3) float32 in the grid (ego) frame."""
-    lo = np.asarray(grid.bounds[:3], dtype=np.float64)
-    vs = np.asarray(grid.voxel_size, dtype=np.float64)
-    axes = [lo[a] + (np.arange(grid.shape[a]) + 0.5) * vs[a] for a in range(3)]
-    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
+    return geometry_voxel_centres(grid.bounds, grid.shape).astype(np.float32)
 
 
 def prompt_labels(class_names: Sequence[str], vocabulary: Optional[Vocabulary] = None) -> np.ndarray:

@@ -21,17 +21,10 @@ import torch
 import torch.nn.functional as F
 
 from langocc.config import GridConfig, ModelConfig
+from langocc.geometry import voxel_centres
 from langocc.model.lifting import CameraEncoderBase
 
-__all__ = ["voxel_centres", "project_to_cameras", "sample_camera_features", "VoxelSamplingEncoder"]
-
-def voxel_centres(grid: GridConfig) -> torch.Tensor:
-    """[X*Y*Z, 3] ego-frame centres ``min + (idx + 0.5) * voxel_size``, x-major (the grid's flat voxel order)."""
-    lo = torch.tensor(grid.bounds[:3], dtype=torch.float32)
-    size = (torch.tensor(grid.bounds[3:], dtype=torch.float32) - lo) / torch.tensor(grid.shape, dtype=torch.float32)
-    axes = [lo[i] + (torch.arange(n, dtype=torch.float32) + 0.5) * size[i] for i, n in enumerate(grid.shape)]
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
-
+__all__ = ["project_to_cameras", "sample_camera_features", "VoxelSamplingEncoder"]
 
 def project_to_cameras(points: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int, int],
                        min_depth: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
@@ -77,7 +70,8 @@ class VoxelSamplingEncoder(CameraEncoderBase):
         super().__init__(model, grid)
         self.context = self.make_head(model, model.lift_channels)
         self.out_channels = model.lift_channels + 1
-        self.register_buffer("centres", voxel_centres(grid), persistent=False)
+        centres = voxel_centres(grid.bounds, grid.shape).reshape(-1, 3).astype("float32")  # the volume's flat order
+        self.register_buffer("centres", torch.from_numpy(centres), persistent=False)
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:
         B, N, _, H, W = images.shape

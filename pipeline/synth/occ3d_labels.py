@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from langocc.geometry import invert_transform, transform_points
+from langocc.geometry import voxel_centres as geometry_voxel_centres
 
 from .constants import OCC3D_FREE
 from .lidar import ELEVATIONS_DEG, N_AZIMUTH
@@ -41,9 +42,7 @@ OBJECT_RANGE = 75.0
 
 def voxel_centres(bounds=GRID_BOUNDS, shape=GRID_SHAPE) -> np.ndarray:
     """Voxel centres (X, Y, Z, 3) float64 in the grid frame: min + (idx + 0.5) * size."""
-    size = (np.array(bounds[3:]) - np.array(bounds[:3])) / np.array(shape)
-    axes = [bounds[a] + (np.arange(shape[a]) + 0.5) * size[a] for a in range(3)]
-    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    return geometry_voxel_centres(bounds, shape)
 
 
 def part_distance(kind: str, p: np.ndarray, size: np.ndarray) -> np.ndarray:

@@ -29,6 +29,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from langocc.geometry import voxel_centres
 from langocc.metrics.occupancy import FREE_CLASS
 
 log = logging.getLogger(__name__)
@@ -41,9 +42,7 @@ DEFAULT_TAUS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.07, 0.1, 0.15, 0.
 
 def occ3d_voxel_centres(bounds=OCC3D_BOUNDS, shape=OCC3D_SHAPE) -> np.ndarray:
     """(X*Y*Z, 3) float32 centres ``min + (idx + 0.5) * voxel_size`` in [x, y, z] index order (C order)."""
-    axes = [bounds[i] + (np.arange(shape[i]) + 0.5) * (bounds[i + 3] - bounds[i]) / shape[i] for i in range(3)]
-    g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    return g.reshape(-1, 3).astype(np.float32)
+    return voxel_centres(bounds, shape).reshape(-1, 3).astype(np.float32)
 
 
 @dataclass
@@ -63,6 +62,26 @@ class IoUCounts:
     def iou(self) -> float:
         d = self.tp + self.fp + self.fn
         return self.tp / d if d else float("nan")
+
+    @property
+    def recall(self) -> float:
+        return self.tp / (self.tp + self.fn) if self.tp + self.fn else float("nan")
+
+    @property
+    def precision(self) -> float:
+        return self.tp / (self.tp + self.fp) if self.tp + self.fp else float("nan")
+
+
+def forward_keyframe(model, cfg, kf, device: str = "cpu", grey: bool = False):
+    """The network's :class:`~langocc.model.VoxelOutputs` for one cached keyframe's cameras at ``cfg.model.image_size``
+    (``grey``: every pixel 0.5 instead of the images, for image-dependence checks)."""
+    from langocc.pipeline.train.batch import model_inputs
+
+    images, K, T = model_inputs(kf, tuple(cfg.model.image_size))
+    x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None]
+    if grey:
+        x = torch.full_like(x, 0.5)
+    return model(x.to(device), torch.from_numpy(K)[None].to(device), torch.from_numpy(T)[None].to(device))
 
 
 @dataclass
@@ -145,7 +164,7 @@ def geometry_report(checkpoint: Path, cache_dir: Path, mcap_dir: Path, split: st
                     seed: int = 0) -> GeometryReport:
     """Score a checkpoint's density on the keyframes of ``split`` (see the module docstring)."""
     from langocc.pipeline.feature_cache import FeatureCache
-    from langocc.pipeline.train.batch import draw_rays, model_inputs
+    from langocc.pipeline.train.batch import draw_rays
     from langocc.pipeline.train.checkpoint import load_model
     from langocc.rendering import render_outputs
 
@@ -173,9 +192,7 @@ def geometry_report(checkpoint: Path, cache_dir: Path, mcap_dir: Path, split: st
             if max_keyframes is not None and n >= max_keyframes:
                 break
             gt_occ, mask = gts[kf.sample_token]
-            images, K, T = model_inputs(kf, tuple(cfg.model.image_size))
-            out = model(torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None].to(device),
-                        torch.from_numpy(K)[None].to(device), torch.from_numpy(T)[None].to(device))
+            out = forward_keyframe(model, cfg, kf, device)
             dens = model.query(centres[None], out)[0][0].float().cpu().numpy().reshape(OCC3D_SHAPE)
             if depth_rays > 0 and any(c.ray_uv is not None and len(c.ray_uv) for c in kf.cameras):
                 r = draw_rays([kf], kf, 0, depth_rays, "lidar", rng)

@@ -4,7 +4,8 @@ import torch
 
 from langocc.config import GridConfig, load_config
 from langocc.model import LangOccNet
-from langocc.model.voxel_sampling import project_to_cameras, sample_camera_features, voxel_centres
+from langocc.geometry import voxel_centres
+from langocc.model.voxel_sampling import project_to_cameras, sample_camera_features
 
 GRID = GridConfig(bounds=(-4.0, -4.0, -1.0, 4.0, 4.0, 1.0), shape=(8, 8, 2))
 
@@ -18,7 +19,7 @@ def _forward_camera():
 
 
 def test_voxel_centres_are_the_grid_centres_in_flat_order():
-    c = voxel_centres(GRID)
+    c = torch.from_numpy(voxel_centres(GRID.bounds, GRID.shape).reshape(-1, 3)).float()
     assert c.shape == (8 * 8 * 2, 3)
     assert torch.allclose(c[0], torch.tensor([-3.5, -3.5, -0.5]))
     assert torch.allclose(c[1], torch.tensor([-3.5, -3.5, 0.5]))  # z fastest, as the volume's flat index
