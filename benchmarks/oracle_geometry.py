@@ -1,0 +1,153 @@
+"""Does the rendering loss prefer the true geometry? The training loss with the GT occupancy as density vs learned.
+
+Trains ``--config`` twice from the same initial weights on the same batches and rays (same seed): once as usual
+(the network learns density and features) and once with the network's density replaced by the Occ3D GT of each
+training keyframe (the network then learns only the features). The GT volume is :func:`gt_density_volume`: the
+share of each model voxel covered by GT-occupied Occ3D voxels, solid below the lowest occupied voxel of each
+column (Occ3D leaves the ground's inside free and unobserved; a renderer needs it), times ``--sigma``. Prints both
+loss curves side by side, their ratio per logged step and the mean ratio over the steps after warm-up, and writes
+``OUT/oracle_geometry.json``.
+
+A ratio above 1 at every step means that, at this budget, the loss is lower with the geometry the network finds than
+with the true one: training longer or better on this loss does not lead towards the GT geometry. Example (the figure in
+docs/training.md)::
+
+    python benchmarks/oracle_geometry.py --cache W/cache --mcap W/mcap --reducer W/reducer.pt --config cpu \
+        --out /tmp/oracle_geo --set train.max_steps=150 --set train.num_threads=1
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from langocc.cli.train import parse_overrides
+from langocc.config import GridConfig, load_config
+from langocc.model import LangOccNet
+from langocc.model.langocc_net import VoxelOutputs
+from langocc.pipeline.feature_cache import FeatureCache
+from langocc.pipeline.mcap_reader import list_scenes, open_scene
+from langocc.pipeline.train.geometry import OCC3D_BOUNDS, OCC3D_SHAPE
+from langocc.pipeline.train.run import check_cache_fits, fit_config_to_cache
+from langocc.pipeline.train.source import CacheSource
+from langocc.pipeline.train.trainer import Trainer
+from langocc.reducer import Reducer
+
+FREE = 17
+
+
+def gt_density_volume(semantics: np.ndarray, grid: GridConfig, sub: int = 5,
+                      occ_bounds=OCC3D_BOUNDS, occ_shape=OCC3D_SHAPE) -> np.ndarray:
+    """GT occupancy on the model grid: ``V[v] = mean_{p in S(v)} occ(p)`` over ``sub^3`` regularly spaced points
+    ``S(v)`` inside model voxel ``v``, where ``occ`` is the Occ3D occupancy (``semantics != 17``) made solid below the
+    lowest occupied voxel of each column. Points outside the Occ3D grid count as free. With ``sub = 5`` this is the
+    exact volume share on the cpu preset's grid (1 m cells over 0.4 m Occ3D voxels). Returns [X, Y, Z] float32."""
+    occ = semantics != FREE
+    has = occ.any(-1)
+    lowest = np.where(has, occ.argmax(-1), 0)
+    occ = occ | (np.arange(occ.shape[-1])[None, None, :] < lowest[..., None])
+    lo, hi = np.asarray(grid.bounds[:3], float), np.asarray(grid.bounds[3:], float)
+    o_lo, o_hi = np.asarray(occ_bounds[:3], float), np.asarray(occ_bounds[3:], float)
+    index, inside = [], []
+    for a in range(3):  # the sub-voxel points form a separable lattice: one index array per axis
+        n = grid.shape[a]
+        p = lo[a] + (np.arange(n * sub) + 0.5) * (hi[a] - lo[a]) / (n * sub)
+        i = np.floor((p - o_lo[a]) / ((o_hi[a] - o_lo[a]) / occ_shape[a])).astype(int)
+        inside.append((i >= 0) & (i < occ_shape[a]))
+        index.append(np.clip(i, 0, occ_shape[a] - 1))
+    fine = occ[np.ix_(*index)] & inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
+    X, Y, Z = grid.shape
+    return fine.reshape(X, sub, Y, sub, Z, sub).mean(axis=(1, 3, 5)).astype(np.float32)
+
+
+class GTGeometryNet(LangOccNet):
+    """:class:`LangOccNet` whose density is replaced by ``self.gt`` [B, X, Y, Z] (set before each forward)."""
+
+    gt: Optional[torch.Tensor] = None
+
+    def forward(self, images, K, T_ego_cam):
+        out = super().forward(images, K, T_ego_cam)
+        return VoxelOutputs(self.gt.to(out.density), basis=out.basis, projection=out.projection)
+
+
+class GTGeometryTrainer(Trainer):
+    """Sets the batch's GT volumes on the model before the usual forward + render + loss."""
+
+    def __init__(self, *args, gt_of, **kwargs):
+        super().__init__(*args, model_factory=GTGeometryNet, **kwargs)
+        self.gt_of = gt_of
+
+    def loss_of(self, batch, training: bool = True):
+        self.model.gt = torch.stack([self.gt_of(k.scene_name, t) for k, t in zip(batch.keys, batch.sample_tokens)])
+        return super().loss_of(batch, training)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", required=True)
+    ap.add_argument("--mcap", required=True, help="MCAP dir ingested with --occ3d (ground truth)")
+    ap.add_argument("--reducer", default=None)
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--sigma", type=float, default=1.0, help="density of a fully occupied model voxel (default 1)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--skip-learned", action="store_true", help="reuse OUT/learned/metrics.jsonl")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    out = Path(args.out)
+    cfg = load_config(args.config, parse_overrides(tuple(args.overrides)))
+    cache = FeatureCache(args.cache)
+    reducer = Reducer.load(args.reducer) if args.reducer else None
+    cfg, extra = fit_config_to_cache(cfg, cache, reducer)
+    reduce = reducer.reduce if reducer is not None else None
+    mcap_of = {Path(p).stem: p for p in list_scenes(args.mcap)}
+    source = CacheSource(cache, cfg.data.split)
+    check_cache_fits(cfg, source)
+    missing = [s.scene_name for s in source.lengths() if s.scene_name not in mcap_of]
+    if missing:
+        raise SystemExit(f"{args.mcap}: no MCAP for scene {missing[0]}")
+
+    loaded: dict[str, dict] = {}  # scene -> token -> volume; the shuffle buffer spans <= 2-3 scenes at a time
+
+    def gt_of(scene_name: str, token: str) -> torch.Tensor:
+        if scene_name not in loaded:
+            if len(loaded) >= 3:
+                loaded.pop(next(iter(loaded)))
+            with open_scene(mcap_of[scene_name]) as scene:
+                loaded[scene_name] = {k.sample_token: torch.from_numpy(gt_density_volume(k.occ.semantics, cfg.grid))
+                                      for k in scene.keyframes()}
+        return loaded[scene_name][token] * args.sigma
+
+    runs = {}
+    if not args.skip_learned:
+        Trainer(cfg, source, out / "learned", reduce=reduce, extra_state=extra, progress=True).fit()
+    runs["learned"] = [json.loads(l) for l in (out / "learned" / "metrics.jsonl").read_text().splitlines()]
+    GTGeometryTrainer(cfg, source, out / "gt_geometry", reduce=reduce, extra_state=extra, progress=True,
+                      gt_of=gt_of).fit()
+    runs["gt_geometry"] = [json.loads(l) for l in (out / "gt_geometry" / "metrics.jsonl").read_text().splitlines()]
+    a = {r["step"]: r for r in runs["learned"]}
+    b = {r["step"]: r for r in runs["gt_geometry"]}
+    steps = sorted(set(a) & set(b))
+    print(f"{'step':>5s} {'learned':>8s} {'GT geom':>8s} {'ratio':>6s}  opacity learned / GT")
+    for s in steps:
+        print(f"{s:5d} {a[s]['loss']:8.4f} {b[s]['loss']:8.4f} {b[s]['loss'] / a[s]['loss']:6.3f}  "
+              f"{a[s]['opacity']:.3f} / {b[s]['opacity']:.3f}")
+    late = [s for s in steps if s > cfg.train.warmup_steps]
+    ratio = float(np.mean([b[s]["loss"] for s in late]) / np.mean([a[s]["loss"] for s in late]))
+    higher = sum(b[s]["loss"] > a[s]["loss"] for s in late)
+    print(f"after warm-up ({len(late)} logged steps): mean loss learned {np.mean([a[s]['loss'] for s in late]):.4f}, "
+          f"GT geometry {np.mean([b[s]['loss'] for s in late]):.4f}, ratio GT / learned {ratio:.3f}; "
+          f"GT geometry higher at {higher} of {len(late)} steps")
+    (out / "oracle_geometry.json").write_text(json.dumps(
+        {"sigma": args.sigma, "steps": steps, "learned": [a[s]["loss"] for s in steps],
+         "gt_geometry": [b[s]["loss"] for s in steps], "ratio_after_warmup": ratio,
+         "gt_higher_steps": higher, "n_steps_after_warmup": len(late)}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
