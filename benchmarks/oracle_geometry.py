@@ -5,8 +5,8 @@ Trains ``--config`` twice from the same initial weights on the same batches and 
 training keyframe (the network then learns only the features). The GT volume is :func:`gt_density_volume`: the
 share of each model voxel covered by GT-occupied Occ3D voxels, solid below the lowest occupied voxel of each
 column (Occ3D leaves the ground's inside free and unobserved; a renderer needs it), times ``--sigma``. Prints both
-loss curves side by side, their ratio per logged step and the mean ratio over the steps after warm-up, and writes
-``OUT/oracle_geometry.json``.
+loss curves side by side, their ratio per logged step, and the mean ratio after warm-up and per quarter of the run,
+and writes ``OUT/oracle_geometry.json`` (``--report-only``: the same from OUT's two runs, without training).
 
 A ratio above 1 at every step means that, at this budget, the loss is lower with the geometry the network finds than
 with the true one: training longer or better on this loss does not lead towards the GT geometry. Example (the figure in
@@ -96,7 +96,7 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--sigma", type=float, default=1.0, help="density of a fully occupied model voxel (default 1)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
-    ap.add_argument("--skip-learned", action="store_true", help="reuse OUT/learned/metrics.jsonl")
+    ap.add_argument("--report-only", action="store_true", help="print the table from OUT's two runs, train nothing")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     out = Path(args.out)
@@ -123,30 +123,32 @@ def main() -> None:
                                       for k in scene.keyframes()}
         return loaded[scene_name][token] * args.sigma
 
-    runs = {}
-    if not args.skip_learned:
+    if not args.report_only:
         Trainer(cfg, source, out / "learned", reduce=reduce, extra_state=extra, progress=True).fit()
-    runs["learned"] = [json.loads(l) for l in (out / "learned" / "metrics.jsonl").read_text().splitlines()]
-    GTGeometryTrainer(cfg, source, out / "gt_geometry", reduce=reduce, extra_state=extra, progress=True,
-                      gt_of=gt_of).fit()
-    runs["gt_geometry"] = [json.loads(l) for l in (out / "gt_geometry" / "metrics.jsonl").read_text().splitlines()]
-    a = {r["step"]: r for r in runs["learned"]}
-    b = {r["step"]: r for r in runs["gt_geometry"]}
+        GTGeometryTrainer(cfg, source, out / "gt_geometry", reduce=reduce, extra_state=extra, progress=True,
+                          gt_of=gt_of).fit()
+    a, b = ({r["step"]: r for r in map(json.loads, (out / run / "metrics.jsonl").read_text().splitlines())}
+            for run in ("learned", "gt_geometry"))
     steps = sorted(set(a) & set(b))
     print(f"{'step':>5s} {'learned':>8s} {'GT geom':>8s} {'ratio':>6s}  opacity learned / GT")
     for s in steps:
         print(f"{s:5d} {a[s]['loss']:8.4f} {b[s]['loss']:8.4f} {b[s]['loss'] / a[s]['loss']:6.3f}  "
               f"{a[s]['opacity']:.3f} / {b[s]['opacity']:.3f}")
-    late = [s for s in steps if s > cfg.train.warmup_steps]
-    ratio = float(np.mean([b[s]["loss"] for s in late]) / np.mean([a[s]["loss"] for s in late]))
-    higher = sum(b[s]["loss"] > a[s]["loss"] for s in late)
-    print(f"after warm-up ({len(late)} logged steps): mean loss learned {np.mean([a[s]['loss'] for s in late]):.4f}, "
-          f"GT geometry {np.mean([b[s]['loss'] for s in late]):.4f}, ratio GT / learned {ratio:.3f}; "
-          f"GT geometry higher at {higher} of {len(late)} steps")
+    edges = np.linspace(0, max(steps), 5)
+    parts = [[s for s in steps if s > cfg.train.warmup_steps and lo < s <= hi] for lo, hi in zip(edges[:-1], edges[1:])]
+    summary = []
+    for name, part in [("after warm-up", sum(parts, []))] + [(f"quarter {q + 1}", p) for q, p in enumerate(parts)]:
+        if not part:
+            continue
+        la, lb = float(np.mean([a[s]["loss"] for s in part])), float(np.mean([b[s]["loss"] for s in part]))
+        higher = sum(b[s]["loss"] > a[s]["loss"] for s in part)
+        summary.append({"part": name, "first_step": part[0], "last_step": part[-1], "learned": la, "gt_geometry": lb,
+                        "ratio": lb / la, "gt_higher_steps": higher, "n_steps": len(part)})
+        print(f"{name} (steps {part[0]}-{part[-1]}): mean loss learned {la:.4f}, GT geometry {lb:.4f}, "
+              f"ratio GT / learned {lb / la:.3f}; GT geometry higher at {higher} of {len(part)} logged steps")
     (out / "oracle_geometry.json").write_text(json.dumps(
         {"sigma": args.sigma, "steps": steps, "learned": [a[s]["loss"] for s in steps],
-         "gt_geometry": [b[s]["loss"] for s in steps], "ratio_after_warmup": ratio,
-         "gt_higher_steps": higher, "n_steps_after_warmup": len(late)}, indent=1))
+         "gt_geometry": [b[s]["loss"] for s in steps], "summary": summary}, indent=1))
 
 
 if __name__ == "__main__":
