@@ -31,23 +31,21 @@ from langocc.config import GridConfig, load_config
 from langocc.model import LangOccNet
 from langocc.model.langocc_net import VoxelOutputs
 from langocc.pipeline.feature_cache import FeatureCache
-from langocc.pipeline.mcap_reader import list_scenes, open_scene
-from langocc.pipeline.train.geometry import OCC3D_BOUNDS, OCC3D_SHAPE
+from langocc.pipeline.mcap_reader import list_scenes
+from langocc.pipeline.train.geometry import OCC3D_BOUNDS, OCC3D_SHAPE, _gt_by_token
 from langocc.pipeline.train.run import check_cache_fits, fit_config_to_cache
 from langocc.pipeline.train.source import CacheSource
 from langocc.pipeline.train.trainer import Trainer
 from langocc.reducer import Reducer
 
-FREE = 17
 
-
-def gt_density_volume(semantics: np.ndarray, grid: GridConfig, sub: int = 5,
+def gt_density_volume(occupied: np.ndarray, grid: GridConfig, sub: int = 5,
                       occ_bounds=OCC3D_BOUNDS, occ_shape=OCC3D_SHAPE) -> np.ndarray:
     """GT occupancy on the model grid: ``V[v] = mean_{p in S(v)} occ(p)`` over ``sub^3`` regularly spaced points
-    ``S(v)`` inside model voxel ``v``, where ``occ`` is the Occ3D occupancy (``semantics != 17``) made solid below the
-    lowest occupied voxel of each column. Points outside the Occ3D grid count as free. With ``sub = 5`` this is the
+    ``S(v)`` inside model voxel ``v``, where ``occ`` is the Occ3D occupancy ``occupied`` (bool, Occ3D shape) made
+    solid below the lowest occupied voxel of each column. Points outside the Occ3D grid count as free. With ``sub = 5`` this is the
     exact volume share on the cpu preset's grid (1 m cells over 0.4 m Occ3D voxels). Returns [X, Y, Z] float32."""
-    occ = semantics != FREE
+    occ = occupied
     has = occ.any(-1)
     lowest = np.where(has, occ.argmax(-1), 0)
     occ = occ | (np.arange(occ.shape[-1])[None, None, :] < lowest[..., None])
@@ -118,9 +116,8 @@ def main() -> None:
         if scene_name not in loaded:
             if len(loaded) >= 3:
                 loaded.pop(next(iter(loaded)))
-            with open_scene(mcap_of[scene_name]) as scene:
-                loaded[scene_name] = {k.sample_token: torch.from_numpy(gt_density_volume(k.occ.semantics, cfg.grid))
-                                      for k in scene.keyframes()}
+            loaded[scene_name] = {tok: torch.from_numpy(gt_density_volume(occ, cfg.grid))
+                                  for tok, (occ, _) in _gt_by_token(Path(args.mcap), [scene_name]).items()}
         return loaded[scene_name][token] * args.sigma
 
     if not args.report_only:
