@@ -2,7 +2,8 @@
 
 For the training stream of a cache (the trainer's own plan, windows and ray draws: the rays a run trains on), every
 checkpoint renders each sample's rays and the squared error ``|F_r - t_r|^2`` to the (reduced) teacher feature is
-split by ``|frame offset|`` and by the LiDAR distance of the ray. Beside them the **best constant**: the one vector
+split by ``|frame offset|`` and by the LiDAR distance of the ray (every ray counts, also one of zero opacity, which
+the training loss skips). Beside them the **best constant**: the one vector
 ``m = mean_r t_r`` of these very rays rendered for every ray (MSE ``mean_r |t_r - m|^2``, in-sample, so optimistic).
 A loss curve alone does not say whether a run has learned anything about the images; this does. Example (numbers in
 docs/training.md)::
