@@ -26,6 +26,7 @@ from langocc.model.lifting import CameraEncoderBase
 
 __all__ = ["project_to_cameras", "sample_camera_features", "VoxelSamplingEncoder"]
 
+
 def project_to_cameras(points: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int, int],
                        min_depth: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
     """Pixel coordinates of ego points in every camera.
