@@ -40,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 LANGOCC = [str(Path(sys.executable).with_name("langocc"))] if Path(sys.executable).with_name("langocc").exists() \
     else [sys.executable, "-m", "langocc.cli.main"]
 PRESET = REPO / "langocc" / "configs" / "cpu.yaml"
-LONG_MINUTES = 30.0  # the supplementary Full run: how far the default setting gets with 10x the row budget
+LONG_MINUTES = 30.0  # wall-clock cap of the supplementary Full run (the preset's whole schedule: its train.epochs)
 EVAL_EVERY = 2  # as the quickstart: every 2nd val keyframe plus every keyframe of the retrieval benchmark
 
 
@@ -80,8 +80,8 @@ def make_rows(default_horizon: int) -> dict[str, Row]:
         rows.append(Row(f"reduced{d}", f"LangOcc (Reduced, L'={d})", reducer_dim=d))
     rows.append(Row("rgb", "RGB rendering (SH colour head, rgb_mse)", ["model.rgb_head=true", "loss.name=rgb_mse"],
                     geometry_only=True))
-    rows.append(Row("full_long", "LangOcc (Full), 30 min", baseline=True, minutes=LONG_MINUTES))
-    rows.append(Row("reduced128_long", "LangOcc (Reduced, L'=128), 25 min", reducer_dim=128, minutes=25.0))
+    rows.append(Row("full_long", "LangOcc (Full), the preset's whole schedule (<= 30 min)", baseline=True, minutes=LONG_MINUTES))
+    rows.append(Row("reduced128_long", "LangOcc (Reduced, L'=128), the preset's whole schedule (<= 25 min)", reducer_dim=128, minutes=25.0))
     return {r.name: r for r in rows}
 
 
@@ -583,12 +583,14 @@ class Report:
         L.append(self.transposed("Supervision", [("RGB (SH head, rgb_mse)", "rgb"), ("features (the preset's loss)", "full")],
                                  [("IoU", "iou"), ("best IoU of the tau sweep", "best_iou")]))
         # supplementary long run
-        L.append("\n### Supplementary: Full and Reduced with about 10x the row budget\n")
+        L.append("\n### Supplementary: Full and Reduced trained for the preset's whole schedule\n"
+                 "\n(no step limit: the preset's `train.epochs` or the row's wall-clock limit, whichever comes first; "
+                 "the steps reached are in the table)\n")
         budget = f"{self.runner.steps} steps" if self.runner.steps is not None else f"{self.runner.world.minutes:g} min"
         L.append(self.transposed("Run", [(f"Full, {budget}", "full"),
-                                         (f"Full, {LONG_MINUTES:g} min", "full_long"),
+                                         (f"Full, whole schedule (<= {LONG_MINUTES:g} min)", "full_long"),
                                          (f"Reduced, {budget}", "reduced128"),
-                                         (f"Reduced, {self.rows['reduced128_long'].minutes:g} min", "reduced128_long")],
+                                         (f"Reduced, whole schedule (<= {self.rows['reduced128_long'].minutes:g} min)", "reduced128_long")],
                                  [("IoU", "iou"), ("best IoU of the tau sweep", "best_iou"), ("mIoU", "miou"),
                                   ("mAP", "map"), ("mAP (v)", "map_visible"),
                                   ("teacher projection mAP (v)", "base_map_visible")]))
@@ -607,7 +609,7 @@ class Report:
                  f"teacher {pct(base_v, 1)} -> "
                  f"{'met' if None not in (ours_v, base_v) and ours_v > base_v else 'NOT met'} "
                  f"(chance: {pct(self.metric('full', 'chance_map_visible'), 1)}).")
-        L.append(f"- with {LONG_MINUTES:g} minutes (`full_long`): IoU {pct(long_iou)} -> "
+        L.append(f"- with the preset's whole schedule (`full_long`, {self.steps('full_long')} steps): IoU {pct(long_iou)} -> "
                  f"{'met' if long_iou is not None and long_iou >= 0.5 else 'NOT met'}; mAP (v) {pct(long_v, 1)} vs teacher "
                  f"{pct(self.metric('full_long', 'base_map_visible'), 1)} -> "
                  f"{'met' if None not in (long_v, base_v) and long_v > base_v else 'NOT met'}.\n")
@@ -621,11 +623,13 @@ class Report:
                          "/".join(str(x) for x in rj.get("loadavg_start", [])[:1] + rj.get("loadavg_end", [])[:1]) or "-"])
         L.append(self.table(["run", "setting", "train.max_minutes", "steps reached", "train s", "evaluate s", "started",
                              "load avg start/end"], body))
-        L.append("\nExact commands of each run (`langocc` = `.venv/bin/langocc`):\n")
+        L.append("\nExact commands of each run (`langocc` = `.venv/bin/langocc`; as recorded in the run's `row.json`, "
+                 "else as this invocation would run them):\n")
         for n, row in self.rows.items():
             L.append(f"`{n}` ({row.label}):\n```")
-            for cmd in self.runner.commands(row).values():
-                L.append(fmt_cmd(cmd))
+            recorded = (load_eval(self.work / "rows" / n / "row.json") or {}).get("commands")
+            for cmd in (recorded or self.runner.commands(row)).values():
+                L.append(cmd if isinstance(cmd, str) else fmt_cmd(cmd))
             L.append("```")
         return "\n".join(L) + "\n"
 
