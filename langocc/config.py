@@ -113,6 +113,15 @@ class LossConfig:
     """L2-normalise the rendered feature before the loss (the anchor). False compares ``sum_i w_i psi_i`` itself
     with the unit teacher feature; with ``model.unit_features`` a ray must then be opaque (``sum_i w_i = 1``) and
     its weight sit on features of the target's direction to reach zero loss (ignored by rgb_mse)."""
+    depth_weight: float = 0.0
+    """Weight of an auxiliary LiDAR depth loss on the rendered depth of LiDAR rays
+    (:func:`langocc.losses.lidar_depth_l1`); 0 = off, as in LangOcc's self-supervised training. Not the paper's
+    method: a stand-in for the depth-supervised initialisation it starts from (a BEVStereo checkpoint). Train a
+    model with it, then fine-tune from that run with ``train.init_from`` and ``depth_weight: 0``."""
+    lidar_occupancy_weight: float = 0.0
+    """Weight of an auxiliary LiDAR occupancy loss on the density itself (:func:`langocc.losses.occupancy_bce` at
+    the points of :func:`langocc.losses.lidar_occupancy_points`: occupied just behind each LiDAR return, free along
+    the beam in front of it); 0 = off. Like ``depth_weight``, only for the initialisation stand-in."""
 
 
 @dataclass
@@ -172,6 +181,10 @@ class TrainConfig:
     density_init: Optional[float] = None
     """Start the density head near this value everywhere (its output bias set to logit(value) at init; None = the
     model's own init). A small value starts the volume transparent so rays reach far surfaces early."""
+    init_from: Optional[str] = None
+    """A LangOcc checkpoint (``checkpoint.pt`` or ``checkpoints/*.pt`` of a run) whose model weights start this
+    run (fresh optimiser, schedule and step count; replaces ``density_init``), as the paper starts from a pretrained
+    checkpoint. The architecture and feature size must be the same."""
 
 
 @dataclass

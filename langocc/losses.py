@@ -16,7 +16,7 @@ Rays with zero total rendering weight (``opacity == 0``, e.g. rays that never en
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Optional
 
 import torch
 import torch.nn.functional as F
@@ -80,6 +80,54 @@ LOSSES: dict[str, Callable[..., torch.Tensor]] = {
     "cosine": cosine,
     "rgb_mse": rgb_mse,
 }
+
+
+def lidar_depth_l1(depth: torch.Tensor, opacity: torch.Tensor, distance: torch.Tensor, far: float) -> torch.Tensor:
+    """Relative L1 of the rendered depth to the LiDAR distance, the transmitted rest ending at ``far``:
+    ``mean_{r: d_r finite, d_r > 0} |D_r + (1 - O_r) far - d_r| / d_r`` with ``D_r = sum_i w_i t_i`` (unnormalised
+    expected depth) and ``O_r = sum_i w_i``; 0 when no ray has a LiDAR distance.
+
+    Example: an opaque ray (O = 1) with D = 11 at d = 10 -> 0.1; a transparent one (O = 0) at d = far -> 0.
+    """
+    if not (depth.shape == opacity.shape == distance.shape):
+        raise ValueError(f"depth {tuple(depth.shape)}, opacity {tuple(opacity.shape)} and distance "
+                         f"{tuple(distance.shape)} must have the same shape")
+    ok = torch.isfinite(distance) & (distance > 0)
+    if not bool(ok.any()):
+        return depth.sum() * 0.0
+    d = distance[ok]
+    return ((depth[ok] + (1.0 - opacity[ok]) * far - d).abs() / d).mean()
+
+
+def lidar_occupancy_points(origins: torch.Tensor, directions: torch.Tensor, distance: torch.Tensor, *, near: float,
+                           n_free: int, behind: float, margin: float,
+                           generator: Optional[torch.Generator] = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where a LiDAR ray says the volume is occupied and where it says it is free.
+
+    For every ray ``r`` with a finite distance ``d_r > near + margin`` (origin ``o_r``, unit direction ``u_r``):
+    the occupied point ``o_r + (d_r + behind) u_r`` (just behind the return, inside the surface) and ``n_free`` free
+    points ``o_r + s u_r``, ``s ~ U(near, d_r - margin)`` (the air the beam crossed, kept ``margin`` in front of the
+    surface). Returns (occupied [R', 3], free [R' n_free, 3]).
+    """
+    ok = torch.isfinite(distance) & (distance > near + margin)
+    o, u, d = origins[ok], directions[ok], distance[ok]
+    occupied = o + (d + behind)[:, None] * u
+    t = torch.rand(len(d), n_free, generator=generator, device=d.device, dtype=d.dtype)
+    s = near + t * (d - margin - near)[:, None]
+    free = (o[:, None, :] + s[..., None] * u[:, None, :]).reshape(-1, 3)
+    return occupied, free
+
+
+def occupancy_bce(p_occupied: torch.Tensor, p_free: torch.Tensor) -> torch.Tensor:
+    """``mean_i -log p(x_i) + mean_j -log (1 - p(y_j))``: density ``p`` in [0, 1] at occupied points ``x`` and free
+    points ``y`` (clamped to [1e-6, 1 - 1e-6]); an empty set contributes 0."""
+    eps = 1e-6
+    terms = [p_occupied.new_zeros(())]
+    if p_occupied.numel():
+        terms.append(-torch.log(p_occupied.clamp(eps, 1 - eps)).mean())
+    if p_free.numel():
+        terms.append(-torch.log1p(-p_free.clamp(eps, 1 - eps)).mean())
+    return torch.stack(terms).sum()
 
 
 def get_loss(name: str) -> Callable[..., torch.Tensor]:

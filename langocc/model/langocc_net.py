@@ -122,14 +122,21 @@ def query_volume(outputs: VoxelOutputs, points: torch.Tensor, grid: GridConfig) 
     Same lookup as the renderer: voxel centres at ``min + (idx + 0.5) voxel_size``, border values between the outer
     centres and the bounds, density 0 outside the bounds (features there are the border values).
     """
-    if points.ndim != 3 or points.shape[-1] != 3 or points.shape[0] != outputs.density.shape[0]:
-        raise ValueError(f"points must be [B={outputs.density.shape[0]}, P, 3], got {tuple(points.shape)}")
-    pts = points.to(outputs.density.dtype)
-    g = grid_sample_coords(pts, grid)[:, :, None, None, :]  # (B, P, 1, 1, 3)
-    dens = F.grid_sample(outputs.density[:, None], g, mode="bilinear", padding_mode="border", align_corners=True)
-    dens = dens[:, 0, :, 0, 0] * inside_grid(pts, grid).to(pts.dtype)
+    dens = query_density(outputs.density, points, grid)
+    g = grid_sample_coords(points.to(outputs.density.dtype), grid)[:, :, None, None, :]  # (B, P, 1, 1, 3)
     feats = F.grid_sample(outputs.features, g, mode="bilinear", padding_mode="border", align_corners=True)
     return dens, feats[:, :, :, 0, 0].transpose(1, 2)
+
+
+def query_density(density: torch.Tensor, points: torch.Tensor, grid: GridConfig) -> torch.Tensor:
+    """Trilinear density [B, P] of the volume ``density`` [B, X, Y, Z] at points [B, P, 3] (grid frame), 0 outside
+    the bounds: the density part of :func:`query_volume`, without touching the feature volume."""
+    if points.ndim != 3 or points.shape[-1] != 3 or points.shape[0] != density.shape[0]:
+        raise ValueError(f"points must be [B={density.shape[0]}, P, 3], got {tuple(points.shape)}")
+    pts = points.to(density.dtype)
+    g = grid_sample_coords(pts, grid)[:, :, None, None, :]  # (B, P, 1, 1, 3)
+    dens = F.grid_sample(density[:, None], g, mode="bilinear", padding_mode="border", align_corners=True)
+    return dens[:, 0, :, 0, 0] * inside_grid(pts, grid).to(pts.dtype)
 
 
 class LangOccNet(nn.Module):

@@ -13,7 +13,8 @@ Two ray sources (``DataConfig.ray_source``):
 
 * ``lidar`` -- the cache's LiDAR-projected pixels (``ray_uv``) with their stored features (``ray_features``), drawn
   uniformly from the union of all rays in the window (what the paper's code does). Each ray also knows its LiDAR
-  distance (``ray_distance``, metres along the ray), used by tests and diagnostics only, never by the loss.
+  distance (``ray_distance``, metres along the ray), used by tests and diagnostics, and by the feature loss never:
+  only the optional auxiliary depth loss (``loss.depth_weight``, off by default) reads it.
 * ``grid`` -- pixel centres drawn uniformly over (frame, camera, pixel) of the camera images, targets bilinearly
   sampled from the stored feature map (``features_at``); no LiDAR needed, ``ray_distance`` is NaN.
 """
@@ -70,11 +71,13 @@ class Batch:
     targets: torch.Tensor  # (B, R, L) float32
     sample_tokens: list[str]
     keys: list[SampleKey]
+    ray_distance: Optional[torch.Tensor] = None  # (B, R) LiDAR distance along each ray (NaN for grid rays)
 
     def to(self, device: torch.device) -> "Batch":
         move = lambda t: t.to(device, non_blocking=True)  # noqa: E731
         return Batch(move(self.images), move(self.K), move(self.T_ego_cam), move(self.origins),
-                     move(self.directions), move(self.targets), self.sample_tokens, self.keys)
+                     move(self.directions), move(self.targets), self.sample_tokens, self.keys,
+                     None if self.ray_distance is None else move(self.ray_distance))
 
     @property
     def n_rays(self) -> int:
@@ -282,4 +285,5 @@ def collate(samples: Sequence[TrainSample]) -> Batch:
         np.stack([getattr(s, name) for s in samples])).to(dtype)
     return Batch(images=images.contiguous(), K=stack("K"), T_ego_cam=stack("T_ego0_cam"), origins=stack("origins"),
                  directions=stack("directions"), targets=stack("targets"),
-                 sample_tokens=[s.sample_token for s in samples], keys=[s.key for s in samples])
+                 sample_tokens=[s.sample_token for s in samples], keys=[s.key for s in samples],
+                 ray_distance=stack("ray_distance"))

@@ -35,8 +35,8 @@ import torch
 import torch.distributed as dist
 
 from langocc.config import ExperimentConfig, config_to_dict
-from langocc.errors import ConfigError, LangOccError
-from langocc.losses import get_loss, ray_weights_from_opacity
+from langocc.errors import ConfigError, DataError, LangOccError
+from langocc.losses import get_loss, lidar_depth_l1, lidar_occupancy_points, occupancy_bce, ray_weights_from_opacity
 from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_sample, collate, ray_limits
@@ -126,6 +126,32 @@ def init_density_bias(model: torch.nn.Module, density: float) -> None:
         raise ConfigError("train.density_init: the model has no density_head ending in a Linear(., 1)")
     with torch.no_grad():
         last.bias.fill_(math.log(density / (1.0 - density)))
+
+
+def load_init_weights(model: torch.nn.Module, path: Path, feature_space: Optional[dict] = None) -> None:
+    """Start ``model`` from the model weights of the LangOcc checkpoint ``path`` (``train.init_from``). A missing or
+    unreadable file, weights of another architecture or feature size, or a checkpoint whose language features live
+    in another space (teacher, dimension, reducer) than ``feature_space`` is a one-line ConfigError naming the file."""
+    try:
+        state = load_checkpoint(path)
+    except DataError as e:
+        raise ConfigError(f"train.init_from: {e}") from None
+    theirs = state.get("model_feature_space")
+    if feature_space is not None and theirs is not None and theirs != feature_space:
+        raise ConfigError(f"train.init_from: {path} predicts features in {theirs}, this run in {feature_space} "
+                          f"(another teacher, dimension or reducer)")
+    weights = state["model"]
+    own = model.state_dict()
+    missing = sorted(set(own) - set(weights))
+    extra = sorted(set(weights) - set(own))
+    shape = sorted(k for k in set(own) & set(weights) if tuple(own[k].shape) != tuple(weights[k].shape))
+    if missing or extra or shape:
+        first = (f"missing {missing[0]}" if missing else f"unexpected {extra[0]}" if extra else
+                 f"{shape[0]} has shape {tuple(weights[shape[0]].shape)}, the model {tuple(own[shape[0]].shape)}")
+        raise ConfigError(f"train.init_from: {path} does not fit this model ({len(missing)} missing, {len(extra)} "
+                          f"unexpected, {len(shape)} mismatched tensors; {first})")
+    model.load_state_dict(weights)
+    log.info("model weights from %s", path)
 
 
 class EMA:
@@ -240,6 +266,11 @@ class Trainer:
         self.target = "rgb" if cfg.loss.name == "rgb_mse" else "features"
         if cfg.data.ray_source not in ("lidar", "grid"):
             raise ConfigError(f"data.ray_source must be lidar or grid, got {cfg.data.ray_source!r}")
+        for key in ("depth_weight", "lidar_occupancy_weight"):
+            w = getattr(cfg.loss, key)
+            if w < 0 or (w > 0 and cfg.data.ray_source != "lidar"):
+                raise ConfigError(f"loss.{key}={w} needs a value >= 0 and, when > 0, data.ray_source=lidar "
+                                  f"(grid rays have no LiDAR distance)")
         self.scenes = source.lengths()
         if not self.scenes:
             raise ConfigError(f"no scenes of split {cfg.data.split!r} to train on")
@@ -252,6 +283,8 @@ class Trainer:
         self.model = model_factory(cfg).to(self.device)
         if tc.density_init is not None:
             init_density_bias(self.model, tc.density_init)
+        if tc.init_from and not resume:
+            load_init_weights(self.model, Path(tc.init_from), self.extra_state.get("model_feature_space"))
         self.ema = EMA(self.model, tc.ema_decay) if tc.ema else None
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.total_steps = self._total_steps()
@@ -371,12 +404,42 @@ class Trainer:
             losses.append(self.loss_fn(pred, batch.targets[b], w) * self.cfg.loss.weight)
             opacity.append(rr.opacity.detach().mean())
         loss = torch.stack(losses).mean()
+        depth_loss = None
+        if self.cfg.loss.depth_weight > 0 and batch.ray_distance is not None:
+            depth_loss = torch.stack([lidar_depth_l1(rr.depth, rr.opacity, batch.ray_distance[b], self.cfg.render.far)
+                                      for b, rr in enumerate(results)]).mean()
+            loss = loss + self.cfg.loss.depth_weight * depth_loss
+        occ_loss = None
+        if self.cfg.loss.lidar_occupancy_weight > 0 and batch.ray_distance is not None:
+            occ_loss = torch.stack([self._lidar_occupancy_loss(density[b:b + 1], batch, b)
+                                    for b in range(len(results))]).mean()
+            loss = loss + self.cfg.loss.lidar_occupancy_weight * occ_loss
         # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
         # check the network outputs too
         finite = bool(torch.isfinite(loss.detach())) and out.is_finite()
         stats = {"opacity": float(torch.stack(opacity).mean()), "density_mean": float(density.detach().mean()),
                  "finite": finite}
+        if depth_loss is not None:
+            stats["depth_loss"] = float(depth_loss.detach())
+        if occ_loss is not None:
+            stats["occupancy_loss"] = float(occ_loss.detach())
         return loss, stats
+
+    def _lidar_occupancy_loss(self, density: torch.Tensor, batch: Batch, b: int) -> torch.Tensor:
+        """``loss.lidar_occupancy_weight``'s term for sample ``b``: occupied half the finest voxel size behind each
+        LiDAR return, 4 free points per beam up to the coarsest voxel size in front of it."""
+        from langocc.model.langocc_net import query_density
+        from langocc.rendering.sampling import inside_grid
+
+        grid = self.cfg.grid
+        vs = grid.voxel_size
+        occupied, free = lidar_occupancy_points(batch.origins[b], batch.directions[b], batch.ray_distance[b],
+                                                near=self.cfg.render.near, n_free=4, behind=0.5 * min(vs),
+                                                margin=max(vs), generator=self.generator)
+        occupied = occupied[inside_grid(occupied, grid)]  # outside the volume the density is 0 by definition
+        free = free[inside_grid(free, grid)]
+        return occupancy_bce(query_density(density, occupied[None], grid)[0],
+                             query_density(density, free[None], grid)[0])
 
     def _all_finite(self, finite: bool) -> bool:
         ok = torch.tensor([1.0 if finite else 0.0])

@@ -73,3 +73,49 @@ def test_rgb_mse_and_registry():
         get_loss("cos")
     with pytest.raises(ValueError, match=r"\[R, C\]"):
         mse(torch.zeros(3, 2), torch.zeros(3, 3), torch.ones(3))
+
+
+def test_lidar_depth_l1_hand_values_and_skipped_rays():
+    from langocc.losses import lidar_depth_l1
+
+    depth = torch.tensor([11.0, 0.0, 5.0, 3.0])
+    opacity = torch.tensor([1.0, 0.0, 0.5, 1.0])
+    distance = torch.tensor([10.0, 40.0, 20.0, float("nan")])
+    # ray 0: |11 - 10| / 10 = 0.1; ray 1: transparent, ends at far = 40 = d -> 0; ray 2: |5 + 0.5 * 40 - 20| / 20
+    # = 0.25; ray 3 has no LiDAR distance and is skipped
+    assert lidar_depth_l1(depth, opacity, distance, far=40.0).item() == pytest.approx((0.1 + 0.0 + 0.25) / 3)
+    none = lidar_depth_l1(depth, opacity, torch.full((4,), float("nan")), far=40.0)
+    assert none.item() == 0.0
+    with pytest.raises(ValueError, match="same shape"):
+        lidar_depth_l1(depth, opacity, distance[:3], far=40.0)
+
+
+def test_lidar_depth_l1_gradient_moves_the_depth_towards_the_lidar():
+    from langocc.losses import lidar_depth_l1
+
+    depth = torch.tensor([12.0], requires_grad=True)
+    lidar_depth_l1(depth, torch.ones(1), torch.tensor([10.0]), far=40.0).backward()
+    assert depth.grad.item() == pytest.approx(0.1)
+
+
+def test_lidar_occupancy_points_lie_behind_the_return_and_in_front_of_it():
+    from langocc.losses import lidar_occupancy_points
+
+    o = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    u = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    d = torch.tensor([10.0, 0.8, float("nan")])  # ray 1 is shorter than near + margin, ray 2 has no return
+    occ, free = lidar_occupancy_points(o, u, d, near=0.5, n_free=64, behind=0.2, margin=1.0,
+                                       generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(occ, torch.tensor([[10.2, 0.0, 1.0]]))
+    assert free.shape == (64, 3) and torch.all(free[:, 1:] == torch.tensor([0.0, 1.0]))
+    assert free[:, 0].min() >= 0.5 and free[:, 0].max() <= 9.0 and free[:, 0].std() > 1.0
+
+
+def test_occupancy_bce_hand_values():
+    from langocc.losses import occupancy_bce
+
+    p_occ, p_free = torch.tensor([0.5, 1.0]), torch.tensor([0.0, 0.75])
+    # occupied: (-log 0.5 - log 1) / 2; free: (-log 1 - log 0.25) / 2
+    expected = 0.5 * float(torch.log(torch.tensor(2.0))) + 0.5 * float(torch.log(torch.tensor(4.0)))
+    assert occupancy_bce(p_occ, p_free).item() == pytest.approx(expected, rel=1e-4)
+    assert occupancy_bce(torch.empty(0), torch.empty(0)).item() == 0.0

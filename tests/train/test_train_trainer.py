@@ -88,3 +88,53 @@ def test_nan_loss_stops_naming_step_and_sample_and_keeps_last_good_checkpoint(tm
     assert "step 3" in msg and "-kf" in msg and "last.pt" in msg
     assert load_checkpoint(tmp_path / "nan" / "checkpoints" / "last.pt")["step"] == 2
     assert not (tmp_path / "nan" / "checkpoint.pt").exists()
+
+
+def test_init_from_starts_from_the_checkpoint_weights_with_a_fresh_schedule(tmp_path):
+    Trainer(_cfg(), _source(), tmp_path / "pre").fit()
+    ckpt = tmp_path / "pre" / "checkpoint.pt"
+    ft = Trainer(_cfg(init_from=str(ckpt), density_init=0.5), _source(), tmp_path / "ft")
+    pre = load_checkpoint(ckpt)["model"]
+    assert ft.step == 0 and all(torch.equal(v, pre[k]) for k, v in ft.model.state_dict().items())
+    assert ft.fit().steps == 4  # a fresh schedule: max_steps counts from 0 again
+
+
+def test_init_from_refuses_a_missing_file_and_another_architecture(tmp_path):
+    with pytest.raises(ConfigError, match="init_from.*nope.pt"):
+        Trainer(_cfg(init_from=str(tmp_path / "nope.pt")), _source(), tmp_path / "a")
+    Trainer(_cfg(), _source(), tmp_path / "pre").fit()
+    other = load_config("tiny", {"model": {"feature_dim": 16}, "data": {"rays_per_sample": 128},
+                                 "train": {"max_steps": 1, "init_from": str(tmp_path / "pre" / "checkpoint.pt")}})
+    with pytest.raises(ConfigError, match=r"pre/checkpoint.pt does not fit this model .*mismatched"):
+        Trainer(other, _source(), tmp_path / "b")
+
+
+def test_init_from_refuses_a_checkpoint_of_another_feature_space(tmp_path):
+    Trainer(_cfg(), _source(), tmp_path / "pre", extra_state={"model_feature_space": {"dim": 8, "reducer_id": "a"}}).fit()
+    with pytest.raises(ConfigError, match="predicts features in"):
+        Trainer(_cfg(init_from=str(tmp_path / "pre" / "checkpoint.pt")), _source(), tmp_path / "b",
+                extra_state={"model_feature_space": {"dim": 8, "reducer_id": "b"}})
+
+
+def test_depth_weight_adds_the_lidar_depth_loss_and_needs_lidar_rays(tmp_path):
+    res = Trainer(_cfg(), _source(), tmp_path / "plain").fit()
+    cfg = _cfg()
+    cfg.loss.depth_weight = 1.0
+    dep = Trainer(cfg, _source(), tmp_path / "depth").fit()
+    first = dep.history[0]
+    assert first["depth_loss"] > 0 and "depth_loss" not in res.history[0]
+    # same weights and rays at step 1: the total differs from the plain loss by exactly the depth term
+    assert first["loss"] == pytest.approx(res.history[0]["loss"] + first["depth_loss"], rel=1e-4)
+    cfg.data.ray_source = "grid"
+    with pytest.raises(ConfigError, match="depth_weight.*ray_source=lidar"):
+        Trainer(cfg, _source(), tmp_path / "grid")
+
+
+def test_lidar_occupancy_weight_adds_its_term(tmp_path):
+    plain = Trainer(_cfg(), _source(), tmp_path / "plain").fit()
+    cfg = _cfg()
+    cfg.loss.lidar_occupancy_weight = 0.5
+    occ = Trainer(cfg, _source(), tmp_path / "occ").fit()
+    first = occ.history[0]
+    assert first["occupancy_loss"] > 0
+    assert first["loss"] == pytest.approx(plain.history[0]["loss"] + 0.5 * first["occupancy_loss"], rel=1e-4)
