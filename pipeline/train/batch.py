@@ -13,8 +13,9 @@ Two ray sources (``DataConfig.ray_source``):
 
 * ``lidar`` -- the cache's LiDAR-projected pixels (``ray_uv``) with their stored features (``ray_features``), drawn
   uniformly from the union of all rays in the window (what the paper's code does). Each ray also knows its LiDAR
-  distance (``ray_distance``, metres along the ray), used by tests and diagnostics, and by the feature loss never:
-  only the optional auxiliary depth loss (``loss.depth_weight``, off by default) reads it.
+  distance (``ray_distance``, metres along the ray), used by tests and diagnostics and never by the feature loss;
+  only the optional LiDAR losses of an initialisation run (``loss.depth_weight``, ``loss.lidar_occupancy_weight``,
+  off by default) read it.
 * ``grid`` -- pixel centres drawn uniformly over (frame, camera, pixel) of the camera images, targets bilinearly
   sampled from the stored feature map (``features_at``); no LiDAR needed, ``ray_distance`` is NaN.
 """
