@@ -21,7 +21,7 @@ import argparse
 import json
 import logging
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -61,6 +61,26 @@ def gt_density_volume(occupied: np.ndarray, grid: GridConfig, sub: int = 5,
     fine = occ[np.ix_(*index)] & inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
     X, Y, Z = grid.shape
     return fine.reshape(X, sub, Y, sub, Z, sub).mean(axis=(1, 3, 5)).astype(np.float32)
+
+
+def gt_volume_lookup(mcap_dir: Path, grid: GridConfig, source: CacheSource) -> Callable[[str, str], torch.Tensor]:
+    """``gt_of(scene_name, sample_token)`` -> :func:`gt_density_volume` [X, Y, Z] of that keyframe, read from the
+    scene's MCAP (ingested with ``--occ3d``) and kept for the 3 latest scenes (the shuffle buffer spans 2-3 scenes at a
+    time). Exits with a message naming the first training scene that has no MCAP in ``mcap_dir``."""
+    have = {Path(p).stem for p in list_scenes(mcap_dir)}
+    missing = [s.scene_name for s in source.lengths() if s.scene_name not in have]
+    if missing:
+        raise SystemExit(f"{mcap_dir}: no MCAP for scene {missing[0]}")
+    loaded: dict[str, dict] = {}  # scene -> token -> volume
+
+    def gt_of(scene_name: str, token: str) -> torch.Tensor:
+        if scene_name not in loaded:
+            if len(loaded) >= 3:
+                loaded.pop(next(iter(loaded)))
+            loaded[scene_name] = {tok: torch.from_numpy(gt_density_volume(occ, grid))
+                                  for tok, (occ, _) in _gt_by_token(Path(mcap_dir), [scene_name]).items()}
+        return loaded[scene_name][token]
+    return gt_of
 
 
 class GTGeometryNet(LangOccNet):
@@ -103,22 +123,12 @@ def main() -> None:
     reducer = Reducer.load(args.reducer) if args.reducer else None
     cfg, extra = fit_config_to_cache(cfg, cache, reducer)
     reduce = reducer.reduce if reducer is not None else None
-    mcap_of = {Path(p).stem: p for p in list_scenes(args.mcap)}
     source = CacheSource(cache, cfg.data.split)
     check_cache_fits(cfg, source)
-    missing = [s.scene_name for s in source.lengths() if s.scene_name not in mcap_of]
-    if missing:
-        raise SystemExit(f"{args.mcap}: no MCAP for scene {missing[0]}")
-
-    loaded: dict[str, dict] = {}  # scene -> token -> volume; the shuffle buffer spans <= 2-3 scenes at a time
+    gt_volume = gt_volume_lookup(Path(args.mcap), cfg.grid, source)
 
     def gt_of(scene_name: str, token: str) -> torch.Tensor:
-        if scene_name not in loaded:
-            if len(loaded) >= 3:
-                loaded.pop(next(iter(loaded)))
-            loaded[scene_name] = {tok: torch.from_numpy(gt_density_volume(occ, cfg.grid))
-                                  for tok, (occ, _) in _gt_by_token(Path(args.mcap), [scene_name]).items()}
-        return loaded[scene_name][token] * args.sigma
+        return gt_volume(scene_name, token) * args.sigma
 
     if not args.report_only:
         Trainer(cfg, source, out / "learned", reduce=reduce, extra_state=extra, progress=True).fit()

@@ -34,14 +34,13 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from oracle_geometry import gt_density_volume  # noqa: E402
+from oracle_geometry import gt_volume_lookup  # noqa: E402
 
 from langocc.cli.train import parse_overrides  # noqa: E402
 from langocc.config import load_config  # noqa: E402
 from langocc.model import LangOccNet  # noqa: E402
 from langocc.pipeline.feature_cache import FeatureCache  # noqa: E402
-from langocc.pipeline.mcap_reader import list_scenes  # noqa: E402
-from langocc.pipeline.train.geometry import _gt_by_token, geometry_report  # noqa: E402
+from langocc.pipeline.train.geometry import geometry_report  # noqa: E402
 from langocc.pipeline.train.run import check_cache_fits, fit_config_to_cache  # noqa: E402
 from langocc.pipeline.train.source import CacheSource  # noqa: E402
 from langocc.pipeline.train.trainer import Trainer  # noqa: E402
@@ -114,20 +113,7 @@ def main() -> None:
     cfg_ft, _ = fit_config_to_cache(load_config(args.config, ft_over), cache, reducer)
     source = CacheSource(cache, cfg_init.data.split)
     check_cache_fits(cfg_init, source)
-    mcap_of = {Path(p).stem for p in list_scenes(args.mcap)}
-    missing = [s.scene_name for s in source.lengths() if s.scene_name not in mcap_of]
-    if missing:
-        raise SystemExit(f"{args.mcap}: no MCAP for scene {missing[0]}")
-
-    loaded: dict[str, dict] = {}
-
-    def gt_of(scene_name: str, token: str) -> torch.Tensor:
-        if scene_name not in loaded:
-            if len(loaded) >= 3:
-                loaded.pop(next(iter(loaded)))
-            loaded[scene_name] = {tok: torch.from_numpy(gt_density_volume(occ, cfg_init.grid))
-                                  for tok, (occ, _) in _gt_by_token(Path(args.mcap), [scene_name]).items()}
-        return loaded[scene_name][token]
+    gt_of = gt_volume_lookup(Path(args.mcap), cfg_init.grid, source)
 
     if not init_ckpt.is_file():
         SupervisedInitTrainer(cfg_init, source, out / "init", reduce=reduce, extra_state=extra, progress=True,

@@ -116,25 +116,17 @@ def test_init_from_refuses_a_checkpoint_of_another_feature_space(tmp_path):
                 extra_state={"model_feature_space": {"dim": 8, "reducer_id": "b"}})
 
 
-def test_depth_weight_adds_the_lidar_depth_loss_and_needs_lidar_rays(tmp_path):
-    res = Trainer(_cfg(), _source(), tmp_path / "plain").fit()
-    cfg = _cfg()
-    cfg.loss.depth_weight = 1.0
-    dep = Trainer(cfg, _source(), tmp_path / "depth").fit()
-    first = dep.history[0]
-    assert first["depth_loss"] > 0 and "depth_loss" not in res.history[0]
-    # same weights and rays at step 1: the total differs from the plain loss by exactly the depth term
-    assert first["loss"] == pytest.approx(res.history[0]["loss"] + first["depth_loss"], rel=1e-4)
-    cfg.data.ray_source = "grid"
-    with pytest.raises(ConfigError, match="depth_weight.*ray_source=lidar"):
-        Trainer(cfg, _source(), tmp_path / "grid")
-
-
-def test_lidar_occupancy_weight_adds_its_term(tmp_path):
+@pytest.mark.parametrize("key,stat,weight", [("depth_weight", "depth_loss", 1.0),
+                                             ("lidar_occupancy_weight", "occupancy_loss", 0.5)])
+def test_lidar_losses_add_their_term_and_need_lidar_rays(tmp_path, key, stat, weight):
     plain = Trainer(_cfg(), _source(), tmp_path / "plain").fit()
     cfg = _cfg()
-    cfg.loss.lidar_occupancy_weight = 0.5
-    occ = Trainer(cfg, _source(), tmp_path / "occ").fit()
-    first = occ.history[0]
-    assert first["occupancy_loss"] > 0
-    assert first["loss"] == pytest.approx(plain.history[0]["loss"] + 0.5 * first["occupancy_loss"], rel=1e-4)
+    setattr(cfg.loss, key, weight)
+    aux = Trainer(cfg, _source(), tmp_path / "aux").fit()
+    first = aux.history[0]
+    assert first[stat] > 0 and stat not in plain.history[0]
+    # same weights and rays at step 1: the total differs from the plain loss by exactly the weighted term
+    assert first["loss"] == pytest.approx(plain.history[0]["loss"] + weight * first[stat], rel=1e-4)
+    cfg.data.ray_source = "grid"
+    with pytest.raises(ConfigError, match=f"{key}.*ray_source=lidar"):
+        Trainer(cfg, _source(), tmp_path / "grid")
