@@ -22,6 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from langocc.geometry import invert_transform, project_points, transform_points
 from langocc.pipeline.feature_cache.reader import FeatureCache
 from langocc.rendering.rays import camera_to_reference
 
@@ -55,10 +56,9 @@ def sweep(cam, other, T_ref_cam: np.ndarray, T_ref_other: np.ndarray, depths: np
         uv, z = uv[sel], z[sel]
     rays = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(cam.K).T  # camera z = 1
     X_ref = (rays[None] * depths[:, None, None]) @ T_ref_cam[:3, :3].T + T_ref_cam[:3, 3]  # (D, M, 3)
-    X_other = (X_ref - T_ref_other[:3, 3]) @ T_ref_other[:3, :3]
-    q = X_other @ other.K.T
-    in_front = q[..., 2] > 0.1
-    uv_other = q[..., :2] / np.maximum(q[..., 2:3], 1e-6)
+    uv_other, z_other = project_points(other.K, transform_points(invert_transform(T_ref_other), X_ref.reshape(-1, 3)))
+    uv_other = np.where(np.isfinite(uv_other), uv_other, -1.0).reshape(*X_ref.shape[:2], 2)
+    in_front = z_other.reshape(X_ref.shape[:2]) > 0.1
     H, W = hw
     in_view = in_front & (uv_other[..., 0] >= 0) & (uv_other[..., 0] < W) & (uv_other[..., 1] >= 0) & (uv_other[..., 1] < H)
     d_cur = _sample(ncc_descriptors(cam.image, patch), uv, hw)  # (C, M)

@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from langocc.config import load_config
+from langocc.geometry import invert_transform, project_points, transform_points
 from langocc.pipeline.feature_cache.reader import FeatureCache
 from langocc.pipeline.train.batch import draw_rays, ray_limits
 from langocc.reducer import Reducer
@@ -42,10 +43,7 @@ def teacher_at_points(center, points: np.ndarray, reduce) -> tuple[np.ndarray, n
     occluded, known = np.zeros(len(points), bool), np.zeros(len(points), bool)
     for cam in center.cameras:
         T = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
-        X = (points - T[:3, 3]) @ T[:3, :3]
-        q = X @ np.asarray(cam.K, np.float64).T
-        z = q[:, 2]
-        uv = q[:, :2] / np.maximum(z[:, None], 1e-6)
+        uv, z = project_points(cam.K, transform_points(invert_transform(T), points))
         H, W = cam.image_size
         ok = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
         if not ok.any():
