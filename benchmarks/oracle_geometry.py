@@ -63,6 +63,17 @@ def gt_density_volume(occupied: np.ndarray, grid: GridConfig, sub: int = 5,
     return fine.reshape(X, sub, Y, sub, Z, sub).mean(axis=(1, 3, 5)).astype(np.float32)
 
 
+def add_run_args(ap: argparse.ArgumentParser) -> None:
+    """The options of the geometry benchmarks that train on a cache and score against its world's Occ3D GT:
+    ``--cache --mcap [--reducer] [--config] --out [--set key=value ...]``."""
+    ap.add_argument("--cache", required=True)
+    ap.add_argument("--mcap", required=True, help="MCAP dir ingested with --occ3d (ground truth)")
+    ap.add_argument("--reducer", default=None)
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override key=value")
+
+
 def gt_volume_lookup(mcap_dir: Path, grid: GridConfig, source: CacheSource) -> Callable[[str, str], torch.Tensor]:
     """``gt_of(scene_name, sample_token)`` -> :func:`gt_density_volume` [X, Y, Z] of that keyframe, read from the
     scene's MCAP (ingested with ``--occ3d``) and kept for the 3 latest scenes (the shuffle buffer spans 2-3 scenes at a
@@ -107,13 +118,8 @@ class GTGeometryTrainer(Trainer):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cache", required=True)
-    ap.add_argument("--mcap", required=True, help="MCAP dir ingested with --occ3d (ground truth)")
-    ap.add_argument("--reducer", default=None)
-    ap.add_argument("--config", default="cpu")
-    ap.add_argument("--out", required=True)
+    add_run_args(ap)
     ap.add_argument("--sigma", type=float, default=1.0, help="density of a fully occupied model voxel (default 1)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--report-only", action="store_true", help="print the table from OUT's two runs, train nothing")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)

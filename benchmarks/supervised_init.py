@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from oracle_geometry import gt_volume_lookup  # noqa: E402
+from oracle_geometry import add_run_args, gt_volume_lookup  # noqa: E402
 
 from langocc.cli.train import parse_overrides  # noqa: E402
 from langocc.config import load_config  # noqa: E402
@@ -85,17 +85,12 @@ def _losses(run: Path) -> dict[int, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cache", required=True)
-    ap.add_argument("--mcap", required=True, help="MCAP dir ingested with --occ3d (ground truth)")
-    ap.add_argument("--reducer", default=None)
-    ap.add_argument("--config", default="cpu")
-    ap.add_argument("--out", required=True)
+    add_run_args(ap)
     ap.add_argument("--init-steps", type=int, default=150)
     ap.add_argument("--bce-weight", type=float, default=1.0)
     ap.add_argument("--every", type=int, default=50, help="fine-tune checkpoint (and score) every N steps")
     ap.add_argument("--split", default="val")
     ap.add_argument("--tau", type=float, default=0.1)
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--finetune-set", dest="ft_overrides", action="append", default=[])
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)

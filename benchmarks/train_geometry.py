@@ -16,6 +16,8 @@ import logging
 import time
 from pathlib import Path
 
+from oracle_geometry import add_run_args  # benchmarks/ is on sys.path when run as a script
+
 from langocc.cli.train import parse_overrides
 from langocc.config import load_config
 from langocc.pipeline.train.geometry import geometry_report
@@ -24,13 +26,8 @@ from langocc.pipeline.train.run import train_from_cache
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cache", required=True)
-    ap.add_argument("--mcap", required=True, help="MCAP dir ingested with --occ3d (ground truth)")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--config", default="cpu")
-    ap.add_argument("--reducer", default=None)
+    add_run_args(ap)
     ap.add_argument("--horizon", type=int, action="append", help="repeatable; default: the config's")
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--split", default="val")
     ap.add_argument("--tau", type=float, default=0.5)
     ap.add_argument("--reuse", action="store_true", help="score existing RUN/checkpoint.pt without training")
