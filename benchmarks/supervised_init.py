@@ -1,14 +1,18 @@
-"""Does the rendering loss keep a good geometry it is started from? A 3D-supervised init, then rendering only.
+"""Does the rendering loss keep a good geometry it is started from? A supervised init, then rendering only.
 
 The paper does not train from random weights: it starts from a BEVStereo checkpoint trained with 3D labels and
 LiDAR depth. No such checkpoint exists for the synthetic world, so this benchmark makes a stand-in and asks what the
 self-supervised loss does with it:
 
 1. **init** (``OUT/init``): ``--config`` trained on the training scenes with its rendering loss **plus** a binary
-   cross-entropy of the density head against the Occ3D GT resampled to the model grid,
-   ``L = L_render + w * mean_v BCE(V_sigma(v), G(v))``, ``G`` = :func:`oracle_geometry.gt_density_volume` (volume
-   share of GT-occupied Occ3D voxels, solid below the ground), ``w`` = ``--bce-weight``, for ``--init-steps`` steps.
-   Uses 3D labels: a stand-in for a supervised initialisation, not LangOcc's training.
+   cross-entropy ``w * BCE`` of the density head (``w`` = ``--bce-weight``, ``--init-steps`` steps) against
+
+   * ``--init occ3d``: the Occ3D GT resampled to the model grid, ``mean_v BCE(V_sigma(v), G(v))``, ``G`` =
+     :func:`oracle_geometry.gt_density_volume` (volume share of GT-occupied Occ3D voxels, solid below the ground).
+     Uses 3D labels: a stand-in for a supervised initialisation, not LangOcc's training;
+   * ``--init lidar-carving``: the voxels that the LiDAR returns of each sample's temporal window mark occupied and
+     their beams free (``loss.lidar_carving_weight``, :mod:`langocc.lidar_carving`): no labels, only the LiDAR
+     that the paper's BEVStereo initialisation is also trained with (its depth supervision).
 2. **fine-tune** (``OUT/finetune``): ``train.init_from`` = the init (its weights; fresh optimiser and schedule),
    ``--config``'s rendering loss alone (``--set`` overrides apply here too; ``--finetune-set`` only here), for
    ``train.max_steps`` steps, a checkpoint every ``--every`` steps.
@@ -86,6 +90,8 @@ def _losses(run: Path) -> dict[int, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_run_args(ap)
+    ap.add_argument("--init", choices=("occ3d", "lidar-carving"), default="occ3d",
+                    help="what the init's density BCE is against (module docstring)")
     ap.add_argument("--init-steps", type=int, default=150)
     ap.add_argument("--bce-weight", type=float, default=1.0)
     ap.add_argument("--every", type=int, default=50, help="fine-tune checkpoint (and score) every N steps")
@@ -99,7 +105,10 @@ def main() -> None:
     reducer = Reducer.load(args.reducer) if args.reducer else None
     reduce = reducer.reduce if reducer is not None else None
     over = parse_overrides(tuple(args.overrides))
-    cfg_init = load_config(args.config, {**over, "train": {**over.get("train", {}), "max_steps": args.init_steps}})
+    init_over = {**over, "train": {**over.get("train", {}), "max_steps": args.init_steps}}
+    if args.init == "lidar-carving":
+        init_over["loss"] = {**over.get("loss", {}), "lidar_carving_weight": args.bce_weight}
+    cfg_init = load_config(args.config, init_over)
     cfg_init, extra = fit_config_to_cache(cfg_init, cache, reducer)
     init_ckpt = out / "init" / "checkpoint.pt"
     ft_over = parse_overrides(tuple(args.overrides) + tuple(args.ft_overrides))
@@ -111,8 +120,11 @@ def main() -> None:
     gt_of = gt_volume_lookup(Path(args.mcap), cfg_init.grid, source)
 
     if not init_ckpt.is_file():
-        SupervisedInitTrainer(cfg_init, source, out / "init", reduce=reduce, extra_state=extra, progress=True,
-                              gt_of=gt_of, bce_weight=args.bce_weight).fit()
+        if args.init == "occ3d":
+            SupervisedInitTrainer(cfg_init, source, out / "init", reduce=reduce, extra_state=extra, progress=True,
+                                  gt_of=gt_of, bce_weight=args.bce_weight).fit()
+        else:
+            Trainer(cfg_init, source, out / "init", reduce=reduce, extra_state=extra, progress=True).fit()
     ft_dir = out / "finetune"
     if not (ft_dir / "checkpoint.pt").is_file():
         Trainer(cfg_ft, source, ft_dir, reduce=reduce, extra_state=extra, progress=True).fit()

@@ -122,6 +122,17 @@ class LossConfig:
     """Weight of an auxiliary LiDAR occupancy loss on the density itself (:func:`langocc.losses.occupancy_bce` at
     the points of :func:`langocc.losses.lidar_occupancy_points`: occupied just behind each LiDAR return, free along
     the beam in front of it); 0 = off. Like ``depth_weight``, only for the initialisation stand-in."""
+    lidar_carving_weight: float = 0.0
+    """Weight of a LiDAR space-carving loss on the density volume (:func:`langocc.losses.carving_bce` against the
+    voxels that the window's LiDAR returns mark occupied and their beams mark free, :mod:`langocc.lidar_carving`;
+    no labels); 0 = off. Like ``depth_weight``: for a LiDAR-supervised initialisation, then fine-tune from it with
+    ``train.init_from`` and the weight at 0."""
+    carving_rays: int = 16384
+    """Beams per sample that carve free space for ``lidar_carving_weight`` (every return marks its voxel)."""
+    carving_pixel_stride: int = 0
+    """> 0: the centre keyframe's camera rays through every N-th pixel (cache image) also carve free space up to
+    the first occupied voxel (:func:`langocc.lidar_carving.carve_free_until_occupied`: the air seen against the
+    sky, which no LiDAR beam crosses); 0 = LiDAR beams only."""
 
 
 @dataclass

@@ -130,6 +130,17 @@ def occupancy_bce(p_occupied: torch.Tensor, p_free: torch.Tensor) -> torch.Tenso
     return torch.stack(terms).sum()
 
 
+def carving_bce(density: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """``mean_{v: y_v >= 0} -[y_v log p_v + (1 - y_v) log(1 - p_v)]``: binary cross-entropy of the density volume
+    ``p`` [..., X, Y, Z] in [0, 1] (clamped to [1e-6, 1 - 1e-6]) against carving labels ``y`` of the same shape
+    (1 occupied, 0 free, -1 unknown: no loss, :mod:`langocc.lidar_carving`); 0 when nothing is labelled."""
+    known = labels >= 0
+    if not bool(known.any()):
+        return density.sum() * 0.0
+    p = density[known].clamp(1e-6, 1 - 1e-6)
+    return torch.nn.functional.binary_cross_entropy(p, labels[known].to(p.dtype))
+
+
 def get_loss(name: str) -> Callable[..., torch.Tensor]:
     """The loss function registered under ``name`` (ValueError listing the known names otherwise)."""
     try:

@@ -16,6 +16,10 @@ Two ray sources (``DataConfig.ray_source``):
   distance (``ray_distance``, metres along the ray), used by tests and diagnostics and never by the feature loss;
   only the optional LiDAR losses of an initialisation run (``loss.depth_weight``, ``loss.lidar_occupancy_weight``,
   off by default) read it.
+
+With ``carving`` (``loss.lidar_carving_weight`` > 0) a sample also holds ``occupancy_target``: the model grid
+labelled free / occupied / unknown by carving along the beams of every LiDAR-projected pixel of the window
+(:func:`lidar_carving_target`); no labels, only where the LiDAR returns lie.
 * ``grid`` -- pixel centres drawn uniformly over (frame, camera, pixel) of the camera images, targets bilinearly
   sampled from the stored feature map (``features_at``); no LiDAR needed, ``ray_distance`` is NaN.
 """
@@ -30,6 +34,7 @@ import torch
 
 from langocc.errors import DataError
 from langocc.geometry import scale_intrinsics, transform_points
+from langocc.lidar_carving import carve_free_until_occupied, carve_occupancy
 from langocc.rendering.rays import camera_to_reference, rays_from_pixels
 
 from .stream import SampleKey
@@ -54,6 +59,7 @@ class TrainSample:
     targets: np.ndarray  # (R, L) float16 teacher features
     ray_offset: np.ndarray  # (R,) int16 frame offset in -H..H each ray was drawn from (before clamping)
     ray_distance: np.ndarray  # (R,) float32 LiDAR distance along the ray (NaN for grid rays)
+    occupancy_target: Optional[np.ndarray] = None  # (X, Y, Z) int8 -1 unknown / 0 free / 1 occupied (carving)
 
     @property
     def n_rays(self) -> int:
@@ -73,12 +79,13 @@ class Batch:
     sample_tokens: list[str]
     keys: list[SampleKey]
     ray_distance: Optional[torch.Tensor] = None  # (B, R) LiDAR distance along each ray (NaN for grid rays)
+    occupancy_target: Optional[torch.Tensor] = None  # (B, X, Y, Z) int8 carving labels (-1 unknown)
 
     def to(self, device: torch.device) -> "Batch":
-        move = lambda t: t.to(device, non_blocking=True)  # noqa: E731
+        move = lambda t: None if t is None else t.to(device, non_blocking=True)  # noqa: E731
         return Batch(move(self.images), move(self.K), move(self.T_ego_cam), move(self.origins),
                      move(self.directions), move(self.targets), self.sample_tokens, self.keys,
-                     None if self.ray_distance is None else move(self.ray_distance))
+                     move(self.ray_distance), move(self.occupancy_target))
 
     @property
     def n_rays(self) -> int:
@@ -236,6 +243,44 @@ def draw_rays(
     }
 
 
+def lidar_carving_target(frames: Sequence, center, bounds: Sequence[float], shape: Sequence[int], *,
+                         step: float, margin: float, carve_rays: int, rng: np.random.Generator,
+                         pixel_stride: int = 0, max_range: float = 40.0) -> np.ndarray:
+    """Carving labels (X, Y, Z) int8 of the model grid in ego(``center``) from the LiDAR-projected pixels of every
+    camera of ``frames``: each pixel's LiDAR point ``T_ref_cam K^-1 [u, v, 1] z`` seen from that camera's centre,
+    through :func:`langocc.lidar_carving.carve_occupancy` (every return marks its voxel occupied; ``carve_rays`` of
+    them, drawn with ``rng``, carve free space every ``step`` metres up to ``margin`` in front of the return).
+
+    ``pixel_stride`` > 0: then the centre keyframe's cameras look into that volume through every ``pixel_stride``-th
+    pixel (:func:`langocc.lidar_carving.carve_free_until_occupied` up to ``max_range``): the air in front of the
+    first occupied voxel of each ray is free, which labels the air in front of the sky that no beam crosses."""
+    origins, points = [], []
+    for frame in frames:
+        for cam in frame.cameras:
+            if cam.ray_uv is None or not len(cam.ray_uv):
+                continue
+            T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
+            o, d, z_to_distance = rays_from_pixels(np.asarray(cam.ray_uv, np.float64), cam.K, T_ref_cam)
+            dist = np.asarray(cam.ray_depth, np.float64) * z_to_distance
+            ok = np.isfinite(dist)
+            origins.append(o[ok])
+            points.append(o[ok] + d[ok] * dist[ok, None])
+    if not points:
+        raise DataError(f"sample {center.sample_token}: no LiDAR-projected pixels in frames of its window "
+                        f"(loss.lidar_carving_weight needs LiDAR; set it to 0)")
+    labels = carve_occupancy(np.concatenate(origins), np.concatenate(points), bounds, shape, step=step,
+                             margin=margin, carve_rays=carve_rays, rng=rng)
+    if pixel_stride > 0:
+        for cam in center.cameras:
+            h, w = np.asarray(cam.image).shape[:2]
+            v, u = np.mgrid[pixel_stride // 2:h:pixel_stride, pixel_stride // 2:w:pixel_stride]
+            uv = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
+            T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
+            o, d, _ = rays_from_pixels(uv, cam.K, T_ref_cam)
+            carve_free_until_occupied(labels, o, d, bounds, step=step, max_range=max_range)
+    return labels
+
+
 def build_sample(
     key: SampleKey,
     frames: Sequence,
@@ -249,11 +294,13 @@ def build_sample(
     target: str = "features",
     keep_inside: Optional[Sequence[float]] = None,
     max_distance: Optional[float] = None,
+    carving: Optional[dict] = None,
 ) -> TrainSample:
     """A :class:`TrainSample` for the centre keyframe of ``frames`` (a temporal window of length 2H+1).
 
     ``reduce`` maps (R, L) teacher features to (R, L') (the reducer, applied on the fly when the cache is full-L);
-    ``target="rgb"`` supervises pixel colours instead (RGB-rendering baseline).
+    ``target="rgb"`` supervises pixel colours instead (RGB-rendering baseline); ``carving`` = the keyword arguments
+    of :func:`lidar_carving_target` but ``rng`` adds the sample's ``occupancy_target``.
     """
     center = frames[horizon]
     images, K, T = model_inputs(center, image_size)
@@ -264,9 +311,10 @@ def build_sample(
         targets = np.asarray(reduce(targets.astype(np.float32))).astype(np.float16)
     if not np.isfinite(targets.astype(np.float32)).all():
         raise DataError(f"sample {center.sample_token}: non-finite teacher features in the cache")
+    occupancy = None if carving is None else lidar_carving_target(frames, center, rng=rng, **carving)
     return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
                        origins=rays["origins"], directions=rays["directions"], targets=targets,
-                       ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"])
+                       ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy)
 
 
 def ray_limits(cfg) -> dict:
@@ -287,4 +335,5 @@ def collate(samples: Sequence[TrainSample]) -> Batch:
     return Batch(images=images.contiguous(), K=stack("K"), T_ego_cam=stack("T_ego0_cam"), origins=stack("origins"),
                  directions=stack("directions"), targets=stack("targets"),
                  sample_tokens=[s.sample_token for s in samples], keys=[s.key for s in samples],
-                 ray_distance=stack("ray_distance"))
+                 ray_distance=stack("ray_distance"),
+                 occupancy_target=None if samples[0].occupancy_target is None else stack("occupancy_target", torch.int8))

@@ -36,7 +36,7 @@ import torch.distributed as dist
 
 from langocc.config import ExperimentConfig, config_to_dict
 from langocc.errors import ConfigError, DataError, LangOccError
-from langocc.losses import get_loss, lidar_depth_l1, lidar_occupancy_points, occupancy_bce, ray_weights_from_opacity
+from langocc.losses import carving_bce, get_loss, lidar_depth_l1, lidar_occupancy_points, occupancy_bce, ray_weights_from_opacity
 from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_sample, collate, ray_limits
@@ -271,6 +271,9 @@ class Trainer:
             if w < 0 or (w > 0 and cfg.data.ray_source != "lidar"):
                 raise ConfigError(f"loss.{key}={w} needs a value >= 0 and, when > 0, data.ray_source=lidar "
                                   f"(grid rays have no LiDAR distance)")
+        if cfg.loss.lidar_carving_weight < 0 or cfg.loss.carving_rays < 1:
+            raise ConfigError(f"loss.lidar_carving_weight={cfg.loss.lidar_carving_weight} must be >= 0 and "
+                              f"loss.carving_rays={cfg.loss.carving_rays} >= 1")
         self.scenes = source.lengths()
         if not self.scenes:
             raise ConfigError(f"no scenes of split {cfg.data.split!r} to train on")
@@ -327,11 +330,20 @@ class Trainer:
     def _build(self, epoch: int) -> Callable[[SampleKey, list], TrainSample]:
         dc, tc = self.cfg.data, self.cfg.train
 
+        carving = None
+        if self.cfg.loss.lidar_carving_weight > 0:
+            g = self.cfg.grid
+            carving = {"bounds": tuple(g.bounds), "shape": tuple(g.shape), "step": min(g.voxel_size),
+                       "margin": min(g.voxel_size), "carve_rays": self.cfg.loss.carving_rays,
+                       "pixel_stride": self.cfg.loss.carving_pixel_stride,
+                       # from a camera near the centre, the farthest grid corner
+                       "max_range": 0.5 * float(np.linalg.norm(np.subtract(g.bounds[3:], g.bounds[:3]))) + 5.0}
+
         def build(key: SampleKey, frames: list) -> TrainSample:
             rng = np.random.default_rng(derive_seed(tc.seed, epoch, key.scene_name, key.index, "rays"))
             return build_sample(key, frames, horizon=dc.horizon, n_rays=dc.rays_per_sample, source=dc.ray_source,
                                 image_size=tuple(self.cfg.model.image_size), rng=rng, reduce=self.reduce,
-                                target=self.target, **ray_limits(self.cfg))
+                                target=self.target, carving=carving, **ray_limits(self.cfg))
 
         return build
 
@@ -414,6 +426,10 @@ class Trainer:
             occ_loss = torch.stack([self._lidar_occupancy_loss(density[b:b + 1], batch, b)
                                     for b in range(len(results))]).mean()
             loss = loss + self.cfg.loss.lidar_occupancy_weight * occ_loss
+        carve_loss = None
+        if self.cfg.loss.lidar_carving_weight > 0 and batch.occupancy_target is not None:
+            carve_loss = carving_bce(density, batch.occupancy_target)
+            loss = loss + self.cfg.loss.lidar_carving_weight * carve_loss
         # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
         # check the network outputs too
         finite = bool(torch.isfinite(loss.detach())) and out.is_finite()
@@ -423,6 +439,8 @@ class Trainer:
             stats["depth_loss"] = float(depth_loss.detach())
         if occ_loss is not None:
             stats["occupancy_loss"] = float(occ_loss.detach())
+        if carve_loss is not None:
+            stats["carving_loss"] = float(carve_loss.detach())
         return loss, stats
 
     def _lidar_occupancy_loss(self, density: torch.Tensor, batch: Batch, b: int) -> torch.Tensor:

@@ -117,7 +117,8 @@ def test_init_from_refuses_a_checkpoint_of_another_feature_space(tmp_path):
 
 
 @pytest.mark.parametrize("key,stat,weight", [("depth_weight", "depth_loss", 1.0),
-                                             ("lidar_occupancy_weight", "occupancy_loss", 0.5)])
+                                             ("lidar_occupancy_weight", "occupancy_loss", 0.5),
+                                             ("lidar_carving_weight", "carving_loss", 2.0)])
 def test_lidar_losses_add_their_term_and_need_lidar_rays(tmp_path, key, stat, weight):
     plain = Trainer(_cfg(), _source(), tmp_path / "plain").fit()
     cfg = _cfg()
@@ -127,6 +128,11 @@ def test_lidar_losses_add_their_term_and_need_lidar_rays(tmp_path, key, stat, we
     assert first[stat] > 0 and stat not in plain.history[0]
     # same weights and rays at step 1: the total differs from the plain loss by exactly the weighted term
     assert first["loss"] == pytest.approx(plain.history[0]["loss"] + weight * first[stat], rel=1e-4)
+    if key == "lidar_carving_weight":  # carves with the cache's LiDAR pixels whatever rays the loss draws
+        setattr(cfg.loss, key, -1.0)
+        with pytest.raises(ConfigError, match=f"{key}=-1.0 must be >= 0"):
+            Trainer(cfg, _source(), tmp_path / "neg")
+        return
     cfg.data.ray_source = "grid"
     with pytest.raises(ConfigError, match=f"{key}.*ray_source=lidar"):
         Trainer(cfg, _source(), tmp_path / "grid")
