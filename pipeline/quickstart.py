@@ -1,11 +1,17 @@
 """``langocc quickstart``: every stage on the bundled synthetic world, resumable stage by stage.
 
-    synth -> ingest (--occ3d) -> extract-features (oracle) -> fit-reducer -> train (cpu config, reduced) -> evaluate
+    synth -> ingest (--occ3d) -> extract-features (oracle) -> fit-reducer -> pretrain (LiDAR carving)
+          -> train (rendering only, from the pretrain's weights; cpu config, reduced) -> evaluate
+
+``pretrain`` is the stand-in for the supervised checkpoint the paper starts from, without labels: the config's
+rendering loss plus a LiDAR space-carving BCE on the density (``loss.lidar_carving_weight``); ``train`` is LangOcc's
+self-supervised training from those weights (``train.init_from``) at a low learning rate, as the paper fine-tunes
+its checkpoint at 1e-4. ``init="none"`` trains from random weights in one stage instead (docs/training.md has both).
 
 Each stage runs through its own ``langocc`` command (the same code path a user runs by hand) with outputs under
 ``OUT/``::
 
-    OUT/dataroot/   OUT/mcap/   OUT/cache/   OUT/reducer.pt   OUT/run/   OUT/eval/   OUT/quickstart.json
+    OUT/dataroot/   OUT/mcap/   OUT/cache/   OUT/reducer.pt   OUT/pretrain/   OUT/run/   OUT/eval/   OUT/quickstart.json
 
 A stage is skipped when its outputs are complete: its key output exists and ``OUT/.stages/<stage>.json`` (written
 after the stage returned successfully) records the same arguments. Changing an option reruns that stage and every
@@ -38,7 +44,15 @@ class QuickstartOptions:
     image_scale: float = 0.25
     config: str = "cpu"
     train_minutes: Optional[float] = None
-    """Wall-clock budget of training (None = the config's ``train.max_minutes``)."""
+    """Wall-clock budget of each training stage (None = the config's ``train.max_minutes``)."""
+    init: str = "lidar-carving"
+    """``lidar-carving``: a ``pretrain`` stage, then ``train`` from its weights (module docstring); ``none``: one
+    ``train`` stage from random weights with the config's own schedule."""
+    pretrain_steps: Optional[int] = 150
+    finetune_steps: Optional[int] = 150
+    finetune_lr: float = 3e-4
+    """Steps of the two stages (None = the config's schedule) and the learning rate of ``train`` after a pretrain
+    (docs/training.md, "Session 9": 3e-4 holds the geometry, 1e-3 drifts away from it)."""
     reducer_dim: int = 128
     """L' of the reducer (the paper: 128)."""
     reduced: bool = True
@@ -53,7 +67,9 @@ class QuickstartOptions:
             return self
         return QuickstartOptions(out=self.out, tiny=True, scenes=2, frames=4, seed=self.seed, image_scale=0.1,
                                  config="tiny", train_minutes=self.train_minutes, reducer_dim=min(self.reducer_dim, 32),
-                                 reduced=self.reduced, eval_every=1, device=self.device, workers=self.workers)
+                                 reduced=self.reduced, eval_every=1, device=self.device, workers=self.workers,
+                                 init=self.init, pretrain_steps=None, finetune_steps=None,
+                                 finetune_lr=self.finetune_lr)
 
 
 @dataclass
@@ -86,12 +102,30 @@ def plan(opts: QuickstartOptions) -> list[Stage]:
     o = opts.resolved()
     out = Path(o.out)
     dataroot, mcap, cache = out / "dataroot", out / "mcap", out / "cache"
-    reducer, run, ev = out / "reducer.pt", out / "run", out / "eval"
-    train = ["train", "--cache", str(cache), "--config", o.config, "--out", str(run)]
-    if o.reduced:
-        train += ["--reducer", str(reducer)]
-    if o.train_minutes is not None:
-        train += ["--set", f"train.max_minutes={o.train_minutes}"]
+    reducer, pre, run, ev = out / "reducer.pt", out / "pretrain", out / "run", out / "eval"
+    if o.init not in ("lidar-carving", "none"):
+        raise ValueError(f"init must be lidar-carving or none, got {o.init!r}")
+
+    def train_args(dest: Path, steps: Optional[int], *sets: str) -> list[str]:
+        args = ["train", "--cache", str(cache), "--config", o.config, "--out", str(dest)]
+        if o.reduced:
+            args += ["--reducer", str(reducer)]
+        if o.train_minutes is not None:
+            args += ["--set", f"train.max_minutes={o.train_minutes}"]
+        if steps is not None:
+            args += ["--set", f"train.max_steps={steps}"]
+        for kv in sets:
+            args += ["--set", kv]
+        return args
+
+    training = [Stage("train", train_args(run, None), run / "checkpoint.pt")]
+    if o.init == "lidar-carving":
+        training = [
+            Stage("pretrain", train_args(pre, o.pretrain_steps, "loss.lidar_carving_weight=1.0",
+                                         "loss.carving_pixel_stride=2"), pre / "checkpoint.pt"),
+            Stage("train", train_args(run, o.finetune_steps, f"train.init_from={pre / 'checkpoint.pt'}",
+                                      f"train.lr={o.finetune_lr}"), run / "checkpoint.pt"),
+        ]
     stages = [
         Stage("synth", ["synth", "--out", str(dataroot), "--scenes", str(o.scenes), "--frames", str(o.frames),
                         "--seed", str(o.seed), "--image-scale", str(o.image_scale), "--workers", str(o.workers)],
@@ -103,7 +137,7 @@ def plan(opts: QuickstartOptions) -> list[Stage]:
               cache / "manifest.json"),
         Stage("fit-reducer", ["fit-reducer", "--cache", str(cache), "--dim", str(o.reducer_dim), "--out", str(reducer)],
               reducer),
-        Stage("train", train, run / "checkpoint.pt"),
+        *training,
         Stage("evaluate", ["evaluate", "--checkpoint", str(run / "checkpoint.pt"), "--cache", str(cache), "--mcap",
                            str(mcap), "--retrieval", str(dataroot / "retrieval"), "--split", "val", "--device",
                            o.device, "--every", str(o.eval_every), "--out", str(ev)], ev / "eval.json"),

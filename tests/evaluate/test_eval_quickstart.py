@@ -9,13 +9,21 @@ from langocc.pipeline.quickstart import QuickstartOptions, plan, stage_complete
 
 def test_plan_chains_the_stages_through_their_outputs(tmp_path):
     stages = plan(QuickstartOptions(out=tmp_path, tiny=True))
-    assert [s.name for s in stages] == ["synth", "ingest", "extract-features", "fit-reducer", "train", "evaluate"]
+    assert [s.name for s in stages] == ["synth", "ingest", "extract-features", "fit-reducer", "pretrain", "train",
+                                        "evaluate"]
     by = {s.name: s for s in stages}
     assert str(tmp_path / "dataroot") in by["ingest"].args and str(tmp_path / "mcap") in by["extract-features"].args
     assert str(tmp_path / "reducer.pt") in by["train"].args and "tiny" in by["train"].args
+    assert "loss.lidar_carving_weight=1.0" in by["pretrain"].args
+    assert f"train.init_from={tmp_path / 'pretrain' / 'checkpoint.pt'}" in by["train"].args
+    assert not any("carving" in a for a in by["train"].args)  # the training proper is rendering only
     assert not any(stage_complete(tmp_path, s) for s in stages)
     full = {s.name: s for s in plan(QuickstartOptions(out=tmp_path, reduced=False))}
     assert "--reducer" not in full["train"].args and "cpu" in full["train"].args
+    assert "train.max_steps=150" in full["pretrain"].args and "train.lr=0.0003" in full["train"].args
+    scratch = plan(QuickstartOptions(out=tmp_path, init="none"))
+    assert "pretrain" not in [s.name for s in scratch]
+    assert not any("init_from" in a or "max_steps" in a for a in scratch[4].args)
 
 
 @pytest.mark.slow
@@ -27,7 +35,7 @@ def test_quickstart_tiny_runs_every_stage_and_resumes(tmp_path):
     assert res.exit_code == 0, res.output
     assert "| Method | Mode | IoU | mIoU |" in res.output and "mAP (v)" in res.output
     summary = json.loads((out / "quickstart.json").read_text())
-    assert summary["ran"] == ["synth", "ingest", "extract-features", "fit-reducer", "train", "evaluate"]
+    assert summary["ran"] == ["synth", "ingest", "extract-features", "fit-reducer", "pretrain", "train", "evaluate"]
     ev = json.loads((out / "eval" / "eval.json").read_text())
     assert ev["meta"]["reduced"] is True and ev["occupancy"]["geometric_iou"] is not None
     res2 = CliRunner().invoke(cli, ["quickstart", "--out", str(out), "--tiny"])
