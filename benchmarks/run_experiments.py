@@ -4,8 +4,9 @@
                                                   [--no-start-after HH:MM] [--report PATH] [--png PATH]
 
 1. World: ``langocc quickstart --out DIR/qs --train-minutes M`` (synth -> ingest -> extract-features (oracle) ->
-   fit-reducer L'=128 -> train the Reduced model -> evaluate); its stages are resumable and it also gives the
-   quickstart numbers. The rows below wait only for its first four stages (world, MCAPs, cache, reducer).
+   fit-reducer L'=128 -> pretrain (LiDAR carving) -> train the Reduced model from it -> evaluate); its stages are
+   resumable and it also gives the quickstart numbers. The rows below wait only for its first four stages (world,
+   MCAPs, cache, reducer) and train from random weights.
 2. Rows: ``langocc train --config DIR/cpu_preset.yaml`` (a byte copy of ``langocc/configs/cpu.yaml`` taken at the
    first start, its git commit recorded in ``DIR/preset.json``) plus the row's ``--set`` overrides and the same
    wall-clock budget ``--set train.max_minutes=M`` for every row, then ``langocc evaluate ... --split val

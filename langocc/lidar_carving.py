@@ -31,6 +31,23 @@ def voxel_index(points: np.ndarray, bounds: Sequence[float], shape: Sequence[int
     return idx, ((idx >= 0) & (idx < n)).all(axis=-1)
 
 
+_CHUNK = 4096  # rays marched at a time: memory is _CHUNK x samples x 3
+
+
+def _march(o: np.ndarray, u: np.ndarray, s: np.ndarray, bounds: Sequence[float], shape: Sequence[int]):
+    """For chunks of rays ``o_r + s_k u_r`` (samples ``s`` (S,)): yields ``(start, flat, inside)``: the flat voxel
+    index (C, S) of each sample (0 where outside) and whether it lies in the grid (C, S)."""
+    n = np.asarray(shape, np.int64)
+    lo = np.asarray(bounds[:3], np.float32)
+    inv_size = n.astype(np.float32) / (np.asarray(bounds[3:], np.float32) - lo)
+    for c in range(0, len(o), _CHUNK):
+        g = ((o[c:c + _CHUNK, None, :] - lo) * inv_size).astype(np.float32) \
+            + s[None, :, None] * (u[c:c + _CHUNK, None, :] * inv_size).astype(np.float32)
+        idx = np.floor(g).astype(np.int64)
+        inside = ((idx >= 0) & (idx < n)).all(axis=-1)
+        yield c, np.where(inside, (idx[..., 0] * n[1] + idx[..., 1]) * n[2] + idx[..., 2], 0), inside
+
+
 def carve_occupancy(origins: np.ndarray, points: np.ndarray, bounds: Sequence[float], shape: Sequence[int], *,
                     step: float, margin: float = 0.0, carve_rays: Optional[int] = None,
                     rng: Optional[np.random.Generator] = None) -> np.ndarray:
@@ -57,19 +74,11 @@ def carve_occupancy(origins: np.ndarray, points: np.ndarray, bounds: Sequence[fl
     keep = length - margin > 0
     o, u, reach = o[keep], seg[keep] / np.maximum(length[keep], 1e-12)[:, None], length[keep] - margin
     if len(o):
-        lo = np.asarray(bounds[:3], np.float32)
-        inv_size = (np.asarray(shape, np.float32) / (np.asarray(bounds[3:], np.float32) - lo))
-        n = np.asarray(shape, np.int64)
         flat_labels = labels.reshape(-1)
         s = np.arange(0.0, float(reach.max()) + step, step, dtype=np.float32)
-        for c in range(0, len(o), 4096):  # bounded memory: 4096 beams x len(s) samples at a time
-            # sample positions in voxel units, (beams, samples, 3), then the voxels of in-reach, in-grid samples
-            g = ((o[c:c + 4096, None, :] - lo) * inv_size).astype(np.float32) \
-                + s[None, :, None] * (u[c:c + 4096, None, :] * inv_size).astype(np.float32)
-            idx = np.floor(g).astype(np.int64)
-            ok = (s[None, :] <= reach[c:c + 4096, None]) & ((idx >= 0) & (idx < n)).all(axis=-1)
-            i = idx[ok]
-            flat_labels[(i[:, 0] * n[1] + i[:, 1]) * n[2] + i[:, 2]] = FREE
+        for c, f, inside in _march(o, u, s, bounds, shape):
+            ok = inside & (s[None, :] <= reach[c:c + _CHUNK, None])
+            flat_labels[f[ok]] = FREE
     idx, inside = voxel_index(points, bounds, shape)
     idx = idx[inside]
     labels[idx[:, 0], idx[:, 1], idx[:, 2]] = OCCUPIED
@@ -92,17 +101,9 @@ def carve_free_until_occupied(labels: np.ndarray, origins: np.ndarray, direction
     u = np.asarray(directions, np.float64).reshape(-1, 3)
     if len(o) == 0:
         return labels
-    n = np.asarray(labels.shape, np.int64)
-    lo = np.asarray(bounds[:3], np.float32)
-    inv_size = n.astype(np.float32) / (np.asarray(bounds[3:], np.float32) - lo)
     flat = labels.reshape(-1)
     s = np.arange(0.0, max_range + 0.5 * step, step, dtype=np.float32)
-    for c in range(0, len(o), 4096):
-        g = ((o[c:c + 4096, None, :] - lo) * inv_size).astype(np.float32) \
-            + s[None, :, None] * (u[c:c + 4096, None, :] * inv_size).astype(np.float32)
-        idx = np.floor(g).astype(np.int64)
-        inside = ((idx >= 0) & (idx < n)).all(axis=-1)
-        f = np.where(inside, (idx[..., 0] * n[1] + idx[..., 1]) * n[2] + idx[..., 2], 0)
+    for _, f, inside in _march(o, u, s, bounds, labels.shape):
         hit = inside & (flat[f] == OCCUPIED)
         first = np.where(hit.any(axis=1), hit.argmax(axis=1), len(s))  # samples before the first occupied one
         before = inside & (np.arange(len(s))[None, :] < first[:, None])
