@@ -17,11 +17,12 @@ Two ray sources (``DataConfig.ray_source``):
   only the optional LiDAR losses of an initialisation run (``loss.depth_weight``, ``loss.lidar_occupancy_weight``,
   off by default) read it.
 
+* ``grid`` -- pixel centres drawn uniformly over (frame, camera, pixel) of the camera images, targets bilinearly
+  sampled from the stored feature map (``features_at``); no LiDAR needed, ``ray_distance`` is NaN.
+
 With ``carving`` (``loss.lidar_carving_weight`` > 0) a sample also holds ``occupancy_target``: the model grid
 labelled free / occupied / unknown by carving along the beams of every LiDAR-projected pixel of the window
 (:func:`lidar_carving_target`); no labels, only where the LiDAR returns lie.
-* ``grid`` -- pixel centres drawn uniformly over (frame, camera, pixel) of the camera images, targets bilinearly
-  sampled from the stored feature map (``features_at``); no LiDAR needed, ``ray_distance`` is NaN.
 """
 from __future__ import annotations
 
@@ -243,10 +244,10 @@ def draw_rays(
     }
 
 
-def lidar_carving_target(frames: Sequence, center, bounds: Sequence[float], shape: Sequence[int], *,
-                         step: float, margin: float, carve_rays: int, rng: np.random.Generator,
+def lidar_carving_target(frames: Sequence, center, grid, *, step: float, margin: float, carve_rays: int,
+                         rng: np.random.Generator,
                          pixel_stride: int = 0, max_range: float = 40.0) -> np.ndarray:
-    """Carving labels (X, Y, Z) int8 of the model grid in ego(``center``) from the LiDAR-projected pixels of every
+    """Carving labels (X, Y, Z) int8 of the model grid ``grid`` (a GridConfig) in ego(``center``) from the LiDAR-projected pixels of every
     camera of ``frames``: each pixel's LiDAR point ``T_ref_cam K^-1 [u, v, 1] z`` seen from that camera's centre,
     through :func:`langocc.lidar_carving.carve_occupancy` (every return marks its voxel occupied; ``carve_rays`` of
     them, drawn with ``rng``, carve free space every ``step`` metres up to ``margin`` in front of the return).
@@ -268,8 +269,8 @@ def lidar_carving_target(frames: Sequence, center, bounds: Sequence[float], shap
     if not points:
         raise DataError(f"sample {center.sample_token}: no LiDAR-projected pixels in frames of its window "
                         f"(loss.lidar_carving_weight needs LiDAR; set it to 0)")
-    labels = carve_occupancy(np.concatenate(origins), np.concatenate(points), bounds, shape, step=step,
-                             margin=margin, carve_rays=carve_rays, rng=rng)
+    labels = carve_occupancy(np.concatenate(origins), np.concatenate(points), grid, step=step, margin=margin,
+                             carve_rays=carve_rays, rng=rng)
     if pixel_stride > 0:
         for cam in center.cameras:
             h, w = np.asarray(cam.image).shape[:2]
@@ -277,7 +278,7 @@ def lidar_carving_target(frames: Sequence, center, bounds: Sequence[float], shap
             uv = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
             T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
             o, d, _ = rays_from_pixels(uv, cam.K, T_ref_cam)
-            carve_free_until_occupied(labels, o, d, bounds, step=step, max_range=max_range)
+            carve_free_until_occupied(labels, o, d, grid, step=step, max_range=max_range)
     return labels
 
 

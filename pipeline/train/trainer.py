@@ -333,7 +333,7 @@ class Trainer:
         carving = None
         if self.cfg.loss.lidar_carving_weight > 0:
             g = self.cfg.grid
-            carving = {"bounds": tuple(g.bounds), "shape": tuple(g.shape), "step": min(g.voxel_size),
+            carving = {"grid": g, "step": min(g.voxel_size),
                        "margin": min(g.voxel_size), "carve_rays": self.cfg.loss.carving_rays,
                        "pixel_stride": self.cfg.loss.carving_pixel_stride,
                        # from a camera near the centre, the farthest grid corner

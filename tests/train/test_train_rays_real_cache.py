@@ -42,8 +42,10 @@ def test_lidar_carving_labels_agree_with_the_occ3d_gt(tiny_cache_dir, tiny_mcap_
     frames = dict(temporal_windows(cache.load_scene(entry).keyframes, 1))[0]
     kf = frames[1]
     occupied, mask = _gt_by_token(tiny_mcap_dir, [entry.scene_name])[kf.sample_token]
-    bounds, shape = [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], (100, 100, 16)  # 0.8 m cells: 2x2x1 Occ3D voxels
-    lab = lidar_carving_target(frames, kf, bounds, shape, step=0.4, margin=0.4, carve_rays=4096,
+    from langocc.config import GridConfig
+
+    grid = GridConfig((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (100, 100, 16))  # 0.8 m cells: 2x2x1 Occ3D voxels
+    lab = lidar_carving_target(frames, kf, grid, step=0.4, margin=0.4, carve_rays=4096,
                                rng=np.random.default_rng(0))
     gt = occupied.reshape(100, 2, 100, 2, 16).any(axis=(1, 3))
     seen = mask.reshape(100, 2, 100, 2, 16).any(axis=(1, 3))
