@@ -245,10 +245,9 @@ def draw_rays(
 
 
 def lidar_carving_target(frames: Sequence, center, grid, *, step: float, margin: float, carve_rays: int,
-                         rng: np.random.Generator,
-                         pixel_stride: int = 0, max_range: float = 40.0) -> np.ndarray:
-    """Carving labels (X, Y, Z) int8 of the model grid ``grid`` (a GridConfig) in ego(``center``) from the LiDAR-projected pixels of every
-    camera of ``frames``: each pixel's LiDAR point ``T_ref_cam K^-1 [u, v, 1] z`` seen from that camera's centre,
+                         rng: np.random.Generator, pixel_stride: int = 0, max_range: float = 40.0) -> np.ndarray:
+    """Carving labels (X, Y, Z) int8 of the model grid ``grid`` (a GridConfig) in ego(``center``) from the
+    LiDAR-projected pixels of every camera of ``frames``: each pixel's LiDAR point ``T_ref_cam K^-1 [u, v, 1] z`` seen from that camera's centre,
     through :func:`langocc.lidar_carving.carve_occupancy` (every return marks its voxel occupied; ``carve_rays`` of
     them, drawn with ``rng``, carve free space every ``step`` metres up to ``margin`` in front of the return).
 

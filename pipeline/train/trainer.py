@@ -36,7 +36,8 @@ import torch.distributed as dist
 
 from langocc.config import ExperimentConfig, config_to_dict
 from langocc.errors import ConfigError, DataError, LangOccError
-from langocc.losses import carving_bce, get_loss, lidar_depth_l1, lidar_occupancy_points, occupancy_bce, ray_weights_from_opacity
+from langocc.losses import (carving_bce, get_loss, lidar_depth_l1, lidar_occupancy_points, occupancy_bce,
+                            ray_weights_from_opacity)
 from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_sample, collate, ray_limits
