@@ -40,15 +40,17 @@ from langocc.reducer import Reducer
 
 
 def gt_density_volume(occupied: np.ndarray, grid: GridConfig, sub: int = 5,
-                      occ_bounds=OCC3D_BOUNDS, occ_shape=OCC3D_SHAPE) -> np.ndarray:
+                      occ_bounds=OCC3D_BOUNDS, occ_shape=OCC3D_SHAPE, solid_below: bool = True) -> np.ndarray:
     """GT occupancy on the model grid: ``V[v] = mean_{p in S(v)} occ(p)`` over ``sub^3`` regularly spaced points
-    ``S(v)`` inside model voxel ``v``, where ``occ`` is the Occ3D occupancy ``occupied`` (bool, Occ3D shape) made
-    solid below the lowest occupied voxel of each column. Points outside the Occ3D grid count as free. With ``sub = 5`` this is the
-    exact volume share on the cpu preset's grid (1 m cells over 0.4 m Occ3D voxels). Returns [X, Y, Z] float32."""
+    ``S(v)`` inside model voxel ``v``, where ``occ`` is the Occ3D occupancy ``occupied`` (bool, Occ3D shape), made
+    solid below the lowest occupied voxel of each column when ``solid_below`` (False: any Occ3D-shaped bool volume,
+    e.g. ``mask_camera``, resampled as it is). Points outside the Occ3D grid count as free. With ``sub = 5`` this is
+    the exact volume share on the cpu preset's grid (1 m cells over 0.4 m Occ3D voxels). Returns [X, Y, Z] float32."""
     occ = occupied
-    has = occ.any(-1)
-    lowest = np.where(has, occ.argmax(-1), 0)
-    occ = occ | (np.arange(occ.shape[-1])[None, None, :] < lowest[..., None])
+    if solid_below:
+        has = occ.any(-1)
+        lowest = np.where(has, occ.argmax(-1), 0)
+        occ = occ | (np.arange(occ.shape[-1])[None, None, :] < lowest[..., None])
     lo, hi = np.asarray(grid.bounds[:3], float), np.asarray(grid.bounds[3:], float)
     o_lo, o_hi = np.asarray(occ_bounds[:3], float), np.asarray(occ_bounds[3:], float)
     index, inside = [], []
