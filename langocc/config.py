@@ -80,6 +80,10 @@ class ModelConfig:
     decoder (CoordConv-style positional input, as voxel/BEV query embeddings give other occupancy networks), so
     the decoder can carry what rays taught it about the layout (e.g. the ground height) to voxels few rays reach.
     Not in the paper."""
+    image_head: bool = False
+    """Add a 2D head (1x1 conv) that predicts the teacher's feature map from every camera's lifted context map
+    (``VoxelOutputs.image_features``), trained by ``loss.image_distill_weight``; it is not used at inference. Not in
+    the paper."""
 
 
 @dataclass
@@ -133,6 +137,11 @@ class LossConfig:
     """> 0: the centre keyframe's camera rays through every N-th pixel (cache image) also carve free space up to
     the first occupied voxel (:func:`langocc.lidar_carving.carve_free_until_occupied`: the air seen against the
     sky, which no LiDAR beam crosses); 0 = LiDAR beams only."""
+    image_distill_weight: float = 0.0
+    """Weight of a 2D distillation loss (:func:`langocc.losses.image_distill_cosine`) between ``model.image_head``'s
+    per-camera prediction and the teacher's feature map of the centre keyframe's cameras; 0 = off. Not in the paper,
+    whose image encoder starts pretrained: with randomly initialised weights (no ImageNet or BEVStereo weights can be
+    had here) it teaches the 2D encoder what the teacher sees before rendering has to. Uses only the 2D teacher."""
 
 
 @dataclass

@@ -141,6 +141,23 @@ def carving_bce(density: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.binary_cross_entropy(p, labels[known].to(p.dtype))
 
 
+def image_distill_cosine(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``mean_{m, c} (1 - cos(up(pred)_{m, c}, t_{m, c}))``: cosine distance between a 2D head's feature maps ``pred``
+    [M, L, h', w'] and teacher maps ``t`` [M, L, h, w] over the teacher's cells c, after bilinear resampling of the
+    prediction to the teacher's grid (``up``; both maps cover the whole image, align_corners=False). Cells whose
+    teacher feature is zero are left out; 0 when none is left."""
+    if pred.ndim != 4 or target.ndim != 4 or pred.shape[:2] != target.shape[:2]:
+        raise ValueError(f"pred [M, L, h, w] and target [M, L, h, w] must agree in M and L, got {tuple(pred.shape)} "
+                         f"and {tuple(target.shape)}")
+    if pred.shape[-2:] != target.shape[-2:]:
+        pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
+    cos = F.cosine_similarity(pred, target.to(pred.dtype), dim=1, eps=1e-8)  # (M, h, w)
+    valid = target.abs().sum(dim=1) > 0
+    if not bool(valid.any()):
+        return pred.sum() * 0.0
+    return (1.0 - cos[valid]).mean()
+
+
 def get_loss(name: str) -> Callable[..., torch.Tensor]:
     """The loss function registered under ``name`` (ValueError listing the known names otherwise)."""
     try:

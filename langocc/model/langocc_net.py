@@ -5,6 +5,10 @@
     H   = Decoder3D(V_f)                     (3D CNN)
     V_sigma = sigmoid(Phi_sigma(H)),  V_psi = Phi_psi(H)     (per-voxel MLP heads)
 
+With ``model.image_head`` a 1x1 conv also maps every camera's lifted context map to the teacher's feature space
+(``VoxelOutputs.image_features`` [B, N, L, h, w]), a 2D training aid (``loss.image_distill_weight``); inference
+never reads it.
+
 V_psi is returned factored (:class:`VoxelOutputs`): the head's last hidden activations plus a constant channel and
 its affine output layer; ``outputs.features`` forms the dense volume on demand, the training renderer never does.
 
@@ -50,6 +54,7 @@ class VoxelOutputs:
         if features is None and (basis is None or projection is None):
             raise ValueError("VoxelOutputs needs features, or basis and projection")
         self.density = density
+        self.image_features: Optional[torch.Tensor] = None  # [B, N, L, h, w] of ``model.image_head`` (training aid)
         self._features = features
         self.basis = None if features is not None else basis
         self.projection = None if features is not None else projection
@@ -165,6 +170,14 @@ class LangOccNet(nn.Module):
             self.feature_head = LanguageHead(c, model_cfg.head_hidden, model_cfg.head_layers, model_cfg.feature_dim,
                                              bounded=model_cfg.unit_features)
             self.feature_dim = model_cfg.feature_dim
+        self.image_head: Optional[nn.Conv2d] = None
+        if model_cfg.image_head:
+            if model_cfg.rgb_head:
+                raise ValueError("model.image_head predicts teacher features: it cannot be combined with rgb_head")
+            if not hasattr(self.encoder, "encode"):
+                raise ValueError(f"model.image_head needs an encoder with encode() -> (volume, context maps); "
+                                 f"{model_cfg.encoder!r} has none")
+            self.image_head = nn.Conv2d(model_cfg.lift_channels, self.feature_dim, 1)
         self._last: Optional[VoxelOutputs] = None
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> VoxelOutputs:
@@ -177,7 +190,11 @@ class LangOccNet(nn.Module):
             raise ValueError(f"K must be [{B},{N},3,3] and T_ego_cam [{B},{N},4,4], got {tuple(K.shape)}, "
                              f"{tuple(T_ego_cam.shape)}")
         images, K = resize_inputs(images.float(), K.float(), tuple(self.cfg.image_size))
-        vox = self.encoder(images, K, T_ego_cam.float())  # (B, C, X, Y, Z)
+        context = None
+        if self.image_head is not None:
+            vox, context = self.encoder.encode(images, K, T_ego_cam.float())  # context: (B, N, C, h, w)
+        else:
+            vox = self.encoder(images, K, T_ego_cam.float())  # (B, C, X, Y, Z)
         if self.positions is not None:
             vox = torch.cat([vox, self.positions.to(vox.dtype).expand(vox.shape[0], -1, -1, -1, -1)], dim=1)
         hidden = self.decoder(vox).permute(0, 2, 3, 4, 1)  # (B, X, Y, Z, C) channels-last
@@ -185,6 +202,9 @@ class LangOccNet(nn.Module):
         z = self.feature_head.hidden(hidden)  # (B, X, Y, Z, K): the feature head up to its output layer
         basis = torch.cat([z, z.new_ones(z.shape[:-1] + (1,))], dim=-1).permute(0, 4, 1, 2, 3)  # (B, K+1, X, Y, Z)
         out = VoxelOutputs(density, basis=basis, projection=self.feature_head.projection)  # features: lazy, dense
+        if context is not None:
+            f = self.image_head(context.flatten(0, 1))
+            out.image_features = f.view(B, N, *f.shape[1:])
         # kept for query() only at inference: in training it would hold the volumes (and their graph) of the
         # previous step alive during the next forward
         self._last = None if torch.is_grad_enabled() else out

@@ -140,14 +140,19 @@ class LSSEncoder(CameraEncoderBase):
         self.out_channels = model.lift_channels
         self.depth_net = self.make_head(model, self.n_depth + model.lift_channels)
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:
+    def encode(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(volume [B, C, X, Y, Z], per-camera context maps [B, N, C, h, w] that were lifted)."""
         B, N, _, H, W = images.shape
         out = self.depth_net(self.neck_features(images))  # (B N, D + C, h, w)
         h, w = out.shape[-2:]
         depth_prob = out[:, : self.n_depth].softmax(dim=1).view(B, N, self.n_depth, h, w)
         context = out[:, self.n_depth:].reshape(B, N, self.out_channels, h, w)
         points = frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
-        return pool_frustum_to_voxels(depth_prob, context, points, self.grid)
+        return pool_frustum_to_voxels(depth_prob, context, points, self.grid), context
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:
+        return self.encode(images, K, T_ego_cam)[0]
 
 
 ENCODERS: dict[str, Callable[[ModelConfig, GridConfig], nn.Module]] = {"lss": LSSEncoder}

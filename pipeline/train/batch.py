@@ -22,7 +22,8 @@ Two ray sources (``DataConfig.ray_source``):
 
 With ``carving`` (``loss.lidar_carving_weight`` > 0) a sample also holds ``occupancy_target``: the model grid
 labelled free / occupied / unknown by carving along the beams of every LiDAR-projected pixel of the window
-(:func:`lidar_carving_target`); no labels, only where the LiDAR returns lie.
+(:func:`lidar_carving_target`); no labels, only where the LiDAR returns lie. With ``loss.image_distill_weight`` > 0
+it holds the teacher maps of the input cameras (:func:`teacher_maps`).
 """
 from __future__ import annotations
 
@@ -61,6 +62,7 @@ class TrainSample:
     ray_offset: np.ndarray  # (R,) int16 frame offset in -H..H each ray was drawn from (before clamping)
     ray_distance: np.ndarray  # (R,) float32 LiDAR distance along the ray (NaN for grid rays)
     occupancy_target: Optional[np.ndarray] = None  # (X, Y, Z) int8 -1 unknown / 0 free / 1 occupied (carving)
+    teacher_maps: Optional[np.ndarray] = None  # (N, h, w, L) float16 teacher maps of the centre keyframe's cameras
 
     @property
     def n_rays(self) -> int:
@@ -81,12 +83,13 @@ class Batch:
     keys: list[SampleKey]
     ray_distance: Optional[torch.Tensor] = None  # (B, R) LiDAR distance along each ray (NaN for grid rays)
     occupancy_target: Optional[torch.Tensor] = None  # (B, X, Y, Z) int8 carving labels (-1 unknown)
+    teacher_maps: Optional[torch.Tensor] = None  # (B, N, L, h, w) float32 teacher maps of the input cameras
 
     def to(self, device: torch.device) -> "Batch":
         move = lambda t: None if t is None else t.to(device, non_blocking=True)  # noqa: E731
         return Batch(move(self.images), move(self.K), move(self.T_ego_cam), move(self.origins),
                      move(self.directions), move(self.targets), self.sample_tokens, self.keys,
-                     move(self.ray_distance), move(self.occupancy_target))
+                     move(self.ray_distance), move(self.occupancy_target), move(self.teacher_maps))
 
     @property
     def n_rays(self) -> int:
@@ -281,6 +284,20 @@ def lidar_carving_target(frames: Sequence, center, grid, *, step: float, margin:
     return labels
 
 
+def teacher_maps(keyframe, reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> np.ndarray:
+    """(N, h, w, L) float16: the stored teacher map of every camera of ``keyframe`` (cells as stored), through
+    ``reduce`` when given (the reducer the rays' targets go through)."""
+    maps = [np.asarray(cam.feature_map(), dtype=np.float32) for cam in keyframe.cameras]
+    if len({m.shape for m in maps}) != 1:
+        raise DataError(f"keyframe {keyframe.sample_token}: teacher maps of different sizes "
+                        f"{sorted({m.shape for m in maps})}")
+    out = np.stack(maps)
+    if reduce is not None:
+        n, h, w, L = out.shape
+        out = np.asarray(reduce(out.reshape(-1, L)), dtype=np.float32).reshape(n, h, w, -1)
+    return out.astype(np.float16)
+
+
 def build_sample(
     key: SampleKey,
     frames: Sequence,
@@ -295,12 +312,14 @@ def build_sample(
     keep_inside: Optional[Sequence[float]] = None,
     max_distance: Optional[float] = None,
     carving: Optional[dict] = None,
+    with_teacher_maps: bool = False,
 ) -> TrainSample:
     """A :class:`TrainSample` for the centre keyframe of ``frames`` (a temporal window of length 2H+1).
 
     ``reduce`` maps (R, L) teacher features to (R, L') (the reducer, applied on the fly when the cache is full-L);
     ``target="rgb"`` supervises pixel colours instead (RGB-rendering baseline); ``carving`` = the keyword arguments
-    of :func:`lidar_carving_target` but ``rng`` adds the sample's ``occupancy_target``.
+    of :func:`lidar_carving_target` but ``rng`` adds the sample's ``occupancy_target``; ``with_teacher_maps`` adds
+    the centre keyframe's teacher maps (:func:`teacher_maps`, for ``loss.image_distill_weight``).
     """
     center = frames[horizon]
     images, K, T = model_inputs(center, image_size)
@@ -312,9 +331,11 @@ def build_sample(
     if not np.isfinite(targets.astype(np.float32)).all():
         raise DataError(f"sample {center.sample_token}: non-finite teacher features in the cache")
     occupancy = None if carving is None else lidar_carving_target(frames, center, rng=rng, **carving)
+    maps = teacher_maps(center, reduce) if with_teacher_maps else None
     return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
                        origins=rays["origins"], directions=rays["directions"], targets=targets,
-                       ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy)
+                       ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy,
+                       teacher_maps=maps)
 
 
 def ray_limits(cfg) -> dict:
@@ -336,4 +357,6 @@ def collate(samples: Sequence[TrainSample]) -> Batch:
                  directions=stack("directions"), targets=stack("targets"),
                  sample_tokens=[s.sample_token for s in samples], keys=[s.key for s in samples],
                  ray_distance=stack("ray_distance"),
-                 occupancy_target=None if samples[0].occupancy_target is None else stack("occupancy_target", torch.int8))
+                 occupancy_target=None if samples[0].occupancy_target is None else stack("occupancy_target", torch.int8),
+                 teacher_maps=None if samples[0].teacher_maps is None else
+                 stack("teacher_maps").permute(0, 1, 4, 2, 3).contiguous())

@@ -36,8 +36,8 @@ import torch.distributed as dist
 
 from langocc.config import ExperimentConfig, config_to_dict
 from langocc.errors import ConfigError, DataError, LangOccError
-from langocc.losses import (carving_bce, get_loss, lidar_depth_l1, lidar_occupancy_points, occupancy_bce,
-                            ray_weights_from_opacity)
+from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_depth_l1, lidar_occupancy_points,
+                            occupancy_bce, ray_weights_from_opacity)
 from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_sample, collate, ray_limits
@@ -141,8 +141,11 @@ def load_init_weights(model: torch.nn.Module, path: Path, feature_space: Optiona
     if feature_space is not None and theirs is not None and theirs != feature_space:
         raise ConfigError(f"train.init_from: {path} predicts features in {theirs}, this run in {feature_space} "
                           f"(another teacher, dimension or reducer)")
-    weights = state["model"]
+    # model.image_head is a training aid: its weights may be absent on either side (a fresh head, or one dropped)
+    aid = lambda k: k.startswith("image_head.")  # noqa: E731
     own = model.state_dict()
+    weights = {k: v for k, v in state["model"].items() if not aid(k) or k in own}
+    weights.update({k: v for k, v in own.items() if aid(k) and k not in weights})
     missing = sorted(set(own) - set(weights))
     extra = sorted(set(weights) - set(own))
     shape = sorted(k for k in set(own) & set(weights) if tuple(own[k].shape) != tuple(weights[k].shape))
@@ -275,6 +278,9 @@ class Trainer:
         if cfg.loss.lidar_carving_weight < 0 or cfg.loss.carving_rays < 1:
             raise ConfigError(f"loss.lidar_carving_weight={cfg.loss.lidar_carving_weight} must be >= 0 and "
                               f"loss.carving_rays={cfg.loss.carving_rays} >= 1")
+        if cfg.loss.image_distill_weight < 0 or (cfg.loss.image_distill_weight > 0) != cfg.model.image_head:
+            raise ConfigError(f"loss.image_distill_weight={cfg.loss.image_distill_weight} must be >= 0, and > 0 exactly "
+                              f"when model.image_head=true (the head is trained by that loss alone)")
         self.scenes = source.lengths()
         if not self.scenes:
             raise ConfigError(f"no scenes of split {cfg.data.split!r} to train on")
@@ -344,7 +350,8 @@ class Trainer:
             rng = np.random.default_rng(derive_seed(tc.seed, epoch, key.scene_name, key.index, "rays"))
             return build_sample(key, frames, horizon=dc.horizon, n_rays=dc.rays_per_sample, source=dc.ray_source,
                                 image_size=tuple(self.cfg.model.image_size), rng=rng, reduce=self.reduce,
-                                target=self.target, carving=carving, **ray_limits(self.cfg))
+                                target=self.target, carving=carving, **ray_limits(self.cfg),
+                                with_teacher_maps=self.cfg.loss.image_distill_weight > 0)
 
         return build
 
@@ -431,6 +438,11 @@ class Trainer:
         if self.cfg.loss.lidar_carving_weight > 0 and batch.occupancy_target is not None:
             carve_loss = carving_bce(density, batch.occupancy_target)
             loss = loss + self.cfg.loss.lidar_carving_weight * carve_loss
+        distill_loss = None
+        if self.cfg.loss.image_distill_weight > 0 and batch.teacher_maps is not None:
+            distill_loss = image_distill_cosine(out.image_features.float().flatten(0, 1),
+                                                batch.teacher_maps.flatten(0, 1))
+            loss = loss + self.cfg.loss.image_distill_weight * distill_loss
         # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
         # check the network outputs too
         finite = bool(torch.isfinite(loss.detach())) and out.is_finite()
@@ -442,6 +454,8 @@ class Trainer:
             stats["occupancy_loss"] = float(occ_loss.detach())
         if carve_loss is not None:
             stats["carving_loss"] = float(carve_loss.detach())
+        if distill_loss is not None:
+            stats["image_distill_loss"] = float(distill_loss.detach())
         return loss, stats
 
     def _lidar_occupancy_loss(self, density: torch.Tensor, batch: Batch, b: int) -> torch.Tensor:

@@ -195,3 +195,26 @@ def test_position_channels_reach_the_decoder_and_let_the_output_depend_on_positi
             d = net(torch.zeros(1, 1, 3, 64, 176), K, T).density[0, 18:30, 18:30, 4]
         spread[on] = float(d.max() - d.min())
     assert spread[False] < 1e-6 and spread[True] > 1e-5
+
+
+@pytest.mark.parametrize("encoder", ["lss", "voxel_sampling"])
+def test_image_head_predicts_a_teacher_space_map_per_camera_from_the_lifted_context(encoder):
+    grid = GridConfig(shape=(40, 40, 8))
+    net = LangOccNet(_cpu_like(encoder=encoder, image_head=True), grid)
+    plain = LangOccNet(_cpu_like(encoder=encoder), grid)
+    B, N = 2, 3
+    K, T = _cams(B, N, 64, 176)
+    images = torch.rand(B, N, 3, 64, 176)
+    out = net(images, K, T)
+    assert out.image_features.shape == (B, N, 24, 4, 11)  # the default feature stride 16 of the 64 x 176 input
+    assert plain(images, K, T).image_features is None and "image_head.weight" not in plain.state_dict()
+    out.image_features.pow(2).mean().backward()
+    for name in ("image_head.weight", "encoder.backbone.stem.0.weight"):  # the gradient reaches the image encoder
+        assert dict(net.named_parameters())[name].grad.abs().sum() > 0, name
+    # the head reads the very context maps that the encoder lifts
+    vol, ctx = net.encoder.encode(images, K, T)
+    assert torch.allclose(vol, net.encoder(images, K, T))
+    ref = torch.einsum("lc,bnchw->bnlhw", net.image_head.weight[:, :, 0, 0], ctx) + net.image_head.bias[:, None, None]
+    assert torch.allclose(ref, net(images, K, T).image_features, atol=1e-5)
+    with pytest.raises(ValueError, match="rgb_head"):
+        LangOccNet(_cpu_like(encoder=encoder, image_head=True, rgb_head=True), grid)

@@ -119,3 +119,25 @@ def test_occupancy_bce_hand_values():
     expected = 0.5 * float(torch.log(torch.tensor(2.0))) + 0.5 * float(torch.log(torch.tensor(4.0)))
     assert occupancy_bce(p_occ, p_free).item() == pytest.approx(expected, rel=1e-4)
     assert occupancy_bce(torch.empty(0), torch.empty(0)).item() == 0.0
+
+
+def test_image_distill_cosine_hand_values_resampling_and_empty_cells():
+    from langocc.losses import image_distill_cosine
+
+    t = F.normalize(torch.randn(2, 5, 3, 4), dim=1)
+    assert float(image_distill_cosine(3.0 * t, t)) == pytest.approx(0.0, abs=1e-6)  # scale-free
+    assert float(image_distill_cosine(-t, t)) == pytest.approx(2.0, abs=1e-6)
+    # a constant prediction on a coarser grid is resampled to the teacher's cells: still the same constant
+    c = torch.zeros(2, 5, 1, 2)
+    c[:, 0] = 1.0
+    t2 = torch.zeros(2, 5, 3, 4)
+    t2[:, 0] = 1.0
+    t2[:, 1, 0, 0] = 1.0  # one cell at 45 degrees
+    expect = (1.0 - 2 ** -0.5) / 12
+    assert float(image_distill_cosine(c, t2)) == pytest.approx(expect, rel=1e-5)
+    # cells with a zero teacher feature are left out of the mean
+    t2[:, :, 2] = 0.0
+    assert float(image_distill_cosine(c, t2)) == pytest.approx((1.0 - 2 ** -0.5) / 8, rel=1e-5)
+    assert float(image_distill_cosine(c, torch.zeros(2, 5, 3, 4))) == 0.0
+    with pytest.raises(ValueError, match="agree in M and L"):
+        image_distill_cosine(torch.zeros(2, 4, 3, 4), t)

@@ -116,18 +116,36 @@ def test_init_from_refuses_a_checkpoint_of_another_feature_space(tmp_path):
                 extra_state={"model_feature_space": {"dim": 8, "reducer_id": "b"}})
 
 
+def _with_head(cfg):
+    """The plain loss on a model with the image head (same initial weights as the distilling run's model)."""
+    cfg.model.image_head = True
+    return LangOccNet(cfg)
+
+
 @pytest.mark.parametrize("key,stat,weight", [("depth_weight", "depth_loss", 1.0),
                                              ("lidar_occupancy_weight", "occupancy_loss", 0.5),
-                                             ("lidar_carving_weight", "carving_loss", 2.0)])
+                                             ("lidar_carving_weight", "carving_loss", 2.0),
+                                             ("image_distill_weight", "image_distill_loss", 0.5)])
 def test_lidar_losses_add_their_term_and_need_lidar_rays(tmp_path, key, stat, weight):
     plain = Trainer(_cfg(), _source(), tmp_path / "plain").fit()
     cfg = _cfg()
     setattr(cfg.loss, key, weight)
+    if key == "image_distill_weight":
+        with pytest.raises(ConfigError, match=r"image_distill_weight=0.5 .*exactly when model.image_head=true"):
+            Trainer(cfg, _source(), tmp_path / "nohead")
+        cfg.model.image_head = True
+        plain = Trainer(_cfg(), _source(), tmp_path / "plain_head", model_factory=_with_head).fit()
     aux = Trainer(cfg, _source(), tmp_path / "aux").fit()
     first = aux.history[0]
     assert first[stat] > 0 and stat not in plain.history[0]
     # same weights and rays at step 1: the total differs from the plain loss by exactly the weighted term
     assert first["loss"] == pytest.approx(plain.history[0]["loss"] + weight * first[stat], rel=1e-4)
+    if key == "image_distill_weight":  # the head is a training aid: a model without it starts from these weights
+        ft = Trainer(_cfg(init_from=str(tmp_path / "aux" / "checkpoint.pt")), _source(), tmp_path / "ft")
+        assert "image_head.weight" not in ft.model.state_dict()
+        assert torch.equal(ft.model.state_dict()["density_head.net.0.weight"],
+                           load_checkpoint(tmp_path / "aux" / "checkpoint.pt")["model"]["density_head.net.0.weight"])
+        return
     if key == "lidar_carving_weight":  # carves with the cache's LiDAR pixels whatever rays the loss draws
         setattr(cfg.loss, key, -1.0)
         with pytest.raises(ConfigError, match=f"{key}=-1.0 must be >= 0"):

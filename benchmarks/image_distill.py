@@ -1,0 +1,112 @@
+"""How far the image encoder gets from RGB alone: train only the 2D path (backbone, neck, context head and
+``model.image_head``) to predict the teacher's feature maps of the cache's train cameras, by the loss of
+``loss.image_distill_weight`` (:func:`langocc.losses.image_distill_cosine`), no rendering and no 3D.
+
+Prints the held-out (val split, every 4th keyframe) distillation loss ``mean (1 - cos)`` at five points of the
+schedule, and writes a LangOcc checkpoint (``--out``) whose 3D part keeps its initial weights: it can start a run
+(``langocc train --set train.init_from=OUT --set model.image_head=true --set loss.image_distill_weight=1 ...``
+with the same ``--set model.*``) and be scored by ``benchmarks/retrieval_ceiling.py --checkpoint OUT`` (its 2D head
+projected onto LiDAR = the retrieval of what the encoder has learnt)::
+
+    python benchmarks/image_distill.py --cache QS/cache --reducer QS/reducer.pt --config cpu \
+        --set model.encoder=voxel_sampling --steps 1500 --out /tmp/pre2d.pt
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from langocc.cli.train import parse_overrides
+from langocc.config import config_to_dict, load_config
+from langocc.losses import image_distill_cosine
+from langocc.model import LangOccNet
+from langocc.pipeline.feature_cache import FeatureCache
+from langocc.pipeline.train.batch import model_inputs, teacher_maps
+from langocc.pipeline.train.checkpoint import CHECKPOINT_FORMAT
+from langocc.pipeline.train.run import fit_config_to_cache
+
+
+def context_maps(net: LangOccNet, images: torch.Tensor) -> torch.Tensor:
+    """The encoder's lifted context maps [N, C, h, w] of one keyframe's images [N, 3, H, W] (no lifting)."""
+    enc = net.encoder
+    feats = enc.neck_features(images[None])
+    if hasattr(enc, "context"):  # voxel_sampling
+        return enc.context(feats)
+    return enc.depth_net(feats)[:, enc.n_depth:]  # lss: the context part of the depth / context head
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cache", type=Path, required=True)
+    ap.add_argument("--reducer", type=Path, default=None)
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    over = parse_overrides(tuple(args.sets) + ("model.image_head=true", "loss.image_distill_weight=1.0"))
+    cfg = load_config(args.config, over)
+    cache = FeatureCache(args.cache)
+    reducer = None
+    if args.reducer is not None:
+        from langocc.reducer import Reducer
+
+        reducer = Reducer.load(args.reducer)
+    cfg, extra = fit_config_to_cache(cfg, cache, reducer)
+    reduce = reducer.reduce if extra["reducer"] is not None else None
+    if extra["reducer"] is not None:
+        extra["reducer"]["path"] = str(args.reducer.resolve())
+    torch.manual_seed(args.seed)
+    net = LangOccNet(cfg)
+    data: dict[str, list] = {"train": [], "val": []}
+    for entry in cache.scenes():
+        if entry.split not in data:
+            continue
+        for kf in cache.load_scene(entry).keyframes:
+            images, _, _ = model_inputs(kf, tuple(cfg.model.image_size))
+            data[entry.split].append((torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0),
+                                      torch.from_numpy(teacher_maps(kf, reduce).astype(np.float32)).permute(0, 3, 1, 2)))
+    print(f"{len(data['train'])} train / {len(data['val'])} val keyframes; {cfg.model.encoder} encoder, "
+          f"image {tuple(cfg.model.image_size)}, L = {cfg.model.feature_dim}")
+    params = list(net.encoder.parameters()) + list(net.image_head.parameters())
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-2)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.steps, pct_start=0.05)
+
+    def held_out() -> float:
+        net.eval()
+        with torch.no_grad():
+            out = [float(image_distill_cosine(net.image_head(context_maps(net, im)), t)) for im, t in data["val"][::4]]
+        net.train()
+        return float(np.mean(out))
+
+    rng = np.random.default_rng(args.seed)
+    t0 = time.time()
+    for step in range(1, args.steps + 1):
+        images, target = data["train"][rng.integers(len(data["train"]))]
+        loss = image_distill_cosine(net.image_head(context_maps(net, images)), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % max(1, args.steps // 5) == 0 or step == args.steps:
+            print(f"step {step:5d}  train {loss.item():.3f}  held-out {held_out():.3f}  {time.time() - t0:.0f} s",
+                  flush=True)
+    state = {"format": CHECKPOINT_FORMAT, "step": args.steps, "config": config_to_dict(cfg), "model": net.state_dict(),
+             "ema": None, **extra}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_name(args.out.name + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

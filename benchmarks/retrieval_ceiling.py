@@ -1,0 +1,151 @@
+"""Where retrieval is lost: the teacher's own features put into a voxel grid, and a checkpoint's 2D and 3D features.
+
+For every keyframe of the retrieval benchmark (its split), the teacher's 2D features are projected onto that
+keyframe's LiDAR points (the baseline of the paper's MaskCLIP row, ``project_teacher_onto_points``), averaged per
+voxel of a grid (``V[v] = normalize(mean_{p in v} f(p))``, empty voxels 0) and read back at the same points the way
+``langocc evaluate`` reads a model (trilinear, ``sample_volume``), or voxel-constant (nearest). The mAP (v) of these
+scores is what a model could reach at best on that grid if it placed the teacher's features exactly at the surfaces
+LiDAR sees (the points to score are the very points that built the grid, so it is an upper bound for the grid,
+not a method). Printed beside the teacher projection of the same run.
+
+``--checkpoint RUN/checkpoint.pt`` (a model with ``model.image_head``) adds two rows on the same points: the
+model's own 2D head projected onto the LiDAR points exactly as the teacher is (what the image encoder has learnt,
+before any lifting), and the model's voxel features sampled at the points (what ``langocc evaluate`` scores)::
+
+    python benchmarks/retrieval_ceiling.py --cache QS/cache --mcap QS/mcap --retrieval QS/dataroot/retrieval \
+        --split val --grid cpu --grid paper [--checkpoint RUN/checkpoint.pt]
+"""
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from langocc.config import load_config
+from langocc.geometry import transform_points
+from langocc.metrics.retrieval import points_in_grid, query_ap, retrieval_scores, similarity_to_score
+from langocc.pipeline.eval_scoring import project_teacher_onto_points, sample_volume
+from langocc.pipeline.evaluate import TextSpace, _mcap_index, load_for_inference
+from langocc.pipeline.feature_cache import FeatureCache
+from langocc.pipeline.mcap_reader import open_scene
+from langocc.pipeline.pop3d import read_benchmark
+from langocc.pipeline.train.batch import model_inputs
+
+
+def splat(points: np.ndarray, feats: np.ndarray, keep: np.ndarray, grid) -> torch.Tensor:
+    """[L, X, Y, Z] volume: normalised mean of ``feats`` of the kept points per voxel (0 where none)."""
+    shape = np.asarray(grid.shape)
+    lo, hi = np.asarray(grid.bounds[:3]), np.asarray(grid.bounds[3:])
+    ijk = np.floor((points - lo) / ((hi - lo) / shape)).astype(np.int64)
+    ok = keep & np.all((ijk >= 0) & (ijk < shape), axis=1)
+    flat = np.ravel_multi_index(ijk[ok].T, tuple(shape))
+    vol = np.zeros((int(np.prod(shape)), feats.shape[1]), dtype=np.float32)
+    np.add.at(vol, flat, feats[ok])
+    vol /= np.maximum(np.linalg.norm(vol, axis=1, keepdims=True), 1e-12)
+    return torch.from_numpy(vol.reshape(*shape, -1)).permute(3, 0, 1, 2).contiguous()
+
+
+def nearest(volume: torch.Tensor, points: np.ndarray, grid) -> torch.Tensor:
+    shape = np.asarray(grid.shape)
+    lo, hi = np.asarray(grid.bounds[:3]), np.asarray(grid.bounds[3:])
+    ijk = np.clip(np.floor((points - lo) / ((hi - lo) / shape)).astype(np.int64), 0, shape - 1)
+    return volume[:, ijk[:, 0], ijk[:, 1], ijk[:, 2]].T
+
+
+VOXEL_ROWS = ("checkpoint: voxel features (langocc evaluate)",)
+
+
+class MapCamera:
+    """A cached camera whose ``features_at`` samples another feature map [L, h, w] covering its image (bilinear)."""
+
+    def __init__(self, cam, fmap: torch.Tensor):
+        self.image, self.K, self.T_world_ego, self.T_ego_cam = cam.image, cam.K, cam.T_world_ego, cam.T_ego_cam
+        self.fmap = fmap.float()
+
+    def features_at(self, uv: np.ndarray) -> np.ndarray:
+        H, W = self.image.shape[:2]
+        g = torch.from_numpy(np.stack([(uv[:, 0] + 0.5) / W * 2 - 1, (uv[:, 1] + 0.5) / H * 2 - 1], axis=1))
+        s = F.grid_sample(self.fmap[None], g.float().view(1, 1, -1, 2), mode="bilinear", align_corners=False)
+        return F.normalize(s[0, :, 0].T, dim=1).numpy()
+
+
+def model_rows(model, cfg, ckf, pts: np.ndarray) -> dict[str, torch.Tensor]:
+    """The model's 2D head projected onto the points, and its voxel features at the points (trilinear)."""
+    images, K, T = model_inputs(ckf, tuple(cfg.model.image_size))
+    with torch.no_grad():
+        out = model(torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0)[None], torch.from_numpy(K)[None],
+                    torch.from_numpy(T)[None])
+        _, vox = model.query(torch.from_numpy(pts).float()[None], out)
+    rows = {VOXEL_ROWS[0]: vox[0]}
+    if out.image_features is not None:
+        cams = [MapCamera(c, out.image_features[0, i]) for i, c in enumerate(ckf.cameras)]
+        rows["checkpoint: its 2D head projected onto LiDAR"] = torch.from_numpy(
+            project_teacher_onto_points(pts, ckf.T_world_ego_lidar, cams)[0])
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cache", type=Path, required=True)
+    ap.add_argument("--mcap", type=Path, required=True)
+    ap.add_argument("--retrieval", type=Path, required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--grid", action="append", default=None, help="config whose grid to test (repeatable)")
+    ap.add_argument("--checkpoint", type=Path, default=None, help="also score this model's 2D head and voxels")
+    args = ap.parse_args()
+    grids = {name: load_config(name).grid for name in (args.grid or ["cpu", "paper"])}
+    cache = FeatureCache(args.cache)
+    space = TextSpace(cache, {}, cache.meta.feature_dim)
+    model = mspace = None
+    if args.checkpoint is not None:
+        model, mcfg, state = load_for_inference(args.checkpoint)
+        mspace = TextSpace(cache, state, int(model.feature_dim))
+    mtext: dict[str, np.ndarray] = {}
+    entries = defaultdict(list)
+    for e in read_benchmark(args.retrieval, args.split):
+        entries[e.token].append(e)
+    mcaps = _mcap_index(args.mcap)
+    text: dict[str, np.ndarray] = {}
+    per = defaultdict(list)
+    for entry in cache.scenes():
+        if entry.split != args.split:
+            continue
+        by_token = {kf.sample_token: kf for kf in cache.load_scene(entry).keyframes}
+        with open_scene(mcaps[entry.scene_name]) as mscene:
+            for gkf in mscene.keyframes():
+                es = entries.get(gkf.sample_token, []) + entries.get(gkf.lidar.sample_data_token, [])
+                ckf = by_token.get(gkf.sample_token)
+                if not es or ckf is None:
+                    continue
+                pts = transform_points(gkf.lidar.T_ego_lidar, np.asarray(gkf.lidar.points)[:, :3])
+                feats, seen = project_teacher_onto_points(pts, ckf.T_world_ego_lidar, ckf.cameras)
+                scored = {"teacher projection": torch.from_numpy(feats)}
+                for name, g in grids.items():
+                    vol = splat(pts, feats, seen, g)
+                    scored[f"{name} grid {tuple(g.shape)}, trilinear"] = sample_volume(vol, torch.from_numpy(pts).float(), g)
+                    scored[f"{name} grid {tuple(g.shape)}, nearest"] = nearest(vol, pts, g)
+                in_grid = points_in_grid(pts, grids[next(iter(grids))].bounds)
+                own = model_rows(model, mcfg, ckf, pts) if model is not None else {}
+                for e in es:
+                    if e.query not in text:
+                        text[e.query] = space.cache_text([e.query])[0]
+                        if mspace is not None:
+                            mtext[e.query] = mspace.model_text([e.query])[0]
+                    labels, vis = e.labels(len(pts)), e.visible_indices(len(pts))
+                    for name, f in {**scored, **own}.items():
+                        t = mtext[e.query] if name in own else text[e.query]
+                        cos = (F.normalize(f.float(), dim=1).numpy() @ t).astype(np.float64)
+                        # the voxels score every point, as in langocc evaluate; a projection only the seen ones
+                        score = similarity_to_score(cos) if name in VOXEL_ROWS else np.where(seen, similarity_to_score(cos), 0.0)
+                        per[name].append(query_ap(labels, score, in_grid, vis, e.token, e.query, e.split))
+    for name, q in per.items():
+        r = retrieval_scores(q)
+        print(f"{name:48s} mAP (v) {100 * r.map_visible:5.1f}   ({r.n_queries} queries)")
+
+
+if __name__ == "__main__":
+    main()
