@@ -38,6 +38,10 @@ from pathlib import Path
 from typing import Optional
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # noqa: E402 -- run from a checkout without installing
+from langocc.pipeline.quickstart import CARVING_PRETRAIN_SETS, FINETUNE_LR  # noqa: E402
+
+INITS = ("none", "lidar-carving")
 LANGOCC = [str(Path(sys.executable).with_name("langocc"))] if Path(sys.executable).with_name("langocc").exists() \
     else [sys.executable, "-m", "langocc.cli.main"]
 PRESET = REPO / "langocc" / "configs" / "cpu.yaml"
@@ -59,6 +63,18 @@ class Row:
     """This row's own training budget (None = --minutes); only the supplementary long run has one."""
     geometry_only: bool = False
     """No language head (RGB rendering): scored by :func:`evaluate_geometry` (geometric IoU only)."""
+    pretrain_sets: Optional[list[str]] = None
+    """``--init lidar-carving``: the overrides this row's pretrain needs (None = its ``model.*`` overrides). Rows
+    with the same reducer and pretrain overrides share one pretrain run."""
+
+    def pretrain_key(self) -> str:
+        sets = self.pretrain_sets if self.pretrain_sets is not None else [s for s in self.sets if s.startswith("model.")]
+        base = "full" if self.reducer_dim is None else f"reduced{self.reducer_dim}"
+        return base if not sets else f"{base}_{self.name}"
+
+    def pretrain_overrides(self) -> list[str]:
+        return list(self.pretrain_sets if self.pretrain_sets is not None else
+                    [s for s in self.sets if s.startswith("model.")])
 
 
 def make_rows(default_horizon: int) -> dict[str, Row]:
@@ -80,10 +96,15 @@ def make_rows(default_horizon: int) -> dict[str, Row]:
     for d in (16, 32, 64):
         rows.append(Row(f"reduced{d}", f"LangOcc (Reduced, L'={d})", reducer_dim=d))
     rows.append(Row("rgb", "RGB rendering (SH colour head, rgb_mse)", ["model.rgb_head=true", "loss.name=rgb_mse"],
-                    geometry_only=True))
+                    geometry_only=True, pretrain_sets=["model.rgb_head=true", "loss.name=rgb_mse"]))
     rows.append(Row("full_long", "LangOcc (Full), the preset's whole schedule (<= 30 min)", baseline=True, minutes=LONG_MINUTES))
     rows.append(Row("reduced128_long", "LangOcc (Reduced, L'=128), the preset's whole schedule (<= 25 min)", reducer_dim=128, minutes=25.0))
     return {r.name: r for r in rows}
+
+
+def rows_dir(work: Path, init: str) -> Path:
+    """Where the rows of an initialisation live: ``WORK/rows`` (random weights), ``WORK/rows_carving``."""
+    return work / ("rows" if init == "none" else "rows_carving")
 
 
 def horizon_row(h: int, default_horizon: int) -> str:
@@ -219,7 +240,13 @@ def snapshot_preset(work: Path) -> Path:
 # -------------------------------------------------------------------------------------------------------- rows
 class Runner:
     def __init__(self, world: World, rows: dict[str, Row], jobs: int, no_start_after: Optional[dt.datetime],
-                 steps: Optional[int] = None):
+                 steps: Optional[int] = None, init: str = "none"):
+        if init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {init!r}")
+        self.init = init
+        """``lidar-carving``: every row = the quickstart's recipe (a LiDAR-carving pretrain, shared by the rows of
+        one architecture, then the row's training from its weights at the quickstart's fine-tune lr)."""
+        self._pretrain_locks: dict[str, threading.Lock] = {}
         self.world = world
         self.rows = rows
         self.jobs = jobs
@@ -230,21 +257,35 @@ class Runner:
         self._reducer_lock = threading.Lock()
 
     def row_dir(self, row: Row) -> Path:
-        return self.world.work / "rows" / row.name
+        return rows_dir(self.world.work, self.init) / row.name
 
-    def commands(self, row: Row) -> dict[str, list[str]]:
-        w, d = self.world, self.row_dir(row)
-        train = LANGOCC + ["train", "--cache", str(w.cache), "--config", str(self.preset), "--out", str(d / "run")]
+    def pretrain_dir(self, row: Row) -> Path:
+        return self.world.work / "pretrain_carving" / row.pretrain_key()
+
+    def _train_cmd(self, row: Row, out: Path, sets: list[str]) -> list[str]:
+        w = self.world
+        train = LANGOCC + ["train", "--cache", str(w.cache), "--config", str(self.preset), "--out", str(out)]
         if row.reducer_dim is not None:
             train += ["--reducer", str(w.reducer(row.reducer_dim))]
         if self.steps is not None and row.minutes is None:
-            sets = list(row.sets) + [f"train.max_steps={self.steps}", "train.max_minutes=null"]
+            sets = list(sets) + [f"train.max_steps={self.steps}", "train.max_minutes=null"]
         else:
-            sets = list(row.sets) + [f"train.max_minutes={row.minutes or w.minutes}"]
+            sets = list(sets) + [f"train.max_minutes={row.minutes or w.minutes}"]
         if self.jobs > 1:
             sets.append("train.num_threads=1")
         for s in sets:
             train += ["--set", s]
+        return train
+
+    def commands(self, row: Row) -> dict[str, list[str]]:
+        w, d = self.world, self.row_dir(row)
+        sets = list(row.sets)
+        pre = None
+        if self.init == "lidar-carving":
+            pre = self._train_cmd(row, self.pretrain_dir(row) / "run",
+                                  row.pretrain_overrides() + list(CARVING_PRETRAIN_SETS))
+            sets += [f"train.init_from={self.pretrain_dir(row) / 'run' / 'checkpoint.pt'}", f"train.lr={FINETUNE_LR}"]
+        train = self._train_cmd(row, d / "run", sets)
         ev = LANGOCC + ["evaluate", "--checkpoint", str(d / "run" / "checkpoint.pt"), "--cache", str(w.cache),
                         "--mcap", str(w.mcap), "--retrieval", str(w.retrieval), "--split", "val",
                         "--every", str(EVAL_EVERY), "--name", row.label, "--out", str(d / "eval")]
@@ -258,6 +299,8 @@ class Runner:
         cmds = {}
         if row.reducer_dim is not None and row.reducer_dim != 128:
             cmds["fit-reducer"] = w.fit_reducer_cmd(row.reducer_dim)
+        if pre is not None:
+            cmds["pretrain"] = pre
         cmds["train"], cmds["evaluate"] = train, ev
         return cmds
 
@@ -281,6 +324,19 @@ class Runner:
                 if not self.world.reducer(row.reducer_dim).is_file():
                     self.world.reducer(row.reducer_dim).parent.mkdir(parents=True, exist_ok=True)  # fit-reducer needs it
                     rec["fit_reducer_s"] = round(run_logged(cmds["fit-reducer"], d / "fit_reducer.log", env), 1)
+        if "pretrain" in cmds:
+            pd = self.pretrain_dir(row)
+            with self._reducer_lock:
+                lock = self._pretrain_locks.setdefault(row.pretrain_key(), threading.Lock())
+            with lock:  # rows of one architecture wait for their shared pretrain
+                if not (pd / "run" / "checkpoint.pt").is_file():
+                    if (pd / "run").exists():
+                        shutil.rmtree(pd / "run")
+                    say(f"{row.name}: pretrain {row.pretrain_key()} (LiDAR carving)")
+                    pd.mkdir(parents=True, exist_ok=True)
+                    s = round(run_logged(cmds["pretrain"], pd / "train.log", env), 1)
+                    atomic_write(pd / "pretrain.json", json.dumps({"command": fmt_cmd(cmds["pretrain"]), "train_s": s,
+                                                                   "finished": now()}, indent=1) + "\n")
         if not (d / "run" / "checkpoint.pt").is_file():
             if (d / "run").exists():
                 shutil.rmtree(d / "run")  # interrupted: start again so the row gets exactly its budget
@@ -449,7 +505,8 @@ def chance_map(ev: dict, visible: bool) -> Optional[float]:
 class Report:
     def __init__(self, work: Path, rows: dict[str, Row], default_horizon: int, runner: Runner):
         self.work, self.rows, self.h0, self.runner = work, rows, default_horizon, runner
-        self.evals = {n: load_eval(work / "rows" / n / "eval" / "eval.json") for n in rows}
+        self.rows_dir = rows_dir(work, runner.init)
+        self.evals = {n: load_eval(self.rows_dir / n / "eval" / "eval.json") for n in rows}
         self.qs = load_eval(work / "qs" / "eval" / "eval.json")
 
     def ev(self, name: str) -> Optional[dict]:
@@ -480,7 +537,7 @@ class Report:
         if e is None:
             return "-"
         s = e.get("meta", {}).get("checkpoint_step")
-        return str(s) if s is not None else str(train_steps(self.work / "rows" / name / "run"))
+        return str(s) if s is not None else str(train_steps(self.rows_dir / name / "run"))
 
     def table(self, header: list[str], body: list[list[str]]) -> str:
         out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -618,7 +675,7 @@ class Report:
         L.append("### Runs: budget, steps, times, commands\n")
         body = []
         for n, row in self.rows.items():
-            rj = load_eval(self.work / "rows" / n / "row.json") or {}
+            rj = load_eval(self.rows_dir / n / "row.json") or {}
             body.append([f"`{n}`", row.label, str(rj.get("minutes", "-")), self.steps(n), str(rj.get("train_s", "-")),
                          str(rj.get("evaluate_s", "-")), str(rj.get("started", "-")),
                          "/".join(str(x) for x in rj.get("loadavg_start", [])[:1] + rj.get("loadavg_end", [])[:1]) or "-"])
@@ -628,7 +685,7 @@ class Report:
                  "else as this invocation would run them):\n")
         for n, row in self.rows.items():
             L.append(f"`{n}` ({row.label}):\n```")
-            recorded = (load_eval(self.work / "rows" / n / "row.json") or {}).get("commands")
+            recorded = (load_eval(self.rows_dir / n / "row.json") or {}).get("commands")
             for cmd in (recorded or self.runner.commands(row)).values():
                 L.append(cmd if isinstance(cmd, str) else fmt_cmd(cmd))
             L.append("```")
@@ -698,6 +755,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--report-only", action="store_true", help="Only write the report from existing eval.json files.")
     ap.add_argument("--no-quickstart", action="store_true", help="Do not start the quickstart (world must exist).")
     ap.add_argument("--no-start-after", default=None, help="HH:MM (UTC, today): start no row after this time.")
+    ap.add_argument("--init", default="none", choices=INITS,
+                    help="none: rows from random weights (WORK/rows); lidar-carving: the quickstart's recipe, a LiDAR-"
+                         "carving pretrain per architecture then the row from its weights (WORK/rows_carving).")
     ap.add_argument("--report", type=Path, default=None, help="Markdown tables (default WORK/results_tables.md).")
     ap.add_argument("--png", type=Path, default=None, help="Ablation bar charts (default WORK/results_ablations.png).")
     a = ap.parse_args(argv)
@@ -718,7 +778,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     if a.no_start_after:
         hh, mm = (int(x) for x in a.no_start_after.split(":"))
         deadline = dt.datetime.now(dt.timezone.utc).replace(hour=hh, minute=mm, second=0, microsecond=0)
-    runner = Runner(world, rows, a.jobs, deadline, steps=a.steps)
+    runner = Runner(world, rows, a.jobs, deadline, steps=a.steps, init=a.init)
     if a.list:
         for n in names:
             print(f"{n}: {rows[n].label}")

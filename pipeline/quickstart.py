@@ -31,6 +31,14 @@ from typing import Callable, Optional
 log = logging.getLogger(__name__)
 
 
+CARVING_PRETRAIN_SETS = ("loss.lidar_carving_weight=1.0", "loss.carving_pixel_stride=2")
+"""The ``pretrain`` stage's overrides of the config: its rendering loss plus LiDAR space carving of the density
+(beams and the current cameras' rays every 2nd pixel); ``benchmarks/run_experiments.py --init lidar-carving``
+pretrains its rows with the same."""
+FINETUNE_LR = 3e-4
+"""The ``train`` stage's learning rate from the pretrain's weights (docs/training.md, session 9)."""
+
+
 @dataclass
 class QuickstartOptions:
     """The quickstart world and budgets (defaults: <= 15 minutes on 2 CPU cores)."""
@@ -50,7 +58,7 @@ class QuickstartOptions:
     ``train`` stage from random weights with the config's own schedule."""
     pretrain_steps: Optional[int] = 150
     finetune_steps: Optional[int] = 150
-    finetune_lr: float = 3e-4
+    finetune_lr: float = FINETUNE_LR
     """Steps of the two stages (None = the config's schedule) and the learning rate of ``train`` after a pretrain
     (docs/training.md, "Session 9": 3e-4 holds the geometry, 1e-3 drifts away from it)."""
     reducer_dim: int = 128
@@ -121,8 +129,7 @@ def plan(opts: QuickstartOptions) -> list[Stage]:
     training = [Stage("train", train_args(run, None), run / "checkpoint.pt")]
     if o.init == "lidar-carving":
         training = [
-            Stage("pretrain", train_args(pre, o.pretrain_steps, "loss.lidar_carving_weight=1.0",
-                                         "loss.carving_pixel_stride=2"), pre / "checkpoint.pt"),
+            Stage("pretrain", train_args(pre, o.pretrain_steps, *CARVING_PRETRAIN_SETS), pre / "checkpoint.pt"),
             Stage("train", train_args(run, o.finetune_steps, f"train.init_from={pre / 'checkpoint.pt'}",
                                       f"train.lr={o.finetune_lr}"), run / "checkpoint.pt"),
         ]
