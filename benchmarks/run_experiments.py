@@ -566,6 +566,12 @@ class Report:
                  f"{LONG_MINUTES:g} / {self.rows['reduced128_long'].minutes:g}), "
                  f"evaluation on the val split (every {EVAL_EVERY}nd keyframe + all retrieval keyframes). "
                  f"Values in %.\n")
+        if self.runner.init == "lidar-carving":
+            L.append(f"Initialisation `--init lidar-carving` (the quickstart's recipe): every row trains from a pretrain "
+                     f"of its architecture (`--set {' --set '.join(CARVING_PRETRAIN_SETS)}`, the same step budget, "
+                     f"`{self.work / 'pretrain_carving'}/<arch>/run`, shared by the rows that differ only in loss or "
+                     f"horizon) with `train.init_from` and `train.lr={FINETUNE_LR:g}`; the steps and times below are the "
+                     f"rows' own runs, those of the pretrains are in their `pretrain.json`.\n")
         # quickstart
         if self.qs is not None:
             q = self.qs
