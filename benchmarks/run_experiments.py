@@ -6,7 +6,10 @@
 1. World: ``langocc quickstart --out DIR/qs --train-minutes M`` (synth -> ingest -> extract-features (oracle) ->
    fit-reducer L'=128 -> pretrain (LiDAR carving) -> train the Reduced model from it -> evaluate); its stages are
    resumable and it also gives the quickstart numbers. The rows below wait only for its first four stages (world,
-   MCAPs, cache, reducer) and train from random weights.
+   MCAPs, cache, reducer) and train from random weights (``WORK/rows``); with ``--init lidar-carving`` each row is
+   the quickstart's recipe instead (``WORK/rows_carving``): a LiDAR-carving pretrain of its architecture
+   (``WORK/pretrain_carving/<arch>``, shared by the rows that differ only in loss or horizon, same step budget),
+   then the row's own run from it with ``train.init_from`` at the quickstart's fine-tune lr.
 2. Rows: ``langocc train --config DIR/cpu_preset.yaml`` (a byte copy of ``langocc/configs/cpu.yaml`` taken at the
    first start, its git commit recorded in ``DIR/preset.json``) plus the row's ``--set`` overrides and the same
    wall-clock budget ``--set train.max_minutes=M`` for every row, then ``langocc evaluate ... --split val
@@ -38,8 +41,7 @@ from pathlib import Path
 from typing import Optional
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # noqa: E402 -- run from a checkout without installing
-from langocc.pipeline.quickstart import CARVING_PRETRAIN_SETS, FINETUNE_LR  # noqa: E402
+from langocc.pipeline.quickstart import CARVING_PRETRAIN_SETS, FINETUNE_LR  # noqa: E402 (the recipe lives once)
 
 INITS = ("none", "lidar-carving")
 LANGOCC = [str(Path(sys.executable).with_name("langocc"))] if Path(sys.executable).with_name("langocc").exists() \
@@ -67,14 +69,14 @@ class Row:
     """``--init lidar-carving``: the overrides this row's pretrain needs (None = its ``model.*`` overrides). Rows
     with the same reducer and pretrain overrides share one pretrain run."""
 
-    def pretrain_key(self) -> str:
-        sets = self.pretrain_sets if self.pretrain_sets is not None else [s for s in self.sets if s.startswith("model.")]
-        base = "full" if self.reducer_dim is None else f"reduced{self.reducer_dim}"
-        return base if not sets else f"{base}_{self.name}"
-
     def pretrain_overrides(self) -> list[str]:
         return list(self.pretrain_sets if self.pretrain_sets is not None else
                     [s for s in self.sets if s.startswith("model.")])
+
+    def pretrain_key(self) -> str:
+        """``full`` / ``reduced<L'>``, suffixed with the row's name when it needs overrides of its own."""
+        base = "full" if self.reducer_dim is None else f"reduced{self.reducer_dim}"
+        return f"{base}_{self.name}" if self.pretrain_overrides() else base
 
 
 def make_rows(default_horizon: int) -> dict[str, Row]:
