@@ -32,11 +32,7 @@ from langocc.pipeline.train.run import fit_config_to_cache
 
 def context_maps(net: LangOccNet, images: torch.Tensor) -> torch.Tensor:
     """The encoder's lifted context maps [N, C, h, w] of one keyframe's images [N, 3, H, W] (no lifting)."""
-    enc = net.encoder
-    feats = enc.neck_features(images[None])
-    if hasattr(enc, "context"):  # voxel_sampling
-        return enc.context(feats)
-    return enc.depth_net(feats)[:, enc.n_depth:]  # lss: the context part of the depth / context head
+    return net.encoder.context_maps(images[None])[0]
 
 
 def main() -> None:

@@ -28,6 +28,8 @@ import torch.nn.functional as F
 from langocc.config import load_config
 from langocc.geometry import transform_points
 from langocc.metrics.retrieval import points_in_grid, query_ap, retrieval_scores, similarity_to_score
+from langocc.model.lifting import frustum_voxel_index
+from langocc.model.voxel_sampling import sample_camera_features
 from langocc.pipeline.eval_scoring import project_teacher_onto_points, sample_volume
 from langocc.pipeline.evaluate import TextSpace, _mcap_index, load_for_inference
 from langocc.pipeline.feature_cache import FeatureCache
@@ -38,39 +40,36 @@ from langocc.pipeline.train.batch import model_inputs
 
 def splat(points: np.ndarray, feats: np.ndarray, keep: np.ndarray, grid) -> torch.Tensor:
     """[L, X, Y, Z] volume: normalised mean of ``feats`` of the kept points per voxel (0 where none)."""
-    shape = np.asarray(grid.shape)
-    lo, hi = np.asarray(grid.bounds[:3]), np.asarray(grid.bounds[3:])
-    ijk = np.floor((points - lo) / ((hi - lo) / shape)).astype(np.int64)
-    ok = keep & np.all((ijk >= 0) & (ijk < shape), axis=1)
-    flat = np.ravel_multi_index(ijk[ok].T, tuple(shape))
-    vol = np.zeros((int(np.prod(shape)), feats.shape[1]), dtype=np.float32)
-    np.add.at(vol, flat, feats[ok])
-    vol /= np.maximum(np.linalg.norm(vol, axis=1, keepdims=True), 1e-12)
-    return torch.from_numpy(vol.reshape(*shape, -1)).permute(3, 0, 1, 2).contiguous()
+    flat, inside = frustum_voxel_index(torch.from_numpy(points), grid)
+    ok = torch.from_numpy(keep) & inside
+    vol = torch.zeros(int(np.prod(grid.shape)), feats.shape[1])
+    vol.index_add_(0, flat[ok], torch.from_numpy(feats)[ok])
+    return F.normalize(vol, dim=1).view(*grid.shape, -1).permute(3, 0, 1, 2).contiguous()
 
 
 def nearest(volume: torch.Tensor, points: np.ndarray, grid) -> torch.Tensor:
-    shape = np.asarray(grid.shape)
-    lo, hi = np.asarray(grid.bounds[:3]), np.asarray(grid.bounds[3:])
-    ijk = np.clip(np.floor((points - lo) / ((hi - lo) / shape)).astype(np.int64), 0, shape - 1)
-    return volume[:, ijk[:, 0], ijk[:, 1], ijk[:, 2]].T
+    """Voxel-constant lookup (N, L) of ``volume`` [L, X, Y, Z] at points (points outside the grid read voxel 0; the
+    scores leave them out)."""
+    flat, _ = frustum_voxel_index(torch.from_numpy(points), grid)
+    return volume.reshape(volume.shape[0], -1)[:, flat].T
 
 
 VOXEL_ROWS = ("checkpoint: voxel features (langocc evaluate)",)
 
 
 class MapCamera:
-    """A cached camera whose ``features_at`` samples another feature map [L, h, w] covering its image (bilinear)."""
+    """A cached camera whose ``features_at`` samples another feature map [L, h, w] covering its image (bilinear,
+    the lifting's pixel convention, :func:`~langocc.model.voxel_sampling.sample_camera_features`)."""
 
     def __init__(self, cam, fmap: torch.Tensor):
         self.image, self.K, self.T_world_ego, self.T_ego_cam = cam.image, cam.K, cam.T_world_ego, cam.T_ego_cam
         self.fmap = fmap.float()
 
     def features_at(self, uv: np.ndarray) -> np.ndarray:
-        H, W = self.image.shape[:2]
-        g = torch.from_numpy(np.stack([(uv[:, 0] + 0.5) / W * 2 - 1, (uv[:, 1] + 0.5) / H * 2 - 1], axis=1))
-        s = F.grid_sample(self.fmap[None], g.float().view(1, 1, -1, 2), mode="bilinear", align_corners=False)
-        return F.normalize(s[0, :, 0].T, dim=1).numpy()
+        uv_t = torch.from_numpy(np.asarray(uv, dtype=np.float32))[None, None]  # (1, 1, P, 2)
+        s = sample_camera_features(self.fmap[None, None], uv_t, torch.ones(uv_t.shape[:3], dtype=torch.bool),
+                                   self.image.shape[:2])[0, :-1]  # (L, P); the last channel is the camera count
+        return F.normalize(s.T, dim=1).numpy()
 
 
 def model_rows(model, cfg, ckf, pts: np.ndarray) -> dict[str, torch.Tensor]:

@@ -140,15 +140,24 @@ class LSSEncoder(CameraEncoderBase):
         self.out_channels = model.lift_channels
         self.depth_net = self.make_head(model, self.n_depth + model.lift_channels)
 
-    def encode(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(volume [B, C, X, Y, Z], per-camera context maps [B, N, C, h, w] that were lifted)."""
-        B, N, _, H, W = images.shape
+    def depth_and_context(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """images [B, N, 3, H, W] -> depth distribution [B, N, D, h, w] and context maps [B, N, C, h, w]."""
+        B, N = images.shape[:2]
         out = self.depth_net(self.neck_features(images))  # (B N, D + C, h, w)
         h, w = out.shape[-2:]
         depth_prob = out[:, : self.n_depth].softmax(dim=1).view(B, N, self.n_depth, h, w)
-        context = out[:, self.n_depth:].reshape(B, N, self.out_channels, h, w)
-        points = frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
+        return depth_prob, out[:, self.n_depth:].reshape(B, N, self.out_channels, h, w)
+
+    def context_maps(self, images: torch.Tensor) -> torch.Tensor:
+        """The per-camera context maps [B, N, C, h, w] that :meth:`encode` lifts (no lifting)."""
+        return self.depth_and_context(images)[1]
+
+    def encode(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(volume [B, C, X, Y, Z], per-camera context maps [B, N, C, h, w] that were lifted)."""
+        H, W = images.shape[-2:]
+        depth_prob, context = self.depth_and_context(images)
+        points = frustum_points(K, T_ego_cam, (H, W), tuple(context.shape[-2:]), self.depths)
         return pool_frustum_to_voxels(depth_prob, context, points, self.grid), context
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:

@@ -74,12 +74,16 @@ class VoxelSamplingEncoder(CameraEncoderBase):
         centres = voxel_centres(grid.bounds, grid.shape).reshape(-1, 3).astype("float32")  # the volume's flat order
         self.register_buffer("centres", torch.from_numpy(centres), persistent=False)
 
+    def context_maps(self, images: torch.Tensor) -> torch.Tensor:
+        """The per-camera context maps [B, N, C, h, w] that :meth:`encode` samples (no lifting)."""
+        ctx = self.context(self.neck_features(images))  # (B N, C, h, w)
+        return ctx.view(*images.shape[:2], *ctx.shape[1:])
+
     def encode(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """(volume [B, C + 1, X, Y, Z], per-camera context maps [B, N, C, h, w] that were sampled)."""
         B, N, _, H, W = images.shape
-        ctx = self.context(self.neck_features(images))  # (B N, C, h, w)
-        ctx = ctx.view(B, N, *ctx.shape[1:])
+        ctx = self.context_maps(images)
         with torch.no_grad():
             uv, valid = project_to_cameras(self.centres, K, T_ego_cam, (H, W))
         vol = sample_camera_features(ctx, uv, valid, (H, W))  # (B, C + 1, P)

@@ -213,7 +213,7 @@ def test_image_head_predicts_a_teacher_space_map_per_camera_from_the_lifted_cont
         assert dict(net.named_parameters())[name].grad.abs().sum() > 0, name
     # the head reads the very context maps that the encoder lifts
     vol, ctx = net.encoder.encode(images, K, T)
-    assert torch.allclose(vol, net.encoder(images, K, T))
+    assert torch.allclose(vol, net.encoder(images, K, T)) and torch.allclose(ctx, net.encoder.context_maps(images))
     ref = torch.einsum("lc,bnchw->bnlhw", net.image_head.weight[:, :, 0, 0], ctx) + net.image_head.bias[:, None, None]
     assert torch.allclose(ref, net(images, K, T).image_features, atol=1e-5)
     with pytest.raises(ValueError, match="rgb_head"):
