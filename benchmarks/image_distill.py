@@ -26,8 +26,8 @@ from langocc.losses import image_distill_cosine
 from langocc.model import LangOccNet
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.train.batch import model_inputs, teacher_maps
-from langocc.pipeline.train.checkpoint import CHECKPOINT_FORMAT
-from langocc.pipeline.train.run import fit_config_to_cache
+from langocc.pipeline.train.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save
+from langocc.pipeline.train.run import fit_to_cache_and_reducer
 
 
 def context_maps(net: LangOccNet, images: torch.Tensor) -> torch.Tensor:
@@ -51,15 +51,7 @@ def main() -> None:
     over = parse_overrides(tuple(args.sets) + ("model.image_head=true", "loss.image_distill_weight=1.0"))
     cfg = load_config(args.config, over)
     cache = FeatureCache(args.cache)
-    reducer = None
-    if args.reducer is not None:
-        from langocc.reducer import Reducer
-
-        reducer = Reducer.load(args.reducer)
-    cfg, extra = fit_config_to_cache(cfg, cache, reducer)
-    reduce = reducer.reduce if extra["reducer"] is not None else None
-    if extra["reducer"] is not None:
-        extra["reducer"]["path"] = str(args.reducer.resolve())
+    cfg, extra, reduce = fit_to_cache_and_reducer(cfg, cache, args.reducer)
     torch.manual_seed(args.seed)
     net = LangOccNet(cfg)
     data: dict[str, list] = {"train": [], "val": []}
@@ -97,10 +89,7 @@ def main() -> None:
                   flush=True)
     state = {"format": CHECKPOINT_FORMAT, "step": args.steps, "config": config_to_dict(cfg), "model": net.state_dict(),
              "ema": None, **extra}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(args.out)
+    atomic_torch_save(state, args.out)
     print(f"wrote {args.out}")
 
 

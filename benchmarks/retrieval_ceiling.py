@@ -31,11 +31,10 @@ from langocc.metrics.retrieval import points_in_grid, query_ap, retrieval_scores
 from langocc.model.lifting import frustum_voxel_index
 from langocc.model.voxel_sampling import sample_camera_features
 from langocc.pipeline.eval_scoring import project_teacher_onto_points, sample_volume
-from langocc.pipeline.evaluate import TextSpace, _mcap_index, load_for_inference
+from langocc.pipeline.evaluate import TextSpace, _mcap_index, load_for_inference, predict_keyframe, query_points
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.mcap_reader import open_scene
 from langocc.pipeline.pop3d import read_benchmark
-from langocc.pipeline.train.batch import model_inputs
 
 
 def splat(points: np.ndarray, feats: np.ndarray, keep: np.ndarray, grid) -> torch.Tensor:
@@ -74,12 +73,8 @@ class MapCamera:
 
 def model_rows(model, cfg, ckf, pts: np.ndarray) -> dict[str, torch.Tensor]:
     """The model's 2D head projected onto the points, and its voxel features at the points (trilinear)."""
-    images, K, T = model_inputs(ckf, tuple(cfg.model.image_size))
-    with torch.no_grad():
-        out = model(torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0)[None], torch.from_numpy(K)[None],
-                    torch.from_numpy(T)[None])
-        _, vox = model.query(torch.from_numpy(pts).float()[None], out)
-    rows = {VOXEL_ROWS[0]: vox[0]}
+    out = predict_keyframe(model, cfg, ckf)  # exactly langocc evaluate's forward and point query
+    rows = {VOXEL_ROWS[0]: query_points(model, out, pts)[1]}
     if out.image_features is not None:
         cams = [MapCamera(c, out.image_features[0, i]) for i, c in enumerate(ckf.cameras)]
         rows["checkpoint: its 2D head projected onto LiDAR"] = torch.from_numpy(

@@ -86,10 +86,9 @@ def check_cache_fits(cfg: ExperimentConfig, source: CacheSource) -> None:
                         f"(cache extracted without LiDAR?); train with --set data.ray_source=grid")
 
 
-def train_from_cache(cfg: ExperimentConfig, cache_dir: Path, run_dir: Path, *, reducer_path: Optional[Path] = None,
-                     resume: bool = False, progress: bool = False) -> TrainResult:
-    """Train ``cfg`` on the cache at ``cache_dir`` into ``run_dir`` (see the module docstring)."""
-    cache = FeatureCache(cache_dir)
+def fit_to_cache_and_reducer(cfg: ExperimentConfig, cache: FeatureCache, reducer_path: Optional[Path] = None):
+    """``(cfg, extra, reduce_fn)``: :func:`fit_config_to_cache` with the reducer at ``reducer_path`` (if any), its
+    path recorded in the extra checkpoint state, and the on-the-fly reduction (None when the cache needs none)."""
     reducer = None
     if reducer_path is not None:
         from langocc.reducer import Reducer
@@ -100,6 +99,14 @@ def train_from_cache(cfg: ExperimentConfig, cache_dir: Path, run_dir: Path, *, r
     if extra["reducer"] is not None:
         extra["reducer"]["path"] = str(Path(reducer_path).resolve())
         reduce_fn = reducer.reduce
+    return cfg, extra, reduce_fn
+
+
+def train_from_cache(cfg: ExperimentConfig, cache_dir: Path, run_dir: Path, *, reducer_path: Optional[Path] = None,
+                     resume: bool = False, progress: bool = False) -> TrainResult:
+    """Train ``cfg`` on the cache at ``cache_dir`` into ``run_dir`` (see the module docstring)."""
+    cache = FeatureCache(cache_dir)
+    cfg, extra, reduce_fn = fit_to_cache_and_reducer(cfg, cache, reducer_path)
     source = CacheSource(cache, cfg.data.split)
     check_cache_fits(cfg, source)
     run_dir = Path(run_dir)
