@@ -45,6 +45,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--train-scenes", type=int, default=None,
+                    help="train on the first N train scenes of the cache only (how much data the encoder needs)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -55,14 +57,17 @@ def main() -> None:
     torch.manual_seed(args.seed)
     net = LangOccNet(cfg)
     data: dict[str, list] = {"train": [], "val": []}
-    for entry in cache.scenes():
-        if entry.split not in data:
-            continue
+    entries = [e for e in cache.scenes() if e.split in data]
+    if args.train_scenes is not None:
+        train = [e for e in entries if e.split == "train"][:args.train_scenes]
+        entries = [e for e in entries if e.split != "train" or e in train]
+    for entry in entries:
         for kf in cache.load_scene(entry).keyframes:
             images, _, _ = model_inputs(kf, tuple(cfg.model.image_size))
             data[entry.split].append((torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0),
                                       torch.from_numpy(teacher_maps(kf, reduce).astype(np.float32)).permute(0, 3, 1, 2)))
-    print(f"{len(data['train'])} train / {len(data['val'])} val keyframes; {cfg.model.encoder} encoder, "
+    print(f"{len(data['train'])} train / {len(data['val'])} val keyframes "
+          f"({sum(e.split == 'train' for e in entries)} train scenes); {cfg.model.encoder} encoder, "
           f"image {tuple(cfg.model.image_size)}, L = {cfg.model.feature_dim}")
     params = list(net.encoder.parameters()) + list(net.image_head.parameters())
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-2)
