@@ -8,6 +8,10 @@ column (Occ3D leaves the ground's inside free and unobserved; a renderer needs i
 loss curves side by side, their ratio per logged step, and the mean ratio after warm-up and per quarter of the run,
 and writes ``OUT/oracle_geometry.json`` (``--report-only``: the same from OUT's two runs, without training).
 
+``--runs gt_geometry`` trains the GT-geometry run alone (its checkpoint, ``OUT/gt_geometry/checkpoint.pt``, can be
+scored by ``langocc evaluate`` for retrieval: the features a rendering-trained network learns when the geometry is
+right; its density head is the initial one).
+
 A ratio above 1 at every step means that, at this budget, the loss is lower with the geometry the network finds than
 with the true one: training longer or better on this loss does not lead towards the GT geometry. Example (the figure in
 docs/training.md)::
@@ -103,7 +107,9 @@ class GTGeometryNet(LangOccNet):
 
     def forward(self, images, K, T_ego_cam):
         out = super().forward(images, K, T_ego_cam)
-        return VoxelOutputs(self.gt.to(out.density), basis=out.basis, projection=out.projection)
+        gt = VoxelOutputs(self.gt.to(out.density), basis=out.basis, projection=out.projection)
+        gt.image_features = out.image_features  # model.image_head's 2D prediction (loss.image_distill_weight)
+        return gt
 
 
 class GTGeometryTrainer(Trainer):
@@ -123,7 +129,12 @@ def main() -> None:
     add_run_args(ap)
     ap.add_argument("--sigma", type=float, default=1.0, help="density of a fully occupied model voxel (default 1)")
     ap.add_argument("--report-only", action="store_true", help="print the table from OUT's two runs, train nothing")
+    ap.add_argument("--runs", default="learned,gt_geometry",
+                    help="comma-separated runs to train (default both; the table needs both in OUT)")
     args = ap.parse_args()
+    runs = set(args.runs.split(","))
+    if runs - {"learned", "gt_geometry"}:
+        ap.error(f"--runs: unknown run(s) {sorted(runs - {'learned', 'gt_geometry'})}")
     logging.basicConfig(level=logging.WARNING)
     out = Path(args.out)
     cfg = load_config(args.config, parse_overrides(tuple(args.overrides)))
@@ -139,9 +150,14 @@ def main() -> None:
         return gt_volume(scene_name, token) * args.sigma
 
     if not args.report_only:
-        Trainer(cfg, source, out / "learned", reduce=reduce, extra_state=extra, progress=True).fit()
-        GTGeometryTrainer(cfg, source, out / "gt_geometry", reduce=reduce, extra_state=extra, progress=True,
-                          gt_of=gt_of).fit()
+        if "learned" in runs:
+            Trainer(cfg, source, out / "learned", reduce=reduce, extra_state=extra, progress=True).fit()
+        if "gt_geometry" in runs:
+            GTGeometryTrainer(cfg, source, out / "gt_geometry", reduce=reduce, extra_state=extra, progress=True,
+                              gt_of=gt_of).fit()
+    if not all((out / run / "metrics.jsonl").exists() for run in ("learned", "gt_geometry")):
+        print(f"trained {sorted(runs)} in {out}; the comparison table needs both runs there")
+        return
     a, b = ({r["step"]: r for r in map(json.loads, (out / run / "metrics.jsonl").read_text().splitlines())}
             for run in ("learned", "gt_geometry"))
     steps = sorted(set(a) & set(b))
