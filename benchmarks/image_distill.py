@@ -14,20 +14,20 @@ projected onto LiDAR = the retrieval of what the encoder has learnt)::
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from langocc.cli.train import parse_overrides
-from langocc.config import config_to_dict, load_config
+from langocc.config import load_config
 from langocc.losses import image_distill_cosine
 from langocc.model import LangOccNet
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.train.batch import model_inputs, teacher_maps
-from langocc.pipeline.train.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save
 from langocc.pipeline.train.run import fit_to_cache_and_reducer
+
+from _diagnostic_training import train_and_save  # noqa: E402 (benchmarks/ is on sys.path when run as a script)
 
 
 def context_maps(net: LangOccNet, images: torch.Tensor) -> torch.Tensor:
@@ -81,21 +81,12 @@ def main() -> None:
         return float(np.mean(out))
 
     rng = np.random.default_rng(args.seed)
-    t0 = time.time()
-    for step in range(1, args.steps + 1):
+
+    def step_loss() -> torch.Tensor:
         images, target = data["train"][rng.integers(len(data["train"]))]
-        loss = image_distill_cosine(net.image_head(context_maps(net, images)), target)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % max(1, args.steps // 5) == 0 or step == args.steps:
-            print(f"step {step:5d}  train {loss.item():.3f}  held-out {held_out():.3f}  {time.time() - t0:.0f} s",
-                  flush=True)
-    state = {"format": CHECKPOINT_FORMAT, "step": args.steps, "config": config_to_dict(cfg), "model": net.state_dict(),
-             "ema": None, **extra}
-    atomic_torch_save(state, args.out)
-    print(f"wrote {args.out}")
+        return image_distill_cosine(net.image_head(context_maps(net, images)), target)
+
+    train_and_save(net, opt, args.steps, step_loss, held_out, cfg, extra, args.out, sched=sched)
 
 
 if __name__ == "__main__":

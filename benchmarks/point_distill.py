@@ -16,7 +16,6 @@ held-out loss (val split, every 4th keyframe) five times, and writes a LangOcc c
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,13 +23,14 @@ import torch
 import torch.nn.functional as F
 
 from langocc.cli.train import parse_overrides
-from langocc.config import config_to_dict, load_config
+from langocc.config import load_config
 from langocc.model import LangOccNet
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.train.batch import draw_rays, model_inputs
-from langocc.pipeline.train.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save
 from langocc.pipeline.train.run import fit_to_cache_and_reducer
 from langocc.pipeline.train.trainer import load_init_weights
+
+from _diagnostic_training import train_and_save  # noqa: E402 (benchmarks/ is on sys.path when run as a script)
 
 
 def point_batch(kf, cfg, n_rays: int, rng: np.random.Generator, reduce) -> tuple[torch.Tensor, ...]:
@@ -90,20 +90,12 @@ def main() -> None:
         return float(np.mean(out)) if out else float("nan")
 
     net.train()
-    t0 = time.time()
-    for step in range(1, args.steps + 1):
-        loss = point_loss(net, point_batch(kfs["train"][rng.integers(len(kfs["train"]))], cfg, args.rays, rng, reduce))
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.train.grad_clip)
-        opt.step()
-        if step % max(1, args.steps // 5) == 0 or step == args.steps:
-            print(f"step {step:5d}  train {loss.item():.3f}  held-out {held_out():.3f}  {time.time() - t0:.0f} s",
-                  flush=True)
-    state = {"format": CHECKPOINT_FORMAT, "step": args.steps, "config": config_to_dict(cfg), "model": net.state_dict(),
-             "ema": None, **extra}
-    atomic_torch_save(state, args.out)
-    print(f"wrote {args.out}")
+
+    def step_loss() -> torch.Tensor:
+        kf = kfs["train"][rng.integers(len(kfs["train"]))]
+        return point_loss(net, point_batch(kf, cfg, args.rays, rng, reduce))
+
+    train_and_save(net, opt, args.steps, step_loss, held_out, cfg, extra, args.out, grad_clip=cfg.train.grad_clip)
 
 
 if __name__ == "__main__":
