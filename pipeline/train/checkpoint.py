@@ -12,12 +12,16 @@ generator states), ``config`` (the whole resolved ExperimentConfig as a dict), `
 reducer id of the training cache) and ``reducer`` (path and id of the on-the-fly reducer, or None).
 
 Every write goes to ``<name>.tmp-<pid>`` first and is moved into place with ``os.replace``: a crash never leaves
-a half-written checkpoint, and the previous one stays valid.
+a half-written checkpoint, and the previous one stays valid. A checkpoint is serialised once: ``last.pt`` and the
+final ``checkpoint.pt`` are hard links to the step file of the same state (a copy where the filesystem has no hard
+links), so a run's end costs one file on disk instead of three (e.g. 180 MB instead of 540 MB at the ``tiny``
+preset: ResNet-18 weights, EMA and Adam moments).
 """
 from __future__ import annotations
 
 import os
 import re
+import shutil
 from pathlib import Path
 from typing import Any, Optional
 
@@ -46,13 +50,32 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
             tmp.unlink()
 
 
+def atomic_link(src: Path, dst: Path) -> None:
+    """Make ``dst`` name the same file as ``src`` (a hard link; a copy where links are not supported), atomically:
+    linked or copied to ``<dst>.tmp-<pid>``, then ``os.replace``. Files are never written in place here, so the
+    two names cannot diverge."""
+    src, dst = Path(src), Path(dst)
+    tmp = dst.with_name(f"{dst.name}.tmp-{os.getpid()}")
+    try:
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(src, tmp)
+        except OSError:  # no hard links on this filesystem (or across filesystems)
+            shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
 def save_checkpoint(state: dict, run_dir: Path, keep: int = 3) -> Path:
-    """Write ``state`` as ``checkpoints/step_<step>.pt`` and ``checkpoints/last.pt``; prune older step files."""
+    """Write ``state`` as ``checkpoints/step_<step>.pt``, make ``checkpoints/last.pt`` name it (:func:`atomic_link`);
+    prune older step files."""
     ckdir = checkpoint_dir(run_dir)
     state = dict(state, format=CHECKPOINT_FORMAT)
     path = ckdir / f"step_{int(state['step']):07d}.pt"
     atomic_torch_save(state, path)
-    atomic_torch_save(state, ckdir / "last.pt")
+    atomic_link(path, ckdir / "last.pt")
     steps = sorted((int(m.group(1)), p) for p in ckdir.iterdir() if (m := _STEP_RE.match(p.name)))
     for _, old in steps[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)

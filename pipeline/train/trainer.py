@@ -41,7 +41,7 @@ from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_d
 from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_sample, collate, ray_limits
-from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint, atomic_torch_save
+from .checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
 from .schedule import make_scheduler
 from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch, stream_samples
 
@@ -581,7 +581,7 @@ class Trainer:
         if self.dist.is_main:
             self.save()
             final = self.run_dir / "checkpoint.pt"
-            atomic_torch_save(load_checkpoint(self.run_dir / "checkpoints" / "last.pt"), final)
+            atomic_link(self.run_dir / "checkpoints" / "last.pt", final)
         if self.tb is not None:
             self.tb.close()
         if self.dist.enabled:

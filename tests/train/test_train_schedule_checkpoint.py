@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from langocc.errors import DataError
-from langocc.pipeline.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from langocc.pipeline.train import checkpoint as ckpt
+from langocc.pipeline.train.checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
 from langocc.pipeline.train.schedule import lr_at, make_scheduler
 
 
@@ -47,3 +48,24 @@ def test_checkpoints_are_atomic_pruned_and_validated(tmp_path):
     with pytest.raises(DataError, match="not found"):
         load_checkpoint(tmp_path / "missing.pt")
     assert latest_checkpoint(tmp_path / "empty") is None
+
+
+def test_last_and_final_name_the_step_file_once(tmp_path, monkeypatch):
+    save_checkpoint({"step": 5, "model": {"w": torch.ones(3)}}, tmp_path, keep=2)
+    ckdir = tmp_path / "checkpoints"
+    assert (ckdir / "last.pt").samefile(ckdir / "step_0000005.pt")  # serialised once, not twice
+    atomic_link(ckdir / "last.pt", tmp_path / "checkpoint.pt")
+    assert (tmp_path / "checkpoint.pt").samefile(ckdir / "step_0000005.pt")
+    save_checkpoint({"step": 6, "model": {"w": torch.zeros(3)}}, tmp_path, keep=1)  # prunes step 5
+    assert sorted(p.name for p in ckdir.iterdir()) == ["last.pt", "step_0000006.pt"]
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 5  # the final file outlives the pruned step file
+    assert load_checkpoint(ckdir / "last.pt")["step"] == 6
+
+    def no_links(src, dst):
+        raise OSError("hard links not supported")
+
+    monkeypatch.setattr(ckpt.os, "link", no_links)
+    atomic_link(ckdir / "last.pt", tmp_path / "copied.pt")  # falls back to a copy
+    assert not (tmp_path / "copied.pt").samefile(ckdir / "last.pt")
+    assert load_checkpoint(tmp_path / "copied.pt")["step"] == 6
+    assert not any(".tmp-" in p.name for p in tmp_path.iterdir())
