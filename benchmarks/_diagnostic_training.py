@@ -2,6 +2,7 @@
 optimiser loop over one loss, the held-out figure printed five times, and a LangOcc checkpoint at the end."""
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -10,6 +11,14 @@ import torch
 
 from langocc.config import config_to_dict
 from langocc.pipeline.train.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save
+
+
+def add_model_args(ap: argparse.ArgumentParser) -> None:
+    """The arguments every diagnostic trainer takes: ``--cache``, ``--reducer``, ``--config`` and ``--set``."""
+    ap.add_argument("--cache", type=Path, required=True)
+    ap.add_argument("--reducer", type=Path, default=None)
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
 
 
 def train_and_save(net: torch.nn.Module, opt: torch.optim.Optimizer, steps: int, step_loss: Callable[[], torch.Tensor],

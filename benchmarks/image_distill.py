@@ -27,7 +27,7 @@ from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.train.batch import model_inputs, teacher_maps
 from langocc.pipeline.train.run import fit_to_cache_and_reducer
 
-from _diagnostic_training import train_and_save  # noqa: E402 (benchmarks/ is on sys.path when run as a script)
+from _diagnostic_training import add_model_args, train_and_save  # noqa: E402 (benchmarks/ is on sys.path when run as a script)
 
 
 def context_maps(net: LangOccNet, images: torch.Tensor) -> torch.Tensor:
@@ -37,10 +37,7 @@ def context_maps(net: LangOccNet, images: torch.Tensor) -> torch.Tensor:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--cache", type=Path, required=True)
-    ap.add_argument("--reducer", type=Path, default=None)
-    ap.add_argument("--config", default="cpu")
-    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    add_model_args(ap)
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--threads", type=int, default=2)

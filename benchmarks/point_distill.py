@@ -30,7 +30,7 @@ from langocc.pipeline.train.batch import draw_rays, model_inputs
 from langocc.pipeline.train.run import fit_to_cache_and_reducer
 from langocc.pipeline.train.trainer import load_init_weights
 
-from _diagnostic_training import train_and_save  # noqa: E402 (benchmarks/ is on sys.path when run as a script)
+from _diagnostic_training import add_model_args, train_and_save  # noqa: E402 (benchmarks/ is on sys.path when run as a script)
 
 
 def point_batch(kf, cfg, n_rays: int, rng: np.random.Generator, reduce) -> tuple[torch.Tensor, ...]:
@@ -54,10 +54,7 @@ def point_loss(net: LangOccNet, batch) -> torch.Tensor:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--cache", type=Path, required=True)
-    ap.add_argument("--reducer", type=Path, default=None)
-    ap.add_argument("--config", default="cpu")
-    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    add_model_args(ap)
     ap.add_argument("--init", type=Path, default=None, help="start from this checkpoint (same architecture)")
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--rays", type=int, default=4096)
