@@ -37,10 +37,9 @@ from langocc.model.langocc_net import VoxelOutputs
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.mcap_reader import list_scenes
 from langocc.pipeline.train.geometry import OCC3D_BOUNDS, OCC3D_SHAPE, _gt_by_token
-from langocc.pipeline.train.run import check_cache_fits, fit_config_to_cache
+from langocc.pipeline.train.run import check_cache_fits, fit_to_cache_and_reducer
 from langocc.pipeline.train.source import CacheSource
 from langocc.pipeline.train.trainer import Trainer
-from langocc.reducer import Reducer
 
 
 def gt_density_volume(occupied: np.ndarray, grid: GridConfig, sub: int = 5,
@@ -139,9 +138,7 @@ def main() -> None:
     out = Path(args.out)
     cfg = load_config(args.config, parse_overrides(tuple(args.overrides)))
     cache = FeatureCache(args.cache)
-    reducer = Reducer.load(args.reducer) if args.reducer else None
-    cfg, extra = fit_config_to_cache(cfg, cache, reducer)
-    reduce = reducer.reduce if reducer is not None else None
+    cfg, extra, reduce = fit_to_cache_and_reducer(cfg, cache, args.reducer)
     source = CacheSource(cache, cfg.data.split)
     check_cache_fits(cfg, source)
     gt_volume = gt_volume_lookup(Path(args.mcap), cfg.grid, source)

@@ -26,7 +26,7 @@ from langocc.cli.train import parse_overrides
 from langocc.config import load_config
 from langocc.model import LangOccNet
 from langocc.pipeline.feature_cache import FeatureCache
-from langocc.pipeline.train.batch import draw_rays, model_inputs
+from langocc.pipeline.train.batch import draw_rays, model_input_tensors
 from langocc.pipeline.train.run import fit_to_cache_and_reducer
 from langocc.pipeline.train.trainer import load_init_weights
 
@@ -40,9 +40,8 @@ def point_batch(kf, cfg, n_rays: int, rng: np.random.Generator, reduce) -> tuple
     targets = rays["targets"].astype(np.float32)
     if reduce is not None:
         targets = np.asarray(reduce(targets), dtype=np.float32)
-    images, K, T = model_inputs(kf, tuple(cfg.model.image_size))
-    return (torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None], torch.from_numpy(K)[None],
-            torch.from_numpy(T)[None], torch.from_numpy(ends).float()[None], torch.from_numpy(targets))
+    return (*model_input_tensors(kf, tuple(cfg.model.image_size)), torch.from_numpy(ends).float()[None],
+            torch.from_numpy(targets))
 
 
 def point_loss(net: LangOccNet, batch) -> torch.Tensor:

@@ -241,11 +241,10 @@ def load_for_inference(checkpoint: Path, device: str = "cpu", use_ema: bool = Tr
 @torch.no_grad()
 def predict_keyframe(model, cfg: ExperimentConfig, keyframe, device: str = "cpu"):
     """VoxelOutputs of one cached keyframe (model input built exactly as in training)."""
-    from langocc.pipeline.train.batch import model_inputs
+    from langocc.pipeline.train.batch import model_input_tensors
 
-    images, K, T = model_inputs(keyframe, tuple(cfg.model.image_size))
-    images_t = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None].to(device)
-    return model(images_t, torch.from_numpy(K)[None].to(device), torch.from_numpy(T)[None].to(device))
+    images, K, T = model_input_tensors(keyframe, tuple(cfg.model.image_size))
+    return model(images.to(device), K.to(device), T.to(device))
 
 
 @torch.no_grad()

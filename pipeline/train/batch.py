@@ -116,6 +116,14 @@ def model_inputs(keyframe, image_size: tuple[int, int]) -> tuple[np.ndarray, np.
     return (np.stack(images).astype(np.uint8), np.stack(Ks).astype(np.float32), np.stack(Ts).astype(np.float32))
 
 
+def model_input_tensors(keyframe, image_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`model_inputs` of one keyframe as a batch of one for the network: images [1, N, 3, H, W] float in
+    [0, 1], K [1, N, 3, 3], T_ego0_cam [1, N, 4, 4]."""
+    images, K, T = model_inputs(keyframe, image_size)
+    return (torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None], torch.from_numpy(K)[None],
+            torch.from_numpy(T)[None])
+
+
 def _split_counts(total_per_slot: np.ndarray, n_rays: int, rng: np.random.Generator) -> np.ndarray:
     """Draw ``n_rays`` flat indices into the concatenation of slots of the given sizes.
 

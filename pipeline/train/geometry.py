@@ -75,13 +75,12 @@ class IoUCounts:
 def forward_keyframe(model, cfg, kf, device: str = "cpu", grey: bool = False):
     """The network's :class:`~langocc.model.VoxelOutputs` for one cached keyframe's cameras at ``cfg.model.image_size``
     (``grey``: every pixel 0.5 instead of the images, for image-dependence checks)."""
-    from langocc.pipeline.train.batch import model_inputs
+    from langocc.pipeline.train.batch import model_input_tensors
 
-    images, K, T = model_inputs(kf, tuple(cfg.model.image_size))
-    x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None]
+    x, K, T = model_input_tensors(kf, tuple(cfg.model.image_size))
     if grey:
         x = torch.full_like(x, 0.5)
-    return model(x.to(device), torch.from_numpy(K)[None].to(device), torch.from_numpy(T)[None].to(device))
+    return model(x.to(device), K.to(device), T.to(device))
 
 
 @dataclass
