@@ -10,6 +10,9 @@ projected onto LiDAR = the retrieval of what the encoder has learnt)::
 
     python benchmarks/image_distill.py --cache QS/cache --reducer QS/reducer.pt --config cpu \
         --set model.encoder=voxel_sampling --steps 1500 --out /tmp/pre2d.pt
+
+``--set data.augment.*`` applies the trainer's image augmentation (IDA, :mod:`langocc.augmentation`) to every
+training step's images and teacher maps.
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from langocc.augmentation import augment_inputs
 from langocc.cli.train import parse_overrides
 from langocc.config import load_config
 from langocc.losses import image_distill_cosine
@@ -60,9 +64,8 @@ def main() -> None:
         entries = [e for e in entries if e.split != "train" or e in train]
     for entry in entries:
         for kf in cache.load_scene(entry).keyframes:
-            images, _, _ = model_inputs(kf, tuple(cfg.model.image_size))
-            data[entry.split].append((torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0),
-                                      torch.from_numpy(teacher_maps(kf, reduce).astype(np.float32)).permute(0, 3, 1, 2)))
+            images, K, _ = model_inputs(kf, tuple(cfg.model.image_size))
+            data[entry.split].append((images, K, teacher_maps(kf, reduce).astype(np.float32)))
     print(f"{len(data['train'])} train / {len(data['val'])} val keyframes "
           f"({sum(e.split == 'train' for e in entries)} train scenes); {cfg.model.encoder} encoder, "
           f"image {tuple(cfg.model.image_size)}, L = {cfg.model.feature_dim}")
@@ -70,17 +73,29 @@ def main() -> None:
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-2)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.steps, pct_start=0.05)
 
+    def tensors(images: np.ndarray, maps: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        return (torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0),
+                torch.from_numpy(np.ascontiguousarray(maps)).permute(0, 3, 1, 2))
+
     def held_out() -> float:
         net.eval()
         with torch.no_grad():
-            out = [float(image_distill_cosine(net.image_head(context_maps(net, im)), t)) for im, t in data["val"][::4]]
+            out = [float(image_distill_cosine(net.image_head(context_maps(net, im)), t))
+                   for im, t in (tensors(i, m) for i, _, m in data["val"][::4])]
         net.train()
         return float(np.mean(out))
 
     rng = np.random.default_rng(args.seed)
+    aug, aug_rng = cfg.data.augment, np.random.default_rng([args.seed, 1])
+    if aug.ida:
+        print(f"IDA: resize {list(aug.ida_resize)}, rotation +-{aug.ida_rotate_deg} deg, flip {aug.ida_flip}")
 
     def step_loss() -> torch.Tensor:
-        images, target = data["train"][rng.integers(len(data["train"]))]
+        images, K, maps = data["train"][rng.integers(len(data["train"]))]
+        if aug.ida:  # the trainer's IDA (the 2D path sees no 3D, so K is not needed after it)
+            images, _, maps = augment_inputs(images, K, aug_rng, resize=aug.ida_resize, rotate_deg=aug.ida_rotate_deg,
+                                             flip=aug.ida_flip, maps=maps)
+        images, target = tensors(images, maps)
         return image_distill_cosine(net.image_head(context_maps(net, images)), target)
 
     train_and_save(net, opt, args.steps, step_loss, held_out, cfg, extra, args.out, sched=sched)

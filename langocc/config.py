@@ -145,6 +145,31 @@ class LossConfig:
 
 
 @dataclass
+class AugmentConfig:
+    """Training-time augmentation (:mod:`langocc.augmentation`), as BEVDet / BEVStereo; all off by default."""
+
+    ida_resize: tuple[float, float] = (0.0, 0.0)
+    """Per camera, scale the input by 1 + U(lo, hi) and crop / pad back to ``model.image_size`` (the anchor:
+    [-0.06, 0.11]); K follows."""
+    ida_rotate_deg: float = 0.0
+    """Per camera, rotate the input by U(-r, r) degrees about its centre (the anchor: 5.4)."""
+    ida_flip: bool = False
+    """Per camera, mirror the input left-right with probability 1/2."""
+    bda_flip: bool = False
+    """Per sample, mirror the ego frame in x and in y, each with probability 1/2 (cameras, rays and carving
+    labels alike; the grid must be symmetric about 0 in x and y)."""
+
+    @property
+    def ida(self) -> bool:
+        """Whether any image augmentation is on."""
+        return self.ida_resize != (0.0, 0.0) or self.ida_rotate_deg > 0 or self.ida_flip
+
+    @property
+    def enabled(self) -> bool:
+        return self.ida or self.bda_flip
+
+
+@dataclass
 class DataConfig:
     """What the trainer reads from the cache and how rays are drawn."""
 
@@ -166,6 +191,8 @@ class DataConfig:
     """Cache split the trainer streams (scenes of other splits are never read)."""
     shuffle_scenes: bool = True
     """Permute the scene order every epoch (seeded) before the shuffle buffer."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """Image and BEV augmentation of the training samples (off unless set)."""
 
 
 @dataclass

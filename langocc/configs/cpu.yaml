@@ -24,7 +24,9 @@ render: {near: 0.05, far: 40.0, n_samples: 48, stratified: true}
 # (the anchor's normalised cos-guided loss, loss {name: cos_guided_mse, normalize_pred: true} with
 # unit_features false, left the density without geometry at this budget; docs/training.md has both measured)
 loss: {name: mse, normalize_pred: false}
-data: {horizon: 12, rays_per_sample: 4096, ray_source: lidar, shuffle_buffer: 8}
+data:
+  {horizon: 12, rays_per_sample: 4096, ray_source: lidar, shuffle_buffer: 8,
+   augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false}}
 train:
   epochs: 6
   max_minutes: 9.0

@@ -14,5 +14,10 @@ model:
   head_layers: 3
 render: {near: 0.05, far: 40.0, n_samples: 100, stratified: true}
 loss: {name: cos_guided_mse}
-data: {horizon: 12, rays_per_sample: 8192, ray_source: lidar}
+data:
+  horizon: 12
+  rays_per_sample: 8192
+  ray_source: lidar
+  # the anchor's (BEVDet) augmentation: per camera resize / crop, rotation and flip; per sample a BEV flip
+  augment: {ida_resize: [-0.06, 0.11], ida_rotate_deg: 5.4, ida_flip: true, bda_flip: true}
 train: {epochs: 18, batch_size: 4, lr: 1.0e-4, weight_decay: 1.0e-2, warmup_steps: 200, grad_clip: 5.0, ema: true}

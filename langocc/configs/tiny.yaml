@@ -15,7 +15,9 @@ model:
   head_hidden: 16
   head_layers: 1
 render: {near: 0.05, far: 30.0, n_samples: 16, stratified: true}
-data: {horizon: 1, rays_per_sample: 256, ray_source: lidar, shuffle_buffer: 4}
+data:
+  {horizon: 1, rays_per_sample: 256, ray_source: lidar, shuffle_buffer: 4,
+   augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false}}
 train:
   epochs: 1
   max_steps: 4

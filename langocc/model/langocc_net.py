@@ -98,8 +98,9 @@ class VoxelOutputs:
 
 
 def resize_inputs(images: torch.Tensor, K: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Resize images [B, N, 3, H, W] to ``size`` (H', W') and rescale K [B, N, 3, 3]:
-    ``f' = s f``, ``c' = s (c + 0.5) - 0.5`` per axis."""
+    """Resize images [B, N, 3, H, W] to ``size`` (H', W') and rescale K [B, N, 3, 3]: ``K' = S K`` with
+    ``S: u -> s (u + 0.5) - 0.5`` per axis (so ``f' = s f``, ``c' = s (c + 0.5) - 0.5`` for a pinhole K; an
+    augmented K, :mod:`langocc.augmentation`, is rescaled the same way)."""
     B, N, _, H, W = images.shape
     if (H, W) == tuple(size):
         return images, K
@@ -107,12 +108,8 @@ def resize_inputs(images: torch.Tensor, K: torch.Tensor, size: tuple[int, int]) 
     out = F.interpolate(images.reshape(B * N, 3, H, W), size=(Hn, Wn), mode="bilinear", align_corners=False,
                         antialias=True)
     sx, sy = Wn / W, Hn / H
-    K = K.clone()
-    K[..., 0, 0] *= sx
-    K[..., 0, 2] = sx * (K[..., 0, 2] + 0.5) - 0.5
-    K[..., 1, 1] *= sy
-    K[..., 1, 2] = sy * (K[..., 1, 2] + 0.5) - 0.5
-    return out.view(B, N, 3, Hn, Wn), K
+    S = K.new_tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    return out.view(B, N, 3, Hn, Wn), S @ K
 
 
 def voxel_positions(shape) -> torch.Tensor:

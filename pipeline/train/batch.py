@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 import torch
 
+from langocc.augmentation import augment_inputs, draw_bda, flip_pose, flip_vectors, flip_volume
 from langocc.errors import DataError
 from langocc.geometry import scale_intrinsics, transform_points
 from langocc.lidar_carving import carve_free_until_occupied, carve_occupancy
@@ -321,6 +322,8 @@ def build_sample(
     max_distance: Optional[float] = None,
     carving: Optional[dict] = None,
     with_teacher_maps: bool = False,
+    augment=None,
+    augment_rng: Optional[np.random.Generator] = None,
 ) -> TrainSample:
     """A :class:`TrainSample` for the centre keyframe of ``frames`` (a temporal window of length 2H+1).
 
@@ -328,6 +331,10 @@ def build_sample(
     ``target="rgb"`` supervises pixel colours instead (RGB-rendering baseline); ``carving`` = the keyword arguments
     of :func:`lidar_carving_target` but ``rng`` adds the sample's ``occupancy_target``; ``with_teacher_maps`` adds
     the centre keyframe's teacher maps (:func:`teacher_maps`, for ``loss.image_distill_weight``).
+
+    ``augment`` (a :class:`langocc.config.AugmentConfig`, drawn from ``augment_rng``, a stream of its own so that the
+    rays do not change with it): IDA warps the input images, K and teacher maps; BDA mirrors the camera poses, the
+    rays and the carving labels (:mod:`langocc.augmentation`). Ray targets and distances are unchanged.
     """
     center = frames[horizon]
     images, K, T = model_inputs(center, image_size)
@@ -340,8 +347,19 @@ def build_sample(
         raise DataError(f"sample {center.sample_token}: non-finite teacher features in the cache")
     occupancy = None if carving is None else lidar_carving_target(frames, center, rng=rng, **carving)
     maps = teacher_maps(center, reduce) if with_teacher_maps else None
+    origins, directions = rays["origins"], rays["directions"]
+    if augment is not None and augment.enabled:
+        if augment_rng is None:
+            raise ValueError("augment needs augment_rng")
+        if augment.ida:
+            images, K, maps = augment_inputs(images, K, augment_rng, resize=augment.ida_resize,
+                                             rotate_deg=augment.ida_rotate_deg, flip=augment.ida_flip, maps=maps)
+        flip = draw_bda(augment_rng, augment.bda_flip)
+        if not flip.identity:
+            T, origins, directions = flip_pose(T, flip), flip_vectors(origins, flip), flip_vectors(directions, flip)
+            occupancy = None if occupancy is None else flip_volume(occupancy, flip)
     return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
-                       origins=rays["origins"], directions=rays["directions"], targets=targets,
+                       origins=origins, directions=directions, targets=targets,
                        ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy,
                        teacher_maps=maps)
 

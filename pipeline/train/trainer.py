@@ -34,8 +34,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from langocc.config import ExperimentConfig, config_to_dict
+from langocc.config import ExperimentConfig, config_from_dict, config_to_dict
 from langocc.errors import ConfigError, DataError, LangOccError
+from langocc.augmentation import check_bda_grid
 from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_depth_l1, lidar_occupancy_points,
                             occupancy_bce, ray_weights_from_opacity)
 from langocc.rendering import render_outputs
@@ -281,6 +282,12 @@ class Trainer:
         if cfg.loss.image_distill_weight < 0 or (cfg.loss.image_distill_weight > 0) != cfg.model.image_head:
             raise ConfigError(f"loss.image_distill_weight={cfg.loss.image_distill_weight} must be >= 0, and > 0 exactly "
                               f"when model.image_head=true (the head is trained by that loss alone)")
+        a = cfg.data.augment
+        if a.ida_resize[0] > a.ida_resize[1] or a.ida_resize[0] <= -1.0 or a.ida_rotate_deg < 0:
+            raise ConfigError(f"data.augment: ida_resize={list(a.ida_resize)} must be [lo, hi] with -1 < lo <= hi "
+                              f"and ida_rotate_deg={a.ida_rotate_deg} >= 0")
+        if a.bda_flip:
+            check_bda_grid(cfg.grid.bounds)
         self.scenes = source.lengths()
         if not self.scenes:
             raise ConfigError(f"no scenes of split {cfg.data.split!r} to train on")
@@ -351,7 +358,9 @@ class Trainer:
             return build_sample(key, frames, horizon=dc.horizon, n_rays=dc.rays_per_sample, source=dc.ray_source,
                                 image_size=tuple(self.cfg.model.image_size), rng=rng, reduce=self.reduce,
                                 target=self.target, carving=carving, **ray_limits(self.cfg),
-                                with_teacher_maps=self.cfg.loss.image_distill_weight > 0)
+                                with_teacher_maps=self.cfg.loss.image_distill_weight > 0, augment=dc.augment,
+                                augment_rng=np.random.default_rng(
+                                    derive_seed(tc.seed, epoch, key.scene_name, key.index, "augment")))
 
         return build
 
@@ -375,7 +384,9 @@ class Trainer:
             log.info("--resume: no checkpoint in %s, starting from scratch", self.run_dir)
             return
         state = load_checkpoint(path, map_location=self.device)
-        diff = [k for k in _diff_keys(state["config"], config_to_dict(self.cfg)) if k not in RESUMABLE_CHANGES]
+        # through the dataclasses, so a field added since the checkpoint was written counts as its default
+        saved = config_to_dict(config_from_dict(state["config"]))
+        diff = [k for k in _diff_keys(saved, config_to_dict(self.cfg)) if k not in RESUMABLE_CHANGES]
         if diff:
             raise ConfigError(f"{path}: --resume with a different config ({', '.join(diff[:6])}); "
                               f"use the run's config.yaml or a new --out")

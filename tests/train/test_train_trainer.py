@@ -9,7 +9,7 @@ from fake_cache import CountingScenes, make_scene
 from langocc.config import load_config
 from langocc.errors import ConfigError
 from langocc.model import LangOccNet
-from langocc.pipeline.train.checkpoint import load_checkpoint, load_model
+from langocc.pipeline.train.checkpoint import latest_checkpoint, load_checkpoint, load_model
 from langocc.pipeline.train.trainer import Trainer, TrainingDiverged
 
 
@@ -64,6 +64,17 @@ def test_resume_refuses_a_different_config(tmp_path):
     Trainer(_cfg(max_steps=2), _source(), tmp_path / "r").fit()
     with pytest.raises(ConfigError, match="train.lr"):
         Trainer(_cfg(max_steps=2, lr=5e-4), _source(), tmp_path / "r", resume=True)
+    # a checkpoint written before a config field existed resumes when the field is at its default
+    path = latest_checkpoint(tmp_path / "r")
+    state = torch.load(path, weights_only=False)
+    del state["config"]["data"]["augment"]
+    path.unlink()  # a hard link of the step file: write a file of its own
+    torch.save(state, path)
+    Trainer(_cfg(max_steps=2), _source(), tmp_path / "r", resume=True)
+    with pytest.raises(ConfigError, match="data.augment.bda_flip"):
+        bda = _cfg(max_steps=2)
+        bda.data.augment.bda_flip = True
+        Trainer(bda, _source(), tmp_path / "r", resume=True)
 
 
 class _NaNAfter(LangOccNet):

@@ -1,0 +1,185 @@
+"""Training-time augmentation (langocc.augmentation): the warped images, intrinsics and teacher maps agree with
+one another, the BEV flip mirrors cameras, rays and carving labels alike, and the trainer applies both."""
+import numpy as np
+import pytest
+import torch
+from fake_cache import CountingScenes, make_scene
+
+from langocc.augmentation import (BdaFlip, augment_inputs, check_bda_grid, draw_bda, flip_pose, flip_vectors,
+                                  flip_volume, ida_matrix, map_affine, warp_feature_map, warp_image)
+from langocc.config import AugmentConfig, GridConfig, load_config
+from langocc.errors import ConfigError
+from langocc.geometry import invert_transform, transform_points
+from langocc.lidar_carving import OCCUPIED, carve_occupancy
+from langocc.model.langocc_net import resize_inputs
+from langocc.pipeline.train.batch import build_sample
+from langocc.pipeline.train.stream import SampleKey, temporal_windows
+from langocc.pipeline.train.trainer import Trainer
+
+ANCHOR = dict(resize=(-0.06, 0.11), rotate_deg=5.4, flip=True)  # the authors' config
+
+
+def _centroid(image: np.ndarray) -> np.ndarray:
+    """Intensity-weighted centre (u, v) of a single-channel image, in pixel-centre coordinates."""
+    v, u = np.mgrid[:image.shape[0], :image.shape[1]]
+    w = image.astype(np.float64)
+    return np.array([(u * w).sum(), (v * w).sum()]) / w.sum()
+
+
+def _homog(A, u):
+    q = A @ np.array([u[0], u[1], 1.0])
+    return q[:2] / q[2]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_warp_moves_the_content_of_pixel_u_to_A_u(seed):
+    H, W = 48, 80
+    A = ida_matrix(np.random.default_rng(seed), (H, W), **ANCHOR)
+    img = np.zeros((H, W), np.float32)
+    img[19:22, 29:32] = 1.0  # a 3 x 3 blob centred on pixel (30, 20)
+    moved = warp_image(img, A)
+    np.testing.assert_allclose(_centroid(moved), _homog(A, (30.0, 20.0)), atol=0.15)
+
+
+def test_draws_stay_in_their_ranges_and_off_is_the_identity():
+    rng = np.random.default_rng(0)
+    np.testing.assert_array_equal(ida_matrix(rng, (48, 80)), np.eye(3))
+    As = [ida_matrix(rng, (48, 80), **ANCHOR) for _ in range(300)]
+    scale = np.array([np.sqrt(abs(np.linalg.det(A[:2, :2]))) for A in As])
+    assert 0.94 - 1e-9 <= scale.min() and scale.max() <= 1.11 + 1e-9 and scale.std() > 0.03
+    flipped = np.array([np.linalg.det(A[:2, :2]) < 0 for A in As])
+    assert 0.35 < flipped.mean() < 0.65
+    angle = np.degrees([np.arctan2(abs(A[1, 0]), abs(A[0, 0])) for A in As])
+    assert angle.max() <= 5.4 + 1e-6 and angle.max() > 4.0
+    # scale 1.1, no rotation, no flip: the bottom edge (v = H - 0.5) stays (crop from the top), the left edge
+    # (u = -0.5) moves left by the random crop offset in [0, 0.1 W]
+    A = ida_matrix(rng, (48, 80), resize=(0.1, 0.1))
+    assert _homog(A, (0, 47.5))[1] == pytest.approx(47.5) and _homog(A, (0, -0.5))[1] == pytest.approx(-0.5 - 4.8)
+    assert -8.0 - 1e-9 <= _homog(A, (-0.5, 0))[0] + 0.5 <= 1e-9
+
+
+def test_augmented_intrinsics_project_a_camera_point_onto_its_warped_pixel():
+    H, W = 48, 80
+    K = np.array([[50.0, 0, 39.5], [0, 50.0, 23.5], [0, 0, 1]])
+    x = np.linalg.inv(K) @ np.array([30.0, 20.0, 1.0]) * 9.0  # a camera point that projects to pixel (30, 20)
+    img = np.zeros((1, H, W, 3), np.uint8)
+    img[0, 19:22, 29:32] = 255
+    for seed in range(4):
+        out, K2, _ = augment_inputs(img, K[None].astype(np.float32), np.random.default_rng(seed), **ANCHOR)
+        p = K2[0].astype(np.float64) @ x
+        np.testing.assert_allclose(_centroid(out[0, ..., 0]), p[:2] / p[2], atol=0.15)
+
+
+def test_teacher_maps_are_warped_like_the_image_at_their_own_resolution():
+    H, W, h, w = 48, 80, 12, 20
+    # a map whose first channels are the image coordinates of each cell's centre (linear: bilinear is exact)
+    j, i = np.meshgrid(np.arange(w), np.arange(h))
+    cu, cv = (j + 0.5) * W / w - 0.5, (i + 0.5) * H / h - 0.5
+    fmap = np.concatenate([np.stack([cu, cv, np.ones_like(cu)], -1), np.ones((h, w, 130))], -1).astype(np.float32)
+    A = ida_matrix(np.random.default_rng(3), (H, W), **ANCHOR)
+    out = warp_feature_map(fmap, A, (H, W))
+    assert out.shape == fmap.shape  # more than OpenCV's 128 channels per call
+    src = np.linalg.inv(A) @ np.stack([cu.ravel(), cv.ravel(), np.ones(h * w)])  # where each output cell came from
+    src = (src[:2] / src[2]).T.reshape(h, w, 2)
+    Am = map_affine(A, (H, W), (h, w))
+    src_cell = np.linalg.inv(Am) @ np.stack([j.ravel(), i.ravel(), np.ones(h * w)])
+    inside = ((src_cell[0] >= 0) & (src_cell[0] <= w - 1) & (src_cell[1] >= 0) & (src_cell[1] <= h - 1)).reshape(h, w)
+    assert 0.5 < inside.mean() < 1.0
+    # OpenCV interpolates at 1/32 of a cell (4 px here): up to 0.125 px off
+    np.testing.assert_allclose(out[inside][:, :2], src[inside], atol=0.13)
+    outside = ((src_cell[0] < -1) | (src_cell[0] > w) | (src_cell[1] < -1) | (src_cell[1] > h)).reshape(h, w)
+    assert outside.any() and (out[outside] == 0).all()  # padding: cells the distillation loss leaves out
+
+
+def test_resize_rescales_a_general_intrinsic_matrix():
+    K = np.array([[50.0, 0, 39.5], [0, 50.0, 23.5], [0, 0, 1]])
+    A = ida_matrix(np.random.default_rng(1), (48, 80), **ANCHOR)
+    x = np.array([2.0, -0.5, 7.0])
+    for Kin in (K, A @ K):
+        _, K2 = resize_inputs(torch.zeros(1, 1, 3, 48, 80), torch.tensor(Kin, dtype=torch.float64)[None, None],
+                              (24, 40))
+        p, q = Kin @ x, K2[0, 0].numpy() @ x
+        u = p[:2] / p[2]
+        np.testing.assert_allclose(q[:2] / q[2], (u + 0.5) / 2 - 0.5, atol=1e-9)
+
+
+def test_the_bev_flip_keeps_every_camera_seeing_the_same_points():
+    rng = np.random.default_rng(0)
+    T = np.eye(4)
+    T[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    T[:3, 3] = [1.0, -2.0, 1.5]
+    pts = rng.normal(size=(20, 3)) * 10
+    for flip in (BdaFlip(True, False), BdaFlip(False, True), BdaFlip(True, True)):
+        np.testing.assert_allclose(transform_points(invert_transform(flip_pose(T, flip)), flip_vectors(pts, flip)),
+                                   transform_points(invert_transform(T), pts), atol=1e-9)
+    assert draw_bda(rng, False).identity
+    draws = [draw_bda(rng, True) for _ in range(400)]
+    assert 0.4 < np.mean([d.flip_x for d in draws]) < 0.6 and 0.4 < np.mean([d.flip_y for d in draws]) < 0.6
+
+
+def test_flipped_carving_labels_are_the_carving_of_the_mirrored_returns():
+    grid = GridConfig((-8.0, -6.0, -1.0, 8.0, 6.0, 3.0), (16, 12, 4))
+    rng = np.random.default_rng(2)
+    o = np.array([0.3, -0.2, 1.5])
+    p = rng.uniform([-9, -7, -1], [9, 7, 3], size=(300, 3))
+    labels = carve_occupancy(o, p, grid, step=0.25, margin=0.5)
+    for flip in (BdaFlip(True, False), BdaFlip(False, True), BdaFlip(True, True)):
+        mirrored = carve_occupancy(flip_vectors(o, flip), flip_vectors(p, flip), grid, step=0.25, margin=0.5)
+        same = flip_volume(labels, flip) == mirrored
+        assert (same[mirrored == OCCUPIED]).all() and same.mean() > 0.995  # free: sample spacing at the edges
+    check_bda_grid(grid.bounds)
+    with pytest.raises(ConfigError, match="symmetric about 0 in y"):
+        check_bda_grid((-40.0, -30.0, -1.0, 40.0, 40.0, 5.4))
+
+
+def test_build_sample_augments_inputs_and_mirrors_rays_but_keeps_targets():
+    scene = make_scene("aug", n_keyframes=3, feature_dim=8, image_hw=(48, 80))
+    frames = dict(temporal_windows(scene.keyframes, 1))[1]
+    g = GridConfig((-20.0, -20.0, -1.0, 20.0, 20.0, 5.0), (20, 20, 6))
+    carving = {"grid": g, "step": 1.0, "margin": 1.0, "carve_rays": 500}
+    common = dict(horizon=1, n_rays=64, source="lidar", image_size=(48, 80), carving=carving, with_teacher_maps=True)
+    plain = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5), **common)
+    cfg = AugmentConfig(ida_resize=(-0.06, 0.11), ida_rotate_deg=5.4, ida_flip=True, bda_flip=True)
+    seen = set()
+    for seed in range(6):
+        aug = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5), augment=cfg,
+                           augment_rng=np.random.default_rng(seed), **common)
+        np.testing.assert_array_equal(aug.targets, plain.targets)  # rays and targets do not depend on it
+        np.testing.assert_array_equal(aug.ray_distance, plain.ray_distance)
+        f = np.sign(aug.origins[:, :2] * plain.origins[:, :2]).mean(0)  # +1 kept, -1 mirrored, per axis
+        assert set(np.round(f, 3)) <= {1.0, -1.0}
+        flip = BdaFlip(bool(f[0] < 0), bool(f[1] < 0))
+        seen.add((flip.flip_x, flip.flip_y))
+        np.testing.assert_allclose(aug.directions, flip_vectors(plain.directions, flip), atol=1e-6)
+        np.testing.assert_allclose(aug.T_ego0_cam, flip_pose(plain.T_ego0_cam, flip), atol=1e-6)
+        np.testing.assert_array_equal(aug.occupancy_target, flip_volume(plain.occupancy_target, flip))
+        assert not np.array_equal(aug.images, plain.images) and not np.allclose(aug.K, plain.K)
+        assert aug.teacher_maps.shape == plain.teacher_maps.shape
+    assert len(seen) >= 3  # both axes and their combinations are drawn
+    with pytest.raises(ValueError, match="augment_rng"):
+        build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5), augment=cfg, **common)
+
+
+def _cfg(**augment):
+    return load_config("tiny", {"model": {"feature_dim": 8}, "data": {"rays_per_sample": 128, "augment": augment},
+                                "train": {"max_steps": 3, "checkpoint_every": 3, "log_every": 1}})
+
+
+def _source():
+    return CountingScenes([make_scene(f"s{i}", n_keyframes=3, seed=i, image_hw=(64, 112), n_points=800)
+                           for i in range(2)])
+
+
+def test_the_trainer_augments_deterministically_and_refuses_bad_settings(tmp_path):
+    on = dict(ida_resize=[-0.06, 0.11], ida_rotate_deg=5.4, ida_flip=True, bda_flip=True)
+    a = Trainer(_cfg(**on), _source(), tmp_path / "a").fit()
+    b = Trainer(_cfg(**on), _source(), tmp_path / "b").fit()
+    plain = Trainer(_cfg(), _source(), tmp_path / "plain").fit()
+    la, lb, lp = ([round(h["loss"], 6) for h in r.history] for r in (a, b, plain))
+    assert la == lb and la != lp
+    bad = _cfg(bda_flip=True)
+    bad.grid.bounds = (-40.0, -30.0, -1.0, 40.0, 40.0, 5.4)
+    with pytest.raises(ConfigError, match="bda_flip: the grid must be symmetric about 0 in y"):
+        Trainer(bad, _source(), tmp_path / "bad")
+    with pytest.raises(ConfigError, match=r"ida_resize=\[0.1, -0.1\]"):
+        Trainer(_cfg(ida_resize=[0.1, -0.1]), _source(), tmp_path / "bad2")
