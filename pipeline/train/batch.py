@@ -372,6 +372,16 @@ def ray_limits(cfg) -> dict:
     return {"keep_inside": tuple(cfg.grid.bounds), "max_distance": float(cfg.render.far)}
 
 
+def carving_options(cfg) -> dict:
+    """The keyword arguments of :func:`lidar_carving_target` but ``rng`` from an experiment config: the model grid,
+    step and margin of one voxel (the smallest side), ``loss.carving_rays`` beams, ``loss.carving_pixel_stride``,
+    and camera rays up to the farthest grid corner seen from the centre plus 5 m."""
+    g = cfg.grid
+    return {"grid": g, "step": min(g.voxel_size), "margin": min(g.voxel_size), "carve_rays": cfg.loss.carving_rays,
+            "pixel_stride": cfg.loss.carving_pixel_stride,
+            "max_range": 0.5 * float(np.linalg.norm(np.subtract(g.bounds[3:], g.bounds[:3]))) + 5.0}
+
+
 def collate(samples: Sequence[TrainSample]) -> Batch:
     """Stack samples into a :class:`Batch` (images to float [0, 1] channels-first)."""
     if not samples:

@@ -41,7 +41,7 @@ from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_d
                             occupancy_bce, ray_weights_from_opacity)
 from langocc.rendering import render_outputs
 
-from .batch import Batch, TrainSample, build_sample, collate, ray_limits
+from .batch import Batch, TrainSample, build_sample, carving_options, collate, ray_limits
 from .checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
 from .schedule import make_scheduler
 from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch, stream_samples
@@ -344,14 +344,7 @@ class Trainer:
     def _build(self, epoch: int) -> Callable[[SampleKey, list], TrainSample]:
         dc, tc = self.cfg.data, self.cfg.train
 
-        carving = None
-        if self.cfg.loss.lidar_carving_weight > 0:
-            g = self.cfg.grid
-            carving = {"grid": g, "step": min(g.voxel_size),
-                       "margin": min(g.voxel_size), "carve_rays": self.cfg.loss.carving_rays,
-                       "pixel_stride": self.cfg.loss.carving_pixel_stride,
-                       # from a camera near the centre, the farthest grid corner
-                       "max_range": 0.5 * float(np.linalg.norm(np.subtract(g.bounds[3:], g.bounds[:3]))) + 5.0}
+        carving = carving_options(self.cfg) if self.cfg.loss.lidar_carving_weight > 0 else None
 
         def build(key: SampleKey, frames: list) -> TrainSample:
             rng = np.random.default_rng(derive_seed(tc.seed, epoch, key.scene_name, key.index, "rays"))

@@ -62,3 +62,63 @@ def test_carving_bce_hand_values_and_unknown_voxels():
     assert d.grad[2] == 0 and d.grad[0] < 0 < d.grad[1]
     none = carving_bce(d, torch.full((3,), -1, dtype=torch.int8))
     assert none.item() == 0.0 and none.requires_grad
+
+
+def _first_hit_reference(labels, o, u, grid, step, max_range):
+    """Ray by ray in plain numpy: every in-grid sample s_k = k step before the first occupied one becomes free."""
+    out = labels.copy()
+    lo, vs = np.array(grid.bounds[:3]), np.array(grid.voxel_size)
+    for r in range(len(o)):
+        for s in np.arange(0.0, max_range + 0.5 * step, step, dtype=np.float32):
+            ijk = np.floor((o[r] + s * u[r] - lo) / vs).astype(int)
+            if ((ijk < 0) | (ijk >= grid.shape)).any():
+                continue
+            if labels[tuple(ijk)] == OCCUPIED:
+                break
+            out[tuple(ijk)] = FREE
+    return out
+
+
+@pytest.mark.parametrize("block", [1, 3, 16])
+def test_blocked_camera_carving_equals_visiting_every_sample(block):
+    grid = GridConfig((-6.0, -4.0, -1.0, 6.0, 4.0, 2.0), (12, 8, 3))
+    rng = np.random.default_rng(block)
+    lab = np.where(rng.random((12, 8, 3)) < 0.08, OCCUPIED, UNKNOWN).astype(np.int8)
+    # rays from inside and outside the grid, some parallel to an axis, some pointing away from it
+    o = np.concatenate([rng.uniform([-5, -3, 0], [5, 3, 1], size=(60, 3)), rng.uniform(-12, 12, size=(40, 3))])
+    u = rng.normal(size=(100, 3))
+    u[:10, 2] = 0.0
+    u[10:15, :2] = 0.0
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o, u = o.astype(np.float32), u.astype(np.float32)
+    expect = _first_hit_reference(lab, o, u, grid, 0.25, 15.0)
+    got = carve_free_until_occupied(lab.copy(), o, u, grid, step=0.25, max_range=15.0, block=block)
+    assert (expect == FREE).sum() > 50
+    np.testing.assert_array_equal(got, expect)
+
+
+def test_beam_carving_equals_visiting_every_sample_to_the_return():
+    grid = GridConfig((-6.0, -4.0, -1.0, 6.0, 4.0, 2.0), (12, 8, 3))
+    rng = np.random.default_rng(7)
+    o = rng.uniform([-2, -2, 0], [2, 2, 1], size=(80, 3)).astype(np.float32)
+    p = rng.uniform([-15, -10, -2], [15, 10, 3], size=(80, 3)).astype(np.float32)  # many returns outside the grid
+    step, margin = 0.25, 0.3
+    expect = np.full(grid.shape, UNKNOWN, np.int8)
+    lo, vs = np.array(grid.bounds[:3]), np.array(grid.voxel_size)
+
+    def voxel(x):
+        ijk = np.floor((x - lo) / vs).astype(int)
+        return None if ((ijk < 0) | (ijk >= grid.shape)).any() else tuple(ijk)
+
+    length = np.linalg.norm(p - o, axis=1)
+    for r in range(len(o)):
+        u = (p[r] - o[r]) / length[r]
+        for s in np.arange(0.0, (length - margin).max() + step, step, dtype=np.float32):
+            if s <= length[r] - margin and (v := voxel(o[r] + s * u)) is not None:
+                expect[v] = FREE
+    for x in p:
+        if (v := voxel(x)) is not None:
+            expect[v] = OCCUPIED
+    got = carve_occupancy(o, p, grid, step=step, margin=margin)
+    assert (got == FREE).sum() > 30
+    np.testing.assert_array_equal(got, expect)
