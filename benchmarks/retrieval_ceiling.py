@@ -10,7 +10,9 @@ not a method). Printed beside the teacher projection of the same run.
 
 ``--checkpoint RUN/checkpoint.pt`` (a model with ``model.image_head``) adds two rows on the same points: the
 model's own 2D head projected onto the LiDAR points exactly as the teacher is (what the image encoder has learnt,
-before any lifting), and the model's voxel features sampled at the points (what ``langocc evaluate`` scores)::
+before any lifting), and the model's voxel features sampled at the points (what ``langocc evaluate`` scores). A
+checkpoint trained in a reduced space (``--reducer``) adds the teacher projection passed through that reducer and
+scored against the reduced queries: what the subspace itself leaves of retrieval::
 
     python benchmarks/retrieval_ceiling.py --cache QS/cache --mcap QS/mcap --retrieval QS/dataroot/retrieval \
         --split val --grid cpu --grid paper [--checkpoint RUN/checkpoint.pt]
@@ -54,6 +56,7 @@ def nearest(volume: torch.Tensor, points: np.ndarray, grid) -> torch.Tensor:
 
 
 VOXEL_ROWS = ("checkpoint: voxel features (langocc evaluate)",)
+REDUCED_TEACHER_ROW = "teacher projection in the checkpoint's reduced space"
 
 
 class MapCamera:
@@ -124,6 +127,8 @@ def main() -> None:
                     scored[f"{name} grid {tuple(g.shape)}, nearest"] = nearest(vol, pts, g)
                 in_grid = points_in_grid(pts, grids[next(iter(grids))].bounds)
                 own = model_rows(model, mcfg, ckf, pts) if model is not None else {}
+                if mspace is not None and mspace.reduced:  # what the checkpoint's reducer leaves of the teacher
+                    own[REDUCED_TEACHER_ROW] = torch.from_numpy(mspace.to_model(feats))
                 for e in es:
                     if e.query not in text:
                         text[e.query] = space.cache_text([e.query])[0]
