@@ -34,9 +34,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from langocc.augmentation import check_bda_grid
 from langocc.config import ExperimentConfig, config_from_dict, config_to_dict
 from langocc.errors import ConfigError, DataError, LangOccError
-from langocc.augmentation import check_bda_grid
 from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_depth_l1, lidar_occupancy_points,
                             occupancy_bce, ray_weights_from_opacity)
 from langocc.rendering import render_outputs

@@ -183,3 +183,20 @@ def test_the_trainer_augments_deterministically_and_refuses_bad_settings(tmp_pat
         Trainer(bad, _source(), tmp_path / "bad")
     with pytest.raises(ConfigError, match=r"ida_resize=\[0.1, -0.1\]"):
         Trainer(_cfg(ida_resize=[0.1, -0.1]), _source(), tmp_path / "bad2")
+
+
+def test_the_preview_projects_through_the_augmented_camera_and_writes_a_png(tmp_path):
+    from langocc.pipeline.viz.augment import camera_pixels, save_augmentation_preview
+
+    K = np.array([[50.0, 0, 39.5], [0, 50.0, 23.5], [0, 0, 1]])
+    A = ida_matrix(np.random.default_rng(2), (48, 80), **ANCHOR)
+    T = np.eye(4)
+    T[:3, 3] = [0.5, -0.2, 1.0]  # camera -> ego
+    x_cam = np.array([[0.3, -0.1, 6.0], [0.0, 0.0, -3.0]])  # in front of the camera, behind it
+    uv, z, ok = camera_pixels(x_cam + T[:3, 3], A @ K, T, (48, 80))
+    np.testing.assert_allclose(uv[0], _homog(A @ K, x_cam[0] / x_cam[0, 2]), atol=1e-9)
+    assert ok.tolist() == [True, False] and z[0] == pytest.approx(6.0)
+    img = np.zeros((48, 80, 3), np.uint8)
+    out = save_augmentation_preview([img], [img], [(uv[ok], z[ok])], [(uv[ok], z[ok])], ["CAM_FRONT"],
+                                    tmp_path / "p.png")
+    assert out.stat().st_size > 1000
