@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ._io import plt, save_figure
+from ._io import camera_grid, save_figure
 
 
 def camera_pixels(points: np.ndarray, K: np.ndarray, T_ego_cam: np.ndarray, image_hw: Sequence[int]):
@@ -30,24 +30,14 @@ def save_augmentation_preview(before: Sequence[np.ndarray], after: Sequence[np.n
                               camera_names: Sequence[str], path: Path, title: str = "") -> Path:
     """PNG grid, one row per camera: the input image with its LiDAR points ``(uv, depth)`` (left) and the augmented
     input with the points the augmented sample projects into it (right), coloured by depth (0-40 m)."""
-    n = len(before)
-    fig, axes = plt.subplots(n, 2, figsize=(9, 1.9 * n + 0.6), squeeze=False)
-    for i in range(n):
-        for j, (im, (uv, z), name) in enumerate(((before[i], points_before[i], "input"),
-                                                 (after[i], points_after[i], "augmented"))):
-            ax = axes[i, j]
-            ax.imshow(im, interpolation="nearest")
+    fig, axes = camera_grid((("input", before), ("augmented", after)), camera_names, width=9, row_height=1.9)
+    for i, row in enumerate(axes):
+        for ax, im, (uv, z) in zip(row, (before[i], after[i]), (points_before[i], points_after[i])):
             if len(uv):
                 ax.scatter(uv[:, 0], uv[:, 1], c=np.clip(z, 0, 40), s=2.0, cmap="turbo", vmin=0, vmax=40,
                            linewidths=0)
             ax.set_xlim(-0.5, im.shape[1] - 0.5)
             ax.set_ylim(im.shape[0] - 0.5, -0.5)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if i == 0:
-                ax.set_title(name)
-            if j == 0:
-                ax.set_ylabel(camera_names[i], fontsize=8)
     if title:
         fig.suptitle(title, fontsize=9)
     return save_figure(fig, path, dpi=90)

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 from sklearn.decomposition import PCA
 
-from ._io import plt, save_figure
+from ._io import camera_grid, save_figure
 
 
 def pca_rgb(feature_maps: Sequence[np.ndarray], max_fit: int = 20000, seed: int = 0) -> list[np.ndarray]:
@@ -53,18 +53,8 @@ def save_feature_pca(
         rendered: (h, w, L) feature map volume-rendered from the model's voxels per camera (same size as teacher).
     """
     t_rgb, r_rgb = pca_rgb(teacher), pca_rgb(rendered)
-    n = len(images)
-    fig, axes = plt.subplots(n, 3, figsize=(10, 2.0 * n + 0.6), squeeze=False)
-    for i in range(n):
-        for j, (im, name) in enumerate(((images[i], "image"), (t_rgb[i], "teacher (PCA)"), (r_rgb[i], "rendered (PCA)"))):
-            ax = axes[i, j]
-            ax.imshow(im, interpolation="nearest")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if i == 0:
-                ax.set_title(name)
-            if j == 0:
-                ax.set_ylabel(camera_names[i], fontsize=8)
+    fig, _ = camera_grid((("image", images), ("teacher (PCA)", t_rgb), ("rendered (PCA)", r_rgb)), camera_names,
+                         width=10, row_height=2.0)
     if title:
         fig.suptitle(title)
     return save_figure(fig, path)
