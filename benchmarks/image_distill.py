@@ -77,11 +77,12 @@ def main() -> None:
         return (torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0),
                 torch.from_numpy(np.ascontiguousarray(maps)).permute(0, 3, 1, 2))
 
+    val = [tensors(i, m) for i, _, m in data["val"][::4]]  # converted once, scored five times
+
     def held_out() -> float:
         net.eval()
         with torch.no_grad():
-            out = [float(image_distill_cosine(net.image_head(context_maps(net, im)), t))
-                   for im, t in (tensors(i, m) for i, _, m in data["val"][::4])]
+            out = [float(image_distill_cosine(net.image_head(context_maps(net, im)), t)) for im, t in val]
         net.train()
         return float(np.mean(out))
 

@@ -166,6 +166,7 @@ class AugmentConfig:
 
     @property
     def enabled(self) -> bool:
+        """Whether any augmentation (image or BEV) is on."""
         return self.ida or self.bda_flip
 
 
