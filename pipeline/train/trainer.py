@@ -43,14 +43,17 @@ from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_sample, carving_options, collate, ray_limits
 from .checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
+from .prefetch import built_ahead
 from .schedule import make_scheduler
 from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch, stream_samples
 
 log = logging.getLogger(__name__)
 
 RESUMABLE_CHANGES = ("train.max_steps", "train.max_minutes", "train.epochs", "train.checkpoint_every",
-                     "train.log_every", "train.keep_checkpoints", "train.num_threads", "train.device")
-"""Config keys that may differ between a checkpoint and the ``--resume`` invocation (bookkeeping / stopping only)."""
+                     "train.log_every", "train.keep_checkpoints", "train.num_threads", "train.device",
+                     "data.workers", "data.prefetch")
+"""Config keys that may differ between a checkpoint and the ``--resume`` invocation (bookkeeping / stopping, and how
+samples are built, which does not change them)."""
 
 
 class TrainingDiverged(LangOccError):
@@ -288,6 +291,8 @@ class Trainer:
                               f"and ida_rotate_deg={a.ida_rotate_deg} >= 0")
         if a.bda_flip:
             check_bda_grid(cfg.grid.bounds)
+        if cfg.data.workers < 0 or cfg.data.prefetch < 1:
+            raise ConfigError(f"data.workers={cfg.data.workers} must be >= 0 and data.prefetch={cfg.data.prefetch} >= 1")
         self.scenes = source.lengths()
         if not self.scenes:
             raise ConfigError(f"no scenes of split {cfg.data.split!r} to train on")
@@ -536,46 +541,48 @@ class Trainer:
             plan = self._plan(self.epoch)
             if plan.n_steps == 0:
                 raise ConfigError(f"epoch {self.epoch} has no full batch (batch_size={tc.batch_size})")
-            samples = stream_samples(plan, self.source.iter_keyframes, self._build(self.epoch),
-                                     self.cfg.data.horizon, skip=self.step_in_epoch * tc.batch_size)
-            t_step = time.time()
-            for group in _batches(samples, tc.batch_size):
-                batch = collate(group).to(self.device)
-                loss, stats = self.loss_of(batch)
-                if not self._all_finite(stats.pop("finite")):
-                    where = f"{self.last_good}" if self.last_good else "none written yet"
-                    raise TrainingDiverged(
-                        f"non-finite loss or network output (loss {float(loss.detach())}) at step {self.step + 1} (epoch {self.epoch}), "
-                        f"samples {', '.join(batch.sample_tokens)}; last good checkpoint: {where}")
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip)
-                self.optimizer.step()
-                self.scheduler.step()
-                if self.ema is not None:
-                    self.ema.update(self.model)
-                self.step += 1
-                self.step_in_epoch += 1
-                last_loss = float(loss.detach())
-                dt = time.time() - t_step
+            stream = functools.partial(stream_samples, plan, self.source.iter_keyframes, horizon=self.cfg.data.horizon,
+                                       skip=self.step_in_epoch * tc.batch_size)
+            with built_ahead(stream, self._build(self.epoch), workers=self.cfg.data.workers,
+                             ahead=self.cfg.data.prefetch) as samples:
                 t_step = time.time()
-                rays_per_s = batch.n_rays * self.dist.world_size / max(dt, 1e-9)
-                if self.step % tc.log_every == 0 or self.step == 1 or self.step == self.total_steps:
-                    self._log({"step": self.step, "epoch": self.epoch, "loss": last_loss,
-                               "lr": self.optimizer.param_groups[0]["lr"], "grad_norm": float(grad_norm),
-                               "rays_per_s": rays_per_s, "step_s": dt, "time_s": time.time() - t_start, **stats})
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{last_loss:.4f}", rays_s=f"{rays_per_s:,.0f}")
-                if self.step % tc.checkpoint_every == 0:
-                    self.save()
-                    t_step = time.time()  # checkpoint I/O is not part of the next step's rays/s
-                if self.step >= self.total_steps:
-                    done = True
-                    break
-                if self._stop_for_time(t_start):
-                    stopped_by, done = "time", True
-                    break
+                for group in _batches(samples, tc.batch_size):
+                    batch = collate(group).to(self.device)
+                    loss, stats = self.loss_of(batch)
+                    if not self._all_finite(stats.pop("finite")):
+                        where = f"{self.last_good}" if self.last_good else "none written yet"
+                        raise TrainingDiverged(
+                            f"non-finite loss or network output (loss {float(loss.detach())}) at step {self.step + 1} (epoch {self.epoch}), "
+                            f"samples {', '.join(batch.sample_tokens)}; last good checkpoint: {where}")
+                    self.optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip)
+                    self.optimizer.step()
+                    self.scheduler.step()
+                    if self.ema is not None:
+                        self.ema.update(self.model)
+                    self.step += 1
+                    self.step_in_epoch += 1
+                    last_loss = float(loss.detach())
+                    dt = time.time() - t_step
+                    t_step = time.time()
+                    rays_per_s = batch.n_rays * self.dist.world_size / max(dt, 1e-9)
+                    if self.step % tc.log_every == 0 or self.step == 1 or self.step == self.total_steps:
+                        self._log({"step": self.step, "epoch": self.epoch, "loss": last_loss,
+                                   "lr": self.optimizer.param_groups[0]["lr"], "grad_norm": float(grad_norm),
+                                   "rays_per_s": rays_per_s, "step_s": dt, "time_s": time.time() - t_start, **stats})
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(loss=f"{last_loss:.4f}", rays_s=f"{rays_per_s:,.0f}")
+                    if self.step % tc.checkpoint_every == 0:
+                        self.save()
+                        t_step = time.time()  # checkpoint I/O is not part of the next step's rays/s
+                    if self.step >= self.total_steps:
+                        done = True
+                        break
+                    if self._stop_for_time(t_start):
+                        stopped_by, done = "time", True
+                        break
             if not done:
                 self.epoch += 1
                 self.step_in_epoch = 0
