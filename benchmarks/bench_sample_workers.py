@@ -1,11 +1,13 @@
-"""Training speed with the samples built on background threads (``data.workers``) against built in the loop.
+"""Training speed with the samples built in worker processes (``data.workers``) against built in the loop.
 
 Runs ``langocc train``'s trainer (:func:`langocc.pipeline.train.run.train_from_cache`) on a real cache for
-``--steps`` steps once per ``--workers`` value, the values interleaved over ``--repeats`` rounds, and checks that
-every run of a round has the same losses (the samples must not change). The figure is the steady-state seconds per
+``--steps`` steps once per ``--workers`` value, the values interleaved over ``--repeats`` rounds. First it builds
+the same ``--steps`` samples alone, without the model, with each ``--workers`` value: the data part of a step, how
+far it scales with workers, and a check that the samples are identical (sha1 of every array). With ``--threads 1``
+the runs' losses must be identical too (several torch threads do not sum in a fixed order, so there the largest
+difference is printed). The figure is the steady-state seconds per
 step: the last step's ``time_s`` minus the first's, over the steps between (the first step, which builds the model's
-buffers and fills the queue, is left out). Also times building the same samples alone, without the model, with
-each ``--workers`` value (the data part of a step, and how far it scales with threads).
+buffers and fills the queue, is left out).
 ``--stage pretrain`` (default) trains with the quickstart pretrain's LiDAR carving (its labels are the heaviest
 part of a sample), ``--stage finetune`` without::
 
@@ -17,22 +19,22 @@ Prints one line per run and the median seconds per step of each ``--workers`` va
 from __future__ import annotations
 
 import argparse
-import functools
+import hashlib
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from langocc.cli.train import parse_overrides
 from langocc.config import load_config
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.quickstart import CARVING_PRETRAIN_SETS
-from langocc.pipeline.train.prefetch import built_ahead
+from langocc.pipeline.train.prefetch import planned_samples
 from langocc.pipeline.train.run import fit_to_cache_and_reducer, train_from_cache
 from langocc.pipeline.train.source import CacheSource
-from langocc.pipeline.train.stream import stream_samples
 from langocc.pipeline.train.trainer import Trainer
 
 
@@ -41,21 +43,33 @@ def seconds_per_step(history: list[dict]) -> float:
     return (history[-1]["time_s"] - history[0]["time_s"]) / (history[-1]["step"] - history[0]["step"])
 
 
-def build_seconds(cfg, cache_dir: Path, reducer: Path, n: int, workers: int) -> float:
-    """Seconds per sample of building the trainer's first ``n`` samples, without the model, on ``workers`` threads
-    (0: in the loop); how far the build itself scales with threads (the GIL)."""
+def sample_digest(sample) -> str:
+    """sha1 of everything a sample holds that the model and the losses read."""
+    h = hashlib.sha1(sample.sample_token.encode())
+    for name in ("images", "K", "T_ego0_cam", "origins", "directions", "targets", "ray_distance", "occupancy_target",
+                 "teacher_maps"):
+        value = getattr(sample, name)
+        if value is not None:
+            h.update(np.ascontiguousarray(value).tobytes())
+    return h.hexdigest()
+
+
+def build_alone(cfg, cache_dir: Path, reducer: Path, n: int, workers: int) -> tuple[float, list[str]]:
+    """Seconds per sample of building the trainer's first ``n`` samples without the model in ``workers`` processes
+    (0: in the loop; how far the build itself scales with workers), and the samples' digests."""
     cache = FeatureCache(cache_dir)
     cfg, extra, reduce_fn = fit_to_cache_and_reducer(cfg, cache, reducer)
+    digests = []
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, CacheSource(cache, cfg.data.split), Path(tmp), reduce=reduce_fn, extra_state=extra)
-        stream = functools.partial(stream_samples, trainer._plan(0), trainer.source.iter_keyframes,
-                                   horizon=cfg.data.horizon)
         t0 = time.perf_counter()
-        with built_ahead(stream, trainer._build(0), workers=workers, ahead=cfg.data.prefetch) as samples:
-            for i, _ in enumerate(samples, start=1):
-                if i == n:
+        with planned_samples(trainer._plan(0), trainer.source.iter_keyframes, trainer._build(0), cfg.data.horizon,
+                             workers=workers, prefetch=cfg.data.prefetch) as samples:
+            for sample in samples:
+                digests.append(sample_digest(sample))
+                if len(digests) == n:
                     break
-        return (time.perf_counter() - t0) / n
+        return (time.perf_counter() - t0) / n, digests
 
 
 def main() -> None:
@@ -76,6 +90,14 @@ def main() -> None:
     base = (*stage, f"train.max_steps={args.steps}", "train.max_minutes=null", "train.log_every=1",
             f"train.checkpoint_every={args.steps + 1}", f"train.num_threads={args.threads}",
             f"data.prefetch={args.prefetch}", *args.sets)
+    cfg = load_config(args.config, parse_overrides(base))
+    digests = {}
+    for w in args.workers:
+        data_s, digests[w] = build_alone(cfg, args.cache, args.reducer, args.steps, w)
+        print(f"building {args.steps} samples alone, workers {w}: {data_s:.3f} s per sample ({args.stage}; "
+              f"{args.threads} torch threads)", flush=True)
+    if any(d != digests[args.workers[0]] for d in digests.values()):
+        raise SystemExit("the samples differ between workers values")
     per_step: dict[int, list[float]] = {w: [] for w in args.workers}
     for r in range(args.repeats):
         losses = {}
@@ -83,23 +105,21 @@ def main() -> None:
             cfg = load_config(args.config, parse_overrides(base + (f"data.workers={w}",)))
             with tempfile.TemporaryDirectory() as tmp:
                 result = train_from_cache(cfg, args.cache, Path(tmp) / "run", reducer_path=args.reducer)
-            losses[w] = [round(h["loss"], 6) for h in result.history]
+            losses[w] = np.array([h["loss"] for h in result.history])
             per_step[w].append(seconds_per_step(result.history))
             print(f"round {r}  workers {w}  {per_step[w][-1]:.3f} s/step  final loss {losses[w][-1]:.5f}", flush=True)
         ref = losses[args.workers[0]]
-        if any(v != ref for v in losses.values()):
-            raise SystemExit(f"round {r}: the losses differ between workers values: {losses}")
-    cfg = load_config(args.config, parse_overrides(base))
-    for w in args.workers:
-        data_s = build_seconds(cfg, args.cache, args.reducer, args.steps, w)
-        print(f"building {args.steps} samples alone, workers {w}: {data_s:.3f} s per sample ({args.stage}; "
-              f"{args.threads} torch threads)", flush=True)
+        diff = max(float(np.max(np.abs(v - ref) / np.abs(ref))) for v in losses.values())
+        if args.threads == 1 and diff > 0:
+            raise SystemExit(f"round {r}: the losses differ between workers values at one thread: {losses}")
+        print(f"round {r}: largest relative loss difference to workers {args.workers[0]}: {diff:.1e}"
+              + (" (several torch threads do not add up in a fixed order)" if args.threads > 1 else ""))
     ref = statistics.median(per_step[args.workers[0]])
+    print(f"the {args.steps} samples of every workers value are identical (sha1 of rays, targets, images, labels)")
     for w in args.workers:
         m = statistics.median(per_step[w])
         print(f"workers {w}: median {m:.3f} s/step over {args.repeats} rounds, x{ref / m:.2f} vs workers "
-              f"{args.workers[0]}  (losses identical in every round)")
-
+              f"{args.workers[0]}")
 
 if __name__ == "__main__":
     main()

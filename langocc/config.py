@@ -195,11 +195,11 @@ class DataConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     """Image and BEV augmentation of the training samples (off unless set)."""
     workers: int = 0
-    """Threads that build training samples (rays, carving labels, teacher targets) ahead of the training loop
-    (:mod:`langocc.pipeline.train.prefetch`); 0 = build each sample in the loop. The samples are the same either
-    way."""
+    """Worker processes that build the training samples (rays, carving labels, teacher targets) while the model
+    steps (:mod:`langocc.pipeline.train.prefetch`, torch DataLoader workers); 0 = build each sample in the training
+    loop. The samples are the same either way."""
     prefetch: int = 8
-    """With ``workers`` >= 1: samples built ahead of the loop, at most (besides the shuffle buffer's)."""
+    """With ``workers`` >= 1: samples kept ready ahead of the loop, over all workers."""
 
 
 @dataclass

@@ -26,7 +26,9 @@ render: {near: 0.05, far: 40.0, n_samples: 48, stratified: true}
 loss: {name: mse, normalize_pred: false}
 data:
   {horizon: 12, rays_per_sample: 4096, ray_source: lidar, shuffle_buffer: 8,
-   augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false}}
+   augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false},
+   # on 2 cores a worker process takes a core from torch's two threads (docs/training.md, "Sample workers")
+   workers: 0}
 train:
   epochs: 6
   max_minutes: 9.0

@@ -20,4 +20,7 @@ data:
   ray_source: lidar
   # the anchor's (BEVDet) augmentation: per camera resize / crop, rotation and flip; per sample a BEV flip
   augment: {ida_resize: [-0.06, 0.11], ida_rotate_deg: 5.4, ida_flip: true, bda_flip: true}
+  # samples (rays, teacher targets) built by 4 worker processes per GPU while it steps (docs/training.md,
+  # "Sample workers"); the samples do not change
+  workers: 4
 train: {epochs: 18, batch_size: 4, lr: 1.0e-4, weight_decay: 1.0e-2, warmup_steps: 200, grad_clip: 5.0, ema: true}

@@ -17,7 +17,7 @@ model:
 render: {near: 0.05, far: 30.0, n_samples: 16, stratified: true}
 data:
   {horizon: 1, rays_per_sample: 256, ray_source: lidar, shuffle_buffer: 4,
-   augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false}}
+   augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false}, workers: 0}
 train:
   epochs: 1
   max_steps: 4

@@ -1,92 +1,101 @@
-"""Building training samples on background threads while the model steps (``data.workers``).
+"""Building training samples in worker processes while the model steps (``data.workers``).
 
-A sample's rays, carving labels and teacher targets are numpy work on the CPU (:func:`.batch.build_sample`); built
-in the training loop, the accelerator waits for them at every step (the anchors' complaint: CPU-bound ray
-generation). :func:`built_ahead` runs the cache stream (:func:`.stream.stream_samples`) on a producer thread that
-hands every sample's build to a pool of ``workers`` threads and queues the pending results, in plan order, at most
-``ahead`` of them. The training loop takes them in that order. numpy, Arrow and torch release the GIL in their
-array work, so threads overlap with it.
+A sample's rays, carving labels and teacher targets are numpy / torch work on the CPU
+(:func:`.batch.build_sample`); built in the training loop, the accelerator waits for them at every step (the
+anchors' complaint: CPU-bound ray generation). :func:`planned_samples` hands them to ``torch.utils.data.DataLoader``
+worker processes instead. Worker ``w`` of ``W`` streams the cache itself and builds the planned samples
+``w, w + W, w + 2W, ...`` of the epoch (:func:`worker_share`); the DataLoader takes one sample from each worker in
+turn, which restores the plan's order. Each worker keeps up to ``ceil(prefetch / W)`` samples ready.
 
 Nothing about the samples changes: every sample's randomness is seeded by its own key (the trainer's ``build``), so
-the batches are the ones the loop would have built itself, in the same order, and resume and DDP stay exact.
-An error, in the stream or in a build, is raised in the training loop at that sample's turn. Leaving the ``with``
-block early (a step or time limit) stops the producer, cancels the builds not yet started and waits for the
-running ones.
+the batches are the ones the loop would have built itself, in the same order, and resume and DDP stay exact. A data
+error (:class:`langocc.errors.LangOccError`) in a worker is raised in the training loop at that sample's turn,
+unchanged (one line). Leaving the ``with`` block early (a step or time limit) shuts the workers down.
+
+The workers are forked (they inherit the open cache, the reducer and ``build``; nothing is pickled on the way in),
+so ``data.workers`` > 0 needs the ``fork`` start method (Linux). The DataLoader runs torch on one thread in each
+worker. Each worker reads every scene that holds one of
+its samples: the cache is read ``W`` times per epoch, the samples are built once.
 """
 from __future__ import annotations
 
-import queue
-import threading
-from concurrent.futures import Future, ThreadPoolExecutor
+import dataclasses
+import math
+import multiprocessing
 from contextlib import contextmanager
-from typing import Callable, Iterator, TypeVar
+from typing import Callable, Iterable, Iterator
 
-S = TypeVar("S")
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-_END = object()
+from langocc.errors import ConfigError, LangOccError
+
+from .stream import EpochPlan, SampleKey, stream_samples
+
+
+def worker_share(plan: EpochPlan, skip: int, worker: int, workers: int) -> EpochPlan:
+    """The part of ``plan`` (after its first ``skip`` samples) that worker ``worker`` of ``workers`` builds: samples
+    ``skip + worker + k * workers``, k = 0, 1, ...; taking one from each worker in turn gives ``plan.samples[skip:]``."""
+    return dataclasses.replace(plan, samples=list(plan.samples[skip:][worker::workers]))
 
 
 class _Failed:
-    """The producer's exception, delivered in the queue at its place in the stream."""
+    """A worker's data error, delivered in the sample stream at its place."""
 
-    def __init__(self, error: BaseException):
+    def __init__(self, error: LangOccError):
         self.error = error
 
 
-@contextmanager
-def built_ahead(stream: Callable[[Callable[..., S]], Iterator[S]], build: Callable[..., S], *, workers: int,
-                ahead: int) -> Iterator[Iterator[S]]:
-    """``with built_ahead(stream, build, workers=W, ahead=A) as samples``: iterate ``stream(build)``'s items.
+class _WorkerSamples(IterableDataset):
+    """The samples of one epoch plan, each DataLoader worker building its :func:`worker_share`."""
 
-    ``stream(b)`` must call ``b(*args)`` once per item and yield what it returned, in its own order (as
-    :func:`.stream.stream_samples` does with its ``build``). ``workers`` = 0: the plain ``stream(build)``, built in
-    the caller's thread. ``workers`` >= 1: ``stream`` runs on a producer thread with ``b`` = submit ``build(*args)``
-    to ``workers`` threads; at most ``ahead`` (>= 1) of its items wait for the caller, plus those the stream itself
-    holds back (its shuffle buffer).
+    def __init__(self, plan: EpochPlan, iter_keyframes: Callable[[str], Iterable], build: Callable, horizon: int,
+                 skip: int):
+        self.plan, self.iter_keyframes, self.build, self.horizon, self.skip = plan, iter_keyframes, build, horizon, skip
+
+    def __iter__(self):
+        info = get_worker_info()
+        w, n = (0, 1) if info is None else (info.id, info.num_workers)
+        share = worker_share(self.plan, self.skip, w, n)
+        try:
+            yield from stream_samples(share, self.iter_keyframes, self.build, self.horizon)
+        except LangOccError as e:  # raised in the training loop, as its own one-line error
+            yield _Failed(e)
+
+
+def _as_is(sample):
+    return sample
+
+
+@contextmanager
+def planned_samples(plan: EpochPlan, iter_keyframes: Callable[[str], Iterable], build: Callable[[SampleKey, list], object],
+                    horizon: int, *, skip: int = 0, workers: int = 0, prefetch: int = 8) -> Iterator[Iterator]:
+    """``with planned_samples(plan, ...) as samples``: ``build(key, window)`` for ``plan.samples[skip:]``, in order.
+
+    ``workers`` = 0: :func:`.stream.stream_samples` in the caller's process. ``workers`` >= 1: that many forked
+    DataLoader workers (module docstring), each ``ceil(prefetch / workers)`` samples ahead.
     """
     if workers <= 0:
-        yield stream(build)
+        yield stream_samples(plan, iter_keyframes, build, horizon, skip=skip)
         return
-    if ahead < 1:
-        raise ValueError(f"ahead must be >= 1, got {ahead}")
-    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="langocc-build")
-    pending: queue.Queue = queue.Queue(maxsize=ahead)
-    stop = threading.Event()
+    if prefetch < 1:
+        raise ValueError(f"prefetch must be >= 1, got {prefetch}")
+    if "fork" not in multiprocessing.get_all_start_methods():
+        raise ConfigError("data.workers > 0 needs the fork start method (Linux); set data.workers=0")
+    loader = DataLoader(_WorkerSamples(plan, iter_keyframes, build, horizon, skip), batch_size=None,
+                        num_workers=workers, collate_fn=_as_is, prefetch_factor=math.ceil(prefetch / workers),
+                        multiprocessing_context="fork")
+    it = iter(loader)
 
-    def put(item) -> bool:
-        while not stop.is_set():
-            try:
-                pending.put(item, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def produce() -> None:
-        try:
-            for future in stream(lambda *args: pool.submit(build, *args)):
-                if not put(future):
-                    return
-            put(_END)
-        except BaseException as e:  # delivered to the training loop, which raises it
-            put(_Failed(e))
-
-    producer = threading.Thread(target=produce, name="langocc-stream", daemon=True)
-    producer.start()
-
-    def consume() -> Iterator[S]:
-        while True:
-            item = pending.get()
-            if item is _END:
-                return
+    def samples() -> Iterator:
+        for item in it:
             if isinstance(item, _Failed):
                 raise item.error
-            assert isinstance(item, Future)
-            yield item.result()
+            yield item
 
     try:
-        yield consume()
+        yield samples()
     finally:
-        stop.set()
-        producer.join()
-        pool.shutdown(wait=True, cancel_futures=True)
+        shutdown = getattr(it, "_shutdown_workers", None)  # what the iterator's __del__ does; now, not at gc
+        if shutdown is not None:
+            shutdown()
+

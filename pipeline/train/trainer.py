@@ -43,9 +43,9 @@ from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_sample, carving_options, collate, ray_limits
 from .checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
-from .prefetch import built_ahead
+from .prefetch import planned_samples
 from .schedule import make_scheduler
-from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch, stream_samples
+from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch
 
 log = logging.getLogger(__name__)
 
@@ -541,10 +541,9 @@ class Trainer:
             plan = self._plan(self.epoch)
             if plan.n_steps == 0:
                 raise ConfigError(f"epoch {self.epoch} has no full batch (batch_size={tc.batch_size})")
-            stream = functools.partial(stream_samples, plan, self.source.iter_keyframes, horizon=self.cfg.data.horizon,
-                                       skip=self.step_in_epoch * tc.batch_size)
-            with built_ahead(stream, self._build(self.epoch), workers=self.cfg.data.workers,
-                             ahead=self.cfg.data.prefetch) as samples:
+            with planned_samples(plan, self.source.iter_keyframes, self._build(self.epoch), self.cfg.data.horizon,
+                                 skip=self.step_in_epoch * tc.batch_size, workers=self.cfg.data.workers,
+                                 prefetch=self.cfg.data.prefetch) as samples:
                 t_step = time.time()
                 for group in _batches(samples, tc.batch_size):
                     batch = collate(group).to(self.device)
