@@ -83,3 +83,15 @@ def test_parse_overrides():
         "train": {"lr": 1e-3, "max_steps": None}, "grid": {"shape": [8, 8, 4]}}
     with pytest.raises(ConfigError):
         parse_overrides(("novalue",))
+
+
+def test_cli_train_with_worker_processes_matches_the_loop(tiny_cache_dir, tmp_path):
+    """Forked workers read the real Arrow cache through their own memory maps: the same losses as the loop."""
+    losses = {}
+    for w in (0, 2):
+        r = _train("--cache", tiny_cache_dir, "--config", "tiny", "--out", str(tmp_path / f"w{w}"),
+                   "--set", "train.num_threads=1", "--set", "train.max_steps=2", "--set", "data.rays_per_sample=64",
+                   "--set", f"data.workers={w}")
+        assert r.exit_code == 0, r.output
+        losses[w] = [json.loads(x)["loss"] for x in (tmp_path / f"w{w}" / "metrics.jsonl").read_text().splitlines()]
+    assert losses[2] == losses[0] and len(losses[0]) == 2

@@ -64,6 +64,22 @@ def test_a_data_error_in_a_worker_is_raised_unchanged_after_the_samples_before_i
     assert seen == plan.samples[:6]
 
 
+def test_a_data_error_reading_the_cache_in_a_worker_is_raised_unchanged():
+    src = _scenes()
+    plan = plan_epoch(src.lengths(), seed=2, epoch=0, batch_size=1, shuffle_buffer=4)
+    broken = plan.scene_order[1]
+
+    def iter_keyframes(name):
+        if name == broken:
+            raise DataError(f"shards/{name}.arrow: unreadable Arrow shard (truncated)")
+        yield from src.iter_keyframes(name)
+
+    with pytest.raises(DataError) as err:
+        with planned_samples(plan, iter_keyframes, _build, 1, workers=2, prefetch=2) as samples:
+            list(samples)
+    assert str(err.value) == f"shards/{broken}.arrow: unreadable Arrow shard (truncated)"
+
+
 def test_leaving_early_shuts_the_workers_down():
     src = _scenes()
     plan = plan_epoch(src.lengths(), seed=3, epoch=0, batch_size=1, shuffle_buffer=4)
