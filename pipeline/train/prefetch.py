@@ -8,14 +8,15 @@ worker processes instead. Worker ``w`` of ``W`` streams the cache itself and bui
 turn, which restores the plan's order. Each worker keeps up to ``ceil(prefetch / W)`` samples ready.
 
 Nothing about the samples changes: every sample's randomness is seeded by its own key (the trainer's ``build``), so
-the batches are the ones the loop would have built itself, in the same order, and resume and DDP stay exact. A data
+the batches are the ones the loop would have built itself, in the same order, and resume and DDP stay exact (the
+DataLoader draws its worker seeds from a generator of its own, not from torch's global random state). A data
 error (:class:`langocc.errors.LangOccError`) in a worker is raised in the training loop at that sample's turn,
 unchanged (one line). Leaving the ``with`` block early (a step or time limit) shuts the workers down.
 
 The workers are forked (they inherit the open cache, the reducer and ``build``; nothing is pickled on the way in),
 so ``data.workers`` > 0 needs the ``fork`` start method (Linux). The DataLoader runs torch on one thread in each
-worker. Each worker reads every scene that holds one of
-its samples: the cache is read ``W`` times per epoch, the samples are built once.
+worker. Each worker reads every scene that holds one of its samples: the cache is read ``W`` times per epoch, the
+samples are built once.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import multiprocessing
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator
 
+import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from langocc.errors import ConfigError, LangOccError
@@ -83,7 +85,8 @@ def planned_samples(plan: EpochPlan, iter_keyframes: Callable[[str], Iterable], 
         raise ConfigError("data.workers > 0 needs the fork start method (Linux); set data.workers=0")
     loader = DataLoader(_WorkerSamples(plan, iter_keyframes, build, horizon, skip), batch_size=None,
                         num_workers=workers, collate_fn=_as_is, prefetch_factor=math.ceil(prefetch / workers),
-                        multiprocessing_context="fork")
+                        multiprocessing_context="fork",
+                        generator=torch.Generator().manual_seed(0))  # its worker seeds; not from torch's global RNG
     it = iter(loader)
 
     def samples() -> Iterator:

@@ -37,8 +37,10 @@ def test_same_samples_in_the_same_order_built_in_worker_processes(workers, skip)
     plan = plan_epoch(src.lengths(), seed=1, epoch=0, batch_size=1, shuffle_buffer=4)
     with planned_samples(plan, src.iter_keyframes, _build, 2, skip=skip) as plain:
         expected = list(plain)
+    state = torch.get_rng_state()
     with planned_samples(plan, src.iter_keyframes, _build, 2, skip=skip, workers=workers, prefetch=3) as ahead:
         got = list(ahead)
+    assert torch.equal(torch.get_rng_state(), state)  # the workers' seeds do not come from the global RNG
     assert [(k, w) for k, w, _ in got] == [(k, w) for k, w, _ in expected]
     assert [k for k, _, _ in got] == plan.samples[skip:]
     assert {pid for _, _, pid in expected} == {os.getpid()}
