@@ -101,4 +101,3 @@ def planned_samples(plan: EpochPlan, iter_keyframes: Callable[[str], Iterable], 
         shutdown = getattr(it, "_shutdown_workers", None)  # what the iterator's __del__ does; now, not at gc
         if shutdown is not None:
             shutdown()
-
