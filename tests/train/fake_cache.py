@@ -148,3 +148,26 @@ class CountingScenes:
         for kf in self.scenes[name].keyframes:
             self.reads[(name, kf.index)] = self.reads.get((name, kf.index), 0) + 1
             yield kf
+
+
+def tiny_train_config(train: Optional[dict] = None, data: Optional[dict] = None, loss: Optional[dict] = None):
+    """The ``tiny`` preset as the trainer tests run it: L = 8, 128 rays per sample, 4 steps, a checkpoint every 2
+    steps, every step logged; ``train`` / ``data`` / ``loss`` override more keys."""
+    from langocc.config import load_config
+
+    over = {"model": {"feature_dim": 8}, "data": {"rays_per_sample": 128, **(data or {})},
+            "train": {"max_steps": 4, "checkpoint_every": 2, "log_every": 1, **(train or {})}}
+    if loss:
+        over["loss"] = loss
+    return load_config("tiny", over)
+
+
+def two_scene_source() -> CountingScenes:
+    """Two 3-keyframe scenes of 64 x 112 images and 800 points (the trainer tests' data)."""
+    return CountingScenes([make_scene(f"s{i}", n_keyframes=3, seed=i, image_hw=(64, 112), n_points=800)
+                           for i in range(2)])
+
+
+def rounded_losses(history) -> list[float]:
+    """A run's logged losses, rounded to 6 decimals (for equality between runs)."""
+    return [round(h["loss"], 6) for h in history]

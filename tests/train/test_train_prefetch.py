@@ -5,9 +5,10 @@ import shutil
 
 import pytest
 import torch
-from fake_cache import CountingScenes, make_scene
+from fake_cache import CountingScenes, make_scene, tiny_train_config
+from fake_cache import rounded_losses as _losses
+from fake_cache import two_scene_source as _source
 
-from langocc.config import load_config
 from langocc.errors import ConfigError, DataError
 from langocc.pipeline.train.prefetch import planned_samples, worker_share
 from langocc.pipeline.train.stream import plan_epoch
@@ -95,19 +96,7 @@ def test_leaving_early_shuts_the_workers_down():
 
 
 def _cfg(**data):
-    over = {"model": {"feature_dim": 8}, "loss": {"lidar_carving_weight": 1.0},
-            "data": {"rays_per_sample": 128, **data},
-            "train": {"max_steps": 4, "checkpoint_every": 2, "log_every": 1, "num_threads": 1}}
-    return load_config("tiny", over)
-
-
-def _source():
-    return CountingScenes([make_scene(f"s{i}", n_keyframes=3, seed=i, image_hw=(64, 112), n_points=800)
-                           for i in range(2)])
-
-
-def _losses(history):
-    return [round(h["loss"], 6) for h in history]
+    return tiny_train_config({"num_threads": 1}, data, {"lidar_carving_weight": 1.0})
 
 
 def test_trainer_losses_are_the_same_with_workers_and_a_resume_may_change_them(tmp_path):

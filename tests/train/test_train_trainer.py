@@ -4,7 +4,9 @@ import shutil
 
 import pytest
 import torch
-from fake_cache import CountingScenes, make_scene
+from fake_cache import tiny_train_config
+from fake_cache import rounded_losses as _losses
+from fake_cache import two_scene_source as _source
 
 from langocc.config import load_config
 from langocc.errors import ConfigError
@@ -14,18 +16,7 @@ from langocc.pipeline.train.trainer import Trainer, TrainingDiverged
 
 
 def _cfg(**train):
-    over = {"model": {"feature_dim": 8}, "data": {"rays_per_sample": 128},
-            "train": {"max_steps": 4, "checkpoint_every": 2, "log_every": 1, **train}}
-    return load_config("tiny", over)
-
-
-def _source():
-    return CountingScenes([make_scene(f"s{i}", n_keyframes=3, seed=i, image_hw=(64, 112), n_points=800)
-                           for i in range(2)])
-
-
-def _losses(history):
-    return [round(h["loss"], 6) for h in history]
+    return tiny_train_config(train)
 
 
 def test_same_seed_same_losses_and_outputs(tmp_path):
