@@ -5,10 +5,9 @@ Runs ``langocc train``'s trainer (:func:`langocc.pipeline.train.run.train_from_c
 the same ``--steps`` samples alone, without the model, with each ``--workers`` value: the data part of a step, how
 far it scales with workers, and a check that the samples are identical (sha1 of every array). With ``--threads 1``
 the runs' losses must be identical too (several torch threads do not sum in a fixed order, so there the largest
-difference is printed). The figure is the steady-state seconds per
-step: the last step's ``time_s`` minus the first's, over the steps between (the first step, which builds the model's
-buffers and fills the queue, is left out).
-``--stage pretrain`` (default) trains with the quickstart pretrain's LiDAR carving (its labels are the heaviest
+difference is printed). The figure is the steady-state seconds per step: the last step's ``time_s`` minus the
+first's, over the steps between (the first step, which builds the model's buffers and fills the queue, is left
+out). ``--stage pretrain`` (default) trains with the quickstart pretrain's LiDAR carving (its labels are the heaviest
 part of a sample), ``--stage finetune`` without::
 
     python benchmarks/bench_sample_workers.py --cache QS/cache --reducer QS/reducer.pt --config cpu \
@@ -120,6 +119,7 @@ def main() -> None:
         m = statistics.median(per_step[w])
         print(f"workers {w}: median {m:.3f} s/step over {args.repeats} rounds, x{ref / m:.2f} vs workers "
               f"{args.workers[0]}")
+
 
 if __name__ == "__main__":
     main()
