@@ -171,3 +171,16 @@ def two_scene_source() -> CountingScenes:
 def rounded_losses(history) -> list[float]:
     """A run's logged losses, rounded to 6 decimals (for equality between runs)."""
     return [round(h["loss"], 6) for h in history]
+
+
+def cut_after_step_2(full_run, cut_run) -> None:
+    """Copy a 4-step run with a checkpoint every 2 steps to ``cut_run`` as if it had crashed right after the step-2
+    checkpoint (what ``--resume`` then finds)."""
+    import shutil
+    from pathlib import Path
+
+    shutil.copytree(full_run, cut_run)
+    ck = Path(cut_run) / "checkpoints"
+    (ck / "step_0000004.pt").unlink()
+    shutil.copy(ck / "step_0000002.pt", ck / "last.pt")
+    (Path(cut_run) / "checkpoint.pt").unlink()

@@ -1,15 +1,15 @@
 """Samples built in worker processes (``data.workers``): the same samples in the same order, a data error raised
 unchanged at its turn, workers gone when the loop leaves early, and the trainer's losses unchanged."""
 import os
-import shutil
 
 import pytest
 import torch
-from fake_cache import CountingScenes, make_scene, tiny_train_config
+from fake_cache import CountingScenes, cut_after_step_2, make_scene, tiny_train_config
 from fake_cache import rounded_losses as _losses
 from fake_cache import two_scene_source as _source
 
 from langocc.errors import ConfigError, DataError
+from langocc.pipeline.train.checkpoint import load_checkpoint
 from langocc.pipeline.train.prefetch import planned_samples, worker_share
 from langocc.pipeline.train.stream import plan_epoch
 from langocc.pipeline.train.trainer import Trainer
@@ -99,19 +99,15 @@ def _cfg(**data):
     return tiny_train_config({"num_threads": 1}, data, {"lidar_carving_weight": 1.0})
 
 
-def test_trainer_losses_are_the_same_with_workers_and_a_resume_may_change_them(tmp_path):
+def test_trainer_losses_are_the_same_with_workers_and_after_a_resume_with_other_workers(tmp_path):
     plain = Trainer(_cfg(), _source(), tmp_path / "plain").fit()
     ahead = Trainer(_cfg(workers=2, prefetch=2), _source(), tmp_path / "ahead").fit()
     assert _losses(ahead.history) == _losses(plain.history) and len(plain.history) == 4
-    a = torch.load(tmp_path / "plain" / "checkpoint.pt", weights_only=False)["model"]
-    b = torch.load(tmp_path / "ahead" / "checkpoint.pt", weights_only=False)["model"]
+    a = load_checkpoint(tmp_path / "plain" / "checkpoint.pt")["model"]
+    b = load_checkpoint(tmp_path / "ahead" / "checkpoint.pt")["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     run = tmp_path / "cut"  # a run cut after step 2 resumes with another number of workers
-    shutil.copytree(tmp_path / "plain", run)
-    ck = run / "checkpoints"
-    (ck / "step_0000004.pt").unlink()
-    shutil.copy(ck / "step_0000002.pt", ck / "last.pt")
-    (run / "checkpoint.pt").unlink()
+    cut_after_step_2(tmp_path / "plain", run)
     resumed = Trainer(_cfg(workers=1), _source(), run, resume=True).fit()
     assert _losses(resumed.history) == _losses(plain.history)
 

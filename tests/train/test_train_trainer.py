@@ -1,10 +1,9 @@
 """The trainer on small in-memory scenes: deterministic, exact resume, NaN stops with the last good checkpoint."""
 import json
-import shutil
 
 import pytest
 import torch
-from fake_cache import tiny_train_config
+from fake_cache import cut_after_step_2, tiny_train_config
 from fake_cache import rounded_losses as _losses
 from fake_cache import two_scene_source as _source
 
@@ -36,11 +35,7 @@ def test_same_seed_same_losses_and_outputs(tmp_path):
 def test_resume_continues_with_the_same_losses(tmp_path):
     full = Trainer(_cfg(), _source(), tmp_path / "full").fit()
     run = tmp_path / "cut"
-    shutil.copytree(tmp_path / "full", run)  # simulate a crash right after the step-2 checkpoint
-    ck = run / "checkpoints"
-    (ck / "step_0000004.pt").unlink()
-    shutil.copy(ck / "step_0000002.pt", ck / "last.pt")
-    (run / "checkpoint.pt").unlink()
+    cut_after_step_2(tmp_path / "full", run)  # simulate a crash right after the step-2 checkpoint
     resumed = Trainer(_cfg(), _source(), run, resume=True).fit()
     assert resumed.steps == 4
     assert _losses(resumed.history) == _losses(full.history)
