@@ -547,28 +547,15 @@ class Trainer:
                 t_step = time.time()
                 for group in _batches(samples, tc.batch_size):
                     batch = collate(group).to(self.device)
-                    loss, stats = self.loss_of(batch)
-                    if not self._all_finite(stats.pop("finite")):
-                        where = f"{self.last_good}" if self.last_good else "none written yet"
-                        raise TrainingDiverged(
-                            f"non-finite loss or network output (loss {float(loss.detach())}) at step {self.step + 1} (epoch {self.epoch}), "
-                            f"samples {', '.join(batch.sample_tokens)}; last good checkpoint: {where}")
-                    self.optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip)
-                    self.optimizer.step()
-                    self.scheduler.step()
-                    if self.ema is not None:
-                        self.ema.update(self.model)
+                    last_loss, grad_norm, stats = self._optimizer_step(batch)
                     self.step += 1
                     self.step_in_epoch += 1
-                    last_loss = float(loss.detach())
                     dt = time.time() - t_step
                     t_step = time.time()
                     rays_per_s = batch.n_rays * self.dist.world_size / max(dt, 1e-9)
                     if self.step % tc.log_every == 0 or self.step == 1 or self.step == self.total_steps:
                         self._log({"step": self.step, "epoch": self.epoch, "loss": last_loss,
-                                   "lr": self.optimizer.param_groups[0]["lr"], "grad_norm": float(grad_norm),
+                                   "lr": self.optimizer.param_groups[0]["lr"], "grad_norm": grad_norm,
                                    "rays_per_s": rays_per_s, "step_s": dt, "time_s": time.time() - t_start, **stats})
                     if bar is not None:
                         bar.update(1)
@@ -598,6 +585,24 @@ class Trainer:
             dist.barrier()
         return TrainResult(self.run_dir, final, self.step, last_loss, self.metrics_path, stopped_by,
                            list(self.history))
+
+    def _optimizer_step(self, batch: Batch) -> tuple[float, float, dict]:
+        """One step on ``batch``: loss, finite check (``TrainingDiverged`` naming the step and samples), backward,
+        clipping, optimizer, scheduler, EMA. Returns (loss, gradient norm, the loss's stats)."""
+        loss, stats = self.loss_of(batch)
+        if not self._all_finite(stats.pop("finite")):
+            where = f"{self.last_good}" if self.last_good else "none written yet"
+            raise TrainingDiverged(
+                f"non-finite loss or network output (loss {float(loss.detach())}) at step {self.step + 1} (epoch {self.epoch}), "
+                f"samples {', '.join(batch.sample_tokens)}; last good checkpoint: {where}")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update(self.model)
+        return float(loss.detach()), float(grad_norm), stats
 
     def _rewrite_metrics(self) -> None:
         lines = [json.dumps(h) for h in self.history]
