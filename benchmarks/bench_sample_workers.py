@@ -18,6 +18,7 @@ Prints one line per run and the median seconds per step of each ``--workers`` va
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import statistics
 import tempfile
@@ -71,6 +72,27 @@ def build_alone(cfg, cache_dir: Path, reducer: Path, n: int, workers: int) -> tu
         return (time.perf_counter() - t0) / n, digests
 
 
+def read_alone(cfg, cache_dir: Path, reducer: Path, n: int, workers: int) -> tuple[float, int]:
+    """Seconds of reading the cache for the first ``n`` planned samples as ``workers`` workers do (each streams the
+    scenes of its own share; 0 = the loop's single stream), all workers one after the other in this process, and the
+    camera rows read."""
+    from langocc.pipeline.train.prefetch import worker_share
+    from langocc.pipeline.train.stream import stream_samples
+
+    cache = FeatureCache(cache_dir)
+    cfg, extra, reduce_fn = fit_to_cache_and_reducer(cfg, cache, reducer)
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(cfg, CacheSource(cache, cfg.data.split), Path(tmp), reduce=reduce_fn, extra_state=extra)
+        plan = trainer._plan(0)
+        plan = dataclasses.replace(plan, samples=plan.samples[:n])
+        shares = [plan] if workers == 0 else [worker_share(plan, 0, w, workers) for w in range(workers)]
+        t0 = time.perf_counter()
+        for share in shares:
+            for _ in stream_samples(share, trainer.source.iter_keyframes, lambda key, frames: None, cfg.data.horizon):
+                pass
+        return time.perf_counter() - t0, trainer.source.n_rows_read
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cache", type=Path, required=True)
@@ -81,7 +103,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=24)
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--prefetch", type=int, default=8)
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=2, help="training rounds (0: only build and read alone)")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -97,6 +119,10 @@ def main() -> None:
               f"{args.threads} torch threads)", flush=True)
     if any(d != digests[args.workers[0]] for d in digests.values()):
         raise SystemExit("the samples differ between workers values")
+    for w in args.workers:
+        read_s, rows = read_alone(cfg, args.cache, args.reducer, args.steps, w)
+        print(f"reading the cache alone for {args.steps} samples, workers {w}: {read_s:.3f} s in all workers "
+              f"({read_s / args.steps:.4f} s per sample), {rows} camera rows", flush=True)
     per_step: dict[int, list[float]] = {w: [] for w in args.workers}
     for r in range(args.repeats):
         losses = {}
@@ -113,8 +139,10 @@ def main() -> None:
             raise SystemExit(f"round {r}: the losses differ between workers values at one thread: {losses}")
         print(f"round {r}: largest relative loss difference to workers {args.workers[0]}: {diff:.1e}"
               + (" (several torch threads do not add up in a fixed order)" if args.threads > 1 else ""))
-    ref = statistics.median(per_step[args.workers[0]])
     print(f"the {args.steps} samples of every workers value are identical (sha1 of rays, targets, images, labels)")
+    if args.repeats < 1:
+        return
+    ref = statistics.median(per_step[args.workers[0]])
     for w in args.workers:
         m = statistics.median(per_step[w])
         print(f"workers {w}: median {m:.3f} s/step over {args.repeats} rounds, x{ref / m:.2f} vs workers "
