@@ -8,6 +8,12 @@ scores is what a model could reach at best on that grid if it placed the teacher
 LiDAR sees (the points to score are the very points that built the grid, so it is an upper bound for the grid,
 not a method). Printed beside the teacher projection of the same run.
 
+``--horizon H`` (repeatable) adds the same grid built from the teacher of keyframes ``t - H .. t + H`` (clamped to
+the scene): each keyframe's own LiDAR points, projected onto its own cameras, brought into ego(t) by the ego poses
+(``p_t = inv(T_world_ego(t)) T_world_ego(k) p_k``) and averaged per voxel together. That is what the rendering loss
+of horizon H could average at best: every view of a surface over the window, with the true (LiDAR) geometry.
+Moving objects smear along their path, as they do in the rendering loss.
+
 ``--checkpoint RUN/checkpoint.pt`` (a model with ``model.image_head``) adds two rows on the same points: the
 model's own 2D head projected onto the LiDAR points exactly as the teacher is (what the image encoder has learnt,
 before any lifting), and the model's voxel features sampled at the points (what ``langocc evaluate`` scores). A
@@ -28,7 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from langocc.config import load_config
-from langocc.geometry import transform_points
+from langocc.geometry import invert_transform, transform_points
 from langocc.metrics.retrieval import points_in_grid, query_ap, retrieval_scores, similarity_to_score
 from langocc.model.lifting import frustum_voxel_index
 from langocc.model.voxel_sampling import sample_camera_features
@@ -39,13 +45,23 @@ from langocc.pipeline.mcap_reader import open_scene
 from langocc.pipeline.pop3d import read_benchmark
 
 
-def splat(points: np.ndarray, feats: np.ndarray, keep: np.ndarray, grid) -> torch.Tensor:
-    """[L, X, Y, Z] volume: normalised mean of ``feats`` of the kept points per voxel (0 where none)."""
+def splat_sum(points: np.ndarray, feats: np.ndarray, keep: np.ndarray, grid) -> torch.Tensor:
+    """(X * Y * Z, L) sums of ``feats`` of the kept points per voxel (flat index of ``frustum_voxel_index``)."""
     flat, inside = frustum_voxel_index(torch.from_numpy(points), grid)
     ok = torch.from_numpy(keep) & inside
     vol = torch.zeros(int(np.prod(grid.shape)), feats.shape[1])
-    vol.index_add_(0, flat[ok], torch.from_numpy(feats)[ok])
-    return F.normalize(vol, dim=1).view(*grid.shape, -1).permute(3, 0, 1, 2).contiguous()
+    vol.index_add_(0, flat[ok], torch.from_numpy(np.asarray(feats, dtype=np.float32)[ok.numpy()]))
+    return vol
+
+
+def as_volume(sums: torch.Tensor, grid) -> torch.Tensor:
+    """[L, X, Y, Z] normalised voxel means from :func:`splat_sum`'s sums (0 where no point fell)."""
+    return F.normalize(sums, dim=1).view(*grid.shape, -1).permute(3, 0, 1, 2).contiguous()
+
+
+def splat(points: np.ndarray, feats: np.ndarray, keep: np.ndarray, grid) -> torch.Tensor:
+    """[L, X, Y, Z] volume: normalised mean of ``feats`` of the kept points per voxel (0 where none)."""
+    return as_volume(splat_sum(points, feats, keep, grid), grid)
 
 
 def nearest(volume: torch.Tensor, points: np.ndarray, grid) -> torch.Tensor:
@@ -85,6 +101,22 @@ def model_rows(model, cfg, ckf, pts: np.ndarray) -> dict[str, torch.Tensor]:
     return rows
 
 
+def window_volume(frames: list, t: int, horizon: int, project, grid) -> torch.Tensor:
+    """[L, X, Y, Z] grid of ego(t) holding the teacher of keyframes ``t - horizon .. t + horizon`` of one scene
+    (clamped, each keyframe once): every keyframe's points brought into ego(t), their features summed per voxel,
+    then normalised. ``frames[k] = (points_ego_k, cached keyframe k)``; ``project(k)`` gives keyframe k's
+    (features, seen) at its own points."""
+    T_ref = invert_transform(np.asarray(frames[t][1].T_world_ego_lidar, dtype=np.float64))
+    sums = None
+    for k in range(max(t - horizon, 0), min(t + horizon, len(frames) - 1) + 1):
+        p_k, ckf_k = frames[k]
+        f_k, s_k = project(k)
+        p_t = transform_points(T_ref @ np.asarray(ckf_k.T_world_ego_lidar, dtype=np.float64), p_k)
+        part = splat_sum(p_t, f_k, s_k, grid)
+        sums = part if sums is None else sums.add_(part)
+    return as_volume(sums, grid)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cache", type=Path, required=True)
@@ -93,6 +125,8 @@ def main() -> None:
     ap.add_argument("--split", default="val")
     ap.add_argument("--grid", action="append", default=None, help="config whose grid to test (repeatable)")
     ap.add_argument("--checkpoint", type=Path, default=None, help="also score this model's 2D head and voxels")
+    ap.add_argument("--horizon", type=int, action="append", default=[],
+                    help="also the first grid built from the teacher of keyframes t-H..t+H (repeatable)")
     args = ap.parse_args()
     grids = {name: load_config(name).grid for name in (args.grid or ["cpu", "paper"])}
     cache = FeatureCache(args.cache)
@@ -113,34 +147,52 @@ def main() -> None:
             continue
         by_token = {kf.sample_token: kf for kf in cache.load_scene(entry).keyframes}
         with open_scene(mcaps[entry.scene_name]) as mscene:
+            frames, queries = [], []  # (points in ego, cached keyframe) per keyframe; (index, entries) to score
             for gkf in mscene.keyframes():
-                es = entries.get(gkf.sample_token, []) + entries.get(gkf.lidar.sample_data_token, [])
                 ckf = by_token.get(gkf.sample_token)
-                if not es or ckf is None:
+                if ckf is None:
                     continue
-                pts = transform_points(gkf.lidar.T_ego_lidar, np.asarray(gkf.lidar.points)[:, :3])
-                feats, seen = project_teacher_onto_points(pts, ckf.T_world_ego_lidar, ckf.cameras)
-                scored = {"teacher projection": torch.from_numpy(feats)}
-                for name, g in grids.items():
-                    vol = splat(pts, feats, seen, g)
-                    scored[f"{name} grid {tuple(g.shape)}, trilinear"] = sample_volume(vol, torch.from_numpy(pts).float(), g)
-                    scored[f"{name} grid {tuple(g.shape)}, nearest"] = nearest(vol, pts, g)
-                in_grid = points_in_grid(pts, grids[next(iter(grids))].bounds)
-                own = model_rows(model, mcfg, ckf, pts) if model is not None else {}
-                if mspace is not None and mspace.reduced:  # what the checkpoint's reducer leaves of the teacher
-                    own[REDUCED_TEACHER_ROW] = torch.from_numpy(mspace.to_model(feats))
-                for e in es:
-                    if e.query not in text:
-                        text[e.query] = space.cache_text([e.query])[0]
-                        if mspace is not None:
-                            mtext[e.query] = mspace.model_text([e.query])[0]
-                    labels, vis = e.labels(len(pts)), e.visible_indices(len(pts))
-                    for name, f in {**scored, **own}.items():
-                        t = mtext[e.query] if name in own else text[e.query]
-                        cos = (F.normalize(f.float(), dim=1).numpy() @ t).astype(np.float64)
-                        # the voxels score every point, as in langocc evaluate; a projection only the seen ones
-                        score = similarity_to_score(cos) if name in VOXEL_ROWS else np.where(seen, similarity_to_score(cos), 0.0)
-                        per[name].append(query_ap(labels, score, in_grid, vis, e.token, e.query, e.split))
+                es = entries.get(gkf.sample_token, []) + entries.get(gkf.lidar.sample_data_token, [])
+                if es:
+                    queries.append((len(frames), es))
+                frames.append((transform_points(gkf.lidar.T_ego_lidar, np.asarray(gkf.lidar.points)[:, :3]), ckf))
+        projected: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+        def project(k: int) -> tuple[np.ndarray, np.ndarray]:
+            if k not in projected:  # kept as float16: a whole scene's projections in memory
+                f_k, s_k = project_teacher_onto_points(frames[k][0], frames[k][1].T_world_ego_lidar, frames[k][1].cameras)
+                projected[k] = (f_k.astype(np.float16), s_k)
+            return projected[k]
+
+        for t, es in queries:
+            pts, ckf = frames[t]
+            feats, seen = project_teacher_onto_points(pts, ckf.T_world_ego_lidar, ckf.cameras)
+            scored = {"teacher projection": torch.from_numpy(feats)}
+            for name, g in grids.items():
+                vol = splat(pts, feats, seen, g)
+                scored[f"{name} grid {tuple(g.shape)}, trilinear"] = sample_volume(vol, torch.from_numpy(pts).float(), g)
+                scored[f"{name} grid {tuple(g.shape)}, nearest"] = nearest(vol, pts, g)
+            first = next(iter(grids))
+            for h in args.horizon:
+                vol = window_volume(frames, t, h, project, grids[first])
+                scored[f"{first} grid, teacher of keyframes t-{h}..t+{h}, trilinear"] = sample_volume(
+                    vol, torch.from_numpy(pts).float(), grids[first])
+            in_grid = points_in_grid(pts, grids[first].bounds)
+            own = model_rows(model, mcfg, ckf, pts) if model is not None else {}
+            if mspace is not None and mspace.reduced:  # what the checkpoint's reducer leaves of the teacher
+                own[REDUCED_TEACHER_ROW] = torch.from_numpy(mspace.to_model(feats))
+            for e in es:
+                if e.query not in text:
+                    text[e.query] = space.cache_text([e.query])[0]
+                    if mspace is not None:
+                        mtext[e.query] = mspace.model_text([e.query])[0]
+                labels, vis = e.labels(len(pts)), e.visible_indices(len(pts))
+                for name, f in {**scored, **own}.items():
+                    q_emb = mtext[e.query] if name in own else text[e.query]
+                    cos = (F.normalize(f.float(), dim=1).numpy() @ q_emb).astype(np.float64)
+                    # the voxels score every point, as in langocc evaluate; a projection only the seen ones
+                    score = similarity_to_score(cos) if name in VOXEL_ROWS else np.where(seen, similarity_to_score(cos), 0.0)
+                    per[name].append(query_ap(labels, score, in_grid, vis, e.token, e.query, e.split))
     for name, q in per.items():
         r = retrieval_scores(q)
         print(f"{name:48s} mAP (v) {100 * r.map_visible:5.1f}   ({r.n_queries} queries)")
