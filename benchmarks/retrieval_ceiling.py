@@ -21,7 +21,7 @@ checkpoint trained in a reduced space (``--reducer``) adds the teacher projectio
 scored against the reduced queries: what the subspace itself leaves of retrieval::
 
     python benchmarks/retrieval_ceiling.py --cache QS/cache --mcap QS/mcap --retrieval QS/dataroot/retrieval \
-        --split val --grid cpu --grid paper [--checkpoint RUN/checkpoint.pt]
+        --split val --grid cpu --grid paper [--horizon 12] [--checkpoint RUN/checkpoint.pt]
 """
 from __future__ import annotations
 
