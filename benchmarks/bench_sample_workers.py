@@ -23,6 +23,7 @@ import hashlib
 import statistics
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -54,17 +55,25 @@ def sample_digest(sample) -> str:
     return h.hexdigest()
 
 
+@contextmanager
+def plan_trainer(cfg, cache_dir: Path, reducer: Path):
+    """The trainer ``langocc train`` would build on this cache (a throwaway run folder): its epoch plan, cache
+    source and sample builder."""
+    cache = FeatureCache(cache_dir)
+    cfg, extra, reduce_fn = fit_to_cache_and_reducer(cfg, cache, reducer)
+    with tempfile.TemporaryDirectory() as tmp:
+        yield Trainer(cfg, CacheSource(cache, cfg.data.split), Path(tmp), reduce=reduce_fn, extra_state=extra)
+
+
 def build_alone(cfg, cache_dir: Path, reducer: Path, n: int, workers: int) -> tuple[float, list[str]]:
     """Seconds per sample of building the trainer's first ``n`` samples without the model in ``workers`` processes
     (0: in the loop; how far the build itself scales with workers), and the samples' digests."""
-    cache = FeatureCache(cache_dir)
-    cfg, extra, reduce_fn = fit_to_cache_and_reducer(cfg, cache, reducer)
     digests = []
-    with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(cfg, CacheSource(cache, cfg.data.split), Path(tmp), reduce=reduce_fn, extra_state=extra)
+    with plan_trainer(cfg, cache_dir, reducer) as trainer:
         t0 = time.perf_counter()
-        with planned_samples(trainer._plan(0), trainer.source.iter_keyframes, trainer._build(0), cfg.data.horizon,
-                             workers=workers, prefetch=cfg.data.prefetch) as samples:
+        data = trainer.cfg.data
+        with planned_samples(trainer._plan(0), trainer.source.iter_keyframes, trainer._build(0), data.horizon,
+                             workers=workers, prefetch=data.prefetch) as samples:
             for sample in samples:
                 digests.append(sample_digest(sample))
                 if len(digests) == n:
@@ -79,16 +88,14 @@ def read_alone(cfg, cache_dir: Path, reducer: Path, n: int, workers: int) -> tup
     from langocc.pipeline.train.prefetch import worker_share
     from langocc.pipeline.train.stream import stream_samples
 
-    cache = FeatureCache(cache_dir)
-    cfg, extra, reduce_fn = fit_to_cache_and_reducer(cfg, cache, reducer)
-    with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(cfg, CacheSource(cache, cfg.data.split), Path(tmp), reduce=reduce_fn, extra_state=extra)
+    with plan_trainer(cfg, cache_dir, reducer) as trainer:
         plan = trainer._plan(0)
         plan = dataclasses.replace(plan, samples=plan.samples[:n])
         shares = [plan] if workers == 0 else [worker_share(plan, 0, w, workers) for w in range(workers)]
         t0 = time.perf_counter()
         for share in shares:
-            for _ in stream_samples(share, trainer.source.iter_keyframes, lambda key, frames: None, cfg.data.horizon):
+            for _ in stream_samples(share, trainer.source.iter_keyframes, lambda key, frames: None,
+                                    trainer.cfg.data.horizon):
                 pass
         return time.perf_counter() - t0, trainer.source.n_rows_read
 
