@@ -167,7 +167,8 @@ def main() -> None:
         for t, es in queries:
             pts, ckf = frames[t]
             feats, seen = project_teacher_onto_points(pts, ckf.T_world_ego_lidar, ckf.cameras)
-            projected.setdefault(t, (feats.astype(np.float16), seen))  # the windows reuse it
+            if args.horizon:  # the windows reuse it
+                projected.setdefault(t, (feats.astype(np.float16), seen))
             scored = {"teacher projection": torch.from_numpy(feats)}
             for name, g in grids.items():
                 vol = splat(pts, feats, seen, g)
