@@ -82,8 +82,14 @@ class ModelConfig:
     Not in the paper."""
     image_head: bool = False
     """Add a 2D head (1x1 conv) that predicts the teacher's feature map from every camera's lifted context map
-    (``VoxelOutputs.image_features``), trained by ``loss.image_distill_weight``; it is not used at inference. Not in
-    the paper."""
+    (``VoxelOutputs.image_features``), trained by ``loss.image_distill_weight``; it is not used at inference (unless
+    ``lifted_image_head``). Not in the paper."""
+    lifted_image_head: bool = False
+    """Add ``model.image_head``'s 1x1 map, applied to every voxel's lifted context channels, to the voxel language
+    feature: ``psi = W z + W_img V_ctx + b_img`` (then L2-normalised with ``unit_features``). A skip that carries
+    what the 2D head recognises straight to the voxels; without it the 3D decoder has to learn that again. Needs
+    ``image_head``, which then becomes part of the inference model; the feature volume is dense (not factored).
+    Not in the paper."""
 
 
 @dataclass

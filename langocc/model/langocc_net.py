@@ -7,7 +7,9 @@
 
 With ``model.image_head`` a 1x1 conv also maps every camera's lifted context map to the teacher's feature space
 (``VoxelOutputs.image_features`` [B, N, L, h, w]), a 2D training aid (``loss.image_distill_weight``); inference
-never reads it.
+never reads it, unless ``model.lifted_image_head`` adds the same map of the lifted volume to the voxel features:
+
+    V_psi = W z + W_img V_f[:C] + b_img      (L2-normalised per voxel with model.unit_features; dense, not factored)
 
 V_psi is returned factored (:class:`VoxelOutputs`): the head's last hidden activations plus a constant channel and
 its affine output layer; ``outputs.features`` forms the dense volume on demand, the training renderer never does.
@@ -32,7 +34,7 @@ from langocc.model.heads import DensityHead, LanguageHead, SHColorHead, sh_n_coe
 from langocc.model.lifting import build_encoder
 from langocc.rendering.sampling import grid_sample_coords, inside_grid
 
-__all__ = ["VoxelOutputs", "LangOccNet", "query_volume", "resize_inputs", "voxel_positions"]
+__all__ = ["VoxelOutputs", "LangOccNet", "lifted_image_features", "query_volume", "resize_inputs", "voxel_positions"]
 
 
 class VoxelOutputs:
@@ -141,6 +143,24 @@ def query_density(density: torch.Tensor, points: torch.Tensor, grid: GridConfig)
     return dens[:, 0, :, 0, 0] * inside_grid(pts, grid).to(pts.dtype)
 
 
+def lifted_image_features(head_features: torch.Tensor, lifted: torch.Tensor, image_head: nn.Conv2d,
+                          normalize: bool) -> torch.Tensor:
+    """Voxel features with the 2D head's map of the lifted context added (``model.lifted_image_head``):
+
+        psi = h + W_img c + b_img,   psi <- psi / |psi|  (normalize)
+
+    head_features ``h`` [B, X, Y, Z, L] (the 3D feature head's output, channels-last); lifted ``c`` [B, C, X, Y, Z]
+    (the encoder volume's context channels); image_head the 1x1 Conv2d C -> L. The map is linear, so for the
+    voxel-sampling lifting (the mean over cameras of the bilinearly sampled maps) ``W_img c + b_img`` is the mean of
+    the 2D head's predictions at the voxel's projections. Returns [B, L, X, Y, Z] (a channels-last view).
+    """
+    W = image_head.weight.view(image_head.out_channels, image_head.in_channels)
+    psi = head_features + F.linear(lifted.permute(0, 2, 3, 4, 1).to(W.dtype), W, image_head.bias)
+    if normalize:
+        psi = F.normalize(psi, dim=-1)
+    return psi.permute(0, 4, 1, 2, 3)
+
+
 class LangOccNet(nn.Module):
     """``LangOccNet(cfg)`` with an :class:`ExperimentConfig`, or ``LangOccNet(model_cfg, grid_cfg)``."""
 
@@ -175,6 +195,9 @@ class LangOccNet(nn.Module):
                 raise ValueError(f"model.image_head needs an encoder with encode() -> (volume, context maps); "
                                  f"{model_cfg.encoder!r} has none")
             self.image_head = nn.Conv2d(model_cfg.lift_channels, self.feature_dim, 1)
+        if model_cfg.lifted_image_head and self.image_head is None:
+            raise ValueError("model.lifted_image_head adds model.image_head's map to the voxels: it needs "
+                             "model.image_head=true")
         self._last: Optional[VoxelOutputs] = None
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> VoxelOutputs:
@@ -192,13 +215,19 @@ class LangOccNet(nn.Module):
             vox, context = self.encoder.encode(images, K, T_ego_cam.float())  # context: (B, N, C, h, w)
         else:
             vox = self.encoder(images, K, T_ego_cam.float())  # (B, C, X, Y, Z)
+        lifted = vox[:, :self.cfg.lift_channels]  # the lifted context channels (a view)
         if self.positions is not None:
             vox = torch.cat([vox, self.positions.to(vox.dtype).expand(vox.shape[0], -1, -1, -1, -1)], dim=1)
         hidden = self.decoder(vox).permute(0, 2, 3, 4, 1)  # (B, X, Y, Z, C) channels-last
         density = self.density_head(hidden)  # (B, X, Y, Z)
         z = self.feature_head.hidden(hidden)  # (B, X, Y, Z, K): the feature head up to its output layer
-        basis = torch.cat([z, z.new_ones(z.shape[:-1] + (1,))], dim=-1).permute(0, 4, 1, 2, 3)  # (B, K+1, X, Y, Z)
-        out = VoxelOutputs(density, basis=basis, projection=self.feature_head.projection)  # features: lazy, dense
+        if self.cfg.lifted_image_head:
+            feats = lifted_image_features(self.feature_head.projection(z), lifted, self.image_head,
+                                          normalize=self.cfg.unit_features)
+            out = VoxelOutputs(density, feats)
+        else:
+            basis = torch.cat([z, z.new_ones(z.shape[:-1] + (1,))], dim=-1).permute(0, 4, 1, 2, 3)  # (B, K+1, X, Y, Z)
+            out = VoxelOutputs(density, basis=basis, projection=self.feature_head.projection)  # features: lazy, dense
         if context is not None:
             f = self.image_head(context.flatten(0, 1))
             out.image_features = f.view(B, N, *f.shape[1:])

@@ -145,8 +145,10 @@ def load_init_weights(model: torch.nn.Module, path: Path, feature_space: Optiona
     if feature_space is not None and theirs is not None and theirs != feature_space:
         raise ConfigError(f"train.init_from: {path} predicts features in {theirs}, this run in {feature_space} "
                           f"(another teacher, dimension or reducer)")
-    # model.image_head is a training aid: its weights may be absent on either side (a fresh head, or one dropped)
-    aid = lambda k: k.startswith("image_head.")  # noqa: E731
+    # model.image_head is a training aid: its weights may be absent on either side (a fresh head, or one dropped),
+    # unless model.lifted_image_head makes it part of the voxel features
+    lifted = bool(getattr(getattr(model, "cfg", None), "lifted_image_head", False))
+    aid = lambda k: k.startswith("image_head.") and not lifted  # noqa: E731
     own = model.state_dict()
     weights = {k: v for k, v in state["model"].items() if not aid(k) or k in own}
     weights.update({k: v for k, v in own.items() if aid(k) and k not in weights})

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from langocc.config import ExperimentConfig, GridConfig, ModelConfig, load_config
-from langocc.geometry import scale_intrinsics
+from langocc.geometry import scale_intrinsics, voxel_centres
 from langocc.model import ENCODERS, LangOccNet, VoxelOutputs, register_encoder
 from langocc.model.heads import sh_basis, sh_to_rgb
 from langocc.model.langocc_net import resize_inputs
@@ -218,3 +218,40 @@ def test_image_head_predicts_a_teacher_space_map_per_camera_from_the_lifted_cont
     assert torch.allclose(ref, net(images, K, T).image_features, atol=1e-5)
     with pytest.raises(ValueError, match="rgb_head"):
         LangOccNet(_cpu_like(encoder=encoder, image_head=True, rgb_head=True), grid)
+
+
+@pytest.mark.parametrize("unit", [False, True])
+def test_lifted_image_head_adds_the_2d_heads_prediction_at_each_voxels_projection(unit):
+    """psi = h + W_img c + b_img: at a voxel one camera sees, the added term is the 2D head's map sampled
+    bilinearly at the voxel centre's projection (computed here from K and T by hand)."""
+    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
+    over = dict(encoder="voxel_sampling", image_head=True, unit_features=unit, head_hidden=16)
+    net = LangOccNet(_cpu_like(lifted_image_head=True, **over), grid).eval()
+    plain = LangOccNet(_cpu_like(**over), grid).eval()
+    plain.load_state_dict(net.state_dict())
+    K, T = _cams(1, 1, 64, 176)
+    images = torch.rand(1, 1, 3, 64, 176)
+    with torch.no_grad():
+        out, ref = net(images, K, T), plain(images, K, T)
+    assert not out.factored and ref.factored and out.features.shape == (1, 24, 16, 16, 4)
+    centres = torch.from_numpy(voxel_centres(grid.bounds, grid.shape).reshape(-1, 3).astype("float32"))
+    cam = (centres - T[0, 0, :3, 3]) @ T[0, 0, :3, :3]  # ego -> camera (R^T (x - t))
+    uv = (cam @ K[0, 0].T)[:, :2] / cam[:, 2:]
+    seen = (cam[:, 2] > 0.1) & (uv[:, 0] >= -0.5) & (uv[:, 0] < 175.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 63.5)
+    g = torch.stack([(uv[:, 0] + 0.5) / 176 * 2 - 1, (uv[:, 1] + 0.5) / 64 * 2 - 1], -1)[seen]
+    term = torch.nn.functional.grid_sample(out.image_features[0], g[None, None], padding_mode="border",
+                                             align_corners=False)[0, :, 0].T
+    h = ref.features[0].flatten(1).T[seen]  # the 3D head's own features at the seen voxels, (P, L)
+    want = torch.nn.functional.normalize(h + term, dim=-1) if unit else h + term
+    assert seen.sum() > 50
+    assert torch.allclose(out.features[0].flatten(1).T[seen], want, atol=1e-4)
+    unseen = out.features[0].flatten(1).T[~seen]  # no camera: the lifted context is 0, the term is the bias alone
+    bias = net.image_head.bias
+    h0 = ref.features[0].flatten(1).T[~seen]
+    assert torch.allclose(unseen, torch.nn.functional.normalize(h0 + bias, dim=-1) if unit else h0 + bias, atol=1e-5)
+    out = net.train()(images, K, T)
+    out.features.pow(2).sum().backward()  # the voxel features train the 2D head and the encoder
+    for name in ("image_head.weight", "encoder.context.0.weight", "feature_head.net.0.weight"):
+        assert dict(net.named_parameters())[name].grad.abs().sum() > 0, name
+    with pytest.raises(ValueError, match="needs model.image_head=true"):
+        LangOccNet(_cpu_like(encoder="voxel_sampling", lifted_image_head=True), grid)

@@ -1,5 +1,6 @@
 """The trainer on small in-memory scenes: deterministic, exact resume, NaN stops with the last good checkpoint."""
 import json
+import math
 
 import pytest
 import torch
@@ -142,6 +143,15 @@ def test_lidar_losses_add_their_term_and_need_lidar_rays(tmp_path, key, stat, we
         assert "image_head.weight" not in ft.model.state_dict()
         assert torch.equal(ft.model.state_dict()["density_head.net.0.weight"],
                            load_checkpoint(tmp_path / "aux" / "checkpoint.pt")["model"]["density_head.net.0.weight"])
+        # with model.lifted_image_head the 2D head is part of the voxel features: it must come with the init
+        lifted = _cfg(init_from=str(tmp_path / "plain" / "checkpoint.pt"))
+        lifted.model.image_head = lifted.model.lifted_image_head = True
+        lifted.loss.image_distill_weight = 0.5
+        with pytest.raises(ConfigError, match="missing image_head.bias"):
+            Trainer(lifted, _source(), tmp_path / "lifted_from_plain")
+        lifted.train.init_from = str(tmp_path / "aux" / "checkpoint.pt")
+        run = Trainer(lifted, _source(), tmp_path / "lifted").fit()
+        assert run.steps == 4 and math.isfinite(run.history[-1]["loss"])
         return
     if key == "lidar_carving_weight":  # carves with the cache's LiDAR pixels whatever rays the loss draws
         setattr(cfg.loss, key, -1.0)
