@@ -173,10 +173,15 @@ class _Worker(threading.Thread):
         except BaseException as exc:  # noqa: BLE001 - handed to the consumer thread
             self.error = exc
         finally:
-            try:
-                self.q.put(_END, timeout=1.0)
-            except queue.Full:
-                pass
+            # the end marker must reach a consumer that is slow to drain a full queue (a loaded machine): wait for
+            # room as long as it reads; only a consumer that has stopped reading (stop set) goes without it
+            while True:
+                try:
+                    self.q.put(_END, timeout=0.1)
+                    break
+                except queue.Full:
+                    if self.stop.is_set():
+                        break
 
     def items(self) -> Iterator[Any]:
         while True:

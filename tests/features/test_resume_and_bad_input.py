@@ -191,3 +191,26 @@ def test_cli_errors_are_one_line(tiny_mcap_dir, tmp_path):
     assert len(errors) == 1 and "not a readable checkpoint" in errors[0]
     with pytest.raises(ConfigError, match="shard-index"):
         _cfg(tiny_mcap_dir, tmp_path / "c", num_shards=2, shard_index=2)
+
+
+def test_the_prefetch_end_marker_waits_for_a_consumer_slower_than_a_second():
+    """The producer thread's end marker must wait for room in its full queue: a consumer that first drains it more
+    than a second after the producer finished (a loaded machine) still sees the end, and does not block forever."""
+    import threading
+    import time
+
+    from langocc.pipeline.extract_features import _Worker
+
+    def produce(put):
+        put("only item")
+
+    worker = _Worker(produce, maxsize=1, name="test-prefetch")
+    worker.start()
+    time.sleep(1.5)  # the queue is full with the item; the end marker waits for room
+    got: list = []
+    reader = threading.Thread(target=lambda: got.extend(worker.items()), daemon=True)
+    reader.start()
+    reader.join(timeout=10.0)
+    assert not reader.is_alive() and got == ["only item"]
+    worker.join(timeout=5.0)
+    assert not worker.is_alive()
