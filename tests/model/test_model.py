@@ -255,3 +255,8 @@ def test_lifted_image_head_adds_the_2d_heads_prediction_at_each_voxels_projectio
         assert dict(net.named_parameters())[name].grad.abs().sum() > 0, name
     with pytest.raises(ValueError, match="needs model.image_head=true"):
         LangOccNet(_cpu_like(encoder="voxel_sampling", lifted_image_head=True), grid)
+    if unit:  # the LSS volume (depth-weighted context sums) takes the same map: unit, dense features
+        lss = LangOccNet(_cpu_like(lifted_image_head=True, **{**over, "encoder": "lss"}), grid).eval()
+        with torch.no_grad():
+            feats = lss(images, K, T).features
+        assert feats.shape == (1, 24, 16, 16, 4) and torch.allclose(feats.norm(dim=1), torch.ones(1), atol=1e-5)
