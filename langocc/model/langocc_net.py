@@ -215,7 +215,7 @@ class LangOccNet(nn.Module):
             vox, context = self.encoder.encode(images, K, T_ego_cam.float())  # context: (B, N, C, h, w)
         else:
             vox = self.encoder(images, K, T_ego_cam.float())  # (B, C, X, Y, Z)
-        lifted = vox[:, :self.cfg.lift_channels]  # the lifted context channels (a view)
+        lifted = vox[:, :self.cfg.lift_channels] if self.cfg.lifted_image_head else None  # the context channels
         if self.positions is not None:
             vox = torch.cat([vox, self.positions.to(vox.dtype).expand(vox.shape[0], -1, -1, -1, -1)], dim=1)
         hidden = self.decoder(vox).permute(0, 2, 3, 4, 1)  # (B, X, Y, Z, C) channels-last
