@@ -54,10 +54,10 @@ def draw(runs: list[tuple[str, dict]], out: Path) -> None:
     x = range(len(runs))
     fig, axes = plt.subplots(1, 2, figsize=(4 + 1.6 * len(runs), 3.6))
     for ax, key, title in ((axes[0], "map_v", "retrieval mAP (v), %"), (axes[1], "miou", "mIoU, %")):
-        vals = [100.0 * (r[key] or 0.0) for _, r in runs]
+        vals = [100.0 * (r[key] or 0.0) for _, r in runs]  # a figure the evaluation lacks: no bar, labelled '-'
         ax.bar(x, vals, color="tab:blue")
-        for i, v in zip(x, vals):
-            ax.text(i, v, f"{v:.1f}", ha="center", va="bottom", fontsize=8)
+        for i, v, (_, r) in zip(x, vals, runs):
+            ax.text(i, v, "-" if r[key] is None else f"{v:.1f}", ha="center", va="bottom", fontsize=8)
         if key == "map_v":
             proj = [(i, 100.0 * r["proj_v"]) for i, (_, r) in zip(x, runs) if r["proj_v"] is not None]
             if proj:
