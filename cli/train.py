@@ -48,12 +48,16 @@ def parse_overrides(pairs: tuple[str, ...]) -> dict:
 @click.option("--reducer", "reducer_path", default=None, type=click.Path(dir_okay=False),
               help="Reducer (.pt from `langocc fit-reducer`): train in the reduced space L' (full-L cache).")
 @click.option("--resume", is_flag=True, help="Continue from RUN_DIR/checkpoints/last.pt (same losses as uninterrupted).")
+@click.option("--overwrite", is_flag=True,
+              help="RUN_DIR already holds a run: delete its checkpoints, metrics and config and start again.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a config field, e.g. --set train.max_steps=200 --set grid.shape=[80,80,8] (repeatable).")
-def command(cache_dir, config, run_dir, reducer_path, resume, overrides) -> None:
+def command(cache_dir, config, run_dir, reducer_path, resume, overwrite, overrides) -> None:
     """Train LangOcc by volume-rendering the teacher features of the cache (torchrun for several processes)."""
     from langocc.pipeline.train.run import train_from_cache
 
+    if resume and overwrite:
+        raise click.UsageError("--resume continues the run in RUN_DIR and --overwrite deletes it: pass one")
     if config is None:
         saved = Path(run_dir) / "config.yaml"
         if not (resume and saved.is_file()):
@@ -61,7 +65,7 @@ def command(cache_dir, config, run_dir, reducer_path, resume, overrides) -> None
         config = str(saved)
     cfg = load_config(config, parse_overrides(overrides))
     result = train_from_cache(cfg, Path(cache_dir), Path(run_dir), reducer_path=reducer_path, resume=resume,
-                              progress=True)
+                              overwrite=overwrite, progress=True)
     if result.checkpoint is not None:
         click.echo(f"{result.steps} steps ({result.stopped_by}), last loss {result.last_loss:.4f}: "
                    f"{result.checkpoint}, {result.metrics_path}, {Path(run_dir) / 'loss.png'}")

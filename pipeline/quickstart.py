@@ -86,6 +86,9 @@ class Stage:
     args: list[str]
     output: Path
     """The stage is complete when this exists (and the recorded arguments match)."""
+    trains: bool = False
+    """A ``langocc train`` stage: rerun after an interruption with the same arguments it gets ``--resume``, with
+    others ``--overwrite`` (its ``--out`` may hold the partial run; :func:`training_flag`)."""
 
 
 @dataclass
@@ -126,12 +129,13 @@ def plan(opts: QuickstartOptions) -> list[Stage]:
             args += ["--set", kv]
         return args
 
-    training = [Stage("train", train_args(run, None), run / "checkpoint.pt")]
+    training = [Stage("train", train_args(run, None), run / "checkpoint.pt", trains=True)]
     if o.init == "lidar-carving":
         training = [
-            Stage("pretrain", train_args(pre, o.pretrain_steps, *CARVING_PRETRAIN_SETS), pre / "checkpoint.pt"),
+            Stage("pretrain", train_args(pre, o.pretrain_steps, *CARVING_PRETRAIN_SETS), pre / "checkpoint.pt",
+                  trains=True),
             Stage("train", train_args(run, o.finetune_steps, f"train.init_from={pre / 'checkpoint.pt'}",
-                                      f"train.lr={o.finetune_lr}"), run / "checkpoint.pt"),
+                                      f"train.lr={o.finetune_lr}"), run / "checkpoint.pt", trains=True),
         ]
     stages = [
         Stage("synth", ["synth", "--out", str(dataroot), "--scenes", str(o.scenes), "--frames", str(o.frames),
@@ -171,6 +175,29 @@ def stage_complete(out: Path, stage: Stage) -> bool:
         return False
 
 
+def _started_marker(out: Path, stage: Stage) -> Path:
+    return Path(out) / ".stages" / f"{stage.name}.started.json"
+
+
+def training_flag(out: Path, stage: Stage) -> str:
+    """``--resume`` when the stage's last start had the same arguments (its partial run continues where it
+    stopped), else ``--overwrite`` (the options changed: the old run in its ``--out`` is replaced)."""
+    m = _started_marker(out, stage)
+    try:
+        same = m.is_file() and json.loads(m.read_text()).get("args_hash") == _args_hash(stage.args)
+    except (OSError, ValueError):
+        same = False
+    return "--resume" if same else "--overwrite"
+
+
+def _write_started(out: Path, stage: Stage) -> None:
+    m = _started_marker(out, stage)
+    m.parent.mkdir(parents=True, exist_ok=True)
+    tmp = m.with_name(f"{m.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps({"stage": stage.name, "args_hash": _args_hash(stage.args)}) + "\n")
+    os.replace(tmp, m)
+
+
 def _write_marker(out: Path, stage: Stage, seconds: float) -> None:
     m = _marker(out, stage)
     m.parent.mkdir(parents=True, exist_ok=True)
@@ -203,9 +230,13 @@ def run_quickstart(opts: QuickstartOptions, runner: Callable[[list[str]], None] 
             report.skipped.append(stage.name)
             continue
         rerun_rest = True  # later stages depend on this one's outputs
-        echo(f"[{i}/{len(stages)}] {stage.name}: langocc {' '.join(stage.args)}")
+        args = list(stage.args)
+        if stage.trains:
+            args.append(training_flag(out, stage))
+            _write_started(out, stage)
+        echo(f"[{i}/{len(stages)}] {stage.name}: langocc {' '.join(args)}")
         t0 = time.time()
-        runner(stage.args)
+        runner(args)
         dt = time.time() - t0
         if not stage.output.exists():
             from langocc.errors import DataError

@@ -102,14 +102,42 @@ def fit_to_cache_and_reducer(cfg: ExperimentConfig, cache: FeatureCache, reducer
     return cfg, extra, reduce_fn
 
 
+RUN_FILES = ("checkpoint.pt", "checkpoints", "metrics.jsonl", "loss.png", "tensorboard", "config.yaml")
+"""What a run writes into its folder: a folder holding any of the first three holds a run."""
+
+
+def claim_run_dir(run_dir: Path, *, resume: bool, overwrite: bool) -> None:
+    """Refuse to start a new run over an existing one unless told which: ``resume`` continues it, ``overwrite``
+    deletes its files (:data:`RUN_FILES`; anything else in the folder stays) so the new run starts clean."""
+    run_dir = Path(run_dir)
+    held = [name for name in RUN_FILES[:3] if (run_dir / name).exists()]
+    if resume or not held:
+        return
+    if not overwrite:
+        raise ConfigError(f"{run_dir}: already holds a run ({', '.join(held)}); pass --resume to continue it or "
+                          f"--overwrite to start it again")
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun one process deletes
+        import shutil
+
+        for name in RUN_FILES:
+            path = run_dir / name
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            elif path.exists():
+                path.unlink(missing_ok=True)
+        log.info("--overwrite: removed the previous run's files from %s", run_dir)
+
+
 def train_from_cache(cfg: ExperimentConfig, cache_dir: Path, run_dir: Path, *, reducer_path: Optional[Path] = None,
-                     resume: bool = False, progress: bool = False) -> TrainResult:
-    """Train ``cfg`` on the cache at ``cache_dir`` into ``run_dir`` (see the module docstring)."""
+                     resume: bool = False, overwrite: bool = False, progress: bool = False) -> TrainResult:
+    """Train ``cfg`` on the cache at ``cache_dir`` into ``run_dir`` (see the module docstring); a ``run_dir`` that
+    already holds a run needs ``resume`` or ``overwrite`` (:func:`claim_run_dir`)."""
     cache = FeatureCache(cache_dir)
     cfg, extra, reduce_fn = fit_to_cache_and_reducer(cfg, cache, reducer_path)
     source = CacheSource(cache, cfg.data.split)
     check_cache_fits(cfg, source)
     run_dir = Path(run_dir)
+    claim_run_dir(run_dir, resume=resume, overwrite=overwrite)
     trainer = Trainer(cfg, source, run_dir, reduce=reduce_fn, extra_state=extra, resume=resume, progress=progress)
     if trainer.dist.is_main:
         write_config(cfg, run_dir / "config.yaml")

@@ -1,10 +1,11 @@
 """``langocc quickstart --tiny``: every stage end to end, then a rerun that skips every stage."""
 import json
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
 
-from langocc.pipeline.quickstart import QuickstartOptions, plan, stage_complete
+from langocc.pipeline.quickstart import QuickstartOptions, plan, run_quickstart, stage_complete
 
 
 def test_plan_chains_the_stages_through_their_outputs(tmp_path):
@@ -24,6 +25,37 @@ def test_plan_chains_the_stages_through_their_outputs(tmp_path):
     scratch = plan(QuickstartOptions(out=tmp_path, init="none"))
     assert "pretrain" not in [s.name for s in scratch]
     assert not any("init_from" in a or "max_steps" in a for a in scratch[4].args)
+
+
+def test_an_interrupted_training_stage_resumes_and_a_changed_one_starts_over(tmp_path):
+    calls: list[list[str]] = []
+    interrupted: list[bool] = []
+
+    def runner(args: list[str]) -> None:  # a stand-in for the langocc commands: writes each stage's output
+        calls.append(args)
+        out = Path(args[args.index("--out") + 1])
+        if args[0] == "train" and out.name == "pretrain" and not interrupted:
+            interrupted.append(True)
+            raise RuntimeError("interrupted")  # the first pretrain stops part-way
+        if args[0] == "fit-reducer":
+            out.write_bytes(b"")
+            return
+        out.mkdir(parents=True, exist_ok=True)
+        (out / {"synth": "splits.json", "train": "checkpoint.pt", "evaluate": "eval.json"}.get(
+            args[0], "manifest.json")).write_text("{}")
+
+    opts = QuickstartOptions(out=tmp_path, tiny=True)
+    with pytest.raises(RuntimeError, match="interrupted"):
+        run_quickstart(opts, runner=runner, echo=lambda _: None)
+    assert calls[-1][0] == "train" and calls[-1][-1] == "--overwrite"  # a first start replaces whatever is there
+    calls.clear()
+    run_quickstart(opts, runner=runner, echo=lambda _: None)
+    assert [c[0] for c in calls] == ["train", "train", "evaluate"]
+    assert calls[0][-1] == "--resume"  # the same pretrain, interrupted: it continues
+    calls.clear()
+    run_quickstart(QuickstartOptions(out=tmp_path, tiny=True, finetune_lr=1e-3), runner=runner,
+                   echo=lambda _: None)
+    assert [c[0] for c in calls] == ["train", "evaluate"] and calls[0][-1] == "--overwrite"  # its options changed
 
 
 @pytest.mark.slow

@@ -44,6 +44,27 @@ def test_cli_train_resume_and_overrides(tiny_cache_dir, tmp_path):
     assert load_checkpoint(out / "checkpoint.pt")["step"] == 3
 
 
+def test_cli_train_refuses_a_folder_holding_a_run_unless_told_resume_or_overwrite(tiny_cache_dir, tmp_path):
+    out = tmp_path / "run"
+    common = ["--config", "tiny", "--cache", tiny_cache_dir, "--out", str(out), "--set", "train.num_threads=1",
+              "--set", "data.rays_per_sample=64"]
+    assert _train("--set", "train.max_steps=2", *common).exit_code == 0
+    first = load_checkpoint(out / "checkpoint.pt")
+    (out / "notes.txt").write_text("mine")
+    r = _train("--set", "train.max_steps=1", *common)
+    assert r.exit_code == 2 and str(out) in r.output and "--resume" in r.output and "--overwrite" in r.output
+    assert len(r.output.strip().splitlines()) == 1
+    assert load_checkpoint(out / "checkpoint.pt")["step"] == first["step"] == 2  # nothing lost
+    r = _train("--resume", "--overwrite", *common)
+    assert r.exit_code == 2 and "pass one" in r.output
+    r = _train("--overwrite", "--set", "train.max_steps=1", *common)
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(out / "checkpoint.pt")["step"] == 1
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["last.pt", "step_0000001.pt"]
+    assert len((out / "metrics.jsonl").read_text().splitlines()) <= 1
+    assert (out / "notes.txt").read_text() == "mine"  # only the run's own files are replaced
+
+
 def test_cli_bad_input_is_one_line_and_exit_2(tiny_cache_dir, tmp_path):
     r = CliRunner().invoke(cli, ["train", "--cache", tiny_cache_dir, "--config", "tiny", "--out", str(tmp_path / "a"),
                                  "--set", "train.lrr=1"])
