@@ -245,6 +245,11 @@ class TrainConfig:
     """A LangOcc checkpoint (``checkpoint.pt`` or ``checkpoints/*.pt`` of a run) whose model weights start this
     run (fresh optimiser, schedule and step count; replaces ``density_init``), as the paper starts from a pretrained
     checkpoint. The architecture and feature size must be the same."""
+    image_only: bool = False
+    """Train the 2D path alone: the image encoder and ``model.image_head`` by ``loss.image_distill_weight`` on the
+    current keyframe's teacher maps; no rays, no rendering, and the 3D decoder and heads keep their weights. The
+    stand-in for an image-pretrained backbone where none can be had: its checkpoint starts a full run through
+    ``init_from`` (with ``model.lifted_image_head`` the 2D head's content then reaches the voxels from step 0)."""
 
 
 @dataclass

@@ -200,9 +200,11 @@ class LangOccNet(nn.Module):
                              "model.image_head=true")
         self._last: Optional[VoxelOutputs] = None
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> VoxelOutputs:
+    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, *,
+                image_only: bool = False):
         """images [B, N, 3, H, W] float in [0, 1]; K [B, N, 3, 3] at (H, W); T_ego_cam [B, N, 4, 4] camera ->
-        ego(t0). Returns :class:`VoxelOutputs`."""
+        ego(t0). Returns :class:`VoxelOutputs`; with ``image_only`` the 2D path alone: the 2D head's maps
+        ``image_head(context)`` [B, N, L, h, w] (no lifting, no 3D; ``train.image_only``)."""
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, N, 3, H, W], got {tuple(images.shape)}")
         B, N = images.shape[:2]
@@ -210,6 +212,11 @@ class LangOccNet(nn.Module):
             raise ValueError(f"K must be [{B},{N},3,3] and T_ego_cam [{B},{N},4,4], got {tuple(K.shape)}, "
                              f"{tuple(T_ego_cam.shape)}")
         images, K = resize_inputs(images.float(), K.float(), tuple(self.cfg.image_size))
+        if image_only:
+            if self.image_head is None:
+                raise ValueError("image_only needs model.image_head: true")
+            f = self.image_head(self.encoder.context_maps(images).flatten(0, 1))
+            return f.view(B, N, *f.shape[1:])
         context = None
         if self.image_head is not None:
             vox, context = self.encoder.encode(images, K, T_ego_cam.float())  # context: (B, N, C, h, w)

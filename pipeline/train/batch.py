@@ -364,6 +364,28 @@ def build_sample(
                        teacher_maps=maps)
 
 
+def build_image_sample(key: SampleKey, center, *, image_size: tuple[int, int],
+                       reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None, augment=None,
+                       augment_rng: Optional[np.random.Generator] = None) -> TrainSample:
+    """A :class:`TrainSample` of keyframe ``center`` for the 2D path alone (``train.image_only``): its images, K,
+    poses and teacher maps (:func:`teacher_maps`, through ``reduce``), IDA-warped alike when ``augment`` has it;
+    no rays (R = 0). BDA is not drawn: it changes nothing in 2D."""
+    images, K, T = model_inputs(center, image_size)
+    maps = teacher_maps(center, reduce)
+    if not np.isfinite(maps.astype(np.float32)).all():
+        raise DataError(f"sample {center.sample_token}: non-finite teacher maps in the cache")
+    if augment is not None and augment.ida:
+        if augment_rng is None:
+            raise ValueError("augment needs augment_rng")
+        images, K, maps = augment_inputs(images, K, augment_rng, resize=augment.ida_resize,
+                                         rotate_deg=augment.ida_rotate_deg, flip=augment.ida_flip, maps=maps)
+    L = maps.shape[-1]
+    return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
+                       origins=np.zeros((0, 3), np.float32), directions=np.zeros((0, 3), np.float32),
+                       targets=np.zeros((0, L), np.float16), ray_offset=np.zeros(0, np.int16),
+                       ray_distance=np.zeros(0, np.float32), teacher_maps=maps)
+
+
 def ray_limits(cfg) -> dict:
     """``keep_inside`` / ``max_distance`` for :func:`draw_rays` from an experiment config: the grid bounds and
     the renderer's far plane when ``data.rays_inside_grid``, else no limits."""

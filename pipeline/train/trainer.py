@@ -41,7 +41,7 @@ from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_d
                             occupancy_bce, ray_weights_from_opacity)
 from langocc.rendering import render_outputs
 
-from .batch import Batch, TrainSample, build_sample, carving_options, collate, ray_limits
+from .batch import Batch, TrainSample, build_image_sample, build_sample, carving_options, collate, ray_limits
 from .checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
 from .prefetch import planned_samples
 from .schedule import make_scheduler
@@ -287,6 +287,16 @@ class Trainer:
         if cfg.loss.image_distill_weight < 0 or (cfg.loss.image_distill_weight > 0) != cfg.model.image_head:
             raise ConfigError(f"loss.image_distill_weight={cfg.loss.image_distill_weight} must be >= 0, and > 0 exactly "
                               f"when model.image_head=true (the head is trained by that loss alone)")
+        if tc.image_only:
+            if not cfg.model.image_head:
+                raise ConfigError("train.image_only trains the 2D path alone: it needs model.image_head=true and "
+                                  "loss.image_distill_weight > 0")
+            lidar = [k for k in ("depth_weight", "lidar_occupancy_weight", "lidar_carving_weight")
+                     if getattr(cfg.loss, k) > 0]
+            if lidar:
+                raise ConfigError(f"train.image_only trains no 3D part: loss.{lidar[0]} must be 0")
+        self.horizon = 0 if tc.image_only else cfg.data.horizon
+        """Frames either side of a sample's keyframe that its window streams (none for the 2D path alone)."""
         a = cfg.data.augment
         if a.ida_resize[0] > a.ida_resize[1] or a.ida_resize[0] <= -1.0 or a.ida_rotate_deg < 0:
             raise ConfigError(f"data.augment: ida_resize={list(a.ida_resize)} must be [lo, hi] with -1 < lo <= hi "
@@ -327,7 +337,8 @@ class Trainer:
         self.net = self.model
         if self.dist.enabled:
             self.net = torch.nn.parallel.DistributedDataParallel(
-                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=tc.image_only)  # the 2D path alone leaves the 3D part without gradients
         self.metrics_path = self.run_dir / "metrics.jsonl"
         self.tb = None
 
@@ -352,6 +363,13 @@ class Trainer:
         dc, tc = self.cfg.data, self.cfg.train
 
         carving = carving_options(self.cfg) if self.cfg.loss.lidar_carving_weight > 0 else None
+        if tc.image_only:
+            def build_2d(key: SampleKey, frames: list) -> TrainSample:
+                return build_image_sample(key, frames[0], image_size=tuple(self.cfg.model.image_size),
+                                          reduce=self.reduce, augment=dc.augment, augment_rng=np.random.default_rng(
+                                              derive_seed(tc.seed, epoch, key.scene_name, key.index, "augment")))
+
+            return build_2d
 
         def build(key: SampleKey, frames: list) -> TrainSample:
             rng = np.random.default_rng(derive_seed(tc.seed, epoch, key.scene_name, key.index, "rays"))
@@ -419,6 +437,8 @@ class Trainer:
     # ---- one step -------------------------------------------------------------------------------------------
     def loss_of(self, batch: Batch, training: bool = True) -> tuple[torch.Tensor, dict]:
         """Forward + render + loss for one batch; returns the scalar loss and per-batch statistics."""
+        if self.cfg.train.image_only:
+            return self._image_loss(batch)
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
             out = self.net(batch.images, batch.K, batch.T_ego_cam)
         density = out.density.float()
@@ -468,6 +488,15 @@ class Trainer:
         if distill_loss is not None:
             stats["image_distill_loss"] = float(distill_loss.detach())
         return loss, stats
+
+    def _image_loss(self, batch: Batch) -> tuple[torch.Tensor, dict]:
+        """``train.image_only``: the 2D head's distillation loss on the keyframe's teacher maps, nothing rendered."""
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
+            pred = self.net(batch.images, batch.K, batch.T_ego_cam, image_only=True)
+        distill = image_distill_cosine(pred.float().flatten(0, 1), batch.teacher_maps.flatten(0, 1))
+        loss = self.cfg.loss.image_distill_weight * distill
+        finite = bool(torch.isfinite(loss.detach())) and bool(torch.isfinite(pred.detach()).all())
+        return loss, {"image_distill_loss": float(distill.detach()), "finite": finite}
 
     def _lidar_occupancy_loss(self, density: torch.Tensor, batch: Batch, b: int) -> torch.Tensor:
         """``loss.lidar_occupancy_weight``'s term for sample ``b``: occupied half the finest voxel size behind each
@@ -543,7 +572,7 @@ class Trainer:
             plan = self._plan(self.epoch)
             if plan.n_steps == 0:
                 raise ConfigError(f"epoch {self.epoch} has no full batch (batch_size={tc.batch_size})")
-            with planned_samples(plan, self.source.iter_keyframes, self._build(self.epoch), self.cfg.data.horizon,
+            with planned_samples(plan, self.source.iter_keyframes, self._build(self.epoch), self.horizon,
                                  skip=self.step_in_epoch * tc.batch_size, workers=self.cfg.data.workers,
                                  prefetch=self.cfg.data.prefetch) as samples:
                 t_step = time.time()
@@ -561,7 +590,11 @@ class Trainer:
                                    "rays_per_s": rays_per_s, "step_s": dt, "time_s": time.time() - t_start, **stats})
                     if bar is not None:
                         bar.update(1)
-                        bar.set_postfix(loss=f"{last_loss:.4f}", rays_s=f"{rays_per_s:,.0f}")
+                        if tc.image_only:  # camera images per second
+                            n_img = batch.images.shape[0] * batch.images.shape[1] * self.dist.world_size
+                            bar.set_postfix(loss=f"{last_loss:.4f}", img_s=f"{n_img / max(dt, 1e-9):.1f}")
+                        else:
+                            bar.set_postfix(loss=f"{last_loss:.4f}", rays_s=f"{rays_per_s:,.0f}")
                     if self.step % tc.checkpoint_every == 0:
                         self.save()
                         t_step = time.time()  # checkpoint I/O is not part of the next step's rays/s

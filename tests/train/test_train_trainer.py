@@ -161,3 +161,37 @@ def test_lidar_losses_add_their_term_and_need_lidar_rays(tmp_path, key, stat, we
     cfg.data.ray_source = "grid"
     with pytest.raises(ConfigError, match=f"{key}.*ray_source=lidar"):
         Trainer(cfg, _source(), tmp_path / "grid")
+
+
+def _distill(cfg, weight=0.5):
+    cfg.model.image_head = True
+    cfg.loss.image_distill_weight = weight
+    return cfg
+
+
+def test_image_only_trains_the_2d_path_alone_and_its_checkpoint_starts_a_lifted_run(tmp_path):
+    t = Trainer(_distill(_cfg(image_only=True)), _source(), tmp_path / "2d")
+    init = {k: v.clone() for k, v in t.model.state_dict().items()}
+    run = t.fit()
+    assert run.steps == 4 and "opacity" not in run.history[0]
+    full = Trainer(_distill(_cfg()), _source(), tmp_path / "full").fit()
+    # step 1, same weights and keyframe: the loss is the full run's weighted distillation term, nothing rendered
+    assert run.history[0]["image_distill_loss"] == pytest.approx(full.history[0]["image_distill_loss"], rel=1e-5)
+    assert run.history[0]["loss"] == pytest.approx(0.5 * full.history[0]["image_distill_loss"], rel=1e-5)
+    after = t.model.state_dict()
+    changed = {k.split(".")[0] for k in after if not torch.equal(after[k], init[k])}
+    assert changed == {"encoder", "image_head"}  # the 3D decoder and heads keep their weights
+    lifted = _distill(_cfg(init_from=str(tmp_path / "2d" / "checkpoint.pt")))
+    lifted.model.lifted_image_head = True
+    tr = Trainer(lifted, _source(), tmp_path / "lifted")
+    assert torch.equal(tr.model.state_dict()["image_head.weight"], after["image_head.weight"])
+    assert tr.fit().steps == 4
+
+
+def test_image_only_needs_the_2d_head_and_no_lidar_term(tmp_path):
+    with pytest.raises(ConfigError, match="train.image_only .* model.image_head=true"):
+        Trainer(_cfg(image_only=True), _source(), tmp_path / "a")
+    cfg = _distill(_cfg(image_only=True))
+    cfg.loss.lidar_carving_weight = 1.0
+    with pytest.raises(ConfigError, match="loss.lidar_carving_weight must be 0"):
+        Trainer(cfg, _source(), tmp_path / "b")
