@@ -11,6 +11,10 @@ projected onto LiDAR = the retrieval of what the encoder has learnt)::
     python benchmarks/image_distill.py --cache QS/cache --reducer QS/reducer.pt --config cpu \
         --set model.encoder=voxel_sampling --steps 1500 --out /tmp/pre2d.pt
 
+``langocc train --set train.image_only=true`` (with ``model.image_head=true`` and ``loss.image_distill_weight``)
+trains the same through the trainer (checkpoints, ``--resume``, the config's schedule); this script keeps the
+keyframes in memory, draws them with replacement and prints the held-out loss.
+
 ``--set data.augment.*`` applies the trainer's image augmentation (IDA, :mod:`langocc.augmentation`) to every
 training step's images and teacher maps.
 """
