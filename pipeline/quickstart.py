@@ -15,7 +15,8 @@ Each stage runs through its own ``langocc`` command (the same code path a user r
 
 A stage is skipped when its outputs are complete: its key output exists and ``OUT/.stages/<stage>.json`` (written
 after the stage returned successfully) records the same arguments. Changing an option reruns that stage and every
-stage after it. Each stage also resumes its own partial work (the stages' own resume logic).
+stage after it. Each stage also resumes its own partial work (the stages' own resume logic; a training stage
+gets ``--resume`` when it was interrupted with the same arguments, ``--overwrite`` when they changed).
 """
 from __future__ import annotations
 
