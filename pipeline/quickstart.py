@@ -191,22 +191,22 @@ def training_flag(out: Path, stage: Stage) -> str:
     return "--resume" if same else "--overwrite"
 
 
+def _write_json(path: Path, obj: dict) -> None:
+    """``obj`` as JSON at ``path``, written to a temporary name and renamed."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
 def _write_started(out: Path, stage: Stage) -> None:
-    m = _started_marker(out, stage)
-    m.parent.mkdir(parents=True, exist_ok=True)
-    tmp = m.with_name(f"{m.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps({"stage": stage.name, "args_hash": _args_hash(stage.args)}) + "\n")
-    os.replace(tmp, m)
+    _write_json(_started_marker(out, stage), {"stage": stage.name, "args_hash": _args_hash(stage.args)})
 
 
 def _write_marker(out: Path, stage: Stage, seconds: float) -> None:
-    m = _marker(out, stage)
-    m.parent.mkdir(parents=True, exist_ok=True)
-    tmp = m.with_name(f"{m.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps({"stage": stage.name, "args": stage.args, "args_hash": _args_hash(stage.args),
-                               "seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-                              indent=1) + "\n")
-    os.replace(tmp, m)
+    _write_json(_marker(out, stage), {"stage": stage.name, "args": stage.args, "args_hash": _args_hash(stage.args),
+                                      "seconds": round(seconds, 1),
+                                      "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
 
 
 def run_langocc(args: list[str]) -> None:
@@ -253,7 +253,5 @@ def run_quickstart(opts: QuickstartOptions, runner: Callable[[list[str]], None] 
                "ran": report.ran, "skipped": report.skipped, "seconds": report.seconds,
                "total_seconds": round(time.time() - t_all, 1), "eval_json": str(report.eval_json),
                "results_md": str(report.results_md)}
-    tmp = out / f"quickstart.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(summary, indent=1) + "\n")
-    os.replace(tmp, out / "quickstart.json")
+    _write_json(out / "quickstart.json", summary)
     return report

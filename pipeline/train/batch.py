@@ -307,6 +307,18 @@ def teacher_maps(keyframe, reduce: Optional[Callable[[np.ndarray], np.ndarray]] 
     return out.astype(np.float16)
 
 
+def _apply_ida(images: np.ndarray, K: np.ndarray, maps: Optional[np.ndarray], augment,
+               augment_rng: Optional[np.random.Generator]) -> tuple:
+    """The config's IDA (when ``augment.ida``) on the images, K and teacher maps alike, drawn from ``augment_rng``
+    (drawn before BDA, so a sample's draws do not depend on which builder made it)."""
+    if augment_rng is None:
+        raise ValueError("augment needs augment_rng")
+    if not augment.ida:
+        return images, K, maps
+    return augment_inputs(images, K, augment_rng, resize=augment.ida_resize, rotate_deg=augment.ida_rotate_deg,
+                          flip=augment.ida_flip, maps=maps)
+
+
 def build_sample(
     key: SampleKey,
     frames: Sequence,
@@ -349,11 +361,7 @@ def build_sample(
     maps = teacher_maps(center, reduce) if with_teacher_maps else None
     origins, directions = rays["origins"], rays["directions"]
     if augment is not None and augment.enabled:
-        if augment_rng is None:
-            raise ValueError("augment needs augment_rng")
-        if augment.ida:
-            images, K, maps = augment_inputs(images, K, augment_rng, resize=augment.ida_resize,
-                                             rotate_deg=augment.ida_rotate_deg, flip=augment.ida_flip, maps=maps)
+        images, K, maps = _apply_ida(images, K, maps, augment, augment_rng)
         flip = draw_bda(augment_rng, augment.bda_flip)
         if not flip.identity:
             T, origins, directions = flip_pose(T, flip), flip_vectors(origins, flip), flip_vectors(directions, flip)
@@ -375,10 +383,7 @@ def build_image_sample(key: SampleKey, center, *, image_size: tuple[int, int],
     if not np.isfinite(maps.astype(np.float32)).all():
         raise DataError(f"sample {center.sample_token}: non-finite teacher maps in the cache")
     if augment is not None and augment.ida:
-        if augment_rng is None:
-            raise ValueError("augment needs augment_rng")
-        images, K, maps = augment_inputs(images, K, augment_rng, resize=augment.ida_resize,
-                                         rotate_deg=augment.ida_rotate_deg, flip=augment.ida_flip, maps=maps)
+        images, K, maps = _apply_ida(images, K, maps, augment, augment_rng)
     L = maps.shape[-1]
     return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
                        origins=np.zeros((0, 3), np.float32), directions=np.zeros((0, 3), np.float32),

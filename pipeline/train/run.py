@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import shutil
 from pathlib import Path
 from typing import Optional
 
@@ -117,8 +118,6 @@ def claim_run_dir(run_dir: Path, *, resume: bool, overwrite: bool) -> None:
         raise ConfigError(f"{run_dir}: already holds a run ({', '.join(held)}); pass --resume to continue it or "
                           f"--overwrite to start it again")
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun one process deletes
-        import shutil
-
         for name in RUN_FILES:
             path = run_dir / name
             if path.is_dir():

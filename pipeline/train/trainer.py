@@ -583,18 +583,18 @@ class Trainer:
                     self.step_in_epoch += 1
                     dt = time.time() - t_step
                     t_step = time.time()
-                    rays_per_s = batch.n_rays * self.dist.world_size / max(dt, 1e-9)
+                    # throughput: rays per second, camera images per second for the 2D path alone
+                    n = batch.images.shape[0] * batch.images.shape[1] if tc.image_only else batch.n_rays
+                    rate = n * self.dist.world_size / max(dt, 1e-9)
                     if self.step % tc.log_every == 0 or self.step == 1 or self.step == self.total_steps:
                         self._log({"step": self.step, "epoch": self.epoch, "loss": last_loss,
                                    "lr": self.optimizer.param_groups[0]["lr"], "grad_norm": grad_norm,
-                                   "rays_per_s": rays_per_s, "step_s": dt, "time_s": time.time() - t_start, **stats})
+                                   "images_per_s" if tc.image_only else "rays_per_s": rate, "step_s": dt,
+                                   "time_s": time.time() - t_start, **stats})
                     if bar is not None:
                         bar.update(1)
-                        if tc.image_only:  # camera images per second
-                            n_img = batch.images.shape[0] * batch.images.shape[1] * self.dist.world_size
-                            bar.set_postfix(loss=f"{last_loss:.4f}", img_s=f"{n_img / max(dt, 1e-9):.1f}")
-                        else:
-                            bar.set_postfix(loss=f"{last_loss:.4f}", rays_s=f"{rays_per_s:,.0f}")
+                        key, fmt = ("img_s", ".1f") if tc.image_only else ("rays_s", ",.0f")
+                        bar.set_postfix({"loss": f"{last_loss:.4f}", key: f"{rate:{fmt}}"})
                     if self.step % tc.checkpoint_every == 0:
                         self.save()
                         t_step = time.time()  # checkpoint I/O is not part of the next step's rays/s

@@ -173,7 +173,7 @@ def test_image_only_trains_the_2d_path_alone_and_its_checkpoint_starts_a_lifted_
     t = Trainer(_distill(_cfg(image_only=True)), _source(), tmp_path / "2d")
     init = {k: v.clone() for k, v in t.model.state_dict().items()}
     run = t.fit()
-    assert run.steps == 4 and "opacity" not in run.history[0]
+    assert run.steps == 4 and "opacity" not in run.history[0] and run.history[0]["images_per_s"] > 0
     full = Trainer(_distill(_cfg()), _source(), tmp_path / "full").fit()
     # step 1, same weights and keyframe: the loss is the full run's weighted distillation term, nothing rendered
     assert run.history[0]["image_distill_loss"] == pytest.approx(full.history[0]["image_distill_loss"], rel=1e-5)
