@@ -17,6 +17,10 @@ keyframes in memory, draws them with replacement and prints the held-out loss.
 
 ``--set data.augment.*`` applies the trainer's image augmentation (IDA, :mod:`langocc.augmentation`) to every
 training step's images and teacher maps.
+
+``--set loss.image_distill_balance=KAPPA`` trains with the region-balanced loss (every region of a teacher map
+weighs alike, ``balance`` of :func:`~langocc.losses.image_distill_cosine`); the held-out loss it prints stays the
+plain cell mean, so runs with and without it compare.
 """
 from __future__ import annotations
 
@@ -86,7 +90,7 @@ def main() -> None:
     def held_out() -> float:
         net.eval()
         with torch.no_grad():
-            out = [float(image_distill_cosine(net.image_head(context_maps(net, im)), t)) for im, t in val]
+            out = [float(image_distill_cosine(net.image_head(context_maps(net, im)), t)) for im, t in val]  # unweighted
         net.train()
         return float(np.mean(out))
 
@@ -101,7 +105,7 @@ def main() -> None:
             images, _, maps = augment_inputs(images, K, aug_rng, resize=aug.ida_resize, rotate_deg=aug.ida_rotate_deg,
                                              flip=aug.ida_flip, maps=maps)
         images, target = tensors(images, maps)
-        return image_distill_cosine(net.image_head(context_maps(net, images)), target)
+        return image_distill_cosine(net.image_head(context_maps(net, images)), target, cfg.loss.image_distill_balance)
 
     train_and_save(net, opt, args.steps, step_loss, held_out, cfg, extra, args.out, sched=sched)
 

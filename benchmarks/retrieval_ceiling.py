@@ -21,11 +21,15 @@ checkpoint trained in a reduced space (``--reducer``) adds the teacher projectio
 scored against the reduced queries: what the subspace itself leaves of retrieval::
 
     python benchmarks/retrieval_ceiling.py --cache QS/cache --mcap QS/mcap --retrieval QS/dataroot/retrieval \
-        --split val --grid cpu --grid paper [--horizon 12] [--checkpoint RUN/checkpoint.pt]
+        --split val --grid cpu --grid paper [--horizon 12] [--checkpoint RUN/checkpoint.pt] [--json ROWS.json]
+
+``--json`` writes every row's scores with the per-query APs (the ``retrieval`` layout of ``langocc evaluate``'s
+``eval.json``), to see which queries a row loses.
 """
 from __future__ import annotations
 
 import argparse
+import json
 from collections import defaultdict
 from pathlib import Path
 
@@ -127,6 +131,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, default=None, help="also score this model's 2D head and voxels")
     ap.add_argument("--horizon", type=int, action="append", default=[],
                     help="also the first grid built from the teacher of keyframes t-H..t+H (repeatable)")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="also write every row's scores with its per-query APs to this JSON file")
     args = ap.parse_args()
     grids = {name: load_config(name).grid for name in (args.grid or ["cpu", "paper"])}
     cache = FeatureCache(args.cache)
@@ -195,9 +201,14 @@ def main() -> None:
                     # the voxels score every point, as in langocc evaluate; a projection only the seen ones
                     score = similarity_to_score(cos) if name in VOXEL_ROWS else np.where(seen, similarity_to_score(cos), 0.0)
                     per[name].append(query_ap(labels, score, in_grid, vis, e.token, e.query, e.split))
-    for name, q in per.items():
-        r = retrieval_scores(q)
+    rows = {name: retrieval_scores(q) for name, q in per.items()}
+    for name, r in rows.items():
         print(f"{name:48s} mAP (v) {100 * r.map_visible:5.1f}   ({r.n_queries} queries)")
+    if args.json is not None:
+        tmp = args.json.with_name(f".{args.json.name}.tmp")
+        tmp.write_text(json.dumps({name: r.to_dict() for name, r in rows.items()}, indent=1))
+        tmp.replace(args.json)
+        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":

@@ -148,6 +148,11 @@ class LossConfig:
     per-camera prediction and the teacher's feature map of the centre keyframe's cameras; 0 = off. Not in the paper,
     whose image encoder starts pretrained: with randomly initialised weights (no ImageNet or BEVStereo weights can be
     had here) it teaches the 2D encoder what the teacher sees before rendering has to. Uses only the 2D teacher."""
+    image_distill_balance: float = 0.0
+    """> 0: a cosine threshold kappa that weighs every region of a teacher map alike in ``image_distill_weight``'s
+    loss (``balance`` of :func:`langocc.losses.image_distill_cosine`: each cell by 1 / the number of cells of its
+    map whose teacher feature is within kappa of its own), so small objects count as much as the road; 0 = every
+    cell alike."""
 
 
 @dataclass

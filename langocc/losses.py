@@ -141,21 +141,37 @@ def carving_bce(density: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.binary_cross_entropy(p, labels[known].to(p.dtype))
 
 
-def image_distill_cosine(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def image_distill_cosine(pred: torch.Tensor, target: torch.Tensor, balance: float = 0.0) -> torch.Tensor:
     """``mean_{m, c} (1 - cos(up(pred)_{m, c}, t_{m, c}))``: cosine distance between a 2D head's feature maps ``pred``
     [M, L, h', w'] and teacher maps ``t`` [M, L, h, w] over the teacher's cells c, after bilinear resampling of the
     prediction to the teacher's grid (``up``; both maps cover the whole image, align_corners=False). Cells whose
-    teacher feature is zero are left out; 0 when none is left."""
+    teacher feature is zero are left out; 0 when none is left.
+
+    ``balance = kappa > 0`` weighs every region of one map alike instead of every cell:
+    ``sum_{m, c} w_{m, c} (1 - cos_{m, c}) / sum_{m, c} w_{m, c}`` with ``w_{m, c} = 1 / n_{m, c}``,
+    ``n_{m, c} = |{c' in map m : cos(t_{m, c}, t_{m, c'}) >= kappa}|`` (the cells whose teacher feature is that
+    cell's, ``c`` itself included). A lamp post's few cells then count as much as the road's thousand; it uses the
+    teacher's features only (no labels). The weights are constants (no gradient)."""
     if pred.ndim != 4 or target.ndim != 4 or pred.shape[:2] != target.shape[:2]:
         raise ValueError(f"pred [M, L, h, w] and target [M, L, h, w] must agree in M and L, got {tuple(pred.shape)} "
                          f"and {tuple(target.shape)}")
+    if not 0.0 <= balance <= 1.0:
+        raise ValueError(f"balance must be a cosine threshold in [0, 1] (0 = off), got {balance}")
     if pred.shape[-2:] != target.shape[-2:]:
         pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
-    cos = F.cosine_similarity(pred, target.to(pred.dtype), dim=1, eps=1e-8)  # (M, h, w)
+    target = target.to(pred.dtype)
+    cos = F.cosine_similarity(pred, target, dim=1, eps=1e-8)  # (M, h, w)
     valid = target.abs().sum(dim=1) > 0
     if not bool(valid.any()):
         return pred.sum() * 0.0
-    return (1.0 - cos[valid]).mean()
+    if balance <= 0.0:
+        return (1.0 - cos[valid]).mean()
+    with torch.no_grad():
+        t = F.normalize(target.flatten(2), dim=1, eps=1e-8)  # (M, L, hw)
+        v = valid.flatten(1)  # (M, hw)
+        same = (torch.einsum("mlc,mld->mcd", t, t) >= balance) & v[:, None, :]  # (M, hw, hw)
+        w = torch.where(v, 1.0 / same.sum(dim=2).clamp(min=1).to(pred.dtype), torch.zeros((), dtype=pred.dtype))
+    return ((1.0 - cos.flatten(1)) * w).sum() / w.sum()
 
 
 def get_loss(name: str) -> Callable[..., torch.Tensor]:

@@ -287,6 +287,9 @@ class Trainer:
         if cfg.loss.image_distill_weight < 0 or (cfg.loss.image_distill_weight > 0) != cfg.model.image_head:
             raise ConfigError(f"loss.image_distill_weight={cfg.loss.image_distill_weight} must be >= 0, and > 0 exactly "
                               f"when model.image_head=true (the head is trained by that loss alone)")
+        if not 0.0 <= cfg.loss.image_distill_balance <= 1.0:
+            raise ConfigError(f"loss.image_distill_balance={cfg.loss.image_distill_balance} must be a cosine "
+                              f"threshold in [0, 1] (0 = off)")
         if tc.image_only:
             if not cfg.model.image_head:
                 raise ConfigError("train.image_only trains the 2D path alone: it needs model.image_head=true and "
@@ -472,7 +475,7 @@ class Trainer:
         distill_loss = None
         if self.cfg.loss.image_distill_weight > 0 and batch.teacher_maps is not None:
             distill_loss = image_distill_cosine(out.image_features.float().flatten(0, 1),
-                                                batch.teacher_maps.flatten(0, 1))
+                                                batch.teacher_maps.flatten(0, 1), self.cfg.loss.image_distill_balance)
             loss = loss + self.cfg.loss.image_distill_weight * distill_loss
         # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
         # check the network outputs too
@@ -493,7 +496,8 @@ class Trainer:
         """``train.image_only``: the 2D head's distillation loss on the keyframe's teacher maps, nothing rendered."""
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
             pred = self.net(batch.images, batch.K, batch.T_ego_cam, image_only=True)
-        distill = image_distill_cosine(pred.float().flatten(0, 1), batch.teacher_maps.flatten(0, 1))
+        distill = image_distill_cosine(pred.float().flatten(0, 1), batch.teacher_maps.flatten(0, 1),
+                                       self.cfg.loss.image_distill_balance)
         loss = self.cfg.loss.image_distill_weight * distill
         finite = bool(torch.isfinite(loss.detach())) and bool(torch.isfinite(pred.detach()).all())
         return loss, {"image_distill_loss": float(distill.detach()), "finite": finite}

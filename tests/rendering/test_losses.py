@@ -141,3 +141,31 @@ def test_image_distill_cosine_hand_values_resampling_and_empty_cells():
     assert float(image_distill_cosine(c, torch.zeros(2, 5, 3, 4))) == 0.0
     with pytest.raises(ValueError, match="agree in M and L"):
         image_distill_cosine(torch.zeros(2, 4, 3, 4), t)
+
+
+def test_image_distill_cosine_balance_weighs_regions_alike():
+    from langocc.losses import image_distill_cosine
+
+    # one map: 11 cells of feature a, 1 cell of feature b; the prediction is a everywhere (wrong on b only)
+    a, b = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 0.0])
+    t = a.view(1, 3, 1, 1).repeat(1, 1, 3, 4)
+    t[0, :, 2, 3] = b
+    p = a.view(1, 3, 1, 1).repeat(1, 1, 3, 4).requires_grad_(True)
+    assert float(image_distill_cosine(p, t)) == pytest.approx(1.0 / 12, rel=1e-6)
+    # each region counts once: (11 * (1/11) * 0 + 1 * 1) / (11 * (1/11) + 1) = 1/2
+    balanced = image_distill_cosine(p, t, balance=0.9)
+    assert float(balanced) == pytest.approx(0.5, rel=1e-6)
+    balanced.backward()  # the weights are constants; the gradient reaches the prediction only
+    assert p.grad is not None and torch.isfinite(p.grad).all()
+    # a second map is weighed by its own regions; zero teacher cells are left out of the counts and the mean
+    t2 = torch.cat([t, torch.zeros(1, 3, 3, 4)])
+    t2[1, :, 0, 0] = a
+    p2 = torch.cat([p.detach(), a.view(1, 3, 1, 1).repeat(1, 1, 3, 4)])
+    assert float(image_distill_cosine(p2, t2, balance=0.9)) == pytest.approx(1.0 / 3, rel=1e-6)  # (0 + 1 + 0) / 3
+    # a threshold below two regions' cosine merges them into one: back to the cell mean
+    t3 = t.clone()
+    t3[0, :, 2, 3] = torch.tensor([0.8, 0.6, 0.0])  # cos 0.8 with a
+    assert float(image_distill_cosine(p, t3, balance=0.9)) == pytest.approx(0.2 / 2, rel=1e-5)
+    assert float(image_distill_cosine(p, t3, balance=0.7)) == pytest.approx(0.2 / 12, rel=1e-5)
+    with pytest.raises(ValueError, match="balance must be a cosine threshold"):
+        image_distill_cosine(p, t, balance=1.5)

@@ -195,3 +195,20 @@ def test_image_only_needs_the_2d_head_and_no_lidar_term(tmp_path):
     cfg.loss.lidar_carving_weight = 1.0
     with pytest.raises(ConfigError, match="loss.lidar_carving_weight must be 0"):
         Trainer(cfg, _source(), tmp_path / "b")
+
+
+def test_image_distill_balance_reaches_both_training_paths(tmp_path):
+    def first(image_only, balance):
+        cfg = _distill(_cfg(image_only=image_only))
+        cfg.loss.image_distill_balance = balance
+        cfg.train.max_steps = 1
+        return Trainer(cfg, _source(), tmp_path / f"{image_only}_{balance}").fit().history[0]["image_distill_loss"]
+
+    balanced = first(False, 0.9)
+    # same weights and keyframe at step 1: the two paths weigh the cells alike, and not as the plain cell mean
+    assert first(True, 0.9) == pytest.approx(balanced, rel=1e-5)
+    assert abs(balanced - first(False, 0.0)) > 1e-4
+    cfg = _distill(_cfg())
+    cfg.loss.image_distill_balance = 1.5
+    with pytest.raises(ConfigError, match=r"image_distill_balance=1.5 must be a cosine threshold"):
+        Trainer(cfg, _source(), tmp_path / "bad")
