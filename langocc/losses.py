@@ -150,7 +150,7 @@ def image_distill_cosine(pred: torch.Tensor, target: torch.Tensor, balance: floa
     ``balance = kappa > 0`` weighs every region of one map alike instead of every cell:
     ``sum_{m, c} w_{m, c} (1 - cos_{m, c}) / sum_{m, c} w_{m, c}`` with ``w_{m, c} = 1 / n_{m, c}``,
     ``n_{m, c} = |{c' in map m : cos(t_{m, c}, t_{m, c'}) >= kappa}|`` (the cells whose teacher feature is that
-    cell's, ``c`` itself included). A lamp post's few cells then count as much as the road's thousand; it uses the
+    cell's, ``c`` itself included). A lamp post's few cells then count as much as the road's many; it uses the
     teacher's features only (no labels). The weights are constants (no gradient)."""
     if pred.ndim != 4 or target.ndim != 4 or pred.shape[:2] != target.shape[:2]:
         raise ValueError(f"pred [M, L, h, w] and target [M, L, h, w] must agree in M and L, got {tuple(pred.shape)} "
@@ -166,11 +166,11 @@ def image_distill_cosine(pred: torch.Tensor, target: torch.Tensor, balance: floa
         return pred.sum() * 0.0
     if balance <= 0.0:
         return (1.0 - cos[valid]).mean()
-    with torch.no_grad():
+    with torch.no_grad():  # one map at a time: an hw x hw matrix, not M of them
         t = F.normalize(target.flatten(2), dim=1, eps=1e-8)  # (M, L, hw)
         v = valid.flatten(1)  # (M, hw)
-        same = (torch.einsum("mlc,mld->mcd", t, t) >= balance) & v[:, None, :]  # (M, hw, hw)
-        w = torch.where(v, 1.0 / same.sum(dim=2).clamp(min=1).to(pred.dtype), torch.zeros((), dtype=pred.dtype))
+        counts = torch.stack([((t[m].T @ t[m] >= balance) & v[m][None, :]).sum(dim=1) for m in range(len(t))])
+        w = torch.where(v, 1.0 / counts.clamp(min=1).to(pred.dtype), torch.zeros((), dtype=pred.dtype))
     return ((1.0 - cos.flatten(1)) * w).sum() / w.sum()
 
 

@@ -287,9 +287,11 @@ class Trainer:
         if cfg.loss.image_distill_weight < 0 or (cfg.loss.image_distill_weight > 0) != cfg.model.image_head:
             raise ConfigError(f"loss.image_distill_weight={cfg.loss.image_distill_weight} must be >= 0, and > 0 exactly "
                               f"when model.image_head=true (the head is trained by that loss alone)")
-        if not 0.0 <= cfg.loss.image_distill_balance <= 1.0:
+        if not 0.0 <= cfg.loss.image_distill_balance <= 1.0 or (cfg.loss.image_distill_balance > 0
+                                                               and cfg.loss.image_distill_weight <= 0):
             raise ConfigError(f"loss.image_distill_balance={cfg.loss.image_distill_balance} must be a cosine "
-                              f"threshold in [0, 1] (0 = off)")
+                              f"threshold in [0, 1] (0 = off), and needs loss.image_distill_weight > 0 (it weighs "
+                              f"that loss's cells)")
         if tc.image_only:
             if not cfg.model.image_head:
                 raise ConfigError("train.image_only trains the 2D path alone: it needs model.image_head=true and "

@@ -212,3 +212,7 @@ def test_image_distill_balance_reaches_both_training_paths(tmp_path):
     cfg.loss.image_distill_balance = 1.5
     with pytest.raises(ConfigError, match=r"image_distill_balance=1.5 must be a cosine threshold"):
         Trainer(cfg, _source(), tmp_path / "bad")
+    cfg = _cfg()
+    cfg.loss.image_distill_balance = 0.9  # without the loss it weighs, the setting would do nothing
+    with pytest.raises(ConfigError, match=r"needs loss.image_distill_weight > 0"):
+        Trainer(cfg, _source(), tmp_path / "no_distill")
