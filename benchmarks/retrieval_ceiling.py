@@ -21,7 +21,10 @@ checkpoint trained in a reduced space (``--reducer``) adds the teacher projectio
 scored against the reduced queries: what the subspace itself leaves of retrieval::
 
     python benchmarks/retrieval_ceiling.py --cache QS/cache --mcap QS/mcap --retrieval QS/dataroot/retrieval \
-        --split val --grid cpu --grid paper [--horizon 12] [--checkpoint RUN/checkpoint.pt] [--json ROWS.json]
+        --split val --grid cpu --grid paper [--horizon 12] [--checkpoint RUN/checkpoint.pt] [--pool 2] [--json ROWS.json]
+
+``--pool N`` (repeatable) adds the teacher projection from its maps area-pooled by N x N cells: how much of the
+teacher a coarser map (a 2D head's, at its own stride) could keep.
 
 ``--json`` writes every row's scores with the per-query APs (the ``retrieval`` layout of ``langocc evaluate``'s
 ``eval.json``), to see which queries a row loses.
@@ -131,6 +134,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, default=None, help="also score this model's 2D head and voxels")
     ap.add_argument("--horizon", type=int, action="append", default=[],
                     help="also the first grid built from the teacher of keyframes t-H..t+H (repeatable)")
+    ap.add_argument("--pool", type=int, action="append", default=[],
+                    help="also the teacher projection from its maps area-pooled by N x N cells (repeatable)")
     ap.add_argument("--json", type=Path, default=None,
                     help="also write every row's scores with its per-query APs to this JSON file")
     args = ap.parse_args()
@@ -176,6 +181,11 @@ def main() -> None:
             if args.horizon:  # the windows reuse it
                 projected.setdefault(t, (feats.astype(np.float16), seen))
             scored = {"teacher projection": torch.from_numpy(feats)}
+            for n in args.pool:  # what the teacher leaves at a coarser map (a 2D head's, say)
+                cams = [MapCamera(c, F.avg_pool2d(torch.from_numpy(c.feature_map()).permute(2, 0, 1)[None], n,
+                                                  ceil_mode=True)[0]) for c in ckf.cameras]
+                f_n, _ = project_teacher_onto_points(pts, ckf.T_world_ego_lidar, cams)  # seen: the same points
+                scored[f"teacher projection, maps pooled {n}x{n} {tuple(cams[0].fmap.shape[-2:])}"] = torch.from_numpy(f_n)
             for name, g in grids.items():
                 vol = splat(pts, feats, seen, g)
                 scored[f"{name} grid {tuple(g.shape)}, trilinear"] = sample_volume(vol, torch.from_numpy(pts).float(), g)
