@@ -181,9 +181,9 @@ def main() -> None:
             if args.horizon:  # the windows reuse it
                 projected.setdefault(t, (feats.astype(np.float16), seen))
             scored = {"teacher projection": torch.from_numpy(feats)}
+            maps = [torch.from_numpy(c.feature_map()).permute(2, 0, 1)[None] for c in ckf.cameras] if args.pool else []
             for n in args.pool:  # what the teacher leaves at a coarser map (a 2D head's, say)
-                cams = [MapCamera(c, F.avg_pool2d(torch.from_numpy(c.feature_map()).permute(2, 0, 1)[None], n,
-                                                  ceil_mode=True)[0]) for c in ckf.cameras]
+                cams = [MapCamera(c, F.avg_pool2d(m, n, ceil_mode=True)[0]) for c, m in zip(ckf.cameras, maps)]
                 f_n, _ = project_teacher_onto_points(pts, ckf.T_world_ego_lidar, cams)  # seen: the same points
                 scored[f"teacher projection, maps pooled {n}x{n} {tuple(cams[0].fmap.shape[-2:])}"] = torch.from_numpy(f_n)
             for name, g in grids.items():

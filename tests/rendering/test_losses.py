@@ -157,6 +157,11 @@ def test_image_distill_cosine_balance_weighs_regions_alike():
     assert float(balanced) == pytest.approx(0.5, rel=1e-6)
     balanced.backward()  # the weights are constants; the gradient reaches the prediction only
     assert p.grad is not None and torch.isfinite(p.grad).all()
+    g_bal = p.grad[0, :, 2, 3].clone()
+    p.grad = None
+    image_distill_cosine(p, t).backward()
+    # at the wrong cell the balanced loss pulls with weight 1/2, the cell mean with 1/12: six times as hard
+    assert g_bal.abs().sum() > 0 and torch.allclose(g_bal, 6.0 * p.grad[0, :, 2, 3], atol=1e-6)
     # a second map is weighed by its own regions; zero teacher cells are left out of the counts and the mean
     t2 = torch.cat([t, torch.zeros(1, 3, 3, 4)])
     t2[1, :, 0, 0] = a
