@@ -62,3 +62,21 @@ def describe(kind: str, rng: np.random.Generator) -> tuple[str, str | None]:
     if "{c}" in template:
         return template.format(c=colour), colour
     return template, colour
+
+
+def visible_alternatives(kind: str, colour: str | None) -> list[str]:
+    """Every description :func:`describe` can give an object of ``kind`` rendered in ``colour``, one per template.
+
+    The renderer draws the template independently of the shape and materials, so these are the descriptions the
+    object's pixels cannot tell apart (an image shows "a red car", not which of the car templates was drawn).
+    ``colour`` None: the kind's templates as they stand (kinds drawn without a colour). Unknown kinds: ``[]``.
+    """
+    out = []
+    for template in PHRASES.get(kind, []):
+        if "{c}" in template:
+            if colour is None:
+                raise ValueError(f"kind {kind!r} has coloured templates but no colour was given")
+            out.append(template.format(c=colour))
+        else:
+            out.append(template)
+    return out

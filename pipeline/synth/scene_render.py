@@ -304,7 +304,7 @@ def render_scene(job: SceneJob, progress=None) -> SceneResult:
     for inst in world.instances:
         res.instances.append({
             "id": id_offset + inst.local_id, "scene_name": names["scene_name"], "scene_token": names["scene_token"],
-            "kind": inst.kind, "description": inst.description, "occ3d_class": inst.occ3d_class,
+            "kind": inst.kind, "description": inst.description, "colour": inst.colour, "occ3d_class": inst.occ3d_class,
             "occ3d_name": OCC3D_CLASSES[inst.occ3d_class], "lidarseg_index": inst.lidarseg_index,
             "lidarseg_name": LIDARSEG_CATEGORIES[inst.lidarseg_index],
             "instance_token": make_token("instance", seed, i, inst.local_id) if inst.local_id in ann_per_instance

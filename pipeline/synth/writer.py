@@ -147,7 +147,7 @@ def _write_dataset_files(cfg: SynthConfig, root: Path, results: list[SceneResult
     write_tables(root, cfg.version, [r.tables for r in results])
     instances = [rec for r in results for rec in r.instances]
     write_json(root / "synthetic/instances.json",
-               {"schema": "synthetic_instances.v1", "dataroot_version": cfg.version, "instances": instances}, indent=1)
+               {"schema": "synthetic_instances.v2", "dataroot_version": cfg.version, "instances": instances}, indent=1)
     names = [r.tables["scene"][0]["name"] for r in results]
     splits = {"train": [n for n, s in zip(names, split_of) if s == "train"],
               "val": [n for n, s in zip(names, split_of) if s == "val"]}

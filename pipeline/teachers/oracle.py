@@ -15,7 +15,13 @@ To behave like a real dense CLIP teacher the map is degraded; every knob is in :
    car <-> truck, ...), so a whole object is mislabelled consistently in that view, as CLIP does;
 4. per-view noise: i.i.d. Gaussian noise of ``noise_std`` per dimension and cell, plus one random offset of norm
    ``view_bias`` shared by all cells of a view;
-5. appearance (off by default): ``appearance * a(cell)`` is added, where ``a`` is a unit vector computed from the
+5. grounding (``description`` by default): with ``visible`` an instance's embedding is not that of its own
+   description but the normalised mean embedding of every description the world could have drawn for an object of
+   the same kind and rendered colour (:func:`~langocc.pipeline.synth.phrases.visible_alternatives`). The synthetic
+   renderer draws the description's template independently of the object's shape and materials ("a red hatchback"
+   and "a red coupe" look the same), so a teacher that only sees pixels, as MaskCLIP does, can know no more; the
+   default oracle knows the hidden template and its projection is out of reach of any camera model;
+6. appearance (off by default): ``appearance * a(cell)`` is added, where ``a`` is a unit vector computed from the
    cell's own pixels (mean colour and luminance contrast) through fixed random Fourier features and a fixed random
    projection to L. A real dense CLIP feature also moves with local appearance inside one class (paint, shadow,
    texture); since the synthetic world's patterns, light and shadows live in world space, this term is consistent
@@ -39,6 +45,9 @@ from langocc.pipeline.teachers.base import Teacher, TeacherView, l2_normalize, s
 from langocc.vocabulary import OCC3D_CLASS_NAMES, load_templates, load_vocabulary
 
 log = logging.getLogger(__name__)
+
+GROUNDINGS = ("description", "visible")
+"""Values of :attr:`OracleConfig.grounding`."""
 
 SKY_DESCRIPTION = "the sky"
 """Description embedded for instance id 0 (sky / nothing)."""
@@ -84,6 +93,9 @@ class OracleConfig:
     appearance: float = 0.0
     """Weight of the view-consistent appearance term (0 = off; the term has unit norm, the description embedding
     too, so 0.5 tilts a feature by at most arcsin(0.5) = 30 degrees)."""
+    grounding: str = "description"
+    """``description``: an instance's own description embedding; ``visible``: the mean embedding of the descriptions
+    its kind and rendered colour admit (what the pixels show; needs a ``synthetic_instances.v2`` table)."""
     seed: int = 0
     """Seed of all randomness (combined with the view key)."""
 
@@ -126,6 +138,8 @@ class OracleTeacher(Teacher):
         self.config = config or OracleConfig()
         if self.config.stride is not None and self.config.stride < 1:
             raise ValueError("oracle stride must be >= 1")
+        if self.config.grounding not in GROUNDINGS:
+            raise ValueError(f"oracle grounding must be one of {', '.join(GROUNDINGS)}, got {self.config.grounding!r}")
         from sentence_transformers import SentenceTransformer
         from transformers.utils import logging as hf_logging
 
@@ -142,6 +156,7 @@ class OracleTeacher(Teacher):
         }
         self._sky = self.encode_text_raw([SKY_DESCRIPTION])[0]
         self._table: Optional[_SceneTable] = None
+        self._visible_cache: dict[tuple, np.ndarray] = {}
 
     # -- identity ---------------------------------------------------------------------------------------------
     @property
@@ -152,6 +167,7 @@ class OracleTeacher(Teacher):
     def version(self) -> str:
         c = self.config
         app = f":a{c.appearance}" if c.appearance else ""
+        app += f":g{c.grounding}" if c.grounding != "description" else ""
         return (f"{self.IMPL_VERSION}:s{c.stride or 'auto'}:b{c.bleed_sigma}:n{c.noise_std}:v{c.view_bias}"
                 f":c{c.confusion_rate}{app}:seed{c.seed}")
 
@@ -187,13 +203,31 @@ class OracleTeacher(Teacher):
         if not table:
             raise DataError(f"scene {name}: the oracle teacher needs a synthetic world's instance table "
                             "(SceneInfo.instances is empty); use --teacher maskclip for real data")
-        rows = sorted(instance_fields(r) for r in table)
-        ids = np.array([0] + [r[0] for r in rows if r[0] != 0], np.int64)
-        descs = [SKY_DESCRIPTION] + [r[1] for r in rows if r[0] != 0]
-        occ = [None] + [r[2] for r in rows if r[0] != 0]
-        emb = np.concatenate([self._sky[None], self.encode_text_raw(descs[1:])], 0) if len(descs) > 1 \
-            else self._sky[None]
+        records = sorted((r for r in table if instance_fields(r)[0] != 0), key=lambda r: instance_fields(r)[0])
+        rows = [instance_fields(r) for r in records]
+        ids = np.array([0] + [r[0] for r in rows], np.int64)
+        occ = [None] + [r[2] for r in rows]
+        if not rows:
+            emb = self._sky[None]
+        elif self.config.grounding == "visible":
+            emb = np.concatenate([self._sky[None], np.stack([self._visible_embedding(r, name) for r in records])], 0)
+        else:
+            emb = np.concatenate([self._sky[None], self.encode_text_raw([r[1] for r in rows])], 0)
         self._table = _SceneTable(name, ids, emb, tuple(None if o is None else OCC3D_CLASS_NAMES[o] for o in occ))
+
+    def _visible_embedding(self, record: dict, scene_name: str) -> np.ndarray:
+        """Normalised mean embedding of the descriptions an instance's kind and rendered colour admit (its own
+        description when the kind has no phrase set), cached per (kind, colour)."""
+        from langocc.pipeline.synth.phrases import visible_alternatives
+
+        if "colour" not in record or "kind" not in record:
+            raise DataError(f"scene {scene_name}: instance {instance_fields(record)[0]} has no kind/colour; "
+                            "grounding=visible needs a synthetic_instances.v2 table (rerun langocc synth)")
+        key = (record["kind"], record["colour"])
+        if key not in self._visible_cache:
+            texts = visible_alternatives(*key) or [instance_fields(record)[1]]
+            self._visible_cache[key] = l2_normalize(self.encode_text_raw(texts).mean(0))
+        return self._visible_cache[key]
 
     # -- images ---------------------------------------------------------------------------------------------------
     def map_size(self, image_hw: tuple[int, int]) -> tuple[int, int]:

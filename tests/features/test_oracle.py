@@ -111,3 +111,36 @@ def test_appearance_term_follows_the_pixels_not_the_view(oracle_teacher, tiny_mc
     # and other pixels give another map for the same instance ids
     c = looks.encode_images([TeacherView(255 - rgb, "scene/sample/CAM_FRONT", instance_ids=ids)])[0]
     assert np.abs(c[same] - a[same]).max() > 0.01
+
+
+def test_visible_grounding_embeds_what_the_pixels_show(oracle_teacher, tiny_mcap_dir):
+    from langocc.pipeline.synth.phrases import PHRASES
+
+    info, rgb, ids = _first_view(tiny_mcap_dir)
+    seen = _with(oracle_teacher, grounding="visible")
+    assert seen.version != oracle_teacher.version == _with(oracle_teacher, grounding="description").version
+    # two red cars with different descriptions, a blue car, and a building: fabricated records on the tiny scene
+    base = {k: v for k, v in info.instances[0].items() if k not in ("id", "kind", "description", "colour")}
+    recs = [dict(base, id=1, kind="car", description="a red hatchback", colour="red", occ3d_class=1),
+            dict(base, id=2, kind="car", description="a red coupe", colour="red", occ3d_class=1),
+            dict(base, id=3, kind="car", description="a blue hatchback", colour="blue", occ3d_class=1),
+            dict(base, id=4, kind="building", description="a glass office tower", colour=None, occ3d_class=15)]
+    scene = dataclasses.replace(info, instances=recs)
+    seen.begin_scene(scene)
+    emb = seen._table.emb
+    red = oracle_teacher.encode_text_raw([t.replace("{c}", "red") for t in PHRASES["car"]]).mean(0)
+    assert np.allclose(emb[1], red / np.linalg.norm(red), atol=1e-5)
+    assert np.array_equal(emb[1], emb[2]) and not np.allclose(emb[1], emb[3], atol=1e-3)
+    tower = oracle_teacher.encode_text_raw(PHRASES["building"]).mean(0)
+    assert np.allclose(emb[4], tower / np.linalg.norm(tower), atol=1e-5)
+    # the default grounding keeps each instance's own description
+    oracle_teacher.begin_scene(scene)
+    own = oracle_teacher._table.emb
+    assert np.allclose(own[2], oracle_teacher.encode_text_raw(["a red coupe"])[0], atol=1e-6)
+    assert not np.allclose(own[1], own[2], atol=1e-3)
+    # a table written before synthetic_instances.v2 has no colour: refused with the remedy
+    old = dataclasses.replace(info, instances=[{k: v for k, v in r.items() if k != "colour"} for r in recs])
+    with pytest.raises(DataError, match="synthetic_instances.v2"):
+        seen.begin_scene(old)
+    with pytest.raises(ValueError, match="grounding"):
+        type(oracle_teacher)(dataclasses.replace(oracle_teacher.config, grounding="hidden"))

@@ -81,10 +81,15 @@ def test_all_16_classes_in_default_world(tmp_path):
 
 
 def test_instance_table(tiny_world):
+    from langocc.pipeline.synth.phrases import COLOURED_KINDS, visible_alternatives
+
     ids = sorted(tiny_world.instances)
+    for rec in tiny_world.instances.values():  # the rendered colour is recorded, and the description is one of its
+        assert (rec["colour"] is not None) == (rec["kind"] in COLOURED_KINDS)  # kind's and colour's alternatives
+        assert rec["description"] in visible_alternatives(rec["kind"], rec["colour"])
     assert len(ids) == len(set(ids)) and min(ids) >= 1
     rec = next(iter(tiny_world.instances.values()))
-    assert set(rec) == {"id", "scene_name", "scene_token", "kind", "description", "occ3d_class", "occ3d_name",
+    assert set(rec) == {"id", "scene_name", "scene_token", "kind", "description", "colour", "occ3d_class", "occ3d_name",
                         "lidarseg_index", "lidarseg_name", "instance_token", "moving"}
     seen = set()
     for sd in tiny_world.t["sample_data"]:
