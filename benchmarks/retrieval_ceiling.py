@@ -26,6 +26,14 @@ scored against the reduced queries: what the subspace itself leaves of retrieval
 ``--pool N`` (repeatable) adds the teacher projection from its maps area-pooled by N x N cells: how much of the
 teacher a coarser map (a 2D head's, at its own stride) could keep.
 
+``--look-alikes`` (synthetic worlds: LiDAR instance ids and an instance table with colours, ``synthetic_instances.v2``)
+adds a ceiling that needs no teacher: every point of an instance that looks like a positive one (same kind, same
+rendered colour) scores 1, every other point 0. That is a perfect camera-only recogniser of what the world renders:
+the world draws a description's template independently of the object's shape and materials, so a positive ties with
+the look-alikes described otherwise ("a red coupe" beside "a red hatchback"), and the AP of a query is its share of
+that tied set. No model that only sees the images can do better on average; a teacher that knows the template (the
+default oracle, ``grounding=description``) can.
+
 ``--json`` writes every row's scores with the per-query APs (the ``retrieval`` layout of ``langocc evaluate``'s
 ``eval.json``), to see which queries a row loses.
 """
@@ -124,6 +132,27 @@ def window_volume(frames: list, t: int, horizon: int, project, grid) -> torch.Te
     return as_volume(sums, grid)
 
 
+LOOK_ALIKE_ROW = "camera-only ceiling: positives tied with look-alikes"
+
+
+def look_table(info) -> dict[int, tuple]:
+    """Instance id -> (kind, rendered colour) from a synthetic scene's instance table (``synthetic_instances.v2``)."""
+    table = info.instances or []
+    if not table or any("colour" not in r for r in table):
+        raise SystemExit(f"--look-alikes: scene {info.scene_name} has no instance table with colours "
+                         "(synthetic_instances.v2; rerun langocc synth)")
+    return {int(r["id"]): (r["kind"], r["colour"]) for r in table}
+
+
+def look_alike_score(labels: np.ndarray, ids: np.ndarray, looks: dict[int, tuple]) -> np.ndarray:
+    """(N,) 1.0 at the points whose instance looks like one of the positive instances (same (kind, colour)), else
+    0.0: the positives tie with their look-alikes, so AP = the positives' share of the tied points."""
+    wanted = {looks[int(i)] for i in np.unique(ids[labels.astype(bool)]) if int(i) in looks}
+    uniq, inv = np.unique(ids, return_inverse=True)
+    hit = np.array([int(u) in looks and looks[int(u)] in wanted for u in uniq], dtype=bool)
+    return hit[inv].astype(np.float64)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cache", type=Path, required=True)
@@ -136,6 +165,8 @@ def main() -> None:
                     help="also the first grid built from the teacher of keyframes t-H..t+H (repeatable)")
     ap.add_argument("--pool", type=int, action="append", default=[],
                     help="also the teacher projection from its maps area-pooled by N x N cells (repeatable)")
+    ap.add_argument("--look-alikes", action="store_true",
+                    help="also the camera-only ceiling: the positives tied with the instances that look the same")
     ap.add_argument("--json", type=Path, default=None,
                     help="also write every row's scores with its per-query APs to this JSON file")
     args = ap.parse_args()
@@ -159,6 +190,8 @@ def main() -> None:
         by_token = {kf.sample_token: kf for kf in cache.load_scene(entry).keyframes}
         with open_scene(mcaps[entry.scene_name]) as mscene:
             frames, queries = [], []  # (points in ego, cached keyframe) per keyframe; (index, entries) to score
+            looks = look_table(mscene.info) if args.look_alikes else None
+            point_ids: dict[int, np.ndarray] = {}
             for gkf in mscene.keyframes():
                 ckf = by_token.get(gkf.sample_token)
                 if ckf is None:
@@ -166,6 +199,11 @@ def main() -> None:
                 es = entries.get(gkf.sample_token, []) + entries.get(gkf.lidar.sample_data_token, [])
                 if es:
                     queries.append((len(frames), es))
+                    if looks is not None:
+                        if gkf.lidar.instance_ids is None:
+                            raise SystemExit(f"--look-alikes: {gkf.sample_token} has no LiDAR instance ids "
+                                             "(a synthetic world's MCAP is needed)")
+                        point_ids[len(frames)] = np.asarray(gkf.lidar.instance_ids, dtype=np.int64)
                 frames.append((transform_points(gkf.lidar.T_ego_lidar, np.asarray(gkf.lidar.points)[:, :3]), ckf))
         projected: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -205,6 +243,9 @@ def main() -> None:
                     if mspace is not None:
                         mtext[e.query] = mspace.model_text([e.query])[0]
                 labels, vis = e.labels(len(pts)), e.visible_indices(len(pts))
+                if looks is not None:
+                    per[LOOK_ALIKE_ROW].append(query_ap(labels, look_alike_score(labels, point_ids[t], looks),
+                                                        in_grid, vis, e.token, e.query, e.split))
                 for name, f in {**scored, **own}.items():
                     q_emb = mtext[e.query] if name in own else text[e.query]
                     cos = (F.normalize(f.float(), dim=1).numpy() @ q_emb).astype(np.float64)
