@@ -15,12 +15,13 @@ To behave like a real dense CLIP teacher the map is degraded; every knob is in :
    car <-> truck, ...), so a whole object is mislabelled consistently in that view, as CLIP does;
 4. per-view noise: i.i.d. Gaussian noise of ``noise_std`` per dimension and cell, plus one random offset of norm
    ``view_bias`` shared by all cells of a view;
-5. grounding (``description`` by default): with ``visible`` an instance's embedding is not that of its own
+5. grounding (``visible`` by default, since session 19): an instance's embedding is not that of its own
    description but the normalised mean embedding of every description the world could have drawn for an object of
    the same kind and rendered colour (:func:`~langocc.pipeline.synth.phrases.visible_alternatives`). The synthetic
    renderer draws the description's template independently of the object's shape and materials ("a red hatchback"
-   and "a red coupe" look the same), so a teacher that only sees pixels, as MaskCLIP does, can know no more; the
-   default oracle knows the hidden template and its projection is out of reach of any camera model;
+   and "a red coupe" look the same), so a teacher that only sees pixels, as MaskCLIP does, can know no more.
+   ``description`` (the default before session 19) gives each instance its own description's embedding: a teacher
+   that knows the hidden template, whose projection no camera model can reach (docs/features.md);
 6. appearance (off by default): ``appearance * a(cell)`` is added, where ``a`` is a unit vector computed from the
    cell's own pixels (mean colour and luminance contrast) through fixed random Fourier features and a fixed random
    projection to L. A real dense CLIP feature also moves with local appearance inside one class (paint, shadow,
@@ -93,9 +94,10 @@ class OracleConfig:
     appearance: float = 0.0
     """Weight of the view-consistent appearance term (0 = off; the term has unit norm, the description embedding
     too, so 0.5 tilts a feature by at most arcsin(0.5) = 30 degrees)."""
-    grounding: str = "description"
-    """``description``: an instance's own description embedding; ``visible``: the mean embedding of the descriptions
-    its kind and rendered colour admit (what the pixels show; needs a ``synthetic_instances.v2`` table)."""
+    grounding: str = "visible"
+    """``visible``: the mean embedding of the descriptions an instance's kind and rendered colour admit (what the
+    pixels show; needs a ``synthetic_instances.v2`` table); ``description``: the instance's own description's
+    embedding (knows what the pixels do not)."""
     seed: int = 0
     """Seed of all randomness (combined with the view key)."""
 
@@ -222,7 +224,8 @@ class OracleTeacher(Teacher):
 
         if "colour" not in record or "kind" not in record:
             raise DataError(f"scene {scene_name}: instance {instance_fields(record)[0]} has no kind/colour; "
-                            "grounding=visible needs a synthetic_instances.v2 table (rerun langocc synth)")
+                            "grounding=visible needs a synthetic_instances.v2 table (rerun langocc synth, or pass "
+                            "--teacher-option grounding=description)")
         key = (record["kind"], record["colour"])
         if key not in self._visible_cache:
             texts = visible_alternatives(*key) or [instance_fields(record)[1]]

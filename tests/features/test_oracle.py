@@ -27,6 +27,7 @@ def _with(teacher, **changes):
 
 def test_pixels_match_their_object(oracle_teacher, tiny_mcap_dir):
     paths = list_scenes(str(tiny_mcap_dir))
+    oracle_teacher = _with(oracle_teacher, grounding="description")  # fidelity to each instance's own description
     clean = oracle_agreement(_with(oracle_teacher, confusion_rate=0.0), paths, max_keyframes=1, pixel_step=3)
     assert clean.pixels > 10_000
     assert clean.description_accuracy >= DESCRIPTION_ACCURACY_MIN
@@ -56,7 +57,9 @@ def test_degradations_and_determinism(oracle_teacher, tiny_mcap_dir):
     assert not np.array_equal(a, other)  # per-view noise
     H, W = ids.shape
     assert a.shape == (H // 8, W // 8, 384) and np.allclose(np.linalg.norm(a, axis=-1), 1, atol=1e-5)
-    sharp = _with(oracle_teacher, bleed_sigma=0.0, noise_std=0.0, view_bias=0.0, confusion_rate=0.0)
+    sharp = _with(oracle_teacher, bleed_sigma=0.0, noise_std=0.0, view_bias=0.0, confusion_rate=0.0,
+                  grounding="description")
+    sharp.begin_scene(info)
     s = sharp.encode_images([view])[0]
     # without noise a cell covering a single instance is exactly that instance's description embedding
     cell = ids[:8 * (H // 8), :8 * (W // 8)].reshape(H // 8, 8, W // 8, 8).transpose(0, 2, 1, 3).reshape(
@@ -117,8 +120,10 @@ def test_visible_grounding_embeds_what_the_pixels_show(oracle_teacher, tiny_mcap
     from langocc.pipeline.synth.phrases import PHRASES
 
     info, rgb, ids = _first_view(tiny_mcap_dir)
-    seen = _with(oracle_teacher, grounding="visible")
-    assert seen.version != oracle_teacher.version == _with(oracle_teacher, grounding="description").version
+    assert oracle_teacher.config.grounding == "visible"  # the default: a teacher that knows what the pixels show
+    seen = _with(oracle_teacher)
+    oracle_teacher = _with(oracle_teacher, grounding="description")
+    assert seen.version != oracle_teacher.version == _with(seen, grounding="description").version
     # two red cars with different descriptions, a blue car, and a building: fabricated records on the tiny scene
     base = {k: v for k, v in info.instances[0].items() if k not in ("id", "kind", "description", "colour")}
     recs = [dict(base, id=1, kind="car", description="a red hatchback", colour="red", occ3d_class=1),
