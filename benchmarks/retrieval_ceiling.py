@@ -27,12 +27,13 @@ scored against the reduced queries: what the subspace itself leaves of retrieval
 teacher a coarser map (a 2D head's, at its own stride) could keep.
 
 ``--look-alikes`` (synthetic worlds: LiDAR instance ids and an instance table with colours, ``synthetic_instances.v2``)
-adds a ceiling that needs no teacher: every point of an instance that looks like a positive one (same kind, same
-rendered colour) scores 1, every other point 0. That is a perfect camera-only recogniser of what the world renders:
-the world draws a description's template independently of the object's shape and materials, so a positive ties with
-the look-alikes described otherwise ("a red coupe" beside "a red hatchback"), and the AP of a query is its share of
-that tied set. No model that only sees the images can do better on average; a teacher that knows the template (the
-default oracle, ``grounding=description``) can.
+adds two rows that need no teacher: a perfect camera-only recogniser of what the world renders. The world draws a
+description's template independently of the object's shape and materials, so the positives of "a red hatchback" look
+exactly like the red cars described otherwise ("a red coupe"). Both rows rank every instance of a positive's kind
+and rendered colour above all other points. "tied" gives all of them one score (the AP of a query is then its
+positives' share of the tied points: what a teacher that gives look-alikes one feature scores, up to its noise);
+"random order" ranks those instances in a random order (one score per instance) and averages the AP over 64 orders:
+the expected AP of a model that recognises kind and colour perfectly and tells look-alikes apart only by chance.
 
 ``--json`` writes every row's scores with the per-query APs (the ``retrieval`` layout of ``langocc evaluate``'s
 ``eval.json``), to see which queries a row loses.
@@ -40,6 +41,7 @@ default oracle, ``grounding=description``) can.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -132,7 +134,7 @@ def window_volume(frames: list, t: int, horizon: int, project, grid) -> torch.Te
     return as_volume(sums, grid)
 
 
-LOOK_ALIKE_ROW = "camera-only ceiling: positives tied with look-alikes"
+LOOK_ALIKE_ROWS = ("camera-only ceiling: look-alikes tied", "camera-only ceiling: look-alikes in random order")
 
 
 def look_table(info) -> dict[int, tuple]:
@@ -144,13 +146,36 @@ def look_table(info) -> dict[int, tuple]:
     return {int(r["id"]): (r["kind"], r["colour"]) for r in table}
 
 
-def look_alike_score(labels: np.ndarray, ids: np.ndarray, looks: dict[int, tuple]) -> np.ndarray:
-    """(N,) 1.0 at the points whose instance looks like one of the positive instances (same (kind, colour)), else
-    0.0: the positives tie with their look-alikes, so AP = the positives' share of the tied points."""
+LOOK_ALIKE_DRAWS = 64
+"""Random orders of the tied instances averaged by the look-alike row."""
+
+
+def look_alike_score(labels: np.ndarray, ids: np.ndarray, looks: dict[int, tuple],
+                     rng: np.random.Generator) -> np.ndarray:
+    """(N,) scores of one draw of the camera-only ceiling: the instances that look like a positive instance (same
+    (kind, colour)) get the scores 1 + rank / n in a random order of those n instances (rank 0..n-1, one score per
+    instance), every other point 0."""
     wanted = {looks[int(i)] for i in np.unique(ids[labels.astype(bool)]) if int(i) in looks}
     uniq, inv = np.unique(ids, return_inverse=True)
-    hit = np.array([int(u) in looks and looks[int(u)] in wanted for u in uniq], dtype=bool)
-    return hit[inv].astype(np.float64)
+    tied = np.array([int(u) in looks and looks[int(u)] in wanted for u in uniq], dtype=bool)
+    score = np.zeros(len(uniq))
+    score[tied] = 1.0 + rng.permutation(int(tied.sum())) / max(int(tied.sum()), 1)
+    return score[inv]
+
+
+def look_alike_ap(labels, ids, looks, in_grid, vis, entry, seed: int = 0):
+    """The QueryAPs of the two look-alike rows: tied (one draw with every tied score set to 1) and random order
+    (ap and ap_visible averaged over ``LOOK_ALIKE_DRAWS`` random orders)."""
+    rng = np.random.default_rng(seed)
+    scores = [look_alike_score(labels, ids, looks, rng) for _ in range(LOOK_ALIKE_DRAWS)]
+    tied = query_ap(labels, (scores[0] > 0).astype(np.float64), in_grid, vis, entry.token, entry.query, entry.split)
+    draws = [query_ap(labels, sc, in_grid, vis, entry.token, entry.query, entry.split) for sc in scores]
+
+    def mean(name):
+        v = [getattr(d, name) for d in draws]
+        return float("nan") if any(x != x for x in v) else float(np.mean(v))
+
+    return tied, dataclasses.replace(draws[0], ap=mean("ap"), ap_visible=mean("ap_visible"))
 
 
 def main() -> None:
@@ -166,7 +191,7 @@ def main() -> None:
     ap.add_argument("--pool", type=int, action="append", default=[],
                     help="also the teacher projection from its maps area-pooled by N x N cells (repeatable)")
     ap.add_argument("--look-alikes", action="store_true",
-                    help="also the camera-only ceiling: the positives tied with the instances that look the same")
+                    help="also the camera-only ceilings: the instances that look like a positive first, tied or in random order")
     ap.add_argument("--json", type=Path, default=None,
                     help="also write every row's scores with its per-query APs to this JSON file")
     args = ap.parse_args()
@@ -244,8 +269,8 @@ def main() -> None:
                         mtext[e.query] = mspace.model_text([e.query])[0]
                 labels, vis = e.labels(len(pts)), e.visible_indices(len(pts))
                 if looks is not None:
-                    per[LOOK_ALIKE_ROW].append(query_ap(labels, look_alike_score(labels, point_ids[t], looks),
-                                                        in_grid, vis, e.token, e.query, e.split))
+                    for name, q in zip(LOOK_ALIKE_ROWS, look_alike_ap(labels, point_ids[t], looks, in_grid, vis, e)):
+                        per[name].append(q)
                 for name, f in {**scored, **own}.items():
                     q_emb = mtext[e.query] if name in own else text[e.query]
                     cos = (F.normalize(f.float(), dim=1).numpy() @ q_emb).astype(np.float64)
@@ -255,6 +280,12 @@ def main() -> None:
     rows = {name: retrieval_scores(q) for name, q in per.items()}
     for name, r in rows.items():
         print(f"{name:48s} mAP (v) {100 * r.map_visible:5.1f}   ({r.n_queries} queries)")
+    if args.look_alikes:  # the same rows on the queries whose positives have look-alikes, and on the others
+        alike = [q.ap_visible < 1.0 for q in per[LOOK_ALIKE_ROWS[0]]]  # nan (no visible positive) counts in no mean
+        for name, qs in per.items():
+            parts = [retrieval_scores([q for q, a in zip(qs, alike) if a == want]) for want in (True, False)]
+            print(f"{name:48s} mAP (v) {100 * parts[0].map_visible:5.1f} on the {sum(alike)} queries with look-alikes, "
+                  f"{100 * parts[1].map_visible:5.1f} on the others")
     if args.json is not None:
         tmp = args.json.with_name(f".{args.json.name}.tmp")
         tmp.write_text(json.dumps({name: r.to_dict() for name, r in rows.items()}, indent=1))
