@@ -21,7 +21,7 @@ To behave like a real dense CLIP teacher the map is degraded; every knob is in :
    renderer draws the description's template independently of the object's shape and materials ("a red hatchback"
    and "a red coupe" look the same), so a teacher that only sees pixels, as MaskCLIP does, can know no more.
    ``description`` (the default before session 19) gives each instance its own description's embedding: a teacher
-   that knows the hidden template, whose projection no camera model can reach (docs/features.md);
+   that knows the hidden template, which a student can never learn from the images (docs/features.md);
 6. appearance (off by default): ``appearance * a(cell)`` is added, where ``a`` is a unit vector computed from the
    cell's own pixels (mean colour and luminance contrast) through fixed random Fourier features and a fixed random
    projection to L. A real dense CLIP feature also moves with local appearance inside one class (paint, shadow,
