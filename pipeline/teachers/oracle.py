@@ -228,7 +228,10 @@ class OracleTeacher(Teacher):
                             "--teacher-option grounding=description)")
         key = (record["kind"], record["colour"])
         if key not in self._visible_cache:
-            texts = visible_alternatives(*key) or [instance_fields(record)[1]]
+            try:
+                texts = visible_alternatives(*key) or [instance_fields(record)[1]]
+            except ValueError as exc:  # a coloured kind recorded without its colour
+                raise DataError(f"scene {scene_name}: instance {instance_fields(record)[0]}: {exc}") from None
             self._visible_cache[key] = l2_normalize(self.encode_text_raw(texts).mean(0))
         return self._visible_cache[key]
 

@@ -147,5 +147,7 @@ def test_visible_grounding_embeds_what_the_pixels_show(oracle_teacher, tiny_mcap
     old = dataclasses.replace(info, instances=[{k: v for k, v in r.items() if k != "colour"} for r in recs])
     with pytest.raises(DataError, match="synthetic_instances.v2"):
         seen.begin_scene(old)
+    with pytest.raises(DataError, match="instance 1: kind 'car' has coloured templates but no colour"):
+        seen.begin_scene(dataclasses.replace(info, instances=[dict(recs[0], colour=None)]))
     with pytest.raises(ValueError, match="grounding"):
         type(oracle_teacher)(dataclasses.replace(oracle_teacher.config, grounding="hidden"))
