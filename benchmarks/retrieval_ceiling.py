@@ -191,7 +191,8 @@ def main() -> None:
     ap.add_argument("--pool", type=int, action="append", default=[],
                     help="also the teacher projection from its maps area-pooled by N x N cells (repeatable)")
     ap.add_argument("--look-alikes", action="store_true",
-                    help="also the camera-only ceilings: the instances that look like a positive first, tied or in random order")
+                    help="also the camera-only ceilings: the instances that look like a positive first, tied or in "
+                         "random order")
     ap.add_argument("--json", type=Path, default=None,
                     help="also write every row's scores with its per-query APs to this JSON file")
     args = ap.parse_args()

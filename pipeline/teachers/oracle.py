@@ -205,8 +205,9 @@ class OracleTeacher(Teacher):
         if not table:
             raise DataError(f"scene {name}: the oracle teacher needs a synthetic world's instance table "
                             "(SceneInfo.instances is empty); use --teacher maskclip for real data")
-        records = sorted((r for r in table if instance_fields(r)[0] != 0), key=lambda r: instance_fields(r)[0])
-        rows = [instance_fields(r) for r in records]
+        pairs = sorted(((instance_fields(r), r) for r in table), key=lambda p: p[0][0])
+        pairs = [(f, r) for f, r in pairs if f[0] != 0]
+        rows, records = [f for f, _ in pairs], [r for _, r in pairs]
         ids = np.array([0] + [r[0] for r in rows], np.int64)
         occ = [None] + [r[2] for r in rows]
         if not rows:

@@ -1,24 +1,15 @@
 """``benchmarks/compare_evals.py``: several ``eval.json`` side by side (table, bars), missing figures as '-'."""
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
-
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+from fixtures.benchmarks import benchmark_module
 
 
 @pytest.fixture(scope="module")
 def compare_evals():
-    sys.path.insert(0, str(BENCH))
-    try:
-        spec = importlib.util.spec_from_file_location("compare_evals", BENCH / "compare_evals.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
+    with benchmark_module("compare_evals") as mod:
         yield mod
-    finally:
-        sys.path.remove(str(BENCH))
 
 
 def _eval(path: Path, *, retrieval: bool) -> Path:

@@ -1,26 +1,15 @@
 """``benchmarks/retrieval_ceiling.py --look-alikes``: positives tie with the instances that look the same."""
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from fixtures.benchmarks import benchmark_module
 
 from langocc.metrics.retrieval import average_precision
-
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
 
 
 @pytest.fixture(scope="module")
 def ceiling():
-    sys.path.insert(0, str(BENCH))
-    try:
-        spec = importlib.util.spec_from_file_location("retrieval_ceiling", BENCH / "retrieval_ceiling.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
+    with benchmark_module("retrieval_ceiling") as mod:
         yield mod
-    finally:
-        sys.path.remove(str(BENCH))
 
 
 class Entry:
