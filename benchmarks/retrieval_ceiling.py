@@ -150,26 +150,35 @@ LOOK_ALIKE_DRAWS = 64
 """Random orders of the tied instances averaged by the look-alike row."""
 
 
-def look_alike_score(labels: np.ndarray, ids: np.ndarray, looks: dict[int, tuple],
-                     rng: np.random.Generator) -> np.ndarray:
-    """(N,) scores of one draw of the camera-only ceiling: the instances that look like a positive instance (same
-    (kind, colour)) get the scores 1 + rank / n in a random order of those n instances (rank 0..n-1, one score per
-    instance), every other point 0."""
+def look_alike_groups(labels: np.ndarray, ids: np.ndarray, looks: dict[int, tuple]) -> tuple[np.ndarray, np.ndarray]:
+    """(inverse (N,), tied (U,)): each point's index into the unique instance ids, and which of those instances look
+    like a positive instance (same (kind, colour))."""
     wanted = {looks[int(i)] for i in np.unique(ids[labels.astype(bool)]) if int(i) in looks}
     uniq, inv = np.unique(ids, return_inverse=True)
-    tied = np.array([int(u) in looks and looks[int(u)] in wanted for u in uniq], dtype=bool)
-    score = np.zeros(len(uniq))
-    score[tied] = 1.0 + rng.permutation(int(tied.sum())) / max(int(tied.sum()), 1)
+    return inv, np.array([int(u) in looks and looks[int(u)] in wanted for u in uniq], dtype=bool)
+
+
+def look_alike_score(labels: np.ndarray, ids: np.ndarray, looks: dict[int, tuple], rng: np.random.Generator,
+                     groups: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(N,) scores of one draw of the camera-only ceiling: the instances that look like a positive instance get the
+    scores 1 + rank / n in a random order of those n instances (rank 0..n-1, one score per instance), every other
+    point 0. ``groups``: :func:`look_alike_groups` of the same arguments, when already computed."""
+    inv, tied = groups if groups is not None else look_alike_groups(labels, ids, looks)
+    n = int(tied.sum())
+    score = np.zeros(len(tied))
+    score[tied] = 1.0 + rng.permutation(n) / max(n, 1)
     return score[inv]
 
 
 def look_alike_ap(labels, ids, looks, in_grid, vis, entry, seed: int = 0):
-    """The QueryAPs of the two look-alike rows: tied (one draw with every tied score set to 1) and random order
-    (ap and ap_visible averaged over ``LOOK_ALIKE_DRAWS`` random orders)."""
+    """The QueryAPs of the two look-alike rows: tied (every tied instance at score 1) and random order (ap and
+    ap_visible averaged over ``LOOK_ALIKE_DRAWS`` random orders)."""
     rng = np.random.default_rng(seed)
-    scores = [look_alike_score(labels, ids, looks, rng) for _ in range(LOOK_ALIKE_DRAWS)]
-    tied = query_ap(labels, (scores[0] > 0).astype(np.float64), in_grid, vis, entry.token, entry.query, entry.split)
-    draws = [query_ap(labels, sc, in_grid, vis, entry.token, entry.query, entry.split) for sc in scores]
+    groups = look_alike_groups(labels, ids, looks)
+    tied = query_ap(labels, groups[1][groups[0]].astype(np.float64), in_grid, vis, entry.token, entry.query,
+                    entry.split)
+    draws = [query_ap(labels, look_alike_score(labels, ids, looks, rng, groups), in_grid, vis, entry.token,
+                      entry.query, entry.split) for _ in range(LOOK_ALIKE_DRAWS)]
 
     def mean(name):
         v = [getattr(d, name) for d in draws]

@@ -213,26 +213,28 @@ class OracleTeacher(Teacher):
         if not rows:
             emb = self._sky[None]
         elif self.config.grounding == "visible":
-            emb = np.concatenate([self._sky[None], np.stack([self._visible_embedding(r, name) for r in records])], 0)
+            emb = np.concatenate([self._sky[None], np.stack([self._visible_embedding(f, r, name)
+                                                             for f, r in zip(rows, records)])], 0)
         else:
             emb = np.concatenate([self._sky[None], self.encode_text_raw([r[1] for r in rows])], 0)
         self._table = _SceneTable(name, ids, emb, tuple(None if o is None else OCC3D_CLASS_NAMES[o] for o in occ))
 
-    def _visible_embedding(self, record: dict, scene_name: str) -> np.ndarray:
+    def _visible_embedding(self, fields: tuple, record: dict, scene_name: str) -> np.ndarray:
         """Normalised mean embedding of the descriptions an instance's kind and rendered colour admit (its own
-        description when the kind has no phrase set), cached per (kind, colour)."""
+        description when the kind has no phrase set), cached per (kind, colour); ``fields`` =
+        ``instance_fields(record)``."""
         from langocc.pipeline.synth.phrases import visible_alternatives
 
         if "colour" not in record or "kind" not in record:
-            raise DataError(f"scene {scene_name}: instance {instance_fields(record)[0]} has no kind/colour; "
+            raise DataError(f"scene {scene_name}: instance {fields[0]} has no kind/colour; "
                             "grounding=visible needs a synthetic_instances.v2 table (rerun langocc synth, or pass "
                             "--teacher-option grounding=description)")
         key = (record["kind"], record["colour"])
         if key not in self._visible_cache:
             try:
-                texts = visible_alternatives(*key) or [instance_fields(record)[1]]
+                texts = visible_alternatives(*key) or [fields[1]]
             except ValueError as exc:  # a coloured kind recorded without its colour
-                raise DataError(f"scene {scene_name}: instance {instance_fields(record)[0]}: {exc}") from None
+                raise DataError(f"scene {scene_name}: instance {fields[0]}: {exc}") from None
             self._visible_cache[key] = l2_normalize(self.encode_text_raw(texts).mean(0))
         return self._visible_cache[key]
 
