@@ -51,7 +51,7 @@ class ModelConfig:
     neck_channels: int = 256
     """FPN-style neck output channels."""
     feature_stride: int = 16
-    """Stride of the lifted image features."""
+    """Stride of the lifted image features: a backbone stride, 4, 8, 16 or 32 (the neck fuses the levels from it up)."""
     depth_bins: tuple[float, float, float] = (1.0, 45.0, 0.5)
     """(min, max, step) metres of the LSS depth distribution (88 bins in the paper)."""
     lift_channels: int = 32

@@ -1,4 +1,5 @@
-"""Image backbone: a torchvision ResNet returning its stride-8/16/32 feature maps.
+"""Image backbone: a torchvision ResNet returning its stride-4/8/16/32 feature maps (``model.feature_stride`` picks
+which of them the neck fuses: the levels at and above it).
 
 ImageNet weights are used only when torchvision's checkpoint file is already on disk (``torch.hub.get_dir()/
 checkpoints``); nothing is ever downloaded. Otherwise the network starts from random init and a warning is logged.
@@ -16,12 +17,12 @@ log = logging.getLogger(__name__)
 
 __all__ = ["ResNetBackbone", "BACKBONES"]
 
-#: torchvision ResNet name -> (weights enum name, channels of stages 2..4 = strides 8, 16, 32)
-BACKBONES: dict[str, tuple[str, tuple[int, int, int]]] = {
-    "resnet18": ("ResNet18_Weights", (128, 256, 512)),
-    "resnet34": ("ResNet34_Weights", (128, 256, 512)),
-    "resnet50": ("ResNet50_Weights", (512, 1024, 2048)),
-    "resnet101": ("ResNet101_Weights", (512, 1024, 2048)),
+#: torchvision ResNet name -> (weights enum name, channels of stages 1..4 = strides 4, 8, 16, 32)
+BACKBONES: dict[str, tuple[str, tuple[int, int, int, int]]] = {
+    "resnet18": ("ResNet18_Weights", (64, 128, 256, 512)),
+    "resnet34": ("ResNet34_Weights", (64, 128, 256, 512)),
+    "resnet50": ("ResNet50_Weights", (256, 512, 1024, 2048)),
+    "resnet101": ("ResNet101_Weights", (256, 512, 1024, 2048)),
 }
 
 
@@ -35,7 +36,7 @@ def _local_imagenet_state(name: str):
 
 
 class ResNetBackbone(nn.Module):
-    """``forward(x [B', 3, H, W] normalised) -> [c3 (stride 8), c4 (stride 16), c5 (stride 32)]``."""
+    """``forward(x [B', 3, H, W] normalised) -> [c2 (stride 4), c3 (stride 8), c4 (stride 16), c5 (stride 32)]``."""
 
     def __init__(self, name: str = "resnet50", pretrained: bool = True):
         super().__init__()
@@ -54,11 +55,11 @@ class ResNetBackbone(nn.Module):
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool)
         self.layer1, self.layer2, self.layer3, self.layer4 = net.layer1, net.layer2, net.layer3, net.layer4
         self.out_channels = BACKBONES[name][1]
-        self.strides = (8, 16, 32)
+        self.strides = (4, 8, 16, 32)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        x = self.layer1(self.stem(x))
-        c3 = self.layer2(x)
+        c2 = self.layer1(self.stem(x))
+        c3 = self.layer2(c2)
         c4 = self.layer3(c3)
         c5 = self.layer4(c4)
-        return [c3, c4, c5]
+        return [c2, c3, c4, c5]

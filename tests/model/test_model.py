@@ -164,6 +164,21 @@ def test_paper_config_structure():
     assert feat.shape == (1, 256, 16, 44)
 
 
+@pytest.mark.parametrize("stride", [4, 8, 16, 32])
+def test_feature_stride_sets_the_context_map_size_and_only_its_levels_have_weights(stride):
+    cfg = load_config("tiny", {"model": {"encoder": "voxel_sampling", "feature_stride": stride, "image_size": [64, 128]}})
+    net = LangOccNet(cfg).eval()
+    H, W = cfg.model.image_size
+    with torch.no_grad():
+        ctx = net.encoder.context_maps(torch.rand(1, 2, 3, H, W))
+    assert ctx.shape == (1, 2, cfg.model.lift_channels, H // stride, W // stride)
+    # the neck fuses the backbone levels from the stride up: a stride-8 model has the laterals of 8, 16 and 32 only,
+    # so its parameters (and its checkpoints) are those of a backbone without the stride-4 level
+    assert len(net.encoder.neck.lateral) == [4, 8, 16, 32][::-1].index(stride) + 1
+    with pytest.raises(ValueError, match="feature_stride 2"):
+        LangOccNet(load_config("tiny", {"model": {"feature_stride": 2}}))
+
+
 @pytest.mark.slow
 def test_paper_config_forward_shapes():
     net = LangOccNet(load_config("paper")).eval()
