@@ -26,6 +26,12 @@ scored against the reduced queries: what the subspace itself leaves of retrieval
 ``--pool N`` (repeatable) adds the teacher projection from its maps area-pooled by N x N cells: how much of the
 teacher a coarser map (a 2D head's, at its own stride) could keep.
 
+``--reducer R.pt`` (repeatable; ``langocc fit-reducer`` files of the cache's teacher) adds the teacher projection
+passed through each reducer, scored against the reduced queries, without a checkpoint: what a linear L'-channel
+bottleneck leaves of the teacher. A 2D head that maps C context channels linearly into the teacher space (``model.
+image_head`` on ``model.lift_channels = C``) is such a bottleneck, so the row of an L' = C reducer is close to what it
+could reach at best (the reducer is fitted for reconstruction, not for retrieval).
+
 ``--look-alikes`` (synthetic worlds: LiDAR instance ids and an instance table with colours, ``synthetic_instances.v2``)
 adds two rows that need no teacher: a perfect camera-only recogniser of what the world renders. The world draws a
 description's template independently of the object's shape and materials, so the positives of "a red hatchback" look
@@ -51,6 +57,7 @@ import torch
 import torch.nn.functional as F
 
 from langocc.config import load_config
+from langocc.errors import ConfigError, DataError
 from langocc.geometry import invert_transform, transform_points
 from langocc.metrics.retrieval import points_in_grid, query_ap, retrieval_scores, similarity_to_score
 from langocc.model.lifting import frustum_voxel_index
@@ -60,6 +67,7 @@ from langocc.pipeline.evaluate import TextSpace, _mcap_index, load_for_inference
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.mcap_reader import open_scene
 from langocc.pipeline.pop3d import read_benchmark
+from langocc.reducer import Reducer
 
 
 def splat_sum(points: np.ndarray, feats: np.ndarray, keep: np.ndarray, grid) -> torch.Tensor:
@@ -199,6 +207,8 @@ def main() -> None:
                     help="also the first grid built from the teacher of keyframes t-H..t+H (repeatable)")
     ap.add_argument("--pool", type=int, action="append", default=[],
                     help="also the teacher projection from its maps area-pooled by N x N cells (repeatable)")
+    ap.add_argument("--reducer", type=Path, action="append", default=[],
+                    help="also the teacher projection through this reducer file (repeatable)")
     ap.add_argument("--look-alikes", action="store_true",
                     help="also the camera-only ceilings: the instances that look like a positive first, tied or in "
                          "random order")
@@ -213,6 +223,14 @@ def main() -> None:
         model, mcfg, state = load_for_inference(args.checkpoint)
         mspace = TextSpace(cache, state, int(model.feature_dim))
     mtext: dict[str, np.ndarray] = {}
+    reducers = {}  # row name -> Reducer: the teacher projection through it, scored against the reduced queries
+    for path in args.reducer:
+        try:
+            r = Reducer.load(path)
+            r.check_input(cache.meta.teacher_id, cache.meta.feature_dim, what=f"cache {args.cache}")
+        except (ConfigError, DataError) as exc:
+            raise SystemExit(f"--reducer {path}: {exc}") from None
+        reducers[f"teacher projection through the L'={r.dim} reducer {path.name}"] = r
     entries = defaultdict(list)
     for e in read_benchmark(args.retrieval, args.split):
         entries[e.token].append(e)
@@ -254,6 +272,7 @@ def main() -> None:
             if args.horizon:  # the windows reuse it
                 projected.setdefault(t, (feats.astype(np.float16), seen))
             scored = {"teacher projection": torch.from_numpy(feats)}
+            reduced_rows = {name: torch.from_numpy(r.reduce(feats)) for name, r in reducers.items()}
             maps = [torch.from_numpy(c.feature_map()).permute(2, 0, 1)[None] for c in ckf.cameras] if args.pool else []
             for n in args.pool:  # what the teacher leaves at a coarser map (a 2D head's, say)
                 cams = [MapCamera(c, F.avg_pool2d(m, n, ceil_mode=True)[0]) for c, m in zip(ckf.cameras, maps)]
@@ -281,8 +300,13 @@ def main() -> None:
                 if looks is not None:
                     for name, q in zip(LOOK_ALIKE_ROWS, look_alike_ap(labels, point_ids[t], looks, in_grid, vis, e)):
                         per[name].append(q)
-                for name, f in {**scored, **own}.items():
-                    q_emb = mtext[e.query] if name in own else text[e.query]
+                for name, f in {**scored, **reduced_rows, **own}.items():
+                    if name in own:
+                        q_emb = mtext[e.query]
+                    elif name in reducers:
+                        q_emb = reducers[name].reduce(text[e.query][None])[0]
+                    else:
+                        q_emb = text[e.query]
                     cos = (F.normalize(f.float(), dim=1).numpy() @ q_emb).astype(np.float64)
                     # the voxels score every point, as in langocc evaluate; a projection only the seen ones
                     score = similarity_to_score(cos) if name in VOXEL_ROWS else np.where(seen, similarity_to_score(cos), 0.0)
