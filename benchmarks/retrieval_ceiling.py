@@ -29,8 +29,9 @@ teacher a coarser map (a 2D head's, at its own stride) could keep.
 ``--reducer R.pt`` (repeatable; ``langocc fit-reducer`` files of the cache's teacher) adds the teacher projection
 passed through each reducer, scored against the reduced queries, without a checkpoint: what a linear L'-channel
 bottleneck leaves of the teacher. A 2D head that maps C context channels linearly into the teacher space (``model.
-image_head`` on ``model.lift_channels = C``) is such a bottleneck, so the row of an L' = C reducer is close to what it
-could reach at best (the reducer is fitted for reconstruction, not for retrieval).
+image_head`` on ``model.lift_channels = C``) is such a bottleneck, and the row of an L' = C reducer is a proxy for
+it, not its bound: the reducer is fitted to the vocabulary's text embeddings, not to image features, so a learned
+head can pass it (docs/training.md, session 20: 47.7 mAP (v) at 16 channels against the L' = 16 row's 46.1).
 
 ``--look-alikes`` (synthetic worlds: LiDAR instance ids and an instance table with colours, ``synthetic_instances.v2``)
 adds two rows that need no teacher: a perfect camera-only recogniser of what the world renders. The world draws a

@@ -174,7 +174,7 @@ def test_feature_stride_sets_the_context_map_size_and_only_its_levels_have_weigh
     assert ctx.shape == (1, 2, cfg.model.lift_channels, H // stride, W // stride)
     # the neck fuses the backbone levels from the stride up: a stride-8 model has the laterals of 8, 16 and 32 only,
     # so its parameters (and its checkpoints) are those of a backbone without the stride-4 level
-    assert len(net.encoder.neck.lateral) == [4, 8, 16, 32][::-1].index(stride) + 1
+    assert len(net.encoder.neck.lateral) == len([s for s in (4, 8, 16, 32) if s >= stride])
     with pytest.raises(ValueError, match="feature_stride 2"):
         LangOccNet(load_config("tiny", {"model": {"feature_stride": 2}}))
 
