@@ -225,6 +225,7 @@ def main() -> None:
         mspace = TextSpace(cache, state, int(model.feature_dim))
     mtext: dict[str, np.ndarray] = {}
     reducers = {}  # row name -> Reducer: the teacher projection through it, scored against the reduced queries
+    rtext: dict[tuple[str, str], np.ndarray] = {}  # (row name, query) -> the query in that reducer's space
     for path in args.reducer:
         try:
             r = Reducer.load(path)
@@ -297,17 +298,14 @@ def main() -> None:
                     text[e.query] = space.cache_text([e.query])[0]
                     if mspace is not None:
                         mtext[e.query] = mspace.model_text([e.query])[0]
+                    for name, r in reducers.items():  # each reducer's space: the query reduced once
+                        rtext[name, e.query] = r.reduce(text[e.query][None])[0]
                 labels, vis = e.labels(len(pts)), e.visible_indices(len(pts))
                 if looks is not None:
                     for name, q in zip(LOOK_ALIKE_ROWS, look_alike_ap(labels, point_ids[t], looks, in_grid, vis, e)):
                         per[name].append(q)
                 for name, f in {**scored, **reduced_rows, **own}.items():
-                    if name in own:
-                        q_emb = mtext[e.query]
-                    elif name in reducers:
-                        q_emb = reducers[name].reduce(text[e.query][None])[0]
-                    else:
-                        q_emb = text[e.query]
+                    q_emb = mtext[e.query] if name in own else rtext.get((name, e.query), text[e.query])
                     cos = (F.normalize(f.float(), dim=1).numpy() @ q_emb).astype(np.float64)
                     # the voxels score every point, as in langocc evaluate; a projection only the seen ones
                     score = similarity_to_score(cos) if name in VOXEL_ROWS else np.where(seen, similarity_to_score(cos), 0.0)
