@@ -117,6 +117,27 @@ def mean_average_precision(aps: Sequence[float]) -> float:
     return float(a.mean()) if a.size else float("nan")
 
 
+def map_by_size(per_query: Sequence[QueryAP], edges: Sequence[int] = (200, 1000), *,
+                visible: bool = True) -> list[tuple[str, float, int]]:
+    """mAP per query-size bin: the queries are binned by their positive count ``n`` (``n_positive_visible`` for
+    mAP (v), else ``n_positive_in_grid``) into ``[1, e_1), [e_1, e_2), ..., [e_k, inf)`` for ``edges = (e_1 < ... <
+    e_k)``, and each bin's ``mAP = mean`` of its finite APs (:func:`mean_average_precision`).
+
+    Returns ``(label, mAP, number of queries with a finite AP)`` per bin, labels like ``"< 200"``, ``"200-999"``,
+    ``">= 1000"``. The bins' count-weighted mean is the set's mAP: the split only says where the AP is."""
+    edges = [int(e) for e in edges]
+    if any(e < 2 for e in edges) or edges != sorted(set(edges)):
+        raise ValueError(f"size edges must be increasing integers >= 2, got {list(edges)}")
+    sized = [((q.n_positive_visible, q.ap_visible) if visible else (q.n_positive_in_grid, q.ap)) for q in per_query]
+    sized = [(n, ap) for n, ap in sized if ap is not None and np.isfinite(ap)]
+    out = []
+    for lo, hi in zip([1] + edges, edges + [None]):
+        aps = [ap for n, ap in sized if n >= lo and (hi is None or n < hi)]
+        label = f">= {lo}" if hi is None else (f"< {hi}" if lo == 1 else f"{lo}-{hi - 1}")
+        out.append((label, mean_average_precision(aps), len(aps)))
+    return out
+
+
 @dataclass
 class RetrievalScores:
     """mAP over all in-grid points and over visible points, plus every query's APs."""
