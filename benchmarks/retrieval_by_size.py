@@ -77,10 +77,10 @@ def draw(runs: list[tuple[str, list]], edges, out: Path) -> None:
     fig, ax = plt.subplots(figsize=(3 + 1.1 * len(labels) * max(1.0, 0.45 * len(runs)), 3.6))
     for i, ((name, _), b) in enumerate(zip(runs, bins)):
         x = np.arange(len(b)) + (i - (len(runs) - 1) / 2) * width
-        vals = [100.0 * m if m == m else 0.0 for _, m, _ in b]
+        vals = [100.0 * m if m == m else 0.0 for _, m, _ in b]  # a bin without a query of this run: no bar, '-'
         ax.bar(x, vals, width, label=name)
-        for xi, v in zip(x, vals):
-            ax.text(xi, v, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
+        for xi, v, (_, m, _) in zip(x, vals, b):
+            ax.text(xi, v, f"{v:.1f}" if m == m else "-", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(range(len(labels)), labels, fontsize=8)
     ax.set_xlabel("queries by visible positive LiDAR points", fontsize=8)
     ax.set_ylabel("mAP (v), %", fontsize=8)
