@@ -13,6 +13,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from langocc.pipeline.viz import save_figure  # atomic PNG writing; selects the Agg backend
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from run_experiments import atomic_write, best_tau, load_eval, pct  # noqa: E402
 
@@ -45,10 +47,7 @@ def markdown(runs: list[tuple[str, dict]]) -> str:
 
 
 def draw(runs: list[tuple[str, dict]], out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # Agg: langocc.pipeline.viz selected it on import
 
     names = [n for n, _ in runs]
     x = range(len(runs))
@@ -68,10 +67,7 @@ def draw(runs: list[tuple[str, dict]], out: Path) -> None:
         ax.set_xticks(list(x), names, rotation=20, ha="right", fontsize=8)
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
+    save_figure(fig, out)
 
 
 def main(argv=None) -> int:

@@ -18,6 +18,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 from langocc.metrics import map_by_size, mean_average_precision
+from langocc.pipeline.viz import save_figure  # atomic PNG writing; selects the Agg backend
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from run_experiments import atomic_write, pct  # noqa: E402
@@ -65,10 +66,7 @@ def markdown(runs: list[tuple[str, list]], edges) -> str:
 
 
 def draw(runs: list[tuple[str, list]], edges, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # Agg: langocc.pipeline.viz selected it on import
     import numpy as np
 
     bins = [map_by_size(recs, edges) for _, recs in runs]
@@ -87,10 +85,7 @@ def draw(runs: list[tuple[str, list]], edges, out: Path) -> None:
     ax.set_ylim(0, 115)
     ax.legend(fontsize=7, ncol=2, loc="upper left")
     fig.tight_layout()
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
+    save_figure(fig, out)
 
 
 def main(argv=None) -> int:
