@@ -54,8 +54,8 @@ def read_spec(spec: str) -> tuple[str, list]:
     return name, records
 
 
-def markdown(runs: list[tuple[str, list]], edges) -> str:
-    bins = [map_by_size(recs, edges) for _, recs in runs]
+def markdown(runs: list[tuple[str, list]], bins: list[list]) -> str:
+    """The table of each run's mAP (v) and its ``bins`` (:func:`map_by_size` of the run, in the same order)."""
     head = [f"{label} (n = {n})" for label, _, n in bins[0]]
     lines = ["| run | mAP (v) | " + " | ".join(head) + " |", "|---" * (2 + len(head)) + "|"]
     for (name, recs), b in zip(runs, bins):
@@ -65,11 +65,11 @@ def markdown(runs: list[tuple[str, list]], edges) -> str:
     return "\n".join(lines) + "\n"
 
 
-def draw(runs: list[tuple[str, list]], edges, out: Path) -> None:
+def draw(runs: list[tuple[str, list]], bins: list[list], out: Path) -> None:
+    """Grouped bars of ``bins`` (one group per size bin, one bar per run) written to ``out``."""
     import matplotlib.pyplot as plt  # Agg: langocc.pipeline.viz selected it on import
     import numpy as np
 
-    bins = [map_by_size(recs, edges) for _, recs in runs]
     labels = [f"{label}\n(n = {n})" for label, _, n in bins[0]]
     width = 0.8 / len(runs)
     fig, ax = plt.subplots(figsize=(3 + 1.1 * len(labels) * max(1.0, 0.45 * len(runs)), 3.6))
@@ -101,12 +101,13 @@ def main(argv=None) -> int:
     except ValueError as e:
         raise SystemExit(f"error: --edges {args.edges!r}: {e}")
     runs = [read_spec(s) for s in args.runs]
-    table = markdown(runs, edges)
+    bins = [map_by_size(recs, edges) for _, recs in runs]  # once, for the table and the picture
+    table = markdown(runs, bins)
     print(table, end="")
     if args.md:
         atomic_write(args.md, table)
     if args.png:
-        draw(runs, edges, args.png)
+        draw(runs, bins, args.png)
         print(f"picture: {args.png}")
     return 0
 
