@@ -141,22 +141,48 @@ def carving_bce(density: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.binary_cross_entropy(p, labels[known].to(p.dtype))
 
 
-def image_distill_cosine(pred: torch.Tensor, target: torch.Tensor, balance: float = 0.0) -> torch.Tensor:
+def region_balance_weights(target: torch.Tensor, balance: float) -> torch.Tensor:
+    """The region-balanced cell weights of teacher maps ``t`` [M, L, h, w], [M, h * w]:
+    ``w_{m, c} = 1 / n_{m, c}`` with ``n_{m, c} = |{c' in map m valid : cos(t_{m, c}, t_{m, c'}) >= kappa}|`` (the
+    valid cells whose teacher feature is that cell's, ``c`` itself included) for a valid cell (teacher feature not
+    zero), 0 otherwise; ``kappa = balance`` in (0, 1]. Teacher features only (no labels), no gradient.
+
+    One map at a time (an hw x hw similarity matrix, not M of them): ``M * (hw)^2 * L`` multiply-adds, the part of
+    :func:`image_distill_cosine` that depends on the teacher alone, so a caller that sees one keyframe's maps again
+    can compute it once and pass it as ``weights``."""
+    if target.ndim != 4:
+        raise ValueError(f"target must be [M, L, h, w], got {tuple(target.shape)}")
+    if not 0.0 < balance <= 1.0:
+        raise ValueError(f"balance must be a cosine threshold in (0, 1], got {balance}")
+    with torch.no_grad():
+        target = target.float()
+        valid = (target.abs().sum(dim=1) > 0).flatten(1)  # (M, hw)
+        t = F.normalize(target.flatten(2), dim=1, eps=1e-8)  # (M, L, hw)
+        counts = torch.stack([((t[m].T @ t[m] >= balance) & valid[m][None, :]).sum(dim=1) for m in range(len(t))])
+        return torch.where(valid, 1.0 / counts.clamp(min=1).float(), torch.zeros(()))
+
+
+def image_distill_cosine(pred: torch.Tensor, target: torch.Tensor, balance: float = 0.0,
+                         weights: Optional[torch.Tensor] = None) -> torch.Tensor:
     """``mean_{m, c} (1 - cos(up(pred)_{m, c}, t_{m, c}))``: cosine distance between a 2D head's feature maps ``pred``
     [M, L, h', w'] and teacher maps ``t`` [M, L, h, w] over the teacher's cells c, after bilinear resampling of the
     prediction to the teacher's grid (``up``; both maps cover the whole image, align_corners=False). Cells whose
     teacher feature is zero are left out; 0 when none is left.
 
     ``balance = kappa > 0`` weighs every region of one map alike instead of every cell:
-    ``sum_{m, c} w_{m, c} (1 - cos_{m, c}) / sum_{m, c} w_{m, c}`` with ``w_{m, c} = 1 / n_{m, c}``,
-    ``n_{m, c} = |{c' in map m : cos(t_{m, c}, t_{m, c'}) >= kappa}|`` (the cells whose teacher feature is that
-    cell's, ``c`` itself included). A lamp post's few cells then count as much as the road's many; it uses the
-    teacher's features only (no labels). The weights are constants (no gradient)."""
+    ``sum_{m, c} w_{m, c} (1 - cos_{m, c}) / sum_{m, c} w_{m, c}`` with the weights of
+    :func:`region_balance_weights` (``w = 1 / n``, ``n`` the cells of the map whose teacher feature is that cell's):
+    a lamp post's few cells then count as much as the road's many. ``weights`` [M, h * w] are those weights computed
+    beforehand for these teacher maps and this ``kappa`` (a cache); they are not checked against ``target``."""
     if pred.ndim != 4 or target.ndim != 4 or pred.shape[:2] != target.shape[:2]:
         raise ValueError(f"pred [M, L, h, w] and target [M, L, h, w] must agree in M and L, got {tuple(pred.shape)} "
                          f"and {tuple(target.shape)}")
     if not 0.0 <= balance <= 1.0:
         raise ValueError(f"balance must be a cosine threshold in [0, 1] (0 = off), got {balance}")
+    M, h, w = target.shape[0], target.shape[2], target.shape[3]
+    if weights is not None and (balance <= 0.0 or tuple(weights.shape) != (M, h * w)):
+        raise ValueError(f"weights must be [M, h * w] = {[M, h * w]} region weights for a balance > 0, got "
+                         f"{list(weights.shape)} with balance {balance}")
     if pred.shape[-2:] != target.shape[-2:]:
         pred = F.interpolate(pred, size=target.shape[-2:], mode="bilinear", align_corners=False)
     target = target.to(pred.dtype)
@@ -166,12 +192,10 @@ def image_distill_cosine(pred: torch.Tensor, target: torch.Tensor, balance: floa
         return pred.sum() * 0.0
     if balance <= 0.0:
         return (1.0 - cos[valid]).mean()
-    with torch.no_grad():  # one map at a time: an hw x hw matrix, not M of them
-        t = F.normalize(target.flatten(2), dim=1, eps=1e-8)  # (M, L, hw)
-        v = valid.flatten(1)  # (M, hw)
-        counts = torch.stack([((t[m].T @ t[m] >= balance) & v[m][None, :]).sum(dim=1) for m in range(len(t))])
-        w = torch.where(v, 1.0 / counts.clamp(min=1).to(pred.dtype), torch.zeros((), dtype=pred.dtype))
-    return ((1.0 - cos.flatten(1)) * w).sum() / w.sum()
+    if weights is None:
+        weights = region_balance_weights(target, balance)
+    weights = weights.to(device=pred.device, dtype=pred.dtype)
+    return ((1.0 - cos.flatten(1)) * weights).sum() / weights.sum()
 
 
 def get_loss(name: str) -> Callable[..., torch.Tensor]:

@@ -42,6 +42,7 @@ from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_d
 from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_image_sample, build_sample, carving_options, collate, ray_limits
+from .region_weights import RegionWeightCache
 from .checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
 from .prefetch import planned_samples
 from .schedule import make_scheduler
@@ -310,6 +311,9 @@ class Trainer:
             check_bda_grid(cfg.grid.bounds)
         if cfg.data.workers < 0 or cfg.data.prefetch < 1:
             raise ConfigError(f"data.workers={cfg.data.workers} must be >= 0 and data.prefetch={cfg.data.prefetch} >= 1")
+        kappa = cfg.loss.image_distill_balance
+        self.region_weights = RegionWeightCache(kappa) if kappa > 0 and not a.ida else None
+        """The region-balanced loss's weights per keyframe (its maps are the same at every visit without IDA)."""
         self.scenes = source.lengths()
         if not self.scenes:
             raise ConfigError(f"no scenes of split {cfg.data.split!r} to train on")
@@ -477,7 +481,8 @@ class Trainer:
         distill_loss = None
         if self.cfg.loss.image_distill_weight > 0 and batch.teacher_maps is not None:
             distill_loss = image_distill_cosine(out.image_features.float().flatten(0, 1),
-                                                batch.teacher_maps.flatten(0, 1), self.cfg.loss.image_distill_balance)
+                                                batch.teacher_maps.flatten(0, 1), self.cfg.loss.image_distill_balance,
+                                                self._region_weights(batch))
             loss = loss + self.cfg.loss.image_distill_weight * distill_loss
         # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
         # check the network outputs too
@@ -499,10 +504,17 @@ class Trainer:
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
             pred = self.net(batch.images, batch.K, batch.T_ego_cam, image_only=True)
         distill = image_distill_cosine(pred.float().flatten(0, 1), batch.teacher_maps.flatten(0, 1),
-                                       self.cfg.loss.image_distill_balance)
+                                       self.cfg.loss.image_distill_balance, self._region_weights(batch))
         loss = self.cfg.loss.image_distill_weight * distill
         finite = bool(torch.isfinite(loss.detach())) and bool(torch.isfinite(pred.detach()).all())
         return loss, {"image_distill_loss": float(distill.detach()), "finite": finite}
+
+    def _region_weights(self, batch: Batch) -> Optional[torch.Tensor]:
+        """The batch's region-balanced loss weights from :attr:`region_weights`; None (the loss computes them) when
+        the loss is not balanced or IDA is on."""
+        if self.region_weights is None:
+            return None
+        return self.region_weights(batch.sample_tokens, batch.teacher_maps)
 
     def _lidar_occupancy_loss(self, density: torch.Tensor, batch: Batch, b: int) -> torch.Tensor:
         """``loss.lidar_occupancy_weight``'s term for sample ``b``: occupied half the finest voxel size behind each

@@ -174,3 +174,26 @@ def test_image_distill_cosine_balance_weighs_regions_alike():
     assert float(image_distill_cosine(p, t3, balance=0.7)) == pytest.approx(0.2 / 12, rel=1e-5)
     with pytest.raises(ValueError, match="balance must be a cosine threshold"):
         image_distill_cosine(p, t, balance=1.5)
+
+
+def test_region_balance_weights_hand_values_and_precomputed_weights_give_the_same_loss():
+    from langocc.losses import image_distill_cosine, region_balance_weights
+
+    a, b = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 0.0])
+    t = a.view(1, 3, 1, 1).repeat(2, 1, 3, 4)
+    t[0, :, 2, 3] = b  # map 0: 11 cells of a, 1 of b
+    t[1, :, 0, :] = 0.0  # map 1: 8 cells of a, 4 zero cells
+    w = region_balance_weights(t, 0.9)
+    assert w.shape == (2, 12) and not w.requires_grad
+    expect0 = torch.full((12,), 1.0 / 11)
+    expect0[11] = 1.0
+    assert torch.allclose(w[0], expect0)
+    assert torch.allclose(w[1], torch.tensor([0.0] * 4 + [1.0 / 8] * 8))
+    p = torch.randn(2, 3, 2, 2)  # resampled to 3 x 4 inside the loss
+    assert float(image_distill_cosine(p, t, 0.9, w)) == float(image_distill_cosine(p, t, 0.9))
+    with pytest.raises(ValueError, match=r"weights must be \[M, h \* w\] = \[2, 12\]"):
+        image_distill_cosine(p, t, 0.9, w[:, :6])
+    with pytest.raises(ValueError, match="for a balance > 0"):
+        image_distill_cosine(p, t, 0.0, w)
+    with pytest.raises(ValueError, match=r"cosine threshold in \(0, 1\]"):
+        region_balance_weights(t, 0.0)

@@ -216,3 +216,22 @@ def test_image_distill_balance_reaches_both_training_paths(tmp_path):
     cfg.loss.image_distill_balance = 0.9  # without the loss it weighs, the setting would do nothing
     with pytest.raises(ConfigError, match=r"needs loss.image_distill_weight > 0"):
         Trainer(cfg, _source(), tmp_path / "no_distill")
+
+
+def test_region_weights_are_kept_per_keyframe_without_ida_and_change_no_loss(tmp_path):
+    def run(name, keep=True, ida=False):
+        cfg = _distill(_cfg(image_only=True, max_steps=8))
+        cfg.loss.image_distill_balance = 0.9
+        if ida:
+            cfg.data.augment.ida_flip = True
+        t = Trainer(cfg, _source(), tmp_path / name)
+        if not keep:
+            t.region_weights = None
+        return t, t.fit()
+
+    kept, a = run("kept")
+    assert len(kept.region_weights) == 6 and kept.region_weights.hits == 8 - 6  # 2 scenes x 3 keyframes
+    _, b = run("computed", keep=False)
+    assert [h["image_distill_loss"] for h in a.history] == [h["image_distill_loss"] for h in b.history]
+    flipped, _ = run("ida", ida=True)
+    assert flipped.region_weights is None  # warped maps differ at each visit: the loss computes its weights
