@@ -42,9 +42,9 @@ from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_d
 from langocc.rendering import render_outputs
 
 from .batch import Batch, TrainSample, build_image_sample, build_sample, carving_options, collate, ray_limits
-from .region_weights import RegionWeightCache
 from .checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
 from .prefetch import planned_samples
+from .region_weights import RegionWeightCache
 from .schedule import make_scheduler
 from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch
 
