@@ -13,8 +13,8 @@ weights (:func:`langocc.losses.region_balance_weights`):
 Also timed alone: the weights of one keyframe (``weights``) and the plain cell-mean loss step (``balance 0``).
 Both arms use the same network and inputs, steps interleaved (computed, kept, plain, weights, computed, ...) after
 one warm-up each; the median wall time of each. Images: uniform noise. Maps: ``--regions`` random unit
-features painted on random rectangles (each cell one region's feature), as a teacher's segments. The loss values of
-``computed`` and ``kept`` are printed too: they must be equal.
+features painted on random rectangles (each cell one region's feature), as a teacher's segments. Whether
+``computed`` and ``kept`` give the same loss (same weights and inputs, before any step) is printed too.
 
 Usage: python benchmarks/bench_image_step.py [--config cpu] [--set model.encoder=voxel_sampling]
                                              [--map-size 28 50] [--feature-dim 128] [--repeats 10]
@@ -87,10 +87,8 @@ def main() -> None:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        step.losses[arm] = float(loss.detach())
         return time.perf_counter() - t0
 
-    step.losses = {}
     # the same loss from the same weights and inputs (before any optimiser step moves them)
     with torch.no_grad():
         pred = net.image_head(net.encoder.context_maps(images[None])[0])

@@ -21,7 +21,7 @@ training step's images and teacher maps.
 ``--set loss.image_distill_balance=KAPPA`` trains with the region-balanced loss (every region of a teacher map
 weighs alike, ``balance`` of :func:`~langocc.losses.image_distill_cosine`); the held-out loss it prints stays the
 plain cell mean, so runs with and without it compare. Without IDA a keyframe's region weights are computed at its
-first draw and kept (as the trainer's :class:`~langocc.pipeline.train.region_weights.RegionWeightCache`).
+first draw and kept (:class:`~langocc.pipeline.train.region_weights.RegionWeightCache`, as in the trainer).
 """
 from __future__ import annotations
 
@@ -34,10 +34,11 @@ import torch
 from langocc.augmentation import augment_inputs
 from langocc.cli.train import parse_overrides
 from langocc.config import load_config
-from langocc.losses import image_distill_cosine, region_balance_weights
+from langocc.losses import image_distill_cosine
 from langocc.model import LangOccNet
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.train.batch import model_inputs, teacher_maps
+from langocc.pipeline.train.region_weights import RegionWeightCache
 from langocc.pipeline.train.run import fit_to_cache_and_reducer
 
 from _diagnostic_training import add_model_args, train_and_save  # noqa: E402 (benchmarks/ is on sys.path when run as a script)
@@ -101,7 +102,7 @@ def main() -> None:
         print(f"IDA: resize {list(aug.ida_resize)}, rotation +-{aug.ida_rotate_deg} deg, flip {aug.ida_flip}")
 
     kappa = cfg.loss.image_distill_balance
-    weights = {} if kappa > 0 and not aug.ida else None  # the trainer's RegionWeightCache: one keyframe, one set
+    weights = RegionWeightCache(kappa) if kappa > 0 and not aug.ida else None  # as the trainer: kept per keyframe
 
     def step_loss() -> torch.Tensor:
         i = int(rng.integers(len(data["train"])))
@@ -110,11 +111,7 @@ def main() -> None:
             images, _, maps = augment_inputs(images, K, aug_rng, resize=aug.ida_resize, rotate_deg=aug.ida_rotate_deg,
                                              flip=aug.ida_flip, maps=maps)
         images, target = tensors(images, maps)
-        w = None
-        if weights is not None:
-            w = weights.get(i)
-            if w is None:
-                w = weights[i] = region_balance_weights(target, kappa)
+        w = None if weights is None else weights([str(i)], target[None])
         return image_distill_cosine(net.image_head(context_maps(net, images)), target, kappa, w)
 
     train_and_save(net, opt, args.steps, step_loss, held_out, cfg, extra, args.out, sched=sched)
