@@ -1,8 +1,8 @@
 """The region-balanced 2D loss's cell weights, computed once per keyframe (``loss.image_distill_balance`` > 0).
 
 :func:`langocc.losses.region_balance_weights` depends on a keyframe's teacher maps alone and costs an hw x hw
-similarity matrix per camera (``N * (hw)^2 * L`` multiply-adds): on two CPU cores about a sixth of a 2D step
-(``benchmarks/bench_image_step.py``). Without image augmentation a keyframe's maps are the same at every visit,
+similarity matrix per camera (``N * (hw)^2 * L`` multiply-adds): on two CPU cores 32 ms of a 434 ms 2D step, which
+keeping them makes 1.14x faster (``benchmarks/bench_image_step.py``, docs/training.md). Without image augmentation a keyframe's maps are the same at every visit,
 so :class:`RegionWeightCache` keeps its weights after the first (float32, ``N * hw * 4`` bytes: 34 KB for six
 28 x 50 maps) until ``max_bytes`` are held, and computes the rest at each visit. With IDA the maps are warped
 anew at each draw and the trainer does not use it.
