@@ -36,7 +36,7 @@ import torch
 
 from langocc.augmentation import augment_inputs, draw_bda, flip_pose, flip_vectors, flip_volume
 from langocc.errors import DataError
-from langocc.geometry import scale_intrinsics, transform_points
+from langocc.geometry import scale_intrinsics
 from langocc.lidar_carving import carve_free_until_occupied, carve_occupancy
 from langocc.rendering.rays import camera_to_reference, rays_from_pixels
 
@@ -151,21 +151,57 @@ def sample_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
             + fx * fy * img[y1, x1]).astype(np.float32)
 
 
-def _lidar_rays_kept(cam, center, keep_inside: Optional[Sequence[float]], max_distance: Optional[float]) -> np.ndarray:
-    """Rows of ``cam.ray_uv`` whose LiDAR point ``T_ref_cam (K^-1 [u, v, 1] z)`` lies inside ``keep_inside`` in
-    ego(``center``) and within ``max_distance`` of the camera (all rows when both are None)."""
-    n = len(cam.ray_uv)
+@dataclass(frozen=True)
+class CameraLidar:
+    """One camera's LiDAR-projected pixels (its ``ray_uv`` rows) as rays in ego(t0): origins (M, 3), unit
+    directions (M, 3) and the distance (M,) along each ray to its LiDAR return (NaN where the depth is not
+    finite); ``points`` = origins + directions * distance."""
+
+    origins: np.ndarray
+    directions: np.ndarray
+    distance: np.ndarray
+
+    @property
+    def points(self) -> np.ndarray:
+        return self.origins + self.directions * self.distance[:, None]
+
+
+def window_lidar(frames: Sequence, center) -> list[list[Optional[CameraLidar]]]:
+    """Every camera's LiDAR-projected pixels of ``frames`` in ego(``center``), ``[frame][camera]`` (None for a camera
+    without LiDAR pixels): ``T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego,
+    cam.T_ego_cam)``, rays :func:`~langocc.rendering.rays.rays_from_pixels` ``(ray_uv, K, T_ref_cam)`` and
+    ``distance = ray_depth * z_to_distance``. A sample's ray draw and its carving labels both read these, so the
+    points are brought into ego(t0) once per sample."""
+    out = []
+    for frame in frames:
+        row = []
+        for cam in frame.cameras:
+            if cam.ray_uv is None or not len(cam.ray_uv):
+                row.append(None)
+                continue
+            T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
+            o, d, z_to_distance = rays_from_pixels(np.asarray(cam.ray_uv, np.float64), cam.K, T_ref_cam)
+            row.append(CameraLidar(o, d, np.asarray(cam.ray_depth, np.float64) * z_to_distance))
+        out.append(row)
+    return out
+
+
+def _lidar_rays_kept(lidar: Optional[CameraLidar], keep_inside: Optional[Sequence[float]],
+                     max_distance: Optional[float]) -> np.ndarray:
+    """Rows of a camera's ``ray_uv`` (as :class:`CameraLidar`) with a finite LiDAR distance whose return lies
+    inside ``keep_inside`` = (x0, y0, z0, x1, y1, z1) in ego(t0) and within ``max_distance`` of the camera
+    (every row when both are None; none without LiDAR pixels)."""
+    if lidar is None:
+        return np.zeros(0, dtype=np.int64)
+    n = len(lidar.distance)
     if keep_inside is None and max_distance is None:
         return np.arange(n)
-    uv = np.asarray(cam.ray_uv, dtype=np.float64)
-    z = np.asarray(cam.ray_depth, dtype=np.float64)
-    p_cam = (np.stack([uv[:, 0], uv[:, 1], np.ones(n)], 1) * z[:, None]) @ np.linalg.inv(np.asarray(cam.K, np.float64)).T
-    keep = np.isfinite(z)
+    keep = np.isfinite(lidar.distance)
     if max_distance is not None:
-        keep &= np.einsum("ij,ij->i", p_cam, p_cam) <= max_distance ** 2
+        keep &= lidar.distance <= max_distance
     if keep_inside is not None:
         b = np.asarray(keep_inside, dtype=np.float64)
-        p = transform_points(camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam), p_cam)
+        p = lidar.points
         keep &= np.all((p >= b[:3]) & (p <= b[3:]), axis=1)
     return np.nonzero(keep)[0]
 
@@ -180,6 +216,7 @@ def draw_rays(
     target: str = "features",
     keep_inside: Optional[Sequence[float]] = None,
     max_distance: Optional[float] = None,
+    lidar: Optional[list] = None,
 ) -> dict[str, np.ndarray]:
     """Draw ``n_rays`` rays over the temporal window ``frames`` (2H+1 keyframes, clamped), in ego(``center``).
 
@@ -193,7 +230,8 @@ def draw_rays(
     ray_distance (R,), and where each ray came from: ray_slot (R,) index into ``frames``, ray_cam (R,), ray_index
     (R,) row of the camera's ``ray_uv`` (-1 for grid rays).
     The reference frame is ego at the centre keyframe's LiDAR time: T_ref_cam = inv(T_world_ego_lidar(t0)) @
-    T_world_ego(t_cam) @ T_ego_cam for each camera of each frame.
+    T_world_ego(t_cam) @ T_ego_cam for each camera of each frame. ``lidar``: the window's
+    :func:`window_lidar` when the caller has it already (LiDAR rays only; computed here otherwise).
     """
     if source not in RAY_SOURCES:
         raise ValueError(f"ray_source must be one of {RAY_SOURCES}, got {source!r}")
@@ -203,7 +241,8 @@ def draw_rays(
         raise ValueError(f"expected {2 * horizon + 1} frames for horizon {horizon}, got {len(frames)}")
     slots = [(s, c) for s in range(len(frames)) for c in range(len(frames[s].cameras))]
     if source == "lidar":
-        kept = [_lidar_rays_kept(frames[s].cameras[c], center, keep_inside, max_distance) for s, c in slots]
+        lidar = window_lidar(frames, center) if lidar is None else lidar
+        kept = [_lidar_rays_kept(lidar[s][c], keep_inside, max_distance) for s, c in slots]
         sizes = np.array([len(k) for k in kept], dtype=np.int64)
         flat = _split_counts(sizes, n_rays, rng)
         if flat.size == 0:
@@ -223,22 +262,23 @@ def draw_rays(
         if source == "lidar":
             idx = kept[si][flat[sel] - starts[si]]
             uv = np.asarray(cam.ray_uv, dtype=np.float64)[idx]
-            z_depth = np.asarray(cam.ray_depth, dtype=np.float64)[idx]
+            cam_lidar = lidar[s][c]
+            o, d, distance = cam_lidar.origins[idx], cam_lidar.directions[idx], cam_lidar.distance[idx]
         else:
             h, w = np.asarray(cam.image).shape[:2]
             m = int(sel.sum())
             idx = np.full(m, -1)
             uv = np.stack([rng.integers(w, size=m), rng.integers(h, size=m)], axis=1).astype(np.float64)
-            z_depth = np.full(m, np.nan)
+            o, d, _ = rays_from_pixels(uv, cam.K, camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego,
+                                                                      cam.T_ego_cam))
+            distance = np.full(m, np.nan)
         # the cache's ray_features are features_at(ray_uv); sampling only the drawn pixels avoids decoding all M
         targets = sample_image(cam.image, uv) if target == "rgb" else np.asarray(cam.features_at(uv.astype(np.float32)))
-        T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
-        o, d, z_to_distance = rays_from_pixels(uv, cam.K, T_ref_cam)
         parts["origins"].append(o)
         parts["directions"].append(d)
         parts["targets"].append(targets)
         parts["ray_offset"].append(np.full(len(uv), s - horizon))
-        parts["ray_distance"].append(z_depth * z_to_distance)
+        parts["ray_distance"].append(distance)
         parts["ray_slot"].append(np.full(len(uv), s))
         parts["ray_cam"].append(np.full(len(uv), c))
         parts["ray_index"].append(idx)
@@ -257,7 +297,8 @@ def draw_rays(
 
 
 def lidar_carving_target(frames: Sequence, center, grid, *, step: float, margin: float, carve_rays: int,
-                         rng: np.random.Generator, pixel_stride: int = 0, max_range: float = 40.0) -> np.ndarray:
+                         rng: np.random.Generator, pixel_stride: int = 0, max_range: float = 40.0,
+                         lidar: Optional[list] = None) -> np.ndarray:
     """Carving labels (X, Y, Z) int8 of the model grid ``grid`` (a GridConfig) in ego(``center``) from the
     LiDAR-projected pixels of every camera of ``frames``: each pixel's LiDAR point ``T_ref_cam K^-1 [u, v, 1] z`` seen from that camera's centre,
     through :func:`langocc.lidar_carving.carve_occupancy` (every return marks its voxel occupied; ``carve_rays`` of
@@ -265,18 +306,17 @@ def lidar_carving_target(frames: Sequence, center, grid, *, step: float, margin:
 
     ``pixel_stride`` > 0: then the centre keyframe's cameras look into that volume through every ``pixel_stride``-th
     pixel (:func:`langocc.lidar_carving.carve_free_until_occupied` up to ``max_range``): the air in front of the
-    first occupied voxel of each ray is free, which labels the air in front of the sky that no beam crosses."""
+    first occupied voxel of each ray is free, which labels the air in front of the sky that no beam crosses.
+
+    ``lidar``: the window's :func:`window_lidar` when the caller has it already (computed here otherwise)."""
     origins, points = [], []
-    for frame in frames:
-        for cam in frame.cameras:
-            if cam.ray_uv is None or not len(cam.ray_uv):
+    for row in (window_lidar(frames, center) if lidar is None else lidar):
+        for cam_lidar in row:
+            if cam_lidar is None:
                 continue
-            T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
-            o, d, z_to_distance = rays_from_pixels(np.asarray(cam.ray_uv, np.float64), cam.K, T_ref_cam)
-            dist = np.asarray(cam.ray_depth, np.float64) * z_to_distance
-            ok = np.isfinite(dist)
-            origins.append(o[ok])
-            points.append(o[ok] + d[ok] * dist[ok, None])
+            ok = np.isfinite(cam_lidar.distance)
+            origins.append(cam_lidar.origins[ok])
+            points.append(cam_lidar.points[ok])
     if not points:
         raise DataError(f"sample {center.sample_token}: no LiDAR-projected pixels in frames of its window "
                         f"(loss.lidar_carving_weight needs LiDAR; set it to 0)")
@@ -350,14 +390,15 @@ def build_sample(
     """
     center = frames[horizon]
     images, K, T = model_inputs(center, image_size)
+    lidar = window_lidar(frames, center) if source == "lidar" or carving is not None else None  # once per sample
     rays = draw_rays(frames, center, horizon, n_rays, source, rng, target=target, keep_inside=keep_inside,
-                     max_distance=max_distance)
+                     max_distance=max_distance, lidar=lidar)
     targets = rays["targets"]
     if reduce is not None and target == "features":
         targets = np.asarray(reduce(targets.astype(np.float32))).astype(np.float16)
     if not np.isfinite(targets.astype(np.float32)).all():
         raise DataError(f"sample {center.sample_token}: non-finite teacher features in the cache")
-    occupancy = None if carving is None else lidar_carving_target(frames, center, rng=rng, **carving)
+    occupancy = None if carving is None else lidar_carving_target(frames, center, rng=rng, lidar=lidar, **carving)
     maps = teacher_maps(center, reduce) if with_teacher_maps else None
     origins, directions = rays["origins"], rays["directions"]
     if augment is not None and augment.enabled:

@@ -6,7 +6,9 @@ from fake_cache import make_scene
 
 from langocc.errors import DataError
 from langocc.geometry import invert_transform, transform_points
-from langocc.pipeline.train.batch import build_sample, collate, draw_rays, model_inputs
+from langocc.config import GridConfig
+from langocc.pipeline.train.batch import (build_sample, collate, draw_rays, lidar_carving_target, model_inputs,
+                                            window_lidar)
 from langocc.pipeline.train.stream import SampleKey, temporal_windows
 
 
@@ -67,6 +69,34 @@ def test_rays_inside_grid_keep_only_lidar_points_inside_the_bounds_and_the_far_p
         np.testing.assert_allclose(rays["targets"][r], cam.ray_features[rays["ray_index"][r]], atol=2e-3)
     with pytest.raises(DataError, match="inside the grid"):
         draw_rays(frames, center, H, 10, "lidar", np.random.default_rng(0), keep_inside=(1e4, 1e4, 1e4, 2e4, 2e4, 2e4))
+
+
+def test_window_lidar_is_each_return_in_ego_t0_and_one_sample_shares_it_with_rays_and_carving():
+    scene = make_scene("once", n_keyframes=5, seed=6)
+    H = 1
+    frames = _windows(scene, H)[2]
+    center = frames[H]
+    lidar = window_lidar(frames, center)
+    assert [len(row) for row in lidar] == [len(f.cameras) for f in frames]
+    to_ego0 = invert_transform(center.T_world_ego_lidar)
+    for f, row in zip(frames, lidar):
+        for cam, cl in zip(f.cameras, row):
+            np.testing.assert_allclose(cl.points, transform_points(to_ego0, cam.ray_world), atol=2e-3)
+            np.testing.assert_allclose(np.linalg.norm(cl.directions, axis=1), 1.0, atol=1e-9)
+            np.testing.assert_allclose(cl.distance, np.linalg.norm(cl.points - cl.origins, axis=1), rtol=1e-9)
+    # the sample computes it once and passes it on: the same rays and labels as each function on its own
+    g = GridConfig((-20.0, -20.0, -1.0, 20.0, 20.0, 5.0), (20, 20, 6))
+    carving = {"grid": g, "step": 1.0, "margin": 1.0, "carve_rays": 300, "pixel_stride": 4}
+    limits = {"keep_inside": (-15.0, -15.0, -1.0, 15.0, 15.0, 5.0), "max_distance": 18.0}
+    sample = build_sample(SampleKey("once", 2), frames, horizon=H, n_rays=256, source="lidar", image_size=(48, 80),
+                          rng=np.random.default_rng(3), carving=carving, **limits)
+    rng = np.random.default_rng(3)
+    rays = draw_rays(frames, center, H, 256, "lidar", rng, **limits)
+    labels = lidar_carving_target(frames, center, rng=rng, **carving)
+    np.testing.assert_array_equal(sample.origins, rays["origins"])
+    np.testing.assert_array_equal(sample.ray_distance, rays["ray_distance"])
+    np.testing.assert_array_equal(sample.occupancy_target, labels)
+    assert (labels == 1).any() and (labels == 0).any()
 
 
 def test_rays_spread_over_frames_and_cameras_and_clamp_at_scene_ends():
