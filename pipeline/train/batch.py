@@ -154,16 +154,13 @@ def sample_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class CameraLidar:
     """One camera's LiDAR-projected pixels (its ``ray_uv`` rows) as rays in ego(t0): origins (M, 3), unit
-    directions (M, 3) and the distance (M,) along each ray to its LiDAR return (NaN where the depth is not
-    finite); ``points`` = origins + directions * distance."""
+    directions (M, 3), the distance (M,) along each ray to its LiDAR return (NaN where the depth is not finite) and
+    the returns ``points`` = origins + directions * distance (M, 3)."""
 
     origins: np.ndarray
     directions: np.ndarray
     distance: np.ndarray
-
-    @property
-    def points(self) -> np.ndarray:
-        return self.origins + self.directions * self.distance[:, None]
+    points: np.ndarray
 
 
 def window_lidar(frames: Sequence, center) -> list[list[Optional[CameraLidar]]]:
@@ -181,7 +178,8 @@ def window_lidar(frames: Sequence, center) -> list[list[Optional[CameraLidar]]]:
                 continue
             T_ref_cam = camera_to_reference(center.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam)
             o, d, z_to_distance = rays_from_pixels(np.asarray(cam.ray_uv, np.float64), cam.K, T_ref_cam)
-            row.append(CameraLidar(o, d, np.asarray(cam.ray_depth, np.float64) * z_to_distance))
+            distance = np.asarray(cam.ray_depth, np.float64) * z_to_distance
+            row.append(CameraLidar(o, d, distance, o + d * distance[:, None]))
         out.append(row)
     return out
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from fake_cache import make_scene
 
+from langocc.config import GridConfig
 from langocc.errors import DataError
 from langocc.geometry import invert_transform, transform_points
-from langocc.config import GridConfig
 from langocc.pipeline.train.batch import (build_sample, collate, draw_rays, lidar_carving_target, model_inputs,
                                             window_lidar)
 from langocc.pipeline.train.stream import SampleKey, temporal_windows
