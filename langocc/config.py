@@ -90,6 +90,13 @@ class ModelConfig:
     what the 2D head recognises straight to the voxels; without it the 3D decoder has to learn that again. Needs
     ``image_head``, which then becomes part of the inference model; the feature volume is dense (not factored).
     Not in the paper."""
+    lifted_readout: str = "voxels"
+    """How :meth:`LangOccNet.query` reads a ``lifted_image_head`` model's features at arbitrary points (retrieval at
+    LiDAR points, Occ3D at its voxel centres). ``voxels``: trilinear in the voxel volume ``psi`` (what the
+    rendering uses). ``points``: the lifted term taken at the point's own projections instead of interpolated from
+    the voxel centres', ``psi(x) = normalize(trilinear(h)(x) + W_img c(x) + b_img)`` with ``c(x)`` the mean over
+    the cameras that see x of the bilinearly sampled context maps (exactly the voxel value at a voxel centre).
+    Camera-only, needs ``encoder: voxel_sampling``; training is unchanged. Not in the paper."""
 
 
 @dataclass

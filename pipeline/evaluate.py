@@ -30,9 +30,10 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from langocc.config import ExperimentConfig, GridConfig
-from langocc.errors import DataError
+from langocc.errors import ConfigError, DataError
 from langocc.geometry import transform_points
 from langocc.metrics.occupancy import FREE_CLASS, OccupancyAccumulator, OccupancyScores
 from langocc.metrics.retrieval import (
@@ -95,6 +96,8 @@ class EvaluateOptions:
     """The reducer file of a reduced cache (free-text queries are embedded through it)."""
     method_name: Optional[str] = None
     """Row name in the tables (default: LangOcc (Full) / LangOcc (Reduced, L'=...))."""
+    lifted_readout: Optional[str] = None
+    """``voxels`` / ``points``: override the checkpoint's ``model.lifted_readout`` (None keeps it)."""
 
 
 @dataclass
@@ -238,6 +241,18 @@ def load_for_inference(checkpoint: Path, device: str = "cpu", use_ema: bool = Tr
     return model.to(device).eval(), cfg, state
 
 
+def set_lifted_readout(model, mode: str) -> None:
+    """Switch a loaded model's ``model.lifted_readout`` (``voxels`` / ``points``); ValueError where it does not
+    apply (:func:`~langocc.model.langocc_net.check_lifted_readout`)."""
+    import dataclasses
+
+    from langocc.model.langocc_net import check_lifted_readout
+
+    new_cfg = dataclasses.replace(model.cfg, lifted_readout=mode)
+    check_lifted_readout(new_cfg)
+    model.cfg.lifted_readout = mode
+
+
 @torch.no_grad()
 def predict_keyframe(model, cfg: ExperimentConfig, keyframe, device: str = "cpu"):
     """VoxelOutputs of one cached keyframe (model input built exactly as in training)."""
@@ -266,14 +281,20 @@ def classify_points(model, outputs, points: np.ndarray, prompt_emb: torch.Tensor
 
     The model is queried on the prompt-score volume ``S = <V_psi, t_p>`` (:func:`prompt_score_volume`; same
     argmax as scoring the interpolated features, P instead of L channels). The label ignores density; apply tau
-    with ``where(d < tau, 17, label)``.
+    with ``where(d < tau, 17, label)``. With ``model.lifted_readout: points`` the features are read at the points
+    (``outputs.point_readout``) and scored there, ``S_p = <psi(x), t_p / |t_p|>``.
     """
     from langocc.model import VoxelOutputs
 
-    scores = VoxelOutputs(density=outputs.density, features=prompt_score_volume(outputs.features, prompt_emb))
+    at_points = outputs.point_readout is not None
+    scores = outputs if at_points else VoxelOutputs(density=outputs.density,
+                                                     features=prompt_score_volume(outputs.features, prompt_emb))
+    t = F.normalize(prompt_emb.to(device, torch.float32), dim=-1)
     labels, dens = [], []
     for i in range(0, points.shape[0], chunk):
         d, s = query_points(model, scores, points[i : i + chunk], device, chunk)
+        if at_points:
+            s = s.float() @ t.T
         labels.append(labels_from_scores(s, d, prompt_label, tau=-1.0).cpu().numpy().astype(np.uint8))
         dens.append(d.float().cpu().numpy())
     if not labels:
@@ -308,6 +329,11 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
     out_dir = Path(opts.out_dir)
     pic_dir = out_dir / "pictures"
     model, cfg, state = load_for_inference(opts.checkpoint, opts.device, opts.use_ema)
+    if opts.lifted_readout is not None:
+        try:
+            set_lifted_readout(model, opts.lifted_readout)
+        except ValueError as exc:
+            raise ConfigError(f"{opts.checkpoint}: {exc}") from None
     model_dim = int(model.feature_dim)
     cache = FeatureCache(opts.cache_dir)
     space = TextSpace(cache, state, model_dim, opts.reducer)
@@ -446,6 +472,7 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
         "n_retrieval_queries": len(per_query),
         "model_grid": {"bounds": list(cfg.grid.bounds), "shape": list(cfg.grid.shape)},
         "config_name": cfg.name,
+        "lifted_readout": model.cfg.lifted_readout if model.cfg.lifted_image_head else None,
         "seconds": round(time.time() - t_start, 1),
     }
     result = EvaluationResult(name, occupancy, float(opts.tau), sweep, retrieval, baseline, meta, files)

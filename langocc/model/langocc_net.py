@@ -32,9 +32,10 @@ from langocc.config import ExperimentConfig, GridConfig, ModelConfig
 from langocc.model.decoder3d import Decoder3D
 from langocc.model.heads import DensityHead, LanguageHead, SHColorHead, sh_n_coeffs, sh_to_rgb
 from langocc.model.lifting import build_encoder
+from langocc.model.voxel_sampling import project_to_cameras, sample_camera_features
 from langocc.rendering.sampling import grid_sample_coords, inside_grid
 
-__all__ = ["VoxelOutputs", "LangOccNet", "lifted_image_features", "query_volume", "resize_inputs", "voxel_positions"]
+__all__ = ["VoxelOutputs", "LangOccNet", "LiftedPointReadout", "check_lifted_readout", "lifted_image_features", "query_volume", "resize_inputs", "voxel_positions"]
 
 
 class VoxelOutputs:
@@ -57,6 +58,7 @@ class VoxelOutputs:
             raise ValueError("VoxelOutputs needs features, or basis and projection")
         self.density = density
         self.image_features: Optional[torch.Tensor] = None  # [B, N, L, h, w] of ``model.image_head`` (training aid)
+        self.point_readout: Optional["LiftedPointReadout"] = None  # ``model.lifted_readout: points`` (query only)
         self._features = features
         self.basis = None if features is not None else basis
         self.projection = None if features is not None else projection
@@ -120,13 +122,26 @@ def voxel_positions(shape) -> torch.Tensor:
     return torch.stack(torch.meshgrid(*axes, indexing="ij"))[None]
 
 
+def check_lifted_readout(model_cfg: ModelConfig) -> None:
+    """Raise ValueError unless ``model.lifted_readout`` is ``voxels``, or ``points`` on a model it applies to."""
+    mode = model_cfg.lifted_readout
+    if mode not in ("voxels", "points"):
+        raise ValueError(f"model.lifted_readout must be 'voxels' or 'points', got {mode!r}")
+    if mode == "points" and not (model_cfg.lifted_image_head and model_cfg.encoder == "voxel_sampling"):
+        raise ValueError("model.lifted_readout=points reads the lifted 2D head at the points: it needs "
+                         "model.lifted_image_head=true and model.encoder=voxel_sampling")
+
+
 def query_volume(outputs: VoxelOutputs, points: torch.Tensor, grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Trilinear density [B, P] and features [B, P, L] at points [B, P, 3] (grid frame).
+    """Trilinear density [B, P] and features [B, P, L] at points [B, P, 3] (grid frame); the features come from
+    ``outputs.point_readout`` where the forward set one (``model.lifted_readout: points``).
 
     Same lookup as the renderer: voxel centres at ``min + (idx + 0.5) voxel_size``, border values between the outer
     centres and the bounds, density 0 outside the bounds (features there are the border values).
     """
     dens = query_density(outputs.density, points, grid)
+    if outputs.point_readout is not None:
+        return dens, outputs.point_readout(points)
     g = grid_sample_coords(points.to(outputs.density.dtype), grid)[:, :, None, None, :]  # (B, P, 1, 1, 3)
     feats = F.grid_sample(outputs.features, g, mode="bilinear", padding_mode="border", align_corners=True)
     return dens, feats[:, :, :, 0, 0].transpose(1, 2)
@@ -159,6 +174,45 @@ def lifted_image_features(head_features: torch.Tensor, lifted: torch.Tensor, ima
     if normalize:
         psi = F.normalize(psi, dim=-1)
     return psi.permute(0, 4, 1, 2, 3)
+
+
+class LiftedPointReadout:
+    """A ``lifted_image_head`` model's features at arbitrary points (``model.lifted_readout: points``):
+
+        psi(x) = normalize(trilinear(h)(x) + W_img c(x) + b_img),
+        c(x) = sum_n valid_n(x) bilinear(ctx_n, pi_n(x)) / max(1, sum_n valid_n(x))
+
+    with ``pi_n`` camera n's projection and ``valid_n`` as in the voxel-sampling lifting
+    (:func:`~langocc.model.voxel_sampling.project_to_cameras`). At a voxel centre ``c(x)`` is the lifted volume's
+    value there, so ``psi`` equals the voxel volume's; between centres the lifted term is read at x's own pixels
+    instead of interpolated from the centres' (whose pixels may show what lies beside or behind a thin object).
+
+    head_features ``h`` [B, X, Y, Z, L] (channels-last); context maps [B, N, C, h, w]; K [B, N, 3, 3] at the
+    network input size ``image_hw``; T_ego_cam [B, N, 4, 4].
+    """
+
+    def __init__(self, head_features: torch.Tensor, context: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor,
+                 image_hw: tuple[int, int], image_head: nn.Conv2d, normalize: bool, grid: GridConfig):
+        self.head_features, self.context, self.K, self.T_ego_cam = head_features, context, K, T_ego_cam
+        self.image_hw, self.image_head, self.normalize, self.grid = tuple(image_hw), image_head, normalize, grid
+
+    def __call__(self, points: torch.Tensor) -> torch.Tensor:
+        """Features [B, P, L] at points [B, P, 3] (ego frame of the forward's cameras)."""
+        B = self.head_features.shape[0]
+        if points.ndim != 3 or points.shape[-1] != 3 or points.shape[0] != B:
+            raise ValueError(f"points must be [B={B}, P, 3], got {tuple(points.shape)}")
+        h = self.head_features.permute(0, 4, 1, 2, 3)  # (B, L, X, Y, Z)
+        g = grid_sample_coords(points.to(h.dtype), self.grid)[:, :, None, None, :]
+        h_pts = F.grid_sample(h, g, mode="bilinear", padding_mode="border", align_corners=True)[:, :, :, 0, 0]
+        ctx = []
+        for b in range(B):  # project_to_cameras takes one point set for the whole batch
+            uv, valid = project_to_cameras(points[b].to(self.K.dtype), self.K[b:b + 1], self.T_ego_cam[b:b + 1],
+                                           self.image_hw)
+            ctx.append(sample_camera_features(self.context[b:b + 1], uv, valid, self.image_hw)[:, :-1])
+        c = torch.cat(ctx).transpose(1, 2)  # (B, P, C)
+        W = self.image_head.weight.view(self.image_head.out_channels, self.image_head.in_channels)
+        psi = h_pts.transpose(1, 2) + F.linear(c.to(W.dtype), W, self.image_head.bias)
+        return F.normalize(psi, dim=-1) if self.normalize else psi
 
 
 class LangOccNet(nn.Module):
@@ -198,6 +252,7 @@ class LangOccNet(nn.Module):
         if model_cfg.lifted_image_head and self.image_head is None:
             raise ValueError("model.lifted_image_head adds model.image_head's map to the voxels: it needs "
                              "model.image_head=true")
+        check_lifted_readout(model_cfg)
         self._last: Optional[VoxelOutputs] = None
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, *,
@@ -229,9 +284,12 @@ class LangOccNet(nn.Module):
         density = self.density_head(hidden)  # (B, X, Y, Z)
         z = self.feature_head.hidden(hidden)  # (B, X, Y, Z, K): the feature head up to its output layer
         if self.cfg.lifted_image_head:
-            feats = lifted_image_features(self.feature_head.projection(z), lifted, self.image_head,
-                                          normalize=self.cfg.unit_features)
+            head = self.feature_head.projection(z)
+            feats = lifted_image_features(head, lifted, self.image_head, normalize=self.cfg.unit_features)
             out = VoxelOutputs(density, feats)
+            if self.cfg.lifted_readout == "points":
+                out.point_readout = LiftedPointReadout(head, context, K, T_ego_cam.float(), images.shape[-2:],
+                                                       self.image_head, self.cfg.unit_features, self.grid)
         else:
             basis = torch.cat([z, z.new_ones(z.shape[:-1] + (1,))], dim=-1).permute(0, 4, 1, 2, 3)  # (B, K+1, X, Y, Z)
             out = VoxelOutputs(density, basis=basis, projection=self.feature_head.projection)  # features: lazy, dense

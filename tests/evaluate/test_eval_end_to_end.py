@@ -179,3 +179,16 @@ def test_an_objects_own_description_ranks_its_points_first(trained_run_dir, tiny
             assert sim[labels].mean() > sim[~labels].mean()
             checked += 1
     assert checked > 0
+
+
+def test_evaluate_lifted_readout_points_on_a_model_without_the_lifted_head_is_a_one_line_error(
+        run_dir, tiny_cache_dir, tiny_mcap_dir, tmp_path):
+    from langocc.cli.main import cli
+
+    ckpt = _checkpoint(run_dir)
+    res = CliRunner().invoke(cli, ["evaluate", "--checkpoint", str(ckpt), "--cache", str(tiny_cache_dir),
+                                   "--mcap", str(tiny_mcap_dir), "--lifted-readout", "points",
+                                   "--out", str(tmp_path / "eval")])
+    assert res.exit_code != 0
+    assert str(ckpt) in res.output and "lifted_image_head" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "eval" / "eval.json").exists()

@@ -2,6 +2,7 @@
 import logging
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -275,3 +276,87 @@ def test_lifted_image_head_adds_the_2d_heads_prediction_at_each_voxels_projectio
         with torch.no_grad():
             feats = lss(images, K, T).features
         assert feats.shape == (1, 24, 16, 16, 4) and torch.allclose(feats.norm(dim=1), torch.ones(1), atol=1e-5)
+
+
+@pytest.mark.parametrize("unit", [False, True])
+def test_lifted_readout_points_reads_the_2d_head_at_each_points_own_pixels(unit):
+    """model.lifted_readout=points: psi(x) = normalize(trilinear(h)(x) + W_img c(x) + b_img) with the 2D head's
+    map sampled at x's own projection (by hand here); at voxel centres it is the voxel volume itself."""
+    from langocc.model.langocc_net import check_lifted_readout, query_volume
+
+    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
+    over = dict(encoder="voxel_sampling", image_head=True, unit_features=unit, head_hidden=16)
+    net = LangOccNet(_cpu_like(lifted_image_head=True, lifted_readout="points", **over), grid).eval()
+    vox = LangOccNet(_cpu_like(lifted_image_head=True, **over), grid).eval()
+    plain = LangOccNet(_cpu_like(**over), grid).eval()
+    vox.load_state_dict(net.state_dict())
+    plain.load_state_dict(net.state_dict())
+    K, T = _cams(2, 1, 64, 176)
+    T[1, 0, :3, 3] = torch.tensor([0.5, -1.0, 1.4])  # the second sample's camera sits elsewhere
+    images = torch.rand(2, 1, 3, 64, 176)
+    with torch.no_grad():
+        out, ref_vox, ref_h = net(images, K, T), vox(images, K, T), plain(images, K, T)
+    assert out.point_readout is not None and ref_vox.point_readout is None
+    assert torch.allclose(out.features, ref_vox.features)  # the volume (rendering) is the same either way
+    centres = torch.from_numpy(voxel_centres(grid.bounds, grid.shape).reshape(-1, 3).astype("float32"))
+    at_centres = net.query(centres[None].repeat(2, 1, 1), out)[1]  # (2, P, L)
+    assert torch.allclose(at_centres, ref_vox.features.flatten(2).transpose(1, 2), atol=1e-4)
+
+    gen = torch.Generator().manual_seed(0)
+    pts = torch.rand(2, 2000, 3, generator=gen) * torch.tensor([13.5, 15.0, 3.0]) + torch.tensor([-6.0, -7.5, -0.9])
+    got = net.query(pts, out)[1]
+    h = query_volume(ref_h, pts, grid)[1]  # trilinear 3D-head features (the plain net's factored volume)
+    for b in range(2):
+        cam = (pts[b] - T[b, 0, :3, 3]) @ T[b, 0, :3, :3]
+        uv = (cam @ K[b, 0].T)[:, :2] / cam[:, 2:]
+        seen = (cam[:, 2] > 0.1) & (uv[:, 0] >= -0.5) & (uv[:, 0] < 175.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 63.5)
+        g = torch.stack([(uv[:, 0] + 0.5) / 176 * 2 - 1, (uv[:, 1] + 0.5) / 64 * 2 - 1], -1)
+        term = torch.nn.functional.grid_sample(out.image_features[b], g[None, None], padding_mode="border",
+                                                 align_corners=False)[0, :, 0].T
+        term = torch.where(seen[:, None], term, net.image_head.bias)  # unseen: the bias alone
+        want = h[b] + term
+        want = torch.nn.functional.normalize(want, dim=-1) if unit else want
+        assert 50 < seen.sum() < 1950  # seen and unseen points both
+        assert torch.allclose(got[b], want, atol=1e-4)
+    assert not torch.allclose(got, vox.query(pts, ref_vox)[1], atol=1e-3)  # off the centres it reads other pixels
+    for bad, match in [(dict(lifted_readout="nearest"), "'voxels' or 'points'"),
+                       (dict(lifted_readout="points", **over), "lifted_image_head"),
+                       (dict(lifted_readout="points", lifted_image_head=True, **{**over, "encoder": "lss"}),
+                        "voxel_sampling")]:
+        with pytest.raises(ValueError, match=match):
+            check_lifted_readout(_cpu_like(**bad))
+        with pytest.raises(ValueError, match=match):
+            LangOccNet(_cpu_like(**bad), grid)
+
+
+def test_classify_points_scores_prompts_at_the_points_with_the_points_readout():
+    """classify_points: with the points readout the labels at voxel centres are the voxel volume's (same features
+    there); the density does not depend on the readout."""
+    from langocc.pipeline.evaluate import classify_points
+
+    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
+    over = dict(encoder="voxel_sampling", image_head=True, unit_features=True, head_hidden=16, lifted_image_head=True)
+    net = LangOccNet(_cpu_like(lifted_readout="points", **over), grid).eval()
+    vox = LangOccNet(_cpu_like(**over), grid).eval()
+    with torch.no_grad():
+        net.image_head.bias.zero_()  # the random 2D head's bias would give every point the same best prompt
+        net.image_head.weight.mul_(10.0)
+    vox.load_state_dict(net.state_dict())
+    K, T = _cams(1, 1, 64, 176)
+    images = torch.rand(1, 1, 3, 64, 176)
+    prompts = torch.randn(7, 24, generator=torch.Generator().manual_seed(1))
+    plabel = np.arange(7) % 3
+    centres = voxel_centres(grid.bounds, grid.shape).reshape(-1, 3).astype("float32")
+    with torch.no_grad():
+        lab_p, den_p = classify_points(net, net(images, K, T), centres, prompts, plabel, chunk=300)
+        lab_v, den_v = classify_points(vox, vox(images, K, T), centres, prompts, plabel, chunk=300)
+    assert np.array_equal(den_p, den_v)
+    assert (lab_p == lab_v).mean() > 0.99  # equal up to near-ties of float rounding
+    assert len(set(lab_p.tolist())) > 1
+    pts = centres + 0.3  # off the centres: the prompt of the best cosine at each point's own features
+    with torch.no_grad():
+        out = net(images, K, T)
+        lab, _ = classify_points(net, out, pts, prompts, plabel, chunk=300)
+        f = net.query(torch.from_numpy(pts)[None], out)[1][0]
+    want = plabel[(torch.nn.functional.normalize(f, dim=-1) @ torch.nn.functional.normalize(prompts, dim=-1).T).argmax(1)]
+    assert (lab == want).mean() > 0.99
