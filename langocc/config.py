@@ -96,7 +96,9 @@ class ModelConfig:
     rendering uses). ``points``: the lifted term taken at the point's own projections instead of interpolated from
     the voxel centres', ``psi(x) = normalize(trilinear(h)(x) + W_img c(x) + b_img)`` with ``c(x)`` the mean over
     the cameras that see x of the bilinearly sampled context maps (exactly the voxel value at a voxel centre).
-    Camera-only, needs ``encoder: voxel_sampling``; training is unchanged. Not in the paper."""
+    The renderer reads the features the same way at its samples (``langocc.rendering.render_sample_features``), so
+    a model trained with ``points`` renders what it is queried on; the voxel volume (pictures, ``langocc query``)
+    stays the centres' values. Camera-only, needs ``encoder: voxel_sampling``. Not in the paper."""
 
 
 @dataclass

@@ -201,17 +201,18 @@ class LiftedPointReadout:
         B = self.head_features.shape[0]
         if points.ndim != 3 or points.shape[-1] != 3 or points.shape[0] != B:
             raise ValueError(f"points must be [B={B}, P, 3], got {tuple(points.shape)}")
-        h = self.head_features.permute(0, 4, 1, 2, 3)  # (B, L, X, Y, Z)
-        g = grid_sample_coords(points.to(h.dtype), self.grid)[:, :, None, None, :]
-        h_pts = F.grid_sample(h, g, mode="bilinear", padding_mode="border", align_corners=True)[:, :, :, 0, 0]
-        ctx = []
-        for b in range(B):  # project_to_cameras takes one point set for the whole batch
-            uv, valid = project_to_cameras(points[b].to(self.K.dtype), self.K[b:b + 1], self.T_ego_cam[b:b + 1],
-                                           self.image_hw)
-            ctx.append(sample_camera_features(self.context[b:b + 1], uv, valid, self.image_hw)[:, :-1])
-        c = torch.cat(ctx).transpose(1, 2)  # (B, P, C)
+        return torch.stack([self.sample(b, points[b]) for b in range(B)])
+
+    def sample(self, b: int, points: torch.Tensor) -> torch.Tensor:
+        """Features [P, L] of batch element ``b`` at its points [P, 3]."""
+        h = self.head_features[b:b + 1].permute(0, 4, 1, 2, 3)  # (1, L, X, Y, Z)
+        g = grid_sample_coords(points[None].to(h.dtype), self.grid)[:, :, None, None, :]
+        h_pts = F.grid_sample(h, g, mode="bilinear", padding_mode="border", align_corners=True)[0, :, :, 0, 0].T
+        uv, valid = project_to_cameras(points.to(self.K.dtype), self.K[b:b + 1], self.T_ego_cam[b:b + 1],
+                                       self.image_hw)
+        c = sample_camera_features(self.context[b:b + 1], uv, valid, self.image_hw)[0, :-1].T  # (P, C)
         W = self.image_head.weight.view(self.image_head.out_channels, self.image_head.in_channels)
-        psi = h_pts.transpose(1, 2) + F.linear(c.to(W.dtype), W, self.image_head.bias)
+        psi = h_pts + F.linear(c.to(W.dtype), W, self.image_head.bias)
         return F.normalize(psi, dim=-1) if self.normalize else psi
 
 

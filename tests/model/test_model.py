@@ -336,6 +336,7 @@ def test_classify_points_scores_prompts_at_the_points_with_the_points_readout():
 
     grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
     over = dict(encoder="voxel_sampling", image_head=True, unit_features=True, head_hidden=16, lifted_image_head=True)
+    torch.manual_seed(0)
     net = LangOccNet(_cpu_like(lifted_readout="points", **over), grid).eval()
     vox = LangOccNet(_cpu_like(**over), grid).eval()
     with torch.no_grad():
@@ -360,3 +361,31 @@ def test_classify_points_scores_prompts_at_the_points_with_the_points_readout():
         f = net.query(torch.from_numpy(pts)[None], out)[1][0]
     want = plabel[(torch.nn.functional.normalize(f, dim=-1) @ torch.nn.functional.normalize(prompts, dim=-1).T).argmax(1)]
     assert (lab == want).mean() > 0.99
+
+
+def test_a_points_readout_model_renders_its_features_at_the_samples_and_trains_through_them():
+    from langocc.config import RenderConfig
+    from langocc.rendering import render_outputs, render_sample_features
+
+    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
+    over = dict(encoder="voxel_sampling", image_head=True, unit_features=True, head_hidden=16, lifted_image_head=True)
+    net = LangOccNet(_cpu_like(lifted_readout="points", **over), grid).train()
+    K, T = _cams(1, 1, 64, 176)
+    images = torch.rand(1, 1, 3, 64, 176)
+    g = torch.Generator().manual_seed(3)
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=g) * torch.tensor([0.3, 1.0, 0.2])
+                                      + torch.tensor([1.0, 0.0, -0.1]), dim=1)  # rays into the camera's view
+    o = torch.tensor([[1.0, 0.0, 1.6]]).repeat(300, 1)
+    render = RenderConfig(near=0.05, far=20.0, n_samples=32, stratified=False)
+    out = net(images, K, T)
+    res = render_outputs(out, [o], [d], grid, render)[0]
+    want = render_sample_features(lambda p: out.point_readout.sample(0, p), res, o, d, grid, render.early_stop_eps)
+    assert torch.allclose(res.features, want["features"]) and res.n_feature_samples == want["n_feature_samples"] > 0
+    vox_out = VoxelOutputs(out.density, out.features)  # the same model read from its voxel volume
+    vox = render_outputs(vox_out, [o], [d], grid, render)[0]
+    assert torch.allclose(res.opacity, vox.opacity) and not torch.allclose(res.features, vox.features, atol=1e-3)
+    (res.features.pow(2).sum() + res.depth.sum()).backward()
+    params = dict(net.named_parameters())
+    for name in ("image_head.weight", "encoder.context.0.weight", "feature_head.net.0.weight"):
+        assert params[name].grad.abs().sum() > 0, name
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in params.items() if n.startswith("density_head"))
