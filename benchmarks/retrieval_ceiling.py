@@ -17,6 +17,10 @@ Moving objects smear along their path, as they do in the rendering loss.
 ``--checkpoint RUN/checkpoint.pt`` (a model with ``model.image_head``) adds two rows on the same points: the
 model's own 2D head projected onto the LiDAR points exactly as the teacher is (what the image encoder has learnt,
 before any lifting), and the model's voxel features sampled at the points (what ``langocc evaluate`` scores). A
+``model.lifted_image_head`` model (``voxel_sampling``) adds its features read at the points
+(``model.lifted_readout=points``) and that read's two terms alone, ``psi(x) = h(x) + W_img c(x) + b_img``: the
+lifted 2D head (``W_img c(x) + b_img``, its prediction at the point's pixels, averaged over the cameras before it
+is normalised) and the 3D head's residual ``h(x)`` (trilinear): which of the two loses what the 2D head knew. A
 checkpoint trained in a reduced space (``--reducer``) adds the teacher projection passed through that reducer and
 scored against the reduced queries: what the subspace itself leaves of retrieval::
 
@@ -97,7 +101,10 @@ def nearest(volume: torch.Tensor, points: np.ndarray, grid) -> torch.Tensor:
     return volume.reshape(volume.shape[0], -1)[:, flat].T
 
 
-VOXEL_ROWS = ("checkpoint: voxel features (langocc evaluate)",)
+LIFTED_ROWS = ("checkpoint: its features read at the points (lifted_readout=points)",
+               "checkpoint: its lifted 2D head alone, at the points",
+               "checkpoint: its 3D residual alone, at the points")
+VOXEL_ROWS = ("checkpoint: voxel features (langocc evaluate)",) + LIFTED_ROWS
 REDUCED_TEACHER_ROW = "teacher projection in the checkpoint's reduced space"
 
 
@@ -120,11 +127,31 @@ def model_rows(model, cfg, ckf, pts: np.ndarray) -> dict[str, torch.Tensor]:
     """The model's 2D head projected onto the points, and its voxel features at the points (trilinear)."""
     out = predict_keyframe(model, cfg, ckf)  # exactly langocc evaluate's forward and point query
     rows = {VOXEL_ROWS[0]: query_points(model, out, pts)[1]}
+    if model.cfg.lifted_image_head and model.cfg.encoder == "voxel_sampling":
+        rows.update(lifted_rows(model, cfg, ckf, out, pts))
     if out.image_features is not None:
         cams = [MapCamera(c, out.image_features[0, i]) for i, c in enumerate(ckf.cameras)]
         rows["checkpoint: its 2D head projected onto LiDAR"] = torch.from_numpy(
             project_teacher_onto_points(pts, ckf.T_world_ego_lidar, cams)[0])
     return rows
+
+
+@torch.no_grad()
+def lifted_rows(model, cfg, ckf, out, pts: np.ndarray, chunk: int = 65536) -> dict[str, torch.Tensor]:
+    """A ``lifted_image_head`` model's features at the points split into its two terms (``LiftedPointReadout.parts``):
+    ``psi(x) = h(x) + (W_img c(x) + b_img)``, the whole read at the points, the lifted 2D head alone and the 3D
+    head's residual alone (each scored by its cosine, so the normalisation does not matter)."""
+    readout = out.point_readout
+    if readout is None:  # a voxels-readout model: the same forward, read at the points
+        mode = model.cfg.lifted_readout
+        model.cfg.lifted_readout = "points"
+        try:
+            readout = predict_keyframe(model, cfg, ckf).point_readout
+        finally:
+            model.cfg.lifted_readout = mode
+    p = torch.from_numpy(np.asarray(pts, dtype=np.float32))
+    h, lifted = (torch.cat(t) for t in zip(*(readout.parts(0, p[i:i + chunk]) for i in range(0, len(p), chunk))))
+    return dict(zip(LIFTED_ROWS, (h + lifted, lifted, h)))
 
 
 def window_volume(frames: list, t: int, horizon: int, project, grid) -> torch.Tensor:

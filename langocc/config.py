@@ -264,6 +264,11 @@ class TrainConfig:
     current keyframe's teacher maps; no rays, no rendering, and the 3D decoder and heads keep their weights. The
     stand-in for an image-pretrained backbone where none can be had: its checkpoint starts a full run through
     ``init_from`` (with ``model.lifted_image_head`` the 2D head's content then reaches the voxels from step 0)."""
+    freeze: list[str] = field(default_factory=list)
+    """Submodules of the model (``LangOccNet`` attribute paths: ``encoder``, ``encoder.backbone``, ``image_head``,
+    ...) that this run does not train: their parameters get no gradient and no optimiser state, and they stay in
+    eval mode (batch-norm statistics fixed). E.g. ``[encoder, image_head]`` keeps an ``init_from`` 2D path as it is
+    while the 3D part learns on it. Not in the paper."""
 
 
 @dataclass

@@ -205,6 +205,13 @@ class LiftedPointReadout:
 
     def sample(self, b: int, points: torch.Tensor) -> torch.Tensor:
         """Features [P, L] of batch element ``b`` at its points [P, 3]."""
+        h_pts, lifted = self.parts(b, points)
+        psi = h_pts + lifted
+        return F.normalize(psi, dim=-1) if self.normalize else psi
+
+    def parts(self, b: int, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The two terms of ``psi`` before normalisation at points [P, 3] of batch element ``b``: the 3D head's
+        ``trilinear(h)(x)`` and the lifted 2D head's ``W_img c(x) + b_img``, [P, L] each."""
         h = self.head_features[b:b + 1].permute(0, 4, 1, 2, 3)  # (1, L, X, Y, Z)
         g = grid_sample_coords(points[None].to(h.dtype), self.grid)[:, :, None, None, :]
         h_pts = F.grid_sample(h, g, mode="bilinear", padding_mode="border", align_corners=True)[0, :, :, 0, 0].T
@@ -212,8 +219,7 @@ class LiftedPointReadout:
                                        self.image_hw)
         c = sample_camera_features(self.context[b:b + 1], uv, valid, self.image_hw)[0, :-1].T  # (P, C)
         W = self.image_head.weight.view(self.image_head.out_channels, self.image_head.in_channels)
-        psi = h_pts + F.linear(c.to(W.dtype), W, self.image_head.bias)
-        return F.normalize(psi, dim=-1) if self.normalize else psi
+        return h_pts, F.linear(c.to(W.dtype), W, self.image_head.bias)
 
 
 class LangOccNet(nn.Module):

@@ -134,6 +134,24 @@ def init_density_bias(model: torch.nn.Module, density: float) -> None:
         last.bias.fill_(math.log(density / (1.0 - density)))
 
 
+def frozen_modules(model: torch.nn.Module, names) -> list[torch.nn.Module]:
+    """Freeze the submodules ``names`` of ``model`` (``train.freeze``): ``requires_grad = False`` on their
+    parameters. Returns the modules (the caller keeps them in eval mode); an unknown name is a ConfigError."""
+    if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) and n for n in names):
+        raise ConfigError(f"train.freeze must be a list of submodule names, e.g. [encoder, image_head]; got {names!r}")
+    mods = []
+    for name in names:
+        try:
+            mod = model.get_submodule(name)
+        except AttributeError:
+            top = sorted(n for n, _ in model.named_children())
+            raise ConfigError(f"train.freeze: the model has no submodule {name!r} (top level: {', '.join(top)})") from None
+        for p in mod.parameters():
+            p.requires_grad_(False)
+        mods.append(mod)
+    return mods
+
+
 def load_init_weights(model: torch.nn.Module, path: Path, feature_space: Optional[dict] = None) -> None:
     """Start ``model`` from the model weights of the LangOcc checkpoint ``path`` (``train.init_from``). A missing or
     unreadable file, weights of another architecture or feature size, or a checkpoint whose language features live
@@ -328,8 +346,12 @@ class Trainer:
             init_density_bias(self.model, tc.density_init)
         if tc.init_from and not resume:
             load_init_weights(self.model, Path(tc.init_from), self.extra_state.get("model_feature_space"))
+        self.frozen = frozen_modules(self.model, tc.freeze)
         self.ema = EMA(self.model, tc.ema_decay) if tc.ema else None
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        trained = [p for p in self.model.parameters() if p.requires_grad]
+        if not trained:
+            raise ConfigError(f"train.freeze={list(tc.freeze)} leaves no parameter to train")
+        self.optimizer = torch.optim.AdamW(trained, lr=tc.lr, weight_decay=tc.weight_decay)
         self.total_steps = self._total_steps()
         self.scheduler = make_scheduler(self.optimizer, lr=tc.lr, min_lr=tc.min_lr, warmup_steps=tc.warmup_steps,
                                         total_steps=self.total_steps, hold_steps=tc.hold_steps)
@@ -583,6 +605,8 @@ class Trainer:
         stopped_by = "steps" if tc.max_steps is not None else "epochs"
         last_loss = float("nan")
         self.model.train()
+        for m in self.frozen:  # frozen modules keep their batch-norm statistics
+            m.eval()
         done = self.step >= self.total_steps
         while not done:
             if tc.max_steps is None and self.epoch >= tc.epochs:

@@ -41,3 +41,37 @@ def test_reducer_rows_score_the_teacher_in_the_reduced_space(tiny_dataroot, tiny
         Reducer(U=Q[:, :4].astype(np.float32), teacher_id="another:teacher", vocabulary_hash="").save(tmp_path / "x.pt")
         with pytest.raises(SystemExit, match=r"--reducer .*x\.pt: .*another:teacher"):
             _run(mod, monkeypatch, *common, "--reducer", tmp_path / "x.pt")
+
+
+def test_lifted_rows_split_a_lifted_models_features_into_its_2d_head_and_its_3d_residual(
+        tiny_dataroot, tiny_mcap_dir, tiny_cache_dir, tmp_path, monkeypatch):
+    """With the 2D head's map zeroed the read at the points is the 3D residual alone (the same APs); the rows of a
+    voxels-readout model are read at the points all the same."""
+    import torch
+
+    from langocc.cli.train import parse_overrides
+    from langocc.config import config_to_dict, load_config
+    from langocc.model import LangOccNet
+    from langocc.pipeline.train.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save
+
+    meta = FeatureCache(tiny_cache_dir).meta
+    cfg = load_config("tiny", parse_overrides(("model.encoder=voxel_sampling", "model.image_head=true",
+                                               "model.lifted_image_head=true", f"model.feature_dim={meta.feature_dim}")))
+    torch.manual_seed(0)
+    net = LangOccNet(cfg)
+    with torch.no_grad():
+        net.image_head.weight.zero_()
+        net.image_head.bias.zero_()
+    ckpt = tmp_path / "lifted.pt"
+    atomic_torch_save({"step": 0, "config": config_to_dict(cfg), "model": net.state_dict(),
+                       "format": CHECKPOINT_FORMAT}, ckpt)
+    with benchmark_module("retrieval_ceiling") as mod:
+        _run(mod, monkeypatch, "--cache", tiny_cache_dir, "--mcap", tiny_mcap_dir, "--retrieval",
+             Path(tiny_dataroot) / "retrieval", "--split", "train", "--grid", "tiny", "--checkpoint", ckpt,
+             "--json", tmp_path / "rows.json")
+        rows = json.loads((tmp_path / "rows.json").read_text())
+        whole, alone, residual = (rows[n] for n in mod.LIFTED_ROWS)
+        assert whole["n_queries"] > 0
+        assert [q["ap_visible"] for q in whole["per_query"]] == pytest.approx(
+            [q["ap_visible"] for q in residual["per_query"]], abs=1e-6, nan_ok=True)
+        assert len(alone["per_query"]) == len(whole["per_query"])

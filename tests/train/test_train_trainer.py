@@ -235,3 +235,27 @@ def test_region_weights_are_kept_per_keyframe_without_ida_and_change_no_loss(tmp
     assert [h["image_distill_loss"] for h in a.history] == [h["image_distill_loss"] for h in b.history]
     flipped, _ = run("ida", ida=True)
     assert flipped.region_weights is None  # warped maps differ at each visit: the loss computes its weights
+
+
+def test_freeze_keeps_the_named_submodules_and_their_batch_norm_statistics(tmp_path):
+    """train.freeze=[encoder, image_head]: after a lifted run those weights and BN buffers are the init's, the 3D
+    part has learnt; an unknown or ill-typed name is a ConfigError."""
+    cfg = _distill(_cfg(freeze=["encoder", "image_head"]))
+    cfg.model.lifted_image_head = True
+    t = Trainer(cfg, _source(), tmp_path / "frozen")
+    init = {k: v.clone() for k, v in t.model.state_dict().items()}
+    assert all(not p.requires_grad for p in t.model.encoder.parameters())
+    assert t.fit().steps == 4
+    after = t.model.state_dict()
+    changed = {k.split(".")[0] for k in after if not torch.equal(after[k], init[k])}
+    assert "encoder" not in changed and "image_head" not in changed and "decoder" in changed
+    assert any("running_mean" in k for k in after if k.startswith("encoder."))  # BN buffers exist and stayed
+    moving = Trainer(_distill(_cfg()), _source(), tmp_path / "moving")
+    m0 = {k: v.clone() for k, v in moving.model.state_dict().items()}
+    moving.fit()
+    assert any(not torch.equal(v, m0[k]) for k, v in moving.model.state_dict().items() if k.startswith("encoder."))
+    for bad, match in [(["encodr"], "no submodule 'encodr'"), ("encoder", "must be a list")]:
+        with pytest.raises(ConfigError, match=match):
+            Trainer(_cfg(freeze=bad), _source(), tmp_path / "bad")
+    with pytest.raises(ConfigError, match="leaves no parameter"):
+        Trainer(_cfg(freeze=["encoder", "decoder", "density_head", "feature_head"]), _source(), tmp_path / "all")
