@@ -35,7 +35,8 @@ from langocc.model.lifting import build_encoder
 from langocc.model.voxel_sampling import project_to_cameras, sample_camera_features
 from langocc.rendering.sampling import grid_sample_coords, inside_grid
 
-__all__ = ["VoxelOutputs", "LangOccNet", "LiftedPointReadout", "check_lifted_readout", "lifted_image_features", "query_volume", "resize_inputs", "voxel_positions"]
+__all__ = ["VoxelOutputs", "LangOccNet", "LiftedPointReadout", "check_lifted_readout", "lifted_image_features",
+           "query_volume", "resize_inputs", "voxel_positions"]
 
 
 class VoxelOutputs:
@@ -58,7 +59,7 @@ class VoxelOutputs:
             raise ValueError("VoxelOutputs needs features, or basis and projection")
         self.density = density
         self.image_features: Optional[torch.Tensor] = None  # [B, N, L, h, w] of ``model.image_head`` (training aid)
-        self.point_readout: Optional["LiftedPointReadout"] = None  # ``model.lifted_readout: points`` (query only)
+        self.point_readout: Optional["LiftedPointReadout"] = None  # ``model.lifted_readout: points`` (query, render)
         self._features = features
         self.basis = None if features is not None else basis
         self.projection = None if features is not None else projection
