@@ -65,10 +65,12 @@ from langocc.config import load_config
 from langocc.errors import ConfigError, DataError
 from langocc.geometry import invert_transform, transform_points
 from langocc.metrics.retrieval import points_in_grid, query_ap, retrieval_scores, similarity_to_score
+from langocc.model import VoxelOutputs
 from langocc.model.lifting import frustum_voxel_index
 from langocc.model.voxel_sampling import sample_camera_features
 from langocc.pipeline.eval_scoring import project_teacher_onto_points, sample_volume
-from langocc.pipeline.evaluate import TextSpace, _mcap_index, load_for_inference, predict_keyframe, query_points
+from langocc.pipeline.evaluate import (TextSpace, _mcap_index, load_for_inference, predict_keyframe, query_points,
+                                      set_lifted_readout)
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.mcap_reader import open_scene
 from langocc.pipeline.pop3d import read_benchmark
@@ -124,11 +126,23 @@ class MapCamera:
 
 
 def model_rows(model, cfg, ckf, pts: np.ndarray) -> dict[str, torch.Tensor]:
-    """The model's 2D head projected onto the points, and its voxel features at the points (trilinear)."""
-    out = predict_keyframe(model, cfg, ckf)  # exactly langocc evaluate's forward and point query
-    rows = {VOXEL_ROWS[0]: query_points(model, out, pts)[1]}
-    if model.cfg.lifted_image_head and model.cfg.encoder == "voxel_sampling":
-        rows.update(lifted_rows(model, cfg, ckf, out, pts))
+    """The model's 2D head projected onto the points, and its voxel features at the points (trilinear); for a lifted
+    model also :func:`lifted_rows`. One forward per keyframe: a lifted model runs with the points readout, whose
+    voxel volume is the voxels readout's (the volume does not depend on the readout)."""
+    lifted = model.cfg.lifted_image_head and model.cfg.encoder == "voxel_sampling"
+    own = model.cfg.lifted_readout
+    if lifted and own != "points":
+        set_lifted_readout(model, "points")
+        try:
+            out = predict_keyframe(model, cfg, ckf)
+        finally:
+            set_lifted_readout(model, own)
+        evaluated = VoxelOutputs(out.density, out.features)  # what langocc evaluate reads: the voxel volume
+    else:
+        out = evaluated = predict_keyframe(model, cfg, ckf)  # exactly langocc evaluate's forward and point query
+    rows = {VOXEL_ROWS[0]: query_points(model, evaluated, pts)[1]}
+    if lifted:
+        rows.update(lifted_rows(out.point_readout, pts))
     if out.image_features is not None:
         cams = [MapCamera(c, out.image_features[0, i]) for i, c in enumerate(ckf.cameras)]
         rows["checkpoint: its 2D head projected onto LiDAR"] = torch.from_numpy(
@@ -137,18 +151,10 @@ def model_rows(model, cfg, ckf, pts: np.ndarray) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-def lifted_rows(model, cfg, ckf, out, pts: np.ndarray, chunk: int = 65536) -> dict[str, torch.Tensor]:
+def lifted_rows(readout, pts: np.ndarray, chunk: int = 65536) -> dict[str, torch.Tensor]:
     """A ``lifted_image_head`` model's features at the points split into its two terms (``LiftedPointReadout.parts``):
     ``psi(x) = h(x) + (W_img c(x) + b_img)``, the whole read at the points, the lifted 2D head alone and the 3D
     head's residual alone (each scored by its cosine, so the normalisation does not matter)."""
-    readout = out.point_readout
-    if readout is None:  # a voxels-readout model: the same forward, read at the points
-        mode = model.cfg.lifted_readout
-        model.cfg.lifted_readout = "points"
-        try:
-            readout = predict_keyframe(model, cfg, ckf).point_readout
-        finally:
-            model.cfg.lifted_readout = mode
     p = torch.from_numpy(np.asarray(pts, dtype=np.float32))
     h, lifted = (torch.cat(t) for t in zip(*(readout.parts(0, p[i:i + chunk]) for i in range(0, len(p), chunk))))
     return dict(zip(LIFTED_ROWS, (h + lifted, lifted, h)))
