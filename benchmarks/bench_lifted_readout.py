@@ -11,8 +11,12 @@ initial weights, ``train.density_init`` as the trainer applies it) differ only i
   query   under ``no_grad``: the forward and the features at ``--points`` random points of the grid (a LiDAR sweep
           is ~35k points, the Occ3D mask_camera ~300k centres), as ``langocc evaluate`` queries them.
 
-Both models in one process, runs interleaved (voxels, points, voxels, ...) after one warm-up each, median wall
-times, printed with the ratio points / voxels. A random-weight model's rays stay translucent longer than a trained
+A third arm, ``points_dense``, is the ``points`` model with its dense voxel feature volume formed in every forward
+(``outputs.features`` read after it), as the forward did before session 26 made that volume lazy; the ratio
+points / points_dense is what not forming it saves.
+
+All arms in one process, runs interleaved (voxels, points, points_dense, voxels, ...) after one warm-up each,
+median wall times, printed with the ratios points / voxels and points / points_dense. A random-weight model's rays stay translucent longer than a trained
 one's, so the step's extra samples here are an upper side of training's (the run's ``n_feature_samples`` is
 printed).
 
@@ -41,6 +45,7 @@ from langocc.model import LangOccNet  # noqa: E402
 from langocc.rendering import render_outputs  # noqa: E402
 
 READOUTS = ("voxels", "points")
+ARMS = (*READOUTS, "points_dense")  # the last: points, the dense volume formed in the forward
 LIFTED = ("model.encoder=voxel_sampling", "model.image_head=true", "model.lifted_image_head=true")
 
 
@@ -74,8 +79,8 @@ def main() -> None:
         init_density_bias(base, cfg.train.density_init)
     state = copy.deepcopy(base.state_dict())
     nets = {}
-    for r in READOUTS:
-        nets[r] = LangOccNet(cfgs[r])
+    for r in ARMS:
+        nets[r] = LangOccNet(cfgs[r.split("_")[0]])
         nets[r].load_state_dict(state)
     H, W = cfg.model.image_size
     Ks, Ts = camera_rig((H, W))
@@ -93,6 +98,8 @@ def main() -> None:
         net = nets[r].train()
         net.zero_grad(set_to_none=True)
         out = net(images, K, T)
+        if r == "points_dense":
+            out.features  # noqa: B018 (forms the dense volume and its graph, as the eager forward did)
         res = render_outputs(out, [origins], [dirs], cfg.grid, cfg.render, training=True,
                              generator=torch.Generator().manual_seed(1))[0]
         (loss_fn(res.features, target, ray_weights_from_opacity(res.opacity)) * cfg.loss.weight).backward()
@@ -102,23 +109,27 @@ def main() -> None:
     def query(r):
         net = nets[r].eval()
         out = net(images, K, T)
+        if r == "points_dense":
+            out.features  # noqa: B018
         for i in range(0, points.shape[1], 65536):
             net.query(points[:, i:i + 65536], out)
 
     results = {}
     for name, fn in (("step", step), ("query", query)):
-        times = {r: [] for r in READOUTS}
-        for r in READOUTS:  # warm-up
+        times = {r: [] for r in ARMS}
+        for r in ARMS:  # warm-up
             fn(r)
         for _ in range(args.repeats):
-            for r in READOUTS:
+            for r in ARMS:
                 t0 = time.perf_counter()
                 fn(r)
                 times[r].append(time.perf_counter() - t0)
         med = {r: statistics.median(t) for r, t in times.items()}
-        results[name] = {"median_s": med, "times": times, "ratio_points_over_voxels": med["points"] / med["voxels"]}
+        results[name] = {"median_s": med, "times": times, "ratio_points_over_voxels": med["points"] / med["voxels"],
+                         "ratio_points_over_points_dense": med["points"] / med["points_dense"]}
         print(f"{name:6s} voxels {med['voxels'] * 1000:8.1f} ms   points {med['points'] * 1000:8.1f} ms   "
-              f"points / voxels {med['points'] / med['voxels']:.2f}x")
+              f"points_dense {med['points_dense'] * 1000:8.1f} ms   points / voxels {med['points'] / med['voxels']:.2f}x"
+              f"   points / points_dense {med['points'] / med['points_dense']:.2f}x")
     print(f"feature samples per step: voxels {samples['voxels']}, points {samples['points']} "
           f"({args.rays} rays, {cfg.render.n_samples} samples each; {args.points} query points, "
           f"{args.threads} threads)")

@@ -9,7 +9,7 @@ With ``model.image_head`` a 1x1 conv also maps every camera's lifted context map
 (``VoxelOutputs.image_features`` [B, N, L, h, w]), a 2D training aid (``loss.image_distill_weight``); inference
 never reads it, unless ``model.lifted_image_head`` adds the same map of the lifted volume to the voxel features:
 
-    V_psi = W z + W_img V_f[:C] + b_img      (L2-normalised per voxel with model.unit_features; dense, not factored)
+    V_psi = W z + W_img V_f[:C] + b_img      (L2-normalised per voxel with model.unit_features; dense, formed lazily)
 
 V_psi is returned factored (:class:`VoxelOutputs`): the head's last hidden activations plus a constant channel and
 its affine output layer; ``outputs.features`` forms the dense volume on demand, the training renderer never does.
@@ -22,7 +22,7 @@ Input images of another size than ``model.image_size`` are resized (bilinear) an
 """
 from __future__ import annotations
 
-from typing import Optional, Union
+from typing import Callable, Optional, Sequence, Union
 
 import torch
 import torch.nn as nn
@@ -51,32 +51,51 @@ class VoxelOutputs:
     ``sum_i w_i psi(p_i) = [W | b] sum_i w_i basis(p_i)``; :func:`langocc.rendering.render_outputs` renders the K + 1
     basis channels and applies :meth:`project` per ray, so the dense [L, X, Y, Z] volume and its gradient never
     exist in training. Assigning ``features`` replaces the factored form.
+
+    ``VoxelOutputs(density, compute=f, inputs=(t, ...))`` holds a dense volume that is not formed until
+    ``features`` is read: ``f()`` builds it then (under the forward's grad mode) and ``inputs`` are the tensors it is
+    built from, which :meth:`is_finite` checks instead. A ``lifted_image_head`` model returns its (normalised, so
+    not factored) volume this way: with ``model.lifted_readout: points`` neither the renderer nor the point queries
+    read it, so a training step never forms it.
     """
 
     def __init__(self, density: torch.Tensor, features: Optional[torch.Tensor] = None, *,
-                 basis: Optional[torch.Tensor] = None, projection: Optional[nn.Linear] = None):
-        if features is None and (basis is None or projection is None):
-            raise ValueError("VoxelOutputs needs features, or basis and projection")
+                 basis: Optional[torch.Tensor] = None, projection: Optional[nn.Linear] = None,
+                 compute: Optional[Callable[[], torch.Tensor]] = None, inputs: Sequence[torch.Tensor] = ()):
+        if features is None and compute is None and (basis is None or projection is None):
+            raise ValueError("VoxelOutputs needs features, compute, or basis and projection")
         self.density = density
         self.image_features: Optional[torch.Tensor] = None  # [B, N, L, h, w] of ``model.image_head`` (training aid)
         self.point_readout: Optional["LiftedPointReadout"] = None  # ``model.lifted_readout: points`` (query, render)
         self._features = features
-        self.basis = None if features is not None else basis
-        self.projection = None if features is not None else projection
+        dense = features is not None or compute is not None
+        self.basis = None if dense else basis
+        self.projection = None if dense else projection
+        self._compute = compute if features is None else None
+        self._inputs = tuple(inputs) if self._compute is not None else ()
         self._grad_enabled = torch.is_grad_enabled()  # the lazy dense features follow the mode of the forward
 
     @property
     def features(self) -> torch.Tensor:
         if self._features is None:
-            W = self.projection.weight
             with torch.set_grad_enabled(self._grad_enabled):
-                z = self.basis.permute(0, 2, 3, 4, 1)[..., :-1]  # (B, X, Y, Z, K)
-                self._features = self.projection(z.to(W.dtype)).permute(0, 4, 1, 2, 3)
+                if self._compute is not None:
+                    self._features = self._compute()
+                else:
+                    W = self.projection.weight
+                    z = self.basis.permute(0, 2, 3, 4, 1)[..., :-1]  # (B, X, Y, Z, K)
+                    self._features = self.projection(z.to(W.dtype)).permute(0, 4, 1, 2, 3)
+            self._compute, self._inputs = None, ()
         return self._features
 
     @features.setter
     def features(self, value: torch.Tensor) -> None:
-        self._features, self.basis, self.projection = value, None, None
+        self._features, self.basis, self.projection, self._compute, self._inputs = value, None, None, None, ()
+
+    @property
+    def formed(self) -> bool:
+        """True once the dense feature volume exists (given, assigned, or read)."""
+        return self._features is not None
 
     @property
     def factored(self) -> bool:
@@ -93,10 +112,13 @@ class VoxelOutputs:
         return out
 
     def is_finite(self) -> bool:
-        """No NaN / inf in the density and the feature volume (the basis and the projection when factored)."""
+        """No NaN / inf in the density and the feature volume (the basis and the projection when factored; the
+        ``inputs`` of a volume not formed yet)."""
         with torch.no_grad():
             if not bool(torch.isfinite(self.density).all()):
                 return False
+            if self._features is None and self._compute is not None:
+                return all(bool(torch.isfinite(t).all()) for t in self._inputs)
             if not self.factored:
                 return bool(torch.isfinite(self._features).all())
             return all(bool(torch.isfinite(t).all()) for t in (self.basis, *self.projection.parameters()))
@@ -293,8 +315,9 @@ class LangOccNet(nn.Module):
         z = self.feature_head.hidden(hidden)  # (B, X, Y, Z, K): the feature head up to its output layer
         if self.cfg.lifted_image_head:
             head = self.feature_head.projection(z)
-            feats = lifted_image_features(head, lifted, self.image_head, normalize=self.cfg.unit_features)
-            out = VoxelOutputs(density, feats)
+            img, unit = self.image_head, self.cfg.unit_features
+            out = VoxelOutputs(density, compute=lambda: lifted_image_features(head, lifted, img, normalize=unit),
+                               inputs=(head, lifted, *img.parameters()))  # formed where read (not by points)
             if self.cfg.lifted_readout == "points":
                 out.point_readout = LiftedPointReadout(head, context, K, T_ego_cam.float(), images.shape[-2:],
                                                        self.image_head, self.cfg.unit_features, self.grid)

@@ -78,6 +78,24 @@ def test_voxel_outputs_factored_features_and_projection():
         VoxelOutputs(out.density)
 
 
+def test_voxel_outputs_with_compute_form_the_dense_volume_only_when_read():
+    """VoxelOutputs(compute=f, inputs=...): f runs once, at the first read of features; is_finite checks the inputs
+    until then."""
+    g = torch.Generator().manual_seed(1)
+    src = torch.randn(1, 3, 4, 2, 5, generator=g)
+    calls = []
+
+    def f():
+        calls.append(1)
+        return src * 3
+    out = VoxelOutputs(torch.rand(1, 4, 2, 5, generator=g), compute=f, inputs=(src,))
+    assert not out.factored and not out.formed and out.is_finite() and not calls
+    assert torch.equal(out.features, src * 3) and torch.equal(out.features, src * 3) and len(calls) == 1
+    assert out.formed and out.is_finite()
+    bad = VoxelOutputs(out.density, compute=lambda: src, inputs=(src * float("nan"),))
+    assert not bad.is_finite() and not bad.formed
+
+
 def test_lazy_features_follow_the_grad_mode_of_the_forward():
     cfg = load_config("tiny")
     cfg.model.feature_dim = 5

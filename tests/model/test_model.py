@@ -381,7 +381,9 @@ def test_a_points_readout_model_renders_its_features_at_the_samples_and_trains_t
     res = render_outputs(out, [o], [d], grid, render)[0]
     want = render_sample_features(lambda p: out.point_readout.sample(0, p), res, o, d, grid, render.early_stop_eps)
     assert torch.allclose(res.features, want["features"]) and res.n_feature_samples == want["n_feature_samples"] > 0
+    assert out.is_finite() and not out.formed  # neither the render nor the check formed the dense volume
     vox_out = VoxelOutputs(out.density, out.features)  # the same model read from its voxel volume
+    assert out.formed and out.features.requires_grad  # formed on first read, under the forward's grad mode
     vox = render_outputs(vox_out, [o], [d], grid, render)[0]
     assert torch.allclose(res.opacity, vox.opacity) and not torch.allclose(res.features, vox.features, atol=1e-3)
     (res.features.pow(2).sum() + res.depth.sum()).backward()
