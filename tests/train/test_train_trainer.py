@@ -250,6 +250,13 @@ def test_freeze_keeps_the_named_submodules_and_their_batch_norm_statistics(tmp_p
     changed = {k.split(".")[0] for k in after if not torch.equal(after[k], init[k])}
     assert "encoder" not in changed and "image_head" not in changed and "decoder" in changed
     assert any("running_mean" in k for k in after if k.startswith("encoder."))  # BN buffers exist and stayed
+    # a frozen 2D path gets no gradient from the distillation term: it is logged, and not part of the loss
+    heavy = _distill(_cfg(freeze=["encoder", "image_head"]), weight=50.0)
+    heavy.model.lifted_image_head = True
+    h = Trainer(heavy, _source(), tmp_path / "heavy")
+    assert not h.distill_trains and t.distill_trains is False
+    hist = h.fit().history
+    assert _losses(hist) == _losses(t.history) and all(r["image_distill_loss"] > 0 for r in hist)
     moving = Trainer(_distill(_cfg()), _source(), tmp_path / "moving")
     m0 = {k: v.clone() for k, v in moving.model.state_dict().items()}
     moving.fit()
