@@ -268,7 +268,8 @@ class TrainConfig:
     """Submodules of the model (``LangOccNet`` attribute paths: ``encoder``, ``encoder.backbone``, ``image_head``,
     ...) that this run does not train: their parameters get no gradient and no optimiser state, and they stay in
     eval mode (batch-norm statistics fixed). E.g. ``[encoder, image_head]`` keeps an ``init_from`` 2D path as it is
-    while the 3D part learns on it. Not in the paper."""
+    while the 3D part learns on it; the 2D distillation term, which then has no gradient, is logged and not added
+    to the loss. Not in the paper."""
 
 
 @dataclass
