@@ -315,9 +315,13 @@ class LangOccNet(nn.Module):
         z = self.feature_head.hidden(hidden)  # (B, X, Y, Z, K): the feature head up to its output layer
         if self.cfg.lifted_image_head:
             head = self.feature_head.projection(z)
-            img, unit = self.image_head, self.cfg.unit_features
-            out = VoxelOutputs(density, compute=lambda: lifted_image_features(head, lifted, img, normalize=unit),
-                               inputs=(head, lifted, *img.parameters()))  # formed where read (not by points)
+            img, unit, dev = self.image_head, self.cfg.unit_features, images.device.type
+            amp = (torch.get_autocast_dtype(dev), torch.is_autocast_enabled(dev))  # the forward's, for the volume
+
+            def dense() -> torch.Tensor:
+                with torch.autocast(dev, dtype=amp[0], enabled=amp[1]):
+                    return lifted_image_features(head, lifted, img, normalize=unit)
+            out = VoxelOutputs(density, compute=dense, inputs=(head, lifted, *img.parameters()))  # formed where read
             if self.cfg.lifted_readout == "points":
                 out.point_readout = LiftedPointReadout(head, context, K, T_ego_cam.float(), images.shape[-2:],
                                                        self.image_head, self.cfg.unit_features, self.grid)

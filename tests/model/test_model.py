@@ -391,3 +391,21 @@ def test_a_points_readout_model_renders_its_features_at_the_samples_and_trains_t
     for name in ("image_head.weight", "encoder.context.0.weight", "feature_head.net.0.weight"):
         assert params[name].grad.abs().sum() > 0, name
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in params.items() if n.startswith("density_head"))
+
+
+def test_a_lifted_volume_read_after_the_forward_is_formed_as_inside_it_under_autocast():
+    """The dense volume is formed lazily, but under the forward's autocast state: read outside an autocast forward,
+    it equals the one read inside it (bf16 math), and differs from a plain fp32 forward's."""
+    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(8, 8, 2))
+    over = dict(encoder="voxel_sampling", image_head=True, unit_features=True, head_hidden=16, lifted_image_head=True)
+    net = LangOccNet(_cpu_like(**over), grid).eval()
+    K, T = _cams(1, 1, 64, 176)
+    images = torch.rand(1, 1, 3, 64, 176)
+    with torch.no_grad():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            late = net(images, K, T)
+            now = net(images, K, T)
+            inside = now.features
+        plain = net(images, K, T).features
+    assert not late.formed
+    assert torch.equal(late.features, inside) and not torch.equal(late.features.float(), plain.float())
