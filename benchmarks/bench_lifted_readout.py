@@ -16,9 +16,9 @@ A third arm, ``points_dense``, is the ``points`` model with its dense voxel feat
 points / points_dense is what not forming it saves.
 
 All arms in one process, runs interleaved (voxels, points, points_dense, voxels, ...) after one warm-up each,
-median wall times, printed with the ratios points / voxels and points / points_dense. A random-weight model's rays stay translucent longer than a trained
-one's, so the step's extra samples here are an upper side of training's (the run's ``n_feature_samples`` is
-printed).
+median wall times, printed with the ratios points / voxels and points / points_dense. A random-weight model's rays
+stay translucent longer than a trained one's, so the step's extra samples here are an upper side of training's (the
+run's ``n_feature_samples`` is printed).
 
     python benchmarks/bench_lifted_readout.py [--config cpu] [--rays 4096] [--points 300000] [--repeats 5] \
         [--threads 2] [--set KEY=VALUE ...] [--json out.json]
@@ -128,8 +128,9 @@ def main() -> None:
         results[name] = {"median_s": med, "times": times, "ratio_points_over_voxels": med["points"] / med["voxels"],
                          "ratio_points_over_points_dense": med["points"] / med["points_dense"]}
         print(f"{name:6s} voxels {med['voxels'] * 1000:8.1f} ms   points {med['points'] * 1000:8.1f} ms   "
-              f"points_dense {med['points_dense'] * 1000:8.1f} ms   points / voxels {med['points'] / med['voxels']:.2f}x"
-              f"   points / points_dense {med['points'] / med['points_dense']:.2f}x")
+              f"points_dense {med['points_dense'] * 1000:8.1f} ms   "
+              f"points / voxels {med['points'] / med['voxels']:.2f}x   "
+              f"points / points_dense {med['points'] / med['points_dense']:.2f}x")
     print(f"feature samples per step: voxels {samples['voxels']}, points {samples['points']} "
           f"({args.rays} rays, {cfg.render.n_samples} samples each; {args.points} query points, "
           f"{args.threads} threads)")

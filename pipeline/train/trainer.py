@@ -348,10 +348,9 @@ class Trainer:
             load_init_weights(self.model, Path(tc.init_from), self.extra_state.get("model_feature_space"))
         self.frozen = frozen_modules(self.model, tc.freeze)
         # the 2D head's maps come from the encoder's context maps and image_head: with both frozen the distillation
-        # term has no gradient, so it is only logged (computed without a graph, not added to the loss)
-        head = getattr(self.model, "image_head", None)
-        self.distill_trains = head is not None and any(
-            p.requires_grad for m in (getattr(self.model, "encoder", None), head) if m is not None for p in m.parameters())
+        # term has no gradient (and builds no graph), so it is only logged, not added to the loss
+        two_d = [getattr(self.model, name, None) for name in ("encoder", "image_head")]
+        self.distill_trains = any(p.requires_grad for m in two_d if m is not None for p in m.parameters())
         self.ema = EMA(self.model, tc.ema_decay) if tc.ema else None
         trained = [p for p in self.model.parameters() if p.requires_grad]
         if not trained:
@@ -507,10 +506,9 @@ class Trainer:
             loss = loss + self.cfg.loss.lidar_carving_weight * carve_loss
         distill_loss = None
         if self.cfg.loss.image_distill_weight > 0 and batch.teacher_maps is not None:
-            with torch.set_grad_enabled(torch.is_grad_enabled() and self.distill_trains):
-                distill_loss = image_distill_cosine(out.image_features.float().flatten(0, 1),
-                                                    batch.teacher_maps.flatten(0, 1),
-                                                    self.cfg.loss.image_distill_balance, self._region_weights(batch))
+            distill_loss = image_distill_cosine(out.image_features.float().flatten(0, 1),
+                                                batch.teacher_maps.flatten(0, 1), self.cfg.loss.image_distill_balance,
+                                                self._region_weights(batch))
             if self.distill_trains:  # a frozen 2D path (train.freeze): logged only
                 loss = loss + self.cfg.loss.image_distill_weight * distill_loss
         # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
