@@ -74,6 +74,7 @@ from langocc.pipeline.evaluate import (TextSpace, _mcap_index, load_for_inferenc
 from langocc.pipeline.feature_cache import FeatureCache
 from langocc.pipeline.mcap_reader import open_scene
 from langocc.pipeline.pop3d import read_benchmark
+from langocc.pipeline.train.batch import input_keyframes
 from langocc.reducer import Reducer
 
 
@@ -125,21 +126,22 @@ class MapCamera:
         return F.normalize(s.T, dim=1).numpy()
 
 
-def model_rows(model, cfg, ckf, pts: np.ndarray) -> dict[str, torch.Tensor]:
+def model_rows(model, cfg, ckf, pts: np.ndarray, previous=()) -> dict[str, torch.Tensor]:
     """The model's 2D head projected onto the points, and its voxel features at the points (trilinear); for a lifted
-    model also :func:`lifted_rows`. One forward per keyframe: a lifted model runs with the points readout, whose
+    model also :func:`lifted_rows`. ``previous``: the keyframes before ``ckf`` that the encoder also sees (the
+    checkpoint's ``data.num_input_frames``, as in ``langocc evaluate``). One forward per keyframe: a lifted model runs with the points readout, whose
     voxel volume is the voxels readout's (the volume does not depend on the readout)."""
     lifted = model.cfg.lifted_image_head and model.cfg.encoder == "voxel_sampling"
     own = model.cfg.lifted_readout
     if lifted and own != "points":
         set_lifted_readout(model, "points")
         try:
-            out = predict_keyframe(model, cfg, ckf)
+            out = predict_keyframe(model, cfg, ckf, previous=previous)
         finally:
             set_lifted_readout(model, own)
         evaluated = VoxelOutputs(out.density, out.features)  # what langocc evaluate reads: the voxel volume
     else:
-        out = evaluated = predict_keyframe(model, cfg, ckf)  # exactly langocc evaluate's forward and point query
+        out = evaluated = predict_keyframe(model, cfg, ckf, previous=previous)  # exactly langocc evaluate's forward and point query
     rows = {VOXEL_ROWS[0]: query_points(model, evaluated, pts)[1]}
     if lifted:
         rows.update(lifted_rows(out.point_readout, pts))
@@ -323,7 +325,8 @@ def main() -> None:
                 scored[f"{first} grid, teacher of keyframes t-{h}..t+{h}, trilinear"] = sample_volume(
                     vol, torch.from_numpy(pts).float(), grids[first])
             in_grid = points_in_grid(pts, grids[first].bounds)
-            own = model_rows(model, mcfg, ckf, pts) if model is not None else {}
+            previous = input_keyframes([f[1] for f in frames], t, mcfg.data.num_input_frames)[1:] if model else []
+            own = model_rows(model, mcfg, ckf, pts, previous) if model is not None else {}
             if mspace is not None and mspace.reduced:  # what the checkpoint's reducer leaves of the teacher
                 own[REDUCED_TEACHER_ROW] = torch.from_numpy(mspace.to_model(feats))
             for e in es:

@@ -207,7 +207,10 @@ class DataConfig:
     shuffle_buffer: int = 16
     """Cross-scene shuffle buffer size in samples."""
     num_input_frames: int = 1
-    """Frames fed to the encoder (1 = current only)."""
+    """Keyframes fed to the encoder: the current one and the previous ``num_input_frames - 1`` (clamped at the
+    scene's first keyframe), every camera posed in ego(t0); the paper's temporal input (BEVStereo's previous
+    frames). The lifting and a points readout average over all of their views; 1 = the current keyframe only.
+    ``langocc evaluate --input-frames`` overrides it at test time."""
     split: str = "train"
     """Cache split the trainer streams (scenes of other splits are never read)."""
     shuffle_scenes: bool = True

@@ -98,6 +98,9 @@ class EvaluateOptions:
     """Row name in the tables (default: LangOcc (Full) / LangOcc (Reduced, L'=...))."""
     lifted_readout: Optional[str] = None
     """``voxels`` / ``points``: override the checkpoint's ``model.lifted_readout`` (None keeps it)."""
+    input_frames: Optional[int] = None
+    """Keyframes the encoder sees (the current one and the previous ``input_frames - 1``): override the
+    checkpoint's ``data.num_input_frames`` (None keeps it)."""
 
 
 @dataclass
@@ -254,12 +257,15 @@ def set_lifted_readout(model, mode: str) -> None:
 
 
 @torch.no_grad()
-def predict_keyframe(model, cfg: ExperimentConfig, keyframe, device: str = "cpu"):
-    """VoxelOutputs of one cached keyframe (model input built exactly as in training)."""
+def predict_keyframe(model, cfg: ExperimentConfig, keyframe, device: str = "cpu", previous=()):
+    """VoxelOutputs of one cached keyframe (model input built exactly as in training). ``previous``: the cached
+    keyframes t-1, t-2, ... the encoder also sees (``data.num_input_frames`` - 1 of them,
+    :func:`~langocc.pipeline.train.batch.input_keyframes`)."""
     from langocc.pipeline.train.batch import model_input_tensors
 
-    images, K, T = model_input_tensors(keyframe, tuple(cfg.model.image_size))
-    return model(images.to(device), K.to(device), T.to(device))
+    images, K, T = model_input_tensors(keyframe, tuple(cfg.model.image_size), previous)
+    frames = {"n_frames": 1 + len(previous)} if previous else {}  # a model of one keyframe need not take it
+    return model(images.to(device), K.to(device), T.to(device), **frames)
 
 
 @torch.no_grad()
@@ -322,6 +328,7 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
     """Run the whole evaluation and write ``eval.json``, ``results.md`` and the pictures under ``opts.out_dir``."""
     from langocc.pipeline.feature_cache import FeatureCache
     from langocc.pipeline.mcap_reader import open_scene
+    from langocc.pipeline.train.batch import input_keyframes
 
     if opts.every < 1:
         raise ValueError(f"every must be >= 1, got {opts.every}")
@@ -334,6 +341,10 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
             set_lifted_readout(model, opts.lifted_readout)
         except ValueError as exc:
             raise ConfigError(f"{opts.checkpoint}: {exc}") from None
+    if opts.input_frames is not None:
+        if opts.input_frames < 1:
+            raise ConfigError(f"input frames must be >= 1 (1 = the current keyframe only), got {opts.input_frames}")
+        cfg.data.num_input_frames = int(opts.input_frames)
     model_dim = int(model.feature_dim)
     cache = FeatureCache(opts.cache_dir)
     space = TextSpace(cache, state, model_dim, opts.reducer)
@@ -369,14 +380,15 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
         if opts.max_samples is not None and n_done >= opts.max_samples:
             break
         cscene = cache.load_scene(entry)
-        by_token = {kf.sample_token: kf for kf in cscene.keyframes}
+        by_token = {kf.sample_token: i for i, kf in enumerate(cscene.keyframes)}
         if entry.scene_name not in mcaps:
             raise DataError(f"scene {entry.scene_name} of the cache is not in the MCAP folder {opts.mcap_dir}")
         with open_scene(mcaps[entry.scene_name]) as mscene:
             for gkf in mscene.keyframes():
-                ckf = by_token.get(gkf.sample_token)
-                if ckf is None:
+                i_kf = by_token.get(gkf.sample_token)
+                if i_kf is None:
                     continue
+                ckf, *previous = input_keyframes(cscene.keyframes, i_kf, cfg.data.num_input_frames)
                 if opts.max_samples is not None and n_done >= opts.max_samples:
                     break
                 entries = entries_by_token.get(gkf.sample_token, []) + (
@@ -384,7 +396,7 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
                 if opts.every > 1 and gkf.index % opts.every != 0 and not entries:
                     bar.update(1)
                     continue
-                outputs = predict_keyframe(model, cfg, ckf, opts.device)
+                outputs = predict_keyframe(model, cfg, ckf, opts.device, previous)
                 # ---- occupancy
                 if gkf.occ is not None:
                     gt = np.asarray(gkf.occ.semantics)
@@ -473,6 +485,7 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
         "model_grid": {"bounds": list(cfg.grid.bounds), "shape": list(cfg.grid.shape)},
         "config_name": cfg.name,
         "lifted_readout": model.cfg.lifted_readout if model.cfg.lifted_image_head else None,
+        "input_frames": int(cfg.data.num_input_frames),
         "seconds": round(time.time() - t_start, 1),
     }
     result = EvaluationResult(name, occupancy, float(opts.tau), sweep, retrieval, baseline, meta, files)

@@ -85,6 +85,7 @@ def run_query(
     """Query one keyframe with one or more texts; writes the PNGs, volumes and the MCAP (see module doc)."""
     from langocc.pipeline.evaluate import TextSpace, load_for_inference, predict_keyframe
     from langocc.pipeline.feature_cache import FeatureCache
+    from langocc.pipeline.train.batch import input_keyframes
     from langocc.pipeline.viz import save_query_bev, save_query_perspective
 
     texts = [t for t in texts if t.strip()]
@@ -94,7 +95,9 @@ def run_query(
     cache = FeatureCache(cache_dir)
     space = TextSpace(cache, state, int(model.feature_dim), reducer)
     scene, kf = find_keyframe(cache, sample_token)
-    outputs = predict_keyframe(model, cfg, kf, device)
+    kf, *previous = input_keyframes(scene.keyframes, [k.sample_token for k in scene.keyframes].index(kf.sample_token),
+                                   cfg.data.num_input_frames)
+    outputs = predict_keyframe(model, cfg, kf, device, previous)
     emb = space.model_text(texts)
     sims = voxel_similarity(outputs, emb)
     density = outputs.density[0].cpu().numpy().astype(np.float32)

@@ -286,16 +286,23 @@ class LangOccNet(nn.Module):
         self._last: Optional[VoxelOutputs] = None
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, *,
-                image_only: bool = False):
+                image_only: bool = False, n_frames: int = 1):
         """images [B, N, 3, H, W] float in [0, 1]; K [B, N, 3, 3] at (H, W); T_ego_cam [B, N, 4, 4] camera ->
         ego(t0). Returns :class:`VoxelOutputs`; with ``image_only`` the 2D path alone: the 2D head's maps
-        ``image_head(context)`` [B, N, L, h, w] (no lifting, no 3D; ``train.image_only``)."""
+        ``image_head(context)`` [B, N, L, h, w] (no lifting, no 3D; ``train.image_only``).
+
+        ``n_frames`` F (``data.num_input_frames``): the N cameras are those of F keyframes, the current keyframe's
+        N / F first, then the previous keyframes' (t-1, t-2, ...), every pose in ego(t0): the encoder lifts all
+        of them (the paper's temporal input), a points readout averages over all of them, and
+        ``image_features`` holds the current keyframe's cameras only (the ones with teacher maps)."""
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, N, 3, H, W], got {tuple(images.shape)}")
         B, N = images.shape[:2]
         if K.shape != (B, N, 3, 3) or T_ego_cam.shape != (B, N, 4, 4):
             raise ValueError(f"K must be [{B},{N},3,3] and T_ego_cam [{B},{N},4,4], got {tuple(K.shape)}, "
                              f"{tuple(T_ego_cam.shape)}")
+        if n_frames < 1 or N % n_frames:
+            raise ValueError(f"n_frames={n_frames} must divide the {N} cameras (keyframes x cameras per keyframe)")
         images, K = resize_inputs(images.float(), K.float(), tuple(self.cfg.image_size))
         if image_only:
             if self.image_head is None:
@@ -303,10 +310,11 @@ class LangOccNet(nn.Module):
             f = self.image_head(self.encoder.context_maps(images).flatten(0, 1))
             return f.view(B, N, *f.shape[1:])
         context = None
+        frames = {} if n_frames == 1 else {"n_frames": n_frames}  # encoders of one keyframe need not take it
         if self.image_head is not None:
-            vox, context = self.encoder.encode(images, K, T_ego_cam.float())  # context: (B, N, C, h, w)
+            vox, context = self.encoder.encode(images, K, T_ego_cam.float(), **frames)  # context: (B, N, C, h, w)
         else:
-            vox = self.encoder(images, K, T_ego_cam.float())  # (B, C, X, Y, Z)
+            vox = self.encoder(images, K, T_ego_cam.float(), **frames)  # (B, C, X, Y, Z)
         lifted = vox[:, :self.cfg.lift_channels] if self.cfg.lifted_image_head else None  # the context channels
         if self.positions is not None:
             vox = torch.cat([vox, self.positions.to(vox.dtype).expand(vox.shape[0], -1, -1, -1, -1)], dim=1)
@@ -329,8 +337,9 @@ class LangOccNet(nn.Module):
             basis = torch.cat([z, z.new_ones(z.shape[:-1] + (1,))], dim=-1).permute(0, 4, 1, 2, 3)  # (B, K+1, X, Y, Z)
             out = VoxelOutputs(density, basis=basis, projection=self.feature_head.projection)  # features: lazy, dense
         if context is not None:
-            f = self.image_head(context.flatten(0, 1))
-            out.image_features = f.view(B, N, *f.shape[1:])
+            current = context[:, :N // n_frames]  # the current keyframe's cameras
+            f = self.image_head(current.flatten(0, 1))
+            out.image_features = f.view(B, current.shape[1], *f.shape[1:])
         # kept for query() only at inference: in training it would hold the volumes (and their graph) of the
         # previous step alive during the next forward
         self._last = None if torch.is_grad_enabled() else out

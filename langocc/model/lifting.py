@@ -152,16 +152,21 @@ class LSSEncoder(CameraEncoderBase):
         """The per-camera context maps [B, N, C, h, w] that :meth:`encode` lifts (no lifting)."""
         return self.depth_and_context(images)[1]
 
-    def encode(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor
+    def encode(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1
                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(volume [B, C, X, Y, Z], per-camera context maps [B, N, C, h, w] that were lifted)."""
+        """(volume [B, C, X, Y, Z], per-camera context maps [B, N, C, h, w] that were lifted).
+
+        With ``n_frames`` F > 1 the N cameras are F keyframes' (``data.num_input_frames``, posed in ego(t0)): the
+        sum-pooled volume is divided by F, the mean of the F keyframes' volumes, to keep one keyframe's scale."""
         H, W = images.shape[-2:]
         depth_prob, context = self.depth_and_context(images)
         points = frustum_points(K, T_ego_cam, (H, W), tuple(context.shape[-2:]), self.depths)
-        return pool_frustum_to_voxels(depth_prob, context, points, self.grid), context
+        vol = pool_frustum_to_voxels(depth_prob, context, points, self.grid)
+        return (vol if n_frames == 1 else vol / n_frames), context
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:
-        return self.encode(images, K, T_ego_cam)[0]
+    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1
+                ) -> torch.Tensor:
+        return self.encode(images, K, T_ego_cam, n_frames)[0]
 
 
 ENCODERS: dict[str, Callable[[ModelConfig, GridConfig], nn.Module]] = {"lss": LSSEncoder}

@@ -79,16 +79,23 @@ class VoxelSamplingEncoder(CameraEncoderBase):
         ctx = self.context(self.neck_features(images))  # (B N, C, h, w)
         return ctx.view(*images.shape[:2], *ctx.shape[1:])
 
-    def encode(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor
+    def encode(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1
                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(volume [B, C + 1, X, Y, Z], per-camera context maps [B, N, C, h, w] that were sampled)."""
+        """(volume [B, C + 1, X, Y, Z], per-camera context maps [B, N, C, h, w] that were sampled).
+
+        With ``n_frames`` F > 1 the N cameras are F keyframes' (``data.num_input_frames``, all posed in ego(t0)):
+        the mean runs over every valid (keyframe, camera) view, and the count channel is divided by F, so that it
+        keeps the scale of one keyframe's cameras."""
         B, N, _, H, W = images.shape
         ctx = self.context_maps(images)
         with torch.no_grad():
             uv, valid = project_to_cameras(self.centres, K, T_ego_cam, (H, W))
         vol = sample_camera_features(ctx, uv, valid, (H, W))  # (B, C + 1, P)
+        if n_frames != 1:
+            vol = torch.cat([vol[:, :-1], vol[:, -1:] / n_frames], dim=1)
         X, Y, Z = self.grid.shape
         return vol.view(B, -1, X, Y, Z), ctx
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor) -> torch.Tensor:
-        return self.encode(images, K, T_ego_cam)[0]
+    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1
+                ) -> torch.Tensor:
+        return self.encode(images, K, T_ego_cam, n_frames)[0]

@@ -97,13 +97,27 @@ class Batch:
         return int(self.origins.shape[0] * self.origins.shape[1])
 
 
-def model_inputs(keyframe, image_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def input_keyframes(keyframes: Sequence, index: int, n_frames: int) -> list:
+    """The keyframes the encoder sees for keyframe ``index`` of a scene (``data.num_input_frames`` = F): the
+    keyframe itself, then t-1, ..., t-F+1, clamped at the scene's first keyframe (the first keyframes repeat it,
+    as the rendering horizon clamps at the scene's ends)."""
+    if n_frames < 1:
+        raise ValueError(f"data.num_input_frames must be >= 1, got {n_frames}")
+    return [keyframes[max(0, index - k)] for k in range(n_frames)]
+
+
+def model_inputs(keyframe, image_size: tuple[int, int], previous: Sequence = ()
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The keyframe's cameras as network input: images (N, H, W, 3) uint8 resized to ``image_size`` = (H, W)
     (cv2 INTER_AREA), K (N, 3, 3) rescaled to that size (pixel-centre convention,
-    :func:`langocc.geometry.scale_intrinsics`), and T_ego0_cam (N, 4, 4)."""
+    :func:`langocc.geometry.scale_intrinsics`), and T_ego0_cam (N, 4, 4).
+
+    ``previous`` keyframes (``data.num_input_frames`` > 1, :func:`input_keyframes` without the first) append their
+    cameras after the keyframe's own, posed in the keyframe's ego frame:
+    ``T_ego0_cam = inv(T_world_ego(t0 LiDAR)) T_world_ego(t_cam) T_ego_cam``."""
     H, W = image_size
     images, Ks, Ts = [], [], []
-    for cam in keyframe.cameras:
+    for cam in [c for kf in (keyframe, *previous) for c in kf.cameras]:
         img = np.asarray(cam.image)
         h, w = img.shape[:2]
         if (h, w) != (H, W):
@@ -117,10 +131,11 @@ def model_inputs(keyframe, image_size: tuple[int, int]) -> tuple[np.ndarray, np.
     return (np.stack(images).astype(np.uint8), np.stack(Ks).astype(np.float32), np.stack(Ts).astype(np.float32))
 
 
-def model_input_tensors(keyframe, image_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`model_inputs` of one keyframe as a batch of one for the network: images [1, N, 3, H, W] float in
-    [0, 1], K [1, N, 3, 3], T_ego0_cam [1, N, 4, 4]."""
-    images, K, T = model_inputs(keyframe, image_size)
+def model_input_tensors(keyframe, image_size: tuple[int, int], previous: Sequence = ()
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`model_inputs` of one keyframe (and its ``previous`` ones) as a batch of one for the network:
+    images [1, N, 3, H, W] float in [0, 1], K [1, N, 3, 3], T_ego0_cam [1, N, 4, 4]."""
+    images, K, T = model_inputs(keyframe, image_size, previous)
     return (torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None], torch.from_numpy(K)[None],
             torch.from_numpy(T)[None])
 
@@ -374,8 +389,13 @@ def build_sample(
     with_teacher_maps: bool = False,
     augment=None,
     augment_rng: Optional[np.random.Generator] = None,
+    previous: Sequence = (),
 ) -> TrainSample:
     """A :class:`TrainSample` for the centre keyframe of ``frames`` (a temporal window of length 2H+1).
+
+    ``previous`` keyframes (t-1, t-2, ...; ``data.num_input_frames`` > 1) add their cameras to the model input
+    after the centre's (:func:`model_inputs`); rays, carving labels and teacher maps stay the window's and the
+    centre's.
 
     ``reduce`` maps (R, L) teacher features to (R, L') (the reducer, applied on the fly when the cache is full-L);
     ``target="rgb"`` supervises pixel colours instead (RGB-rendering baseline); ``carving`` = the keyword arguments
@@ -387,7 +407,7 @@ def build_sample(
     rays and the carving labels (:mod:`langocc.augmentation`). Ray targets and distances are unchanged.
     """
     center = frames[horizon]
-    images, K, T = model_inputs(center, image_size)
+    images, K, T = model_inputs(center, image_size, previous)
     lidar = window_lidar(frames, center) if source == "lidar" or carving is not None else None  # once per sample
     rays = draw_rays(frames, center, horizon, n_rays, source, rng, target=target, keep_inside=keep_inside,
                      max_distance=max_distance, lidar=lidar)
@@ -400,7 +420,12 @@ def build_sample(
     maps = teacher_maps(center, reduce) if with_teacher_maps else None
     origins, directions = rays["origins"], rays["directions"]
     if augment is not None and augment.enabled:
-        images, K, maps = _apply_ida(images, K, maps, augment, augment_rng)
+        n = len(center.cameras)  # the teacher maps are the centre's cameras'; previous keyframes' are drawn after
+        images_now, K_now, maps = _apply_ida(images[:n], K[:n], maps, augment, augment_rng)
+        if len(images) > n:
+            images_prev, K_prev, _ = _apply_ida(images[n:], K[n:], None, augment, augment_rng)
+            images_now, K_now = np.concatenate([images_now, images_prev]), np.concatenate([K_now, K_prev])
+        images, K = images_now, K_now
         flip = draw_bda(augment_rng, augment.bda_flip)
         if not flip.identity:
             T, origins, directions = flip_pose(T, flip), flip_vectors(origins, flip), flip_vectors(directions, flip)

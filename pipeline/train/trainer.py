@@ -319,8 +319,12 @@ class Trainer:
                      if getattr(cfg.loss, k) > 0]
             if lidar:
                 raise ConfigError(f"train.image_only trains no 3D part: loss.{lidar[0]} must be 0")
-        self.horizon = 0 if tc.image_only else cfg.data.horizon
-        """Frames either side of a sample's keyframe that its window streams (none for the 2D path alone)."""
+        if cfg.data.num_input_frames < 1:
+            raise ConfigError(f"data.num_input_frames must be >= 1 (1 = the current keyframe only), got "
+                              f"{cfg.data.num_input_frames}")
+        self.horizon = 0 if tc.image_only else max(cfg.data.horizon, cfg.data.num_input_frames - 1)
+        """Frames either side of a sample's keyframe that its window streams (none for the 2D path alone): the
+        rendering horizon, or the previous keyframes the encoder sees if they reach further back."""
         a = cfg.data.augment
         if a.ida_resize[0] > a.ida_resize[1] or a.ida_resize[0] <= -1.0 or a.ida_rotate_deg < 0:
             raise ConfigError(f"data.augment: ida_resize={list(a.ida_resize)} must be [lo, hi] with -1 < lo <= hi "
@@ -406,10 +410,14 @@ class Trainer:
 
             return build_2d
 
+        window = self.horizon
+
         def build(key: SampleKey, frames: list) -> TrainSample:
             rng = np.random.default_rng(derive_seed(tc.seed, epoch, key.scene_name, key.index, "rays"))
-            return build_sample(key, frames, horizon=dc.horizon, n_rays=dc.rays_per_sample, source=dc.ray_source,
-                                image_size=tuple(self.cfg.model.image_size), rng=rng, reduce=self.reduce,
+            previous = [frames[window - k] for k in range(1, dc.num_input_frames)]  # t-1, ... (clamped)
+            frames = frames[window - dc.horizon:window + dc.horizon + 1]
+            return build_sample(key, frames, horizon=dc.horizon, previous=previous, n_rays=dc.rays_per_sample,
+                                source=dc.ray_source, image_size=tuple(self.cfg.model.image_size), rng=rng, reduce=self.reduce,
                                 target=self.target, carving=carving, **ray_limits(self.cfg),
                                 with_teacher_maps=self.cfg.loss.image_distill_weight > 0, augment=dc.augment,
                                 augment_rng=np.random.default_rng(
@@ -475,7 +483,8 @@ class Trainer:
         if self.cfg.train.image_only:
             return self._image_loss(batch)
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
-            out = self.net(batch.images, batch.K, batch.T_ego_cam)
+            F = self.cfg.data.num_input_frames
+            out = self.net(batch.images, batch.K, batch.T_ego_cam, **({"n_frames": F} if F > 1 else {}))
         density = out.density.float()
         # render.fast: from the factored feature volume (the dense [L, X, Y, Z] one is never formed); else the dense
         # reference (the head at every voxel, render_rays_reference)

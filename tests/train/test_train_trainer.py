@@ -266,3 +266,22 @@ def test_freeze_keeps_the_named_submodules_and_their_batch_norm_statistics(tmp_p
             Trainer(_cfg(freeze=bad), _source(), tmp_path / "bad")
     with pytest.raises(ConfigError, match="leaves no parameter"):
         Trainer(_cfg(freeze=["encoder", "decoder", "density_head", "feature_head"]), _source(), tmp_path / "all")
+
+
+def test_num_input_frames_feeds_the_previous_keyframes_cameras_to_the_encoder(tmp_path):
+    """data.num_input_frames=2 at horizon 0: the stream's window still reaches keyframe t-1, the encoder gets both
+    keyframes' cameras with n_frames=2, and the 2D distillation reads the current keyframe's cameras only."""
+    cfg = _distill(tiny_train_config(data={"horizon": 0, "num_input_frames": 2}))
+    cfg.model.encoder = "voxel_sampling"
+    t = Trainer(cfg, _source(), tmp_path / "f2")
+    seen, encode = [], t.model.encoder.encode
+
+    def recording(images, K, T, **kw):
+        seen.append((images.shape[1], kw))
+        return encode(images, K, T, **kw)
+    t.model.encoder.encode = recording
+    run = t.fit()
+    assert run.steps == 4 and t.horizon == 1 and all(r["image_distill_loss"] > 0 for r in run.history)
+    assert seen == [(12, {"n_frames": 2})] * 4  # 6 cameras of t and 6 of t-1
+    with pytest.raises(ConfigError, match="num_input_frames must be >= 1"):
+        Trainer(tiny_train_config(data={"num_input_frames": 0}), _source(), tmp_path / "bad")

@@ -1,0 +1,102 @@
+"""data.num_input_frames: the encoder and the points readout over the cameras of several keyframes."""
+import numpy as np
+import pytest
+import torch
+
+from langocc.config import GridConfig, ModelConfig
+from langocc.model import LangOccNet
+from langocc.pipeline.train.batch import input_keyframes, model_inputs
+
+torch.set_num_threads(2)
+
+GRID = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
+
+
+def _model(**over) -> LangOccNet:
+    m = dict(backbone="resnet18", pretrained=False, image_size=(64, 176), neck_channels=32,
+             depth_bins=(1.0, 41.0, 2.0), lift_channels=8, decoder_channels=(8, 16, 32), decoder_out=32,
+             head_hidden=16, head_layers=2, feature_dim=24, encoder="voxel_sampling", image_head=True)
+    m.update(over)
+    torch.manual_seed(0)
+    return LangOccNet(ModelConfig(**m), GRID).eval()
+
+
+def _cams(N, H=64, W=176, x=1.0):
+    K = torch.tensor([[0.8 * W, 0.0, W / 2 - 0.5], [0.0, 0.8 * W, H / 2 - 0.5], [0.0, 0.0, 1.0]])
+    T = torch.eye(4).repeat(1, N, 1, 1)
+    base = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    for n in range(N):
+        a = torch.tensor(2 * torch.pi * n / N)
+        Rz = torch.tensor([[torch.cos(a), -torch.sin(a), 0.0], [torch.sin(a), torch.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        T[0, n, :3, :3] = Rz @ base
+        T[0, n, :3, 3] = torch.tensor([x, 0.0, 1.6])
+    return K.repeat(1, N, 1, 1), T
+
+
+@pytest.mark.parametrize("over", [dict(encoder="lss", image_head=False),
+                                  dict(lifted_image_head=True, lifted_readout="points")])
+def test_a_keyframe_repeated_as_its_own_previous_one_changes_nothing(over):
+    """The volume is the mean over (keyframe, camera) views, the count channel (and LSS's sum) divided by F: the same
+    cameras given twice (F = 2) give exactly the one-keyframe output, density, features and points readout."""
+    net = _model(**over)
+    K, T = _cams(3)
+    images = torch.rand(1, 3, 3, 64, 176)
+    pts = torch.rand(1, 500, 3) * torch.tensor([14.0, 14.0, 3.0]) + torch.tensor([-7.0, -7.0, -0.9])
+    with torch.no_grad():
+        one = net(images, K, T)
+        two = net(images.repeat(1, 2, 1, 1, 1), K.repeat(1, 2, 1, 1), T.repeat(1, 2, 1, 1), n_frames=2)
+        assert torch.allclose(one.density, two.density, atol=1e-5)
+        assert torch.allclose(one.features, two.features, atol=1e-5)
+        assert torch.allclose(net.query(pts, one)[1], net.query(pts, two)[1], atol=1e-5)
+    if net.image_head is not None:
+        assert two.image_features.shape == one.image_features.shape  # the current keyframe's cameras only
+        assert torch.allclose(one.image_features, two.image_features, atol=1e-5)
+
+
+def test_a_previous_keyframe_adds_its_views_to_the_points_readout_mean():
+    """At a point seen by the current camera and by the previous keyframe's camera (1 m behind), the lifted term is
+    the mean of the two cameras' 2D-head predictions; a point only the previous camera sees reads that camera."""
+    net = _model(lifted_image_head=True, lifted_readout="points")
+    K, T_now = _cams(1, x=1.0)
+    _, T_prev = _cams(1, x=0.0)
+    images = torch.rand(1, 2, 3, 64, 176)
+    with torch.no_grad():
+        both = net(images, K.repeat(1, 2, 1, 1), torch.cat([T_now, T_prev], 1), n_frames=2)
+        now = net(images[:, :1], K, T_now)
+        prev = net(images[:, 1:], K, T_prev)
+    pts = torch.tensor([[8.0, 0.3, 1.0], [0.5, 0.0, 1.6]])  # ahead of both cameras; behind the current one only
+    lifted = both.point_readout.parts(0, pts)[1]
+    c_now, c_prev = now.point_readout.parts(0, pts)[1], prev.point_readout.parts(0, pts)[1]
+    assert not torch.allclose(c_now[0], c_prev[0], atol=1e-3)
+    assert torch.allclose(lifted[0], (c_now[0] + c_prev[0]) / 2, atol=1e-5)
+    assert torch.allclose(c_now[1], net.image_head.bias, atol=1e-6)  # the current camera does not see it
+    assert torch.allclose(lifted[1], c_prev[1], atol=1e-5)
+    with pytest.raises(ValueError, match="n_frames=4 must divide the 2 cameras"):
+        net(images, K.repeat(1, 2, 1, 1), torch.cat([T_now, T_prev], 1), n_frames=4)
+
+
+class _Cam:
+    def __init__(self, i, T_world_ego):
+        self.image = np.full((8, 16, 3), i, np.uint8)
+        self.K = np.array([[10.0, 0, 7.5], [0, 10.0, 3.5], [0, 0, 1]])
+        self.T_world_ego, self.T_ego_cam = T_world_ego, np.eye(4)
+
+
+class _Keyframe:
+    def __init__(self, i):
+        T = np.eye(4)
+        T[0, 3] = 2.0 * i  # the ego drives 2 m per keyframe along x
+        self.T_world_ego_lidar, self.cameras = T, [_Cam(i, T), _Cam(i, T)]
+
+
+def test_input_keyframes_clamp_at_the_scene_start_and_poses_are_in_the_current_ego_frame():
+    kfs = [_Keyframe(i) for i in range(5)]
+    assert [k.T_world_ego_lidar[0, 3] for k in input_keyframes(kfs, 3, 3)] == [6.0, 4.0, 2.0]
+    assert [k.T_world_ego_lidar[0, 3] for k in input_keyframes(kfs, 1, 3)] == [2.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="num_input_frames must be >= 1"):
+        input_keyframes(kfs, 1, 0)
+    now, *previous = input_keyframes(kfs, 3, 2)
+    images, K, T = model_inputs(now, (8, 16), previous)
+    assert images.shape == (4, 8, 16, 3) and K.shape == (4, 3, 3)
+    assert [int(i[0, 0, 0]) for i in images] == [3, 3, 2, 2]  # the current keyframe's cameras first
+    np.testing.assert_allclose(T[:, 0, 3], [0.0, 0.0, -2.0, -2.0])  # t-1's cameras 2 m behind ego(t)
