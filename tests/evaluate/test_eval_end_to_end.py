@@ -192,3 +192,27 @@ def test_evaluate_lifted_readout_points_on_a_model_without_the_lifted_head_is_a_
     assert res.exit_code != 0
     assert str(ckpt) in res.output and "lifted_image_head" in res.output and "Traceback" not in res.output
     assert not (tmp_path / "eval" / "eval.json").exists()
+
+
+def test_evaluate_input_frames_feeds_previous_keyframes_and_records_it(run_dir, tiny_cache_dir, tiny_mcap_dir,
+                                                                       tmp_path, monkeypatch):
+    """--input-frames 2 reads the checkpoint with keyframe t-1's cameras beside t's (clamped at the scene's first
+    keyframe) and records it in meta; 0 is refused on the command line."""
+    import langocc.pipeline.evaluate as ev
+    from langocc.cli.main import cli
+
+    fed, predict = [], ev.predict_keyframe
+
+    def recording(model, cfg, keyframe, device="cpu", previous=()):
+        fed.append([keyframe.sample_token] + [k.sample_token for k in previous])
+        return predict(model, cfg, keyframe, device, previous)
+    monkeypatch.setattr(ev, "predict_keyframe", recording)
+    args = ["evaluate", "--checkpoint", str(_checkpoint(run_dir)), "--cache", str(tiny_cache_dir),
+            "--mcap", str(tiny_mcap_dir), "--split", "val", "--taus", "0.1", "--bev-pictures", "0",
+            "--max-samples", "2"]
+    res = CliRunner().invoke(cli, [*args, "--input-frames", "2", "--out", str(tmp_path / "f2")])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "f2" / "eval.json").read_text())["meta"]["input_frames"] == 2
+    assert len(fed) == 2 and fed[0][0] == fed[0][1] and fed[1][1] == fed[0][0] != fed[1][0]  # t=0: itself; t=1: 0
+    res = CliRunner().invoke(cli, [*args, "--input-frames", "0", "--out", str(tmp_path / "f0")])
+    assert res.exit_code != 0 and "--input-frames" in res.output and not (tmp_path / "f0").exists()
