@@ -46,6 +46,10 @@ positives' share of the tied points: what a teacher that gives look-alikes one f
 "random order" ranks those instances in a random order (one score per instance) and averages the AP over 64 orders:
 the expected AP of a model that recognises kind and colour perfectly and tells look-alikes apart only by chance.
 
+``--input-frames F`` (with a ``lifted_image_head`` checkpoint) adds the rows of ``benchmarks/temporal_readout.py``:
+the model fed keyframes t .. t-F+1, the previous keyframes in its lifted term only, and their views weighted by the
+transmittance of the model's own density (what occlusion between the ego positions costs).
+
 ``--json`` writes every row's scores with the per-query APs (the ``retrieval`` layout of ``langocc evaluate``'s
 ``eval.json``), to see which queries a row loses.
 """
@@ -54,6 +58,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -76,6 +81,9 @@ from langocc.pipeline.mcap_reader import open_scene
 from langocc.pipeline.pop3d import read_benchmark
 from langocc.pipeline.train.batch import input_keyframes
 from langocc.reducer import Reducer
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from temporal_readout import temporal_rows  # noqa: E402
 
 
 def splat_sum(points: np.ndarray, feats: np.ndarray, keep: np.ndarray, grid) -> torch.Tensor:
@@ -129,8 +137,9 @@ class MapCamera:
 def model_rows(model, cfg, ckf, pts: np.ndarray, previous=()) -> dict[str, torch.Tensor]:
     """The model's 2D head projected onto the points, and its voxel features at the points (trilinear); for a lifted
     model also :func:`lifted_rows`. ``previous``: the keyframes before ``ckf`` that the encoder also sees (the
-    checkpoint's ``data.num_input_frames``, as in ``langocc evaluate``). One forward per keyframe: a lifted model runs with the points readout, whose
-    voxel volume is the voxels readout's (the volume does not depend on the readout)."""
+    checkpoint's ``data.num_input_frames``, as in ``langocc evaluate``). One forward per keyframe: a lifted model
+    runs with the points readout, whose voxel volume is the voxels readout's (the volume does not depend on the
+    readout)."""
     lifted = model.cfg.lifted_image_head and model.cfg.encoder == "voxel_sampling"
     own = model.cfg.lifted_readout
     if lifted and own != "points":
@@ -141,7 +150,7 @@ def model_rows(model, cfg, ckf, pts: np.ndarray, previous=()) -> dict[str, torch
             set_lifted_readout(model, own)
         evaluated = VoxelOutputs(out.density, out.features)  # what langocc evaluate reads: the voxel volume
     else:
-        out = evaluated = predict_keyframe(model, cfg, ckf, previous=previous)  # exactly langocc evaluate's forward and point query
+        out = evaluated = predict_keyframe(model, cfg, ckf, previous=previous)  # langocc evaluate's forward and query
     rows = {VOXEL_ROWS[0]: query_points(model, evaluated, pts)[1]}
     if lifted:
         rows.update(lifted_rows(out.point_readout, pts))
@@ -237,6 +246,8 @@ def main() -> None:
     ap.add_argument("--mcap", type=Path, required=True)
     ap.add_argument("--retrieval", type=Path, required=True)
     ap.add_argument("--split", default="val")
+    ap.add_argument("--retrieval-split", default=None,
+                    help="retrieval_anns_<this>.csv (default: --split), e.g. test: the val scenes' other queries")
     ap.add_argument("--grid", action="append", default=None, help="config whose grid to test (repeatable)")
     ap.add_argument("--checkpoint", type=Path, default=None, help="also score this model's 2D head and voxels")
     ap.add_argument("--horizon", type=int, action="append", default=[],
@@ -248,6 +259,9 @@ def main() -> None:
     ap.add_argument("--look-alikes", action="store_true",
                     help="also the camera-only ceilings: the instances that look like a positive first, tied or in "
                          "random order")
+    ap.add_argument("--input-frames", type=int, default=1,
+                    help="with --checkpoint (a lifted_image_head model): also the rows of benchmarks/"
+                         "temporal_readout.py, the model fed this many keyframes (t and the previous ones)")
     ap.add_argument("--json", type=Path, default=None,
                     help="also write every row's scores with its per-query APs to this JSON file")
     args = ap.parse_args()
@@ -258,6 +272,10 @@ def main() -> None:
     if args.checkpoint is not None:
         model, mcfg, state = load_for_inference(args.checkpoint)
         mspace = TextSpace(cache, state, int(model.feature_dim))
+    if args.input_frames < 1 or (args.input_frames > 1 and not (
+            model is not None and model.cfg.lifted_image_head and model.cfg.encoder == "voxel_sampling")):
+        raise SystemExit(f"--input-frames {args.input_frames}: needs >= 1, and > 1 needs a --checkpoint of a "
+                         f"model.lifted_image_head model on voxel_sampling")
     mtext: dict[str, np.ndarray] = {}
     reducers = {}  # row name -> Reducer: the teacher projection through it, scored against the reduced queries
     rtext: dict[tuple[str, str], np.ndarray] = {}  # (row name, query) -> the query in that reducer's space
@@ -269,7 +287,7 @@ def main() -> None:
             raise SystemExit(f"--reducer {path}: {exc}") from None
         reducers[f"teacher projection through the L'={r.dim} reducer {path.name}"] = r
     entries = defaultdict(list)
-    for e in read_benchmark(args.retrieval, args.split):
+    for e in read_benchmark(args.retrieval, args.retrieval_split or args.split):
         entries[e.token].append(e)
     mcaps = _mcap_index(args.mcap)
     text: dict[str, np.ndarray] = {}
@@ -327,6 +345,9 @@ def main() -> None:
             in_grid = points_in_grid(pts, grids[first].bounds)
             previous = input_keyframes([f[1] for f in frames], t, mcfg.data.num_input_frames)[1:] if model else []
             own = model_rows(model, mcfg, ckf, pts, previous) if model is not None else {}
+            if model is not None and args.input_frames > 1:
+                more = input_keyframes([f[1] for f in frames], t, args.input_frames)[1:]
+                own.update(temporal_rows(model, mcfg, ckf, more, pts))
             if mspace is not None and mspace.reduced:  # what the checkpoint's reducer leaves of the teacher
                 own[REDUCED_TEACHER_ROW] = torch.from_numpy(mspace.to_model(feats))
             for e in es:
