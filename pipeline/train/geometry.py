@@ -72,15 +72,17 @@ class IoUCounts:
         return self.tp / (self.tp + self.fp) if self.tp + self.fp else float("nan")
 
 
-def forward_keyframe(model, cfg, kf, device: str = "cpu", grey: bool = False):
+def forward_keyframe(model, cfg, kf, device: str = "cpu", grey: bool = False, previous=()):
     """The network's :class:`~langocc.model.VoxelOutputs` for one cached keyframe's cameras at ``cfg.model.image_size``
-    (``grey``: every pixel 0.5 instead of the images, for image-dependence checks)."""
+    (``grey``: every pixel 0.5 instead of the images, for image-dependence checks); ``previous``: its keyframes
+    t-1, ... the encoder also sees (``data.num_input_frames``)."""
     from langocc.pipeline.train.batch import model_input_tensors
 
-    x, K, T = model_input_tensors(kf, tuple(cfg.model.image_size))
+    x, K, T = model_input_tensors(kf, tuple(cfg.model.image_size), previous)
     if grey:
         x = torch.full_like(x, 0.5)
-    return model(x.to(device), K.to(device), T.to(device))
+    frames = {"n_frames": 1 + len(previous)} if previous else {}
+    return model(x.to(device), K.to(device), T.to(device), **frames)
 
 
 @dataclass
@@ -163,7 +165,7 @@ def geometry_report(checkpoint: Path, cache_dir: Path, mcap_dir: Path, split: st
                     seed: int = 0) -> GeometryReport:
     """Score a checkpoint's density on the keyframes of ``split`` (see the module docstring)."""
     from langocc.pipeline.feature_cache import FeatureCache
-    from langocc.pipeline.train.batch import draw_rays
+    from langocc.pipeline.train.batch import draw_rays, input_keyframes
     from langocc.pipeline.train.checkpoint import load_model
     from langocc.rendering import render_outputs
 
@@ -187,11 +189,13 @@ def geometry_report(checkpoint: Path, cache_dir: Path, mcap_dir: Path, split: st
     depth_parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     n = 0
     for entry in scenes:
-        for kf in cache.load_scene(entry).keyframes:
+        keyframes = cache.load_scene(entry).keyframes
+        for i, kf in enumerate(keyframes):
             if max_keyframes is not None and n >= max_keyframes:
                 break
             gt_occ, mask = gts[kf.sample_token]
-            out = forward_keyframe(model, cfg, kf, device)
+            previous = input_keyframes(keyframes, i, cfg.data.num_input_frames)[1:]
+            out = forward_keyframe(model, cfg, kf, device, previous=previous)
             dens = model.query(centres[None], out)[0][0].float().cpu().numpy().reshape(OCC3D_SHAPE)
             if depth_rays > 0 and any(c.ray_uv is not None and len(c.ray_uv) for c in kf.cameras):
                 r = draw_rays([kf], kf, 0, depth_rays, "lidar", rng)
