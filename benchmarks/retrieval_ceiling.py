@@ -48,7 +48,8 @@ the expected AP of a model that recognises kind and colour perfectly and tells l
 
 ``--input-frames F`` (with a ``lifted_image_head`` checkpoint) adds the rows of ``benchmarks/temporal_readout.py``:
 the model fed keyframes t .. t-F+1, the previous keyframes in its lifted term only, and their views weighted by the
-transmittance of the model's own density (what occlusion between the ego positions costs).
+transmittance of the model's own density (what occlusion between the ego positions costs), and by that and their
+agreement with keyframe t's views (what moving objects cost).
 
 ``--json`` writes every row's scores with the per-query APs (the ``retrieval`` layout of ``langocc evaluate``'s
 ``eval.json``), to see which queries a row loses.

@@ -12,8 +12,14 @@
   ``c(x) = sum_n valid_n T_n(x) f_n(x) / sum_n valid_n T_n(x)``. A previous keyframe's camera whose line of sight
   to x is blocked (an object between the two ego positions) then weighs little. Moving objects are not handled:
   the density is keyframe t's.
+* ``F keyframes, views weighted by transmittance and agreement``: as the last, with each previous keyframe's view
+  also weighted by how well its 2D-head prediction at x agrees with that of keyframe t's own views,
+  ``a_n(x) = max(0, cos(W f_n(x) + b, W f_t(x) + b))^4`` (f_t the transmittance-weighted mean of keyframe t's views;
+  where no view of keyframe t sees x, the previous views keep their transmittance weights). A point on an object
+  that has moved since t-1 reads t-1's pixels where the object is not, whose prediction disagrees with keyframe
+  t's: camera-only, at test time, a stand-in for the motion compensation the paper leaves to future work.
 
-The last two are diagnostics, not options of the model.
+The last three are diagnostics, not options of the model.
 """
 from __future__ import annotations
 
@@ -53,10 +59,14 @@ class VisibilityWeightedReadout(LiftedPointReadout):
     """:class:`~langocc.model.langocc_net.LiftedPointReadout` whose views are weighted by
     :func:`view_transmittance` through ``density`` [B, X, Y, Z] (the module docstring)."""
 
-    def __init__(self, base: LiftedPointReadout, density: torch.Tensor, margin: float = 1.0, n_samples: int = 24):
+    def __init__(self, base: LiftedPointReadout, density: torch.Tensor, margin: float = 1.0, n_samples: int = 24,
+                 agreement_power: float = 0.0, n_current: int = 0):
         super().__init__(base.head_features, base.context, base.K, base.T_ego_cam, base.image_hw, base.image_head,
                          base.normalize, base.grid)
         self.density, self.margin, self.n_samples = density, margin, n_samples
+        self.agreement_power, self.n_current = agreement_power, n_current
+        """With ``agreement_power`` p > 0 the views after the first ``n_current`` (the previous keyframes') are also
+        weighted by ``max(0, cos(pred_n, pred_t))^p`` (the module docstring)."""
 
     def parts(self, b: int, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h_pts, _ = super().parts(b, points)
@@ -70,20 +80,28 @@ class VisibilityWeightedReadout(LiftedPointReadout):
         ctx = self.context[b]
         f = F.grid_sample(ctx, g[:, None].to(ctx.dtype), mode="bilinear", padding_mode="border",
                           align_corners=False)[:, :, 0]  # (N, C, P)
-        c = (f * w[:, None]).sum(0) / w.sum(0).clamp_min(1e-6)[None]  # (C, P)
         Wm = self.image_head.weight.view(self.image_head.out_channels, self.image_head.in_channels)
+        if self.agreement_power > 0 and 0 < self.n_current < len(w):
+            k = self.n_current
+            pred = F.linear(f.permute(0, 2, 1).to(Wm.dtype), Wm, self.image_head.bias)  # (N, P, L)
+            now_w = w[:k].sum(0)  # (P,)
+            now = (pred[:k] * w[:k, :, None]).sum(0) / now_w.clamp_min(1e-6)[:, None]  # (P, L)
+            agree = F.cosine_similarity(pred[k:], now[None], dim=-1).clamp_min(0.0) ** self.agreement_power
+            w = torch.cat([w[:k], w[k:] * torch.where(now_w > 0, agree, torch.ones_like(agree))])
+        c = (f * w[:, None]).sum(0) / w.sum(0).clamp_min(1e-6)[None]  # (C, P)
         return h_pts, F.linear(c.T.to(Wm.dtype), Wm, self.image_head.bias)
 
 
-def temporal_row_names(n_frames: int) -> tuple[str, str, str]:
+def temporal_row_names(n_frames: int) -> tuple[str, str, str, str]:
     return (f"checkpoint: features at the points, {n_frames} keyframes in",
             f"checkpoint: {n_frames} keyframes in the lifted term only",
-            f"checkpoint: {n_frames} keyframes, views weighted by transmittance")
+            f"checkpoint: {n_frames} keyframes, views weighted by transmittance",
+            f"checkpoint: {n_frames} keyframes, views weighted by transmittance and agreement")
 
 
 @torch.no_grad()
 def temporal_rows(model, cfg, ckf, previous, pts: np.ndarray, margin: float = 1.0) -> dict[str, torch.Tensor]:
-    """The three rows of the module docstring at points ``pts`` (N, 3) of keyframe ``ckf``, fed ``previous`` (its
+    """The four rows of the module docstring at points ``pts`` (N, 3) of keyframe ``ckf``, fed ``previous`` (its
     keyframes t-1, ... as :func:`~langocc.pipeline.train.batch.input_keyframes` gives them). Needs a
     ``lifted_image_head`` model on ``voxel_sampling``."""
     if not (model.cfg.lifted_image_head and model.cfg.encoder == "voxel_sampling"):
@@ -102,6 +120,9 @@ def temporal_rows(model, cfg, ckf, previous, pts: np.ndarray, margin: float = 1.
     lifted_only = LiftedPointReadout(base.head_features, model.encoder.context_maps(images), K, T, base.image_hw,
                                      model.image_head, base.normalize, base.grid)
     p = torch.from_numpy(np.asarray(pts, dtype=np.float32))
+    n_now = len(ckf.cameras)
     return {names[0]: query_points(model, full, pts)[1],
             names[1]: lifted_only.sample(0, p),
-            names[2]: VisibilityWeightedReadout(full.point_readout, full.density, margin).sample(0, p)}
+            names[2]: VisibilityWeightedReadout(full.point_readout, full.density, margin).sample(0, p),
+            names[3]: VisibilityWeightedReadout(full.point_readout, full.density, margin, agreement_power=4.0,
+                                                n_current=n_now).sample(0, p)}

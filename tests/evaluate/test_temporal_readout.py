@@ -56,3 +56,30 @@ def test_the_weighted_readout_is_the_plain_one_where_nothing_blocks_and_drops_a_
                                       GRID).parts(0, pts)[1]
         assert torch.allclose(blocked, only_now, atol=1e-4)  # the view through the slab weighs exp(-100)
         assert not torch.allclose(clear, only_now, atol=1e-3)
+
+
+def test_agreement_weights_a_previous_view_by_its_cosine_with_the_current_ones():
+    """agreement_power p: the previous camera's prediction enters with weight max(0, cos(pred_prev, pred_now))^p
+    (in the 2D head's output space, where the lifted term is linear in the views)."""
+    from langocc.model.langocc_net import LiftedPointReadout
+
+    with benchmark_module("temporal_readout") as mod, torch.no_grad():
+        torch.manual_seed(1)
+        head = torch.nn.Conv2d(4, 6, 1)
+        K = torch.tensor([[20.0, 0.0, 15.5], [0.0, 20.0, 11.5], [0.0, 0.0, 1.0]]).repeat(1, 2, 1, 1)
+        T = torch.eye(4).repeat(1, 2, 1, 1)
+        T[0, :, :3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+        T[0, 0, :3, 3] = torch.tensor([7.0, 0.5, 0.5])
+        T[0, 1, :3, 3] = torch.tensor([0.0, 0.5, 0.5])
+        ctx = torch.randn(1, 2, 4, 6, 8)
+        base = LiftedPointReadout(torch.zeros(1, *GRID.shape, 6), ctx, K, T, (24, 32), head, False, GRID)
+        pts = torch.tensor([[10.0, 0.5, 0.5], [11.0, 1.0, 0.8]])
+        one = lambda n: LiftedPointReadout(base.head_features, ctx[:, n:n + 1], K[:, n:n + 1], T[:, n:n + 1],  # noqa
+                                           (24, 32), head, False, GRID).parts(0, pts)[1]
+        now, prev = one(0), one(1)
+        a = torch.nn.functional.cosine_similarity(prev, now, dim=-1).clamp_min(0) ** 4
+        want = (now + a[:, None] * prev) / (1 + a[:, None])
+        got = mod.VisibilityWeightedReadout(base, torch.zeros(1, *GRID.shape), agreement_power=4.0,
+                                            n_current=1).parts(0, pts)[1]
+        assert torch.allclose(got, want, atol=1e-5)
+        assert 0 < float(a.min()) and float(a.max()) < 1  # both views count, the previous one less
