@@ -69,7 +69,7 @@ class VisibilityWeightedReadout(LiftedPointReadout):
         weighted by ``max(0, cos(pred_n, pred_t))^p`` (the module docstring)."""
 
     def parts(self, b: int, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h_pts, _ = super().parts(b, points)
+        h_pts = self.residual(b, points)
         uv, valid = project_to_cameras(points.to(self.K.dtype), self.K[b:b + 1], self.T_ego_cam[b:b + 1],
                                        self.image_hw)
         w = valid[0].to(points.dtype) * view_transmittance(self.density[b].float(), self.T_ego_cam[b, :, :3, 3],

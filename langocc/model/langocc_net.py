@@ -232,12 +232,16 @@ class LiftedPointReadout:
         psi = h_pts + lifted
         return F.normalize(psi, dim=-1) if self.normalize else psi
 
+    def residual(self, b: int, points: torch.Tensor) -> torch.Tensor:
+        """The 3D head's ``trilinear(h)(x)`` [P, L] at points [P, 3] of batch element ``b``."""
+        h = self.head_features[b:b + 1].permute(0, 4, 1, 2, 3)  # (1, L, X, Y, Z)
+        g = grid_sample_coords(points[None].to(h.dtype), self.grid)[:, :, None, None, :]
+        return F.grid_sample(h, g, mode="bilinear", padding_mode="border", align_corners=True)[0, :, :, 0, 0].T
+
     def parts(self, b: int, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The two terms of ``psi`` before normalisation at points [P, 3] of batch element ``b``: the 3D head's
         ``trilinear(h)(x)`` and the lifted 2D head's ``W_img c(x) + b_img``, [P, L] each."""
-        h = self.head_features[b:b + 1].permute(0, 4, 1, 2, 3)  # (1, L, X, Y, Z)
-        g = grid_sample_coords(points[None].to(h.dtype), self.grid)[:, :, None, None, :]
-        h_pts = F.grid_sample(h, g, mode="bilinear", padding_mode="border", align_corners=True)[0, :, :, 0, 0].T
+        h_pts = self.residual(b, points)
         uv, valid = project_to_cameras(points.to(self.K.dtype), self.K[b:b + 1], self.T_ego_cam[b:b + 1],
                                        self.image_hw)
         c = sample_camera_features(self.context[b:b + 1], uv, valid, self.image_hw)[0, :-1].T  # (P, C)

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 import torch
+from fixtures.model import ring_cameras
 
 from langocc.config import GridConfig, ModelConfig
 from langocc.model import LangOccNet
@@ -21,16 +22,11 @@ def _model(**over) -> LangOccNet:
     return LangOccNet(ModelConfig(**m), GRID).eval()
 
 
-def _cams(N, H=64, W=176, x=1.0):
-    K = torch.tensor([[0.8 * W, 0.0, W / 2 - 0.5], [0.0, 0.8 * W, H / 2 - 0.5], [0.0, 0.0, 1.0]])
-    T = torch.eye(4).repeat(1, N, 1, 1)
-    base = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    for n in range(N):
-        a = torch.tensor(2 * torch.pi * n / N)
-        Rz = torch.tensor([[torch.cos(a), -torch.sin(a), 0.0], [torch.sin(a), torch.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        T[0, n, :3, :3] = Rz @ base
-        T[0, n, :3, 3] = torch.tensor([x, 0.0, 1.6])
-    return K.repeat(1, N, 1, 1), T
+def _cams(N, x=1.0):
+    """:func:`ring_cameras` of the 64 x 176 test images, the ring's centre moved to (x, 0, 1.6)."""
+    K, T = ring_cameras(N, 64, 176)
+    T[..., 0, 3] = x
+    return K, T
 
 
 @pytest.mark.parametrize("over", [dict(encoder="lss", image_head=False),
