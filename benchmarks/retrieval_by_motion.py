@@ -6,7 +6,7 @@ keyframe's LiDAR instance ids). For each run (``NAME=PATH[#ROW][+PATH[#ROW]...]`
 it prints the mean over the moving and over the static queries of ``ap_run(q) - ap_base(q)``, on the queries with
 an AP (v) in every run (session 27: the previous keyframes lifted beside the current one lose on moving objects)::
 
-    python benchmarks/retrieval_by_motion.py --mcap W/mcap --retrieval W/dataroot/retrieval --split val \\
+    python benchmarks/retrieval_by_motion.py --mcap W/mcap --retrieval W/dataroot/retrieval \\
         --baseline "F1=EVAL+EVAL_TEST" "F3=EVAL_F3+EVAL_F3_TEST" ...
 """
 from __future__ import annotations
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from seeds_vs_baseline import aligned_aps, read_joined  # noqa: E402
 
 
-def moving_queries(mcap_dir: Path, retrieval_dir: Path, split: str) -> dict[str, bool]:
+def moving_queries(mcap_dir: Path, retrieval_dir: Path) -> dict[str, bool]:
     """Query token -> whether a positive point of it lies on a moving instance, for every scene of the MCAP folder
     and the entries of ``retrieval_anns_all.csv`` (all splits; a token's split does not change its objects)."""
     entries = {}
@@ -55,14 +55,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mcap", type=Path, required=True)
     ap.add_argument("--retrieval", type=Path, required=True)
-    ap.add_argument("--split", default="val", help="not used to select queries: the runs' tokens do")
     ap.add_argument("--baseline", required=True, help="NAME=PATH[#ROW][+PATH[#ROW]...]")
     ap.add_argument("runs", nargs="+", help="NAME=PATH[#ROW][+PATH[#ROW]...]")
     args = ap.parse_args(argv)
     base = read_joined(args.baseline)
     runs = [read_joined(s) for s in args.runs]
     tokens, b, r = aligned_aps(base[1], [x[1] for x in runs], [args.baseline, *args.runs])
-    flags = moving_queries(args.mcap, args.retrieval, args.split)
+    flags = moving_queries(args.mcap, args.retrieval)
     missing = [t for t in tokens if t not in flags]
     if missing:
         raise SystemExit(f"error: query token {missing[0]} is in no keyframe of {args.mcap}")

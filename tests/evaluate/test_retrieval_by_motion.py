@@ -31,7 +31,7 @@ def test_moving_flags_match_the_dataroot_and_the_table_splits_the_change(tiny_da
                                                                           capsys):
     root = Path(tiny_dataroot)
     with benchmark_module("retrieval_by_motion") as mod:
-        flags = mod.moving_queries(Path(tiny_mcap_dir), root / "retrieval", "val")
+        flags = mod.moving_queries(Path(tiny_mcap_dir), root / "retrieval")
         assert flags == _flags_from_dataroot(root) and len(flags) >= 2
         tokens = sorted(flags)
         flags[tokens[0]], flags[tokens[1]] = True, False  # both kinds, whatever the tiny world moves
