@@ -28,10 +28,9 @@ import torch
 import torch.nn.functional as F
 
 from langocc.config import GridConfig
-from langocc.model.langocc_net import LiftedPointReadout, query_density, resize_inputs
+from langocc.model.langocc_net import LiftedPointReadout, query_density
 from langocc.model.voxel_sampling import project_to_cameras
 from langocc.pipeline.evaluate import predict_keyframe, query_points, set_lifted_readout
-from langocc.pipeline.train.batch import model_input_tensors
 
 __all__ = ["view_transmittance", "VisibilityWeightedReadout", "temporal_rows", "temporal_row_names"]
 
@@ -41,8 +40,9 @@ def view_transmittance(density: torch.Tensor, origins: torch.Tensor, points: tor
     """Transmittance [N, P] from each origin to each point through the density volume, stopping ``margin`` before
     the point (its own surface is not counted):
 
-        T_n(x) = exp(-sum_j sigma(o_n + s_j (x - o_n)) delta),  s_j = a (j + 1/2) / S,  a = max(0, 1 - margin / |x - o_n|),
-        delta = a |x - o_n| / S,  sigma = density_scale * trilinear(density)   (0 outside the grid)
+        T_n(x) = exp(-sum_j sigma(o_n + s_j (x - o_n)) delta),   s_j = a (j + 1/2) / S,
+        a = max(0, 1 - margin / |x - o_n|),   delta = a |x - o_n| / S,
+        sigma = density_scale * trilinear(density)   (0 outside the grid)
 
     density [X, Y, Z] (one sample's); origins [N, 3]; points [P, 3], all in the grid's frame.
     """
@@ -114,10 +114,8 @@ def temporal_rows(model, cfg, ckf, previous, pts: np.ndarray, margin: float = 1.
         now = predict_keyframe(model, cfg, ckf)
     finally:
         set_lifted_readout(model, own)
-    images, K, T = model_input_tensors(ckf, tuple(cfg.model.image_size), previous)
-    images, K = resize_inputs(images, K, tuple(model.cfg.image_size))
-    base = now.point_readout
-    lifted_only = LiftedPointReadout(base.head_features, model.encoder.context_maps(images), K, T, base.image_hw,
+    base, every = now.point_readout, full.point_readout  # keyframe t's 3D head; all views' context maps and poses
+    lifted_only = LiftedPointReadout(base.head_features, every.context, every.K, every.T_ego_cam, base.image_hw,
                                      model.image_head, base.normalize, base.grid)
     p = torch.from_numpy(np.asarray(pts, dtype=np.float32))
     n_now = len(ckf.cameras)
