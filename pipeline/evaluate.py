@@ -261,11 +261,10 @@ def predict_keyframe(model, cfg: ExperimentConfig, keyframe, device: str = "cpu"
     """VoxelOutputs of one cached keyframe (model input built exactly as in training). ``previous``: the cached
     keyframes t-1, t-2, ... the encoder also sees (``data.num_input_frames`` - 1 of them,
     :func:`~langocc.pipeline.train.batch.input_keyframes`)."""
-    from langocc.pipeline.train.batch import model_input_tensors
+    from langocc.pipeline.train.batch import frames_kwargs, model_input_tensors
 
     images, K, T = model_input_tensors(keyframe, tuple(cfg.model.image_size), previous)
-    frames = {"n_frames": 1 + len(previous)} if previous else {}  # a model of one keyframe need not take it
-    return model(images.to(device), K.to(device), T.to(device), **frames)
+    return model(images.to(device), K.to(device), T.to(device), **frames_kwargs(1 + len(previous)))
 
 
 @torch.no_grad()

@@ -106,6 +106,12 @@ def input_keyframes(keyframes: Sequence, index: int, n_frames: int) -> list:
     return [keyframes[max(0, index - k)] for k in range(n_frames)]
 
 
+def frames_kwargs(n_frames: int) -> dict:
+    """The keyword for ``LangOccNet.forward`` of an input of ``n_frames`` keyframes: ``{"n_frames": F}`` for F > 1,
+    none for one keyframe (a model of one keyframe, e.g. a custom ``model_factory``'s, need not take it)."""
+    return {"n_frames": n_frames} if n_frames > 1 else {}
+
+
 def model_inputs(keyframe, image_size: tuple[int, int], previous: Sequence = ()
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The keyframe's cameras as network input: images (N, H, W, 3) uint8 resized to ``image_size`` = (H, W)
@@ -420,13 +426,15 @@ def build_sample(
     maps = teacher_maps(center, reduce) if with_teacher_maps else None
     origins, directions = rays["origins"], rays["directions"]
     if augment is not None and augment.enabled:
-        n = len(center.cameras)  # the teacher maps are the centre's cameras'; previous keyframes' are drawn after
-        images_now, K_now, maps = _apply_ida(images[:n], K[:n], maps, augment, augment_rng)
-        if len(images) > n:
-            images_prev, K_prev, _ = _apply_ida(images[n:], K[n:], None, augment, augment_rng)
-            images_now, K_now = np.concatenate([images_now, images_prev]), np.concatenate([K_now, K_prev])
-        images, K = images_now, K_now
+        # the centre's cameras (with their teacher maps) and the BDA draw first, so they do not depend on F; the
+        # previous keyframes' cameras after them
+        n = len(center.cameras)
+        now_images, now_K, maps = _apply_ida(images[:n], K[:n], maps, augment, augment_rng)
         flip = draw_bda(augment_rng, augment.bda_flip)
+        if len(images) > n:
+            prev_images, prev_K, _ = _apply_ida(images[n:], K[n:], None, augment, augment_rng)
+            now_images, now_K = np.concatenate([now_images, prev_images]), np.concatenate([now_K, prev_K])
+        images, K = now_images, now_K
         if not flip.identity:
             T, origins, directions = flip_pose(T, flip), flip_vectors(origins, flip), flip_vectors(directions, flip)
             occupancy = None if occupancy is None else flip_volume(occupancy, flip)

@@ -76,13 +76,12 @@ def forward_keyframe(model, cfg, kf, device: str = "cpu", grey: bool = False, pr
     """The network's :class:`~langocc.model.VoxelOutputs` for one cached keyframe's cameras at ``cfg.model.image_size``
     (``grey``: every pixel 0.5 instead of the images, for image-dependence checks); ``previous``: its keyframes
     t-1, ... the encoder also sees (``data.num_input_frames``)."""
-    from langocc.pipeline.train.batch import model_input_tensors
+    from langocc.pipeline.train.batch import frames_kwargs, model_input_tensors
 
     x, K, T = model_input_tensors(kf, tuple(cfg.model.image_size), previous)
     if grey:
         x = torch.full_like(x, 0.5)
-    frames = {"n_frames": 1 + len(previous)} if previous else {}
-    return model(x.to(device), K.to(device), T.to(device), **frames)
+    return model(x.to(device), K.to(device), T.to(device), **frames_kwargs(1 + len(previous)))
 
 
 @dataclass

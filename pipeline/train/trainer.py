@@ -41,7 +41,8 @@ from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_d
                             occupancy_bce, ray_weights_from_opacity)
 from langocc.rendering import render_outputs
 
-from .batch import Batch, TrainSample, build_image_sample, build_sample, carving_options, collate, ray_limits
+from .batch import (Batch, TrainSample, build_image_sample, build_sample, carving_options, collate, frames_kwargs,
+                    ray_limits)
 from .checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
 from .prefetch import planned_samples
 from .region_weights import RegionWeightCache
@@ -483,8 +484,7 @@ class Trainer:
         if self.cfg.train.image_only:
             return self._image_loss(batch)
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
-            F = self.cfg.data.num_input_frames
-            out = self.net(batch.images, batch.K, batch.T_ego_cam, **({"n_frames": F} if F > 1 else {}))
+            out = self.net(batch.images, batch.K, batch.T_ego_cam, **frames_kwargs(self.cfg.data.num_input_frames))
         density = out.density.float()
         # render.fast: from the factored feature volume (the dense [L, X, Y, Z] one is never formed); else the dense
         # reference (the head at every voxel, render_rays_reference)

@@ -200,3 +200,25 @@ def test_the_preview_projects_through_the_augmented_camera_and_writes_a_png(tmp_
     out = save_augmentation_preview([img], [img], [(uv[ok], z[ok])], [(uv[ok], z[ok])], ["CAM_FRONT"],
                                     tmp_path / "p.png")
     assert out.stat().st_size > 1000
+
+
+def test_previous_keyframes_cameras_are_warped_after_the_current_ones_and_leave_their_draws_alone():
+    """With data.num_input_frames > 1 the current keyframe's cameras draw their IDA first, so they, their K and the
+    teacher maps are those of the same sample without previous keyframes; t-1's cameras are appended, warped too."""
+    scene = make_scene("aug", n_keyframes=3, feature_dim=8, image_hw=(48, 80))
+    frames = dict(temporal_windows(scene.keyframes, 1))[1]
+    common = dict(horizon=1, n_rays=64, source="lidar", image_size=(48, 80), with_teacher_maps=True,
+                  augment=AugmentConfig(ida_resize=(-0.06, 0.11), ida_rotate_deg=5.4, ida_flip=True, bda_flip=True))
+    one = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5),
+                       augment_rng=np.random.default_rng(3), **common)
+    two = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5),
+                       augment_rng=np.random.default_rng(3), previous=[frames[0]], **common)
+    plain = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5), previous=[frames[0]],
+                         **{**common, "augment": None})
+    n = len(frames[1].cameras)
+    assert two.images.shape[0] == 2 * n and two.teacher_maps.shape == one.teacher_maps.shape
+    np.testing.assert_array_equal(two.images[:n], one.images)
+    np.testing.assert_array_equal(two.teacher_maps, one.teacher_maps)
+    np.testing.assert_allclose(two.K[:n], one.K)
+    assert not np.allclose(two.K[n:], plain.K[n:])  # t-1's cameras are warped as well
+    np.testing.assert_allclose(two.T_ego0_cam[:n], one.T_ego0_cam, atol=1e-6)
