@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from langocc.augmentation import augment_inputs
 from langocc.cli.train import parse_overrides
@@ -42,6 +43,7 @@ from langocc.pipeline.train.region_weights import RegionWeightCache
 from langocc.pipeline.train.run import fit_to_cache_and_reducer
 
 from _diagnostic_training import add_model_args, train_and_save  # noqa: E402 (benchmarks/ is on sys.path when run as a script)
+from consensus_targets import scene_consensus_maps  # noqa: E402
 
 
 def context_maps(net: LangOccNet, images: torch.Tensor) -> torch.Tensor:
@@ -58,6 +60,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train-scenes", type=int, default=None,
                     help="train on the first N train scenes of the cache only (how much data the encoder needs)")
+    ap.add_argument("--consensus-horizon", type=int, default=None, metavar="H",
+                    help="train against consensus maps: every cell a LiDAR return projects to holds the mean teacher "
+                         "of its voxel over keyframes t-H..t+H (consensus_targets.py); held-out stays the teacher")
+    ap.add_argument("--consensus-voxel", type=float, default=0.5, help="voxel size (m) of the consensus")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -72,10 +78,20 @@ def main() -> None:
     if args.train_scenes is not None:
         train = [e for e in entries if e.split == "train"][:args.train_scenes]
         entries = [e for e in entries if e.split != "train" or e in train]
-    for entry in entries:
-        for kf in cache.load_scene(entry).keyframes:
+    replaced = total = 0
+    for entry in tqdm(entries, desc="load scenes", unit="scene"):
+        kfs = cache.load_scene(entry).keyframes
+        if args.consensus_horizon is not None and entry.split == "train":
+            maps, stats = scene_consensus_maps(kfs, args.consensus_horizon, args.consensus_voxel, reduce)
+            replaced, total = replaced + stats.cells, total + stats.total
+        else:
+            maps = [teacher_maps(kf, reduce) for kf in kfs]
+        for kf, m in zip(kfs, maps):
             images, K, _ = model_inputs(kf, tuple(cfg.model.image_size))
-            data[entry.split].append((images, K, teacher_maps(kf, reduce).astype(np.float32)))
+            data[entry.split].append((images, K, m.astype(np.float32)))
+    if args.consensus_horizon is not None:
+        print(f"consensus targets (t-{args.consensus_horizon}..t+{args.consensus_horizon}, "
+              f"{args.consensus_voxel} m voxels): {replaced / max(total, 1):.1%} of the train cells replaced")
     print(f"{len(data['train'])} train / {len(data['val'])} val keyframes "
           f"({sum(e.split == 'train' for e in entries)} train scenes); {cfg.model.encoder} encoder, "
           f"image {tuple(cfg.model.image_size)}, L = {cfg.model.feature_dim}")

@@ -51,6 +51,11 @@ class FakeCamera:
     reads: Optional[list] = None
 
     @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) of the image, as in the real cache."""
+        return tuple(self.image.shape[:2])
+
+    @property
     def ray_features(self) -> np.ndarray:
         """As in the real cache: the stored map sampled at ray_uv."""
         return self.features_at(self.ray_uv)
