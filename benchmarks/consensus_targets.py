@@ -87,3 +87,51 @@ def scene_consensus_maps(keyframes: Sequence, horizon: int, voxel: float,
             replaced += int(hit.sum())
         out.append(maps.astype(np.float16))
     return out, ConsensusStats(replaced, total, cos_sum / replaced if replaced else float("nan"))
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+
+
+def main() -> None:
+    """How close the consensus maps of a noisy teacher's cache come to a cleaner teacher of the same keyframes:
+    the mean cosine, over the replaced cells, of the noisy teacher's own cells and of their consensus to the clean
+    teacher's cells (both caches of one MCAP folder, full feature space)."""
+    import argparse
+
+    from tqdm import tqdm
+
+    from langocc.pipeline.feature_cache import FeatureCache
+
+    ap = argparse.ArgumentParser(description=main.__doc__.split("\n")[0])
+    ap.add_argument("--cache", required=True, help="the noisy teacher's feature cache")
+    ap.add_argument("--clean", required=True, help="a cleaner teacher's cache of the same keyframes")
+    ap.add_argument("--horizon", type=int, nargs="+", default=[0, 2, 12])
+    ap.add_argument("--voxel", type=float, default=0.5)
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--scenes", type=int, default=2, help="the first N scenes of the split")
+    args = ap.parse_args()
+    noisy, clean = FeatureCache(args.cache), FeatureCache(args.clean)
+    entries = [e for e in noisy.scenes() if e.split == args.split][:args.scenes]
+    print("| H | cells replaced | consensus vs own cell | own cell vs clean | consensus vs clean |")
+    print("|---|---|---|---|---|")
+    for h in args.horizon:
+        raw, cons, own, cells, total = [], [], [], 0, 0
+        for entry in tqdm(entries, desc=f"H = {h}", unit="scene", leave=False):
+            kfs = noisy.load_scene(entry).keyframes
+            by_token = {k.sample_token: k for k in clean.load_scene(entry.scene_name).keyframes}
+            maps, stats = scene_consensus_maps(kfs, h, args.voxel)
+            cells, total = cells + stats.cells, total + stats.total
+            own.append(stats.mean_cos * stats.cells)
+            for kf, m in zip(kfs, maps):
+                t = _unit(teacher_maps(by_token[kf.sample_token]).astype(np.float32))
+                r, c = _unit(teacher_maps(kf).astype(np.float32)), _unit(m.astype(np.float32))
+                hit = np.abs(c - r).sum(-1) > 1e-3
+                raw.append((r * t).sum(-1)[hit])
+                cons.append((c * t).sum(-1)[hit])
+        print(f"| {h} | {cells / max(total, 1):.1%} | {sum(own) / max(cells, 1):.3f} | "
+              f"{np.concatenate(raw).mean():.3f} | {np.concatenate(cons).mean():.3f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -22,6 +22,10 @@ training step's images and teacher maps.
 weighs alike, ``balance`` of :func:`~langocc.losses.image_distill_cosine`); the held-out loss it prints stays the
 plain cell mean, so runs with and without it compare. Without IDA a keyframe's region weights are computed at its
 first draw and kept (:class:`~langocc.pipeline.train.region_weights.RegionWeightCache`, as in the trainer).
+
+``--consensus-horizon H`` trains against consensus maps (``consensus_targets.py``): every cell of a train camera that
+a LiDAR return projects to holds the mean teacher feature of the return's voxel over the cameras of keyframes
+t-H..t+H, the rest keeps the teacher. The held-out loss stays against the teacher's own maps.
 """
 from __future__ import annotations
 

@@ -40,14 +40,29 @@ from retrieval_by_size import read_spec  # noqa: E402
 from run_experiments import atomic_write, pct  # noqa: E402
 
 
+def split_parts(rest: str) -> list[str]:
+    """``PATH[#ROW][+PATH[#ROW]...]`` -> its parts. A ``+`` starts a new part unless the part before it names a row
+    and the text after it up to the next ``#`` is no existing path: row names of ``retrieval_ceiling.py`` hold
+    ``+`` ("teacher of keyframes t-12..t+12")."""
+    pieces = rest.split("+")
+    parts = [pieces[0]]
+    for piece in pieces[1:]:
+        if "#" in parts[-1] and not Path(piece.split("#", 1)[0]).exists():
+            parts[-1] += "+" + piece
+        else:
+            parts.append(piece)
+    return parts
+
+
 def read_joined(spec: str) -> tuple[str, list]:
-    """``NAME=PART[+PART...]``, each PART a ``PATH[#ROW]`` of :func:`retrieval_by_size.read_spec`: their per-query
-    records joined (e.g. the val and the test queries of one run); a token twice exits with one line naming it."""
+    """``NAME=PART[+PART...]``, each PART a ``PATH[#ROW]`` of :func:`retrieval_by_size.read_spec` (split by
+    :func:`split_parts`): their per-query records joined (e.g. the val and the test queries of one run); a token
+    twice exits with one line naming it."""
     if "=" not in spec:
         raise SystemExit(f"error: {spec!r}: expected NAME=PATH[#ROW][+PATH[#ROW]...]")
     name, rest = spec.split("=", 1)
     records, seen = [], set()
-    for part in rest.split("+"):
+    for part in split_parts(rest):
         for q in read_spec(f"{name}={part}")[1]:
             if q.token is not None and q.token in seen:
                 raise SystemExit(f"error: {part}: query token {q.token} is already in {name!r}")

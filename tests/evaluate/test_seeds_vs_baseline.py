@@ -75,3 +75,15 @@ def test_bad_inputs_are_one_line_naming_the_file_or_token(svb, tmp_path):
         svb.main(["--baseline", str(a), f"s={a}"])
     with pytest.raises(SystemExit, match="not a readable JSON"):
         svb.main(["--baseline", f"p={tmp_path / 'none.json'}", f"s={a}"])
+
+
+def test_a_row_name_with_a_plus_stays_one_part(svb, tmp_path):
+    """retrieval_ceiling.py rows hold '+' ("t-12..t+12"); a '+' starts a new part only before an existing path."""
+    row = "cpu grid, teacher of keyframes t-12..t+12, trilinear"
+    val, test = tmp_path / "val.json", tmp_path / "test.json"
+    val.write_text(json.dumps({row: {"per_query": _records([0.2, 0.4])}}))
+    test.write_text(json.dumps({row: {"per_query": _records([0.6], prefix="t")}}))
+    assert svb.split_parts(f"{val}#{row}+{test}#{row}") == [f"{val}#{row}", f"{test}#{row}"]
+    assert svb.split_parts(f"{val}+{test}") == [str(val), str(test)]
+    name, recs = svb.read_joined(f"avg={val}#{row}+{test}#{row}")
+    assert name == "avg" and [q.token for q in recs] == ["v0", "v1", "t0"]
