@@ -122,7 +122,7 @@ def main() -> None:
             by_token = {k.sample_token: k for k in clean.load_scene(entry.scene_name).keyframes}
             maps, stats = scene_consensus_maps(kfs, h, args.voxel)
             cells, total = cells + stats.cells, total + stats.total
-            own.append(stats.mean_cos * stats.cells)
+            own.append(stats.mean_cos * stats.cells if stats.cells else 0.0)
             for kf, m in zip(kfs, maps):
                 t = _unit(teacher_maps(by_token[kf.sample_token]).astype(np.float32))
                 r, c = _unit(teacher_maps(kf).astype(np.float32)), _unit(m.astype(np.float32))

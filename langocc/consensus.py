@@ -36,7 +36,7 @@ def window_consensus(ids: Sequence[np.ndarray], feats: Sequence[np.ndarray], n_v
     ``g_i = normalize( sum_{k = t-H .. t+H} sum_{j in frame k, id_j = id_i} f_j )`` (the window clamped to the
     sequence), ``ids[k]`` (M_k,) voxel ids from :func:`voxel_ids`, ``feats[k]`` (M_k, L) features of frame k's points.
     Returns (M_t, L) float32 per frame, unit rows. One pass: the window's per-voxel sums slide along the sequence
-    (each frame added once and removed once, in float64)."""
+    (each frame added once and removed once, in float64: ``8 V L`` bytes)."""
     if len(ids) != len(feats):
         raise ValueError(f"ids and feats must have one entry per frame, got {len(ids)} and {len(feats)}")
     if horizon < 0:
