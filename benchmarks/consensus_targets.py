@@ -39,7 +39,7 @@ def scene_consensus_maps(keyframes: Sequence, horizon: int, voxel: float,
                          reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None
                          ) -> tuple[list[np.ndarray], ConsensusStats]:
     """Per keyframe of one scene (``keyframes`` time-ordered, as cached): (N, h, w, L) float16 teacher maps
-    (:func:`~.batch.teacher_maps`, through ``reduce``) with the cells that LiDAR returns project to replaced by
+    (:func:`~langocc.pipeline.train.batch.teacher_maps`, through ``reduce``) with the cells that LiDAR returns project to replaced by
     the consensus of keyframes t-``horizon``..t+``horizon`` (``voxel`` m voxels); and the scene's
     :class:`ConsensusStats`. Features are pooled in the maps' space (after ``reduce``)."""
     if not keyframes:
@@ -62,12 +62,11 @@ def scene_consensus_maps(keyframes: Sequence, horizon: int, voxel: float,
             f_k.append(f)
             r_k.append((c, n, n + len(uv), uv))
             n += len(uv)
-        L = f_k[0].shape[1] if f_k else 0
         points.append(np.concatenate(p_k) if p_k else np.zeros((0, 3)))
-        feats.append(np.concatenate(f_k) if f_k else np.zeros((0, L), np.float32))
+        feats.append(np.concatenate(f_k) if f_k else None)
         rows.append(r_k)
-    L = max((f.shape[1] for f in feats if len(f)), default=0)
-    feats = [f if f.shape[1] == L else np.zeros((0, L), np.float32) for f in feats]
+    L = next((f.shape[1] for f in feats if f is not None), 0)
+    feats = [np.zeros((0, L), np.float32) if f is None else f for f in feats]  # keyframes without a return
     ids, n_voxels = voxel_ids(np.concatenate(points), voxel)
     splits = np.cumsum([len(p) for p in points])[:-1]
     consensus = window_consensus(np.split(ids, splits), feats, n_voxels, horizon)

@@ -1,9 +1,9 @@
 """Multi-view consensus of a 2D teacher at surface points: the mean teacher feature of one 3D place over the views
 of a window of keyframes.
 
-LangOcc beats the projection of a noisy teacher because rendering a voxel into the cameras of keyframes t-H..t+H
-makes its feature the mean of what those views show there, and the mean of many noisy views is less wrong than one.
-These functions compute that mean directly at LiDAR surface points: every view's teacher feature at the pixels a
+The paper credits LangOcc's win over the projection of a noisy teacher to rendering: a voxel rendered into the
+cameras of keyframes t-H..t+H is fitted to the mean of what those views show there, and the mean of many noisy
+views is less wrong than one. These functions compute that mean directly at LiDAR surface points: every view's teacher feature at the pixels a
 LiDAR return projects to, pooled per voxel of a static world frame over the window, read back at the current
 keyframe's returns and pooled per teacher cell. ``benchmarks/consensus_targets.py`` applies them to cached keyframes.
 """
