@@ -224,15 +224,15 @@ def look_alike_score(labels: np.ndarray, ids: np.ndarray, looks: dict[int, tuple
     return score[inv]
 
 
-def look_alike_ap(labels, ids, looks, in_grid, vis, entry, seed: int = 0):
+def look_alike_ap(labels, ids, looks, in_grid, vis, entry, seed: int = 0, scene: str = ""):
     """The QueryAPs of the two look-alike rows: tied (every tied instance at score 1) and random order (ap and
-    ap_visible averaged over ``LOOK_ALIKE_DRAWS`` random orders)."""
+    ap_visible averaged over ``LOOK_ALIKE_DRAWS`` random orders); ``scene`` names the sample's scene."""
     rng = np.random.default_rng(seed)
     groups = look_alike_groups(labels, ids, looks)
     tied = query_ap(labels, groups[1][groups[0]].astype(np.float64), in_grid, vis, entry.token, entry.query,
-                    entry.split)
+                    entry.split, scene)
     draws = [query_ap(labels, look_alike_score(labels, ids, looks, rng, groups), in_grid, vis, entry.token,
-                      entry.query, entry.split) for _ in range(LOOK_ALIKE_DRAWS)]
+                      entry.query, entry.split, scene) for _ in range(LOOK_ALIKE_DRAWS)]
 
     def mean(name):
         v = [getattr(d, name) for d in draws]
@@ -360,14 +360,16 @@ def main() -> None:
                         rtext[name, e.query] = r.reduce(text[e.query][None])[0]
                 labels, vis = e.labels(len(pts)), e.visible_indices(len(pts))
                 if looks is not None:
-                    for name, q in zip(LOOK_ALIKE_ROWS, look_alike_ap(labels, point_ids[t], looks, in_grid, vis, e)):
+                    pair = look_alike_ap(labels, point_ids[t], looks, in_grid, vis, e, scene=entry.scene_name)
+                    for name, q in zip(LOOK_ALIKE_ROWS, pair):
                         per[name].append(q)
                 for name, f in {**scored, **reduced_rows, **own}.items():
                     q_emb = mtext[e.query] if name in own else rtext.get((name, e.query), text[e.query])
                     cos = (F.normalize(f.float(), dim=1).numpy() @ q_emb).astype(np.float64)
                     # the voxels score every point, as in langocc evaluate; a projection only the seen ones
                     score = similarity_to_score(cos) if name in VOXEL_ROWS else np.where(seen, similarity_to_score(cos), 0.0)
-                    per[name].append(query_ap(labels, score, in_grid, vis, e.token, e.query, e.split))
+                    per[name].append(query_ap(labels, score, in_grid, vis, e.token, e.query, e.split,
+                                                        entry.scene_name))
     rows = {name: retrieval_scores(q) for name, q in per.items()}
     for name, r in rows.items():
         print(f"{name:48s} mAP (v) {100 * r.map_visible:5.1f}   ({r.n_queries} queries)")

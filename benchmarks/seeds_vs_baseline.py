@@ -16,6 +16,12 @@ each resample keeps a query's ``d_q`` whole), the same per seed, the share of qu
 seeds' spread (sample standard deviation of their mAPs). The interval says how sure the query set makes us of the
 mean over *these* seeds; the spread says how much another seed would move it.
 
+Queries of one scene are not independent (consecutive keyframes often ask for the same object), so
+``--resample scenes`` draws whole scenes instead (a cluster bootstrap; the records need their ``scene``, which
+``langocc evaluate`` and ``retrieval_ceiling.py`` write). With ``S_c = sum_{q in c} d_q`` and ``n_c`` the queries of
+scene ``c``, each resample of the C scenes gives ``Delta* = sum S*_c / sum n*_c`` (BCa over the pairs
+``(S_c, n_c)``); with one query per scene it is the query bootstrap.
+
     python benchmarks/seeds_vs_baseline.py --baseline "projection=ID.ceiling.json#teacher projection" \\
         "seed 0=RUN0/eval_points" "seed 1=RUN1/eval_points" ... [--png OUT.png] [--md OUT.md] [--json OUT.json]
 
@@ -74,7 +80,8 @@ def read_joined(spec: str) -> tuple[str, list]:
 def aligned_aps(base: list, runs: list[list], names: list[str]) -> tuple[list[str], np.ndarray, np.ndarray]:
     """(tokens, baseline APs [Q], runs' APs [S, Q]) on the queries with a finite AP (v) in the baseline and every
     run, matched by token; a run that lacks one of the baseline's tokens exits with one line naming it (``names``:
-    the baseline's and the runs' specs, ``NAME=PATH...``, as the errors name them)."""
+    the baseline's and the runs' specs, ``NAME=PATH...``, as the errors name them). The tokens' scenes are
+    :func:`scenes_of` the baseline's records."""
     def by_token(recs, name):
         if any(getattr(q, "token", None) is None for q in recs):
             raise SystemExit(f"error: {name}: its per-query records carry no token to match the queries by")
@@ -95,26 +102,55 @@ def aligned_aps(base: list, runs: list[list], names: list[str]) -> tuple[list[st
     return tokens, np.array([b[t] for t in tokens]), np.array([[m[t] for t in tokens] for m in maps])
 
 
-def paired_interval(diff: np.ndarray, n_resamples: int, seed: int) -> tuple[float, float]:
-    """95 % BCa bootstrap interval of ``mean(diff)`` over the queries (``scipy.stats.bootstrap``)."""
+def scenes_of(records: list, tokens: list[str], name: str) -> np.ndarray:
+    """(Q,) scene of each token's record; a record without one exits with one line naming ``name``."""
+    scene = {q.token: getattr(q, "scene", None) for q in records}
+    missing = [t for t in tokens if not scene.get(t)]
+    if missing:
+        raise SystemExit(f"error: {name}: query token {missing[0]} has no scene ({len(missing)} without): "
+                         "--resample scenes needs records written by langocc evaluate or retrieval_ceiling.py of "
+                         "session 29 or later")
+    return np.array([scene[t] for t in tokens], dtype=object)
+
+
+def paired_interval(diff: np.ndarray, n_resamples: int, seed: int,
+                    clusters: np.ndarray | None = None) -> tuple[float, float]:
+    """95 % BCa bootstrap interval of ``mean(diff)`` (``scipy.stats.bootstrap``): over the queries, or, given
+    ``clusters`` (one label per query), over whole clusters as the module docstring states."""
     if np.allclose(diff, diff[0]):  # no spread: BCa is undefined, the interval is the value
         return float(diff[0]), float(diff[0])
-    res = bootstrap((diff,), np.mean, n_resamples=n_resamples, confidence_level=0.95, method="BCa",
-                    random_state=np.random.default_rng(seed))
+    rng = np.random.default_rng(seed)
+    if clusters is None:
+        res = bootstrap((diff,), np.mean, n_resamples=n_resamples, confidence_level=0.95, method="BCa",
+                        random_state=rng)
+    else:
+        labels, inverse = np.unique(clusters.astype(str), return_inverse=True)
+        if labels.size < 2:
+            raise SystemExit("error: --resample scenes: all queries are of one scene")
+        sums = np.bincount(inverse, weights=diff, minlength=labels.size)
+        counts = np.bincount(inverse, minlength=labels.size).astype(np.float64)
+
+        def ratio(s, n, axis=-1):
+            return s.sum(axis=axis) / n.sum(axis=axis)
+        res = bootstrap((sums, counts), ratio, paired=True, vectorized=True, n_resamples=n_resamples,
+                        confidence_level=0.95, method="BCa", random_state=rng)
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
-def compare(base: np.ndarray, runs: np.ndarray, n_resamples: int = 10_000, seed: int = 0) -> dict:
-    """The figures of the module docstring for baseline APs [Q] and runs' APs [S, Q] (fractions, not %)."""
+def compare(base: np.ndarray, runs: np.ndarray, n_resamples: int = 10_000, seed: int = 0,
+            clusters: np.ndarray | None = None) -> dict:
+    """The figures of the module docstring for baseline APs [Q] and runs' APs [S, Q] (fractions, not %);
+    ``clusters``: each query's scene, to resample scenes instead of queries."""
     rows = []
     for ap in runs:
-        lo, hi = paired_interval(ap - base, n_resamples, seed)
+        lo, hi = paired_interval(ap - base, n_resamples, seed, clusters)
         rows.append({"map_v": float(ap.mean()), "delta": float((ap - base).mean()), "low": lo, "high": hi,
                      "queries_above": int((ap > base).sum())})
     d = runs.mean(0) - base
-    lo, hi = paired_interval(d, n_resamples, seed)
+    lo, hi = paired_interval(d, n_resamples, seed, clusters)
     maps = [r["map_v"] for r in rows]
-    return {"n_queries": int(base.size), "baseline_map_v": float(base.mean()), "runs": rows,
+    n_scenes = int(np.unique(clusters.astype(str)).size) if clusters is not None else None
+    return {"n_queries": int(base.size), "n_scenes": n_scenes, "baseline_map_v": float(base.mean()), "runs": rows,
             "mean": {"map_v": float(np.mean(maps)), "sd": statistics.stdev(maps) if len(maps) > 1 else 0.0,
                      "delta": float(d.mean()), "low": lo, "high": hi, "queries_above": int((d > 0).sum())}}
 
@@ -128,7 +164,8 @@ def markdown(names: list[str], res: dict) -> str:
         ratio = r["map_v"] / b if b > 0 else float("nan")
         return (f"| {name} | {pct(r['map_v'], 1)}{extra} | {ratio:.2f}x | {100 * r['delta']:+.1f} "
                 f"[{100 * r['low']:+.1f}, {100 * r['high']:+.1f}] | {r['queries_above']} of {q} |")
-    lines = [f"| run | mAP (v) | / baseline | difference, points [95 % interval over the {q} queries] | "
+    over = f"the {q} queries" if res.get("n_scenes") is None else f"the {res['n_scenes']} scenes of the {q} queries"
+    lines = [f"| run | mAP (v) | / baseline | difference, points [95 % interval over {over}] | "
              f"queries above the baseline |", "|---|---|---|---|---|"]
     lines += [row(n, r) for n, r in zip(names[1:], res["runs"])]
     m = res["mean"]
@@ -154,7 +191,8 @@ def draw(names: list[str], base: np.ndarray, runs: np.ndarray, res: dict, out: P
     for xi, v in zip(x, vals):
         ax.text(xi, v + 0.3, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(x, labels, fontsize=7, rotation=20)
-    ax.set_ylabel("mAP (v), % (bars: 95 % interval of the\ndifference to the baseline, over the queries)", fontsize=7)
+    unit = "the queries" if res.get("n_scenes") is None else "the scenes"
+    ax.set_ylabel(f"mAP (v), % (bars: 95 % interval of the\ndifference to the baseline, over {unit})", fontsize=7)
     ax.legend(fontsize=7, loc="lower right")
     m = runs.mean(0)
     sc.scatter(100 * base, 100 * m, s=14)
@@ -176,6 +214,8 @@ def main(argv=None) -> int:
                     help="NAME=PATH[#ROW][+PATH[#ROW]] of each run (an eval.json, its folder, a ceiling row)")
     ap.add_argument("--resamples", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=0, help="of the bootstrap's resampling")
+    ap.add_argument("--resample", choices=("queries", "scenes"), default="queries",
+                    help="what the bootstrap draws: queries, or whole scenes (their queries are not independent)")
     ap.add_argument("--png", type=Path, default=None)
     ap.add_argument("--md", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
@@ -185,7 +225,8 @@ def main(argv=None) -> int:
     specs = [read_joined(args.baseline), *(read_joined(s) for s in args.runs)]
     names = [n for n, _ in specs]
     tokens, base, runs = aligned_aps(specs[0][1], [r for _, r in specs[1:]], [args.baseline, *args.runs])
-    res = compare(base, runs, args.resamples, args.seed)
+    clusters = scenes_of(specs[0][1], tokens, args.baseline) if args.resample == "scenes" else None
+    res = compare(base, runs, args.resamples, args.seed, clusters)
     table = markdown(names, res)
     print(table, end="")
     if args.md:

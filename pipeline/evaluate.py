@@ -438,7 +438,8 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
                         if e.query not in query_cache:
                             query_cache[e.query] = space.model_text([e.query])[0]
                         cos = text_similarity(pf, torch.from_numpy(query_cache[e.query])[None])[:, 0].cpu().numpy()
-                        per_query.append(query_ap(labels, similarity_to_score(cos), in_grid, vis, e.token, e.query, e.split))
+                        per_query.append(query_ap(labels, similarity_to_score(cos), in_grid, vis, e.token, e.query, e.split,
+                                                    entry.scene_name))
                         if opts.baseline:
                             if e.query not in baseline_query_cache:
                                 baseline_query_cache[e.query] = space.cache_text([e.query])[0]
@@ -446,7 +447,7 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
                             # same points as ours (in grid, visible); the rare visible point that no cached camera
                             # image covers (resized borders) gets the lowest score
                             bscore = np.where(seen, similarity_to_score(bcos), 0.0)
-                            q = query_ap(labels, bscore, in_grid, vis, e.token, e.query, e.split)
+                            q = query_ap(labels, bscore, in_grid, vis, e.token, e.query, e.split, entry.scene_name)
                             q.ap = float("nan")  # the teacher cannot score points no camera sees (paper: '-')
                             per_query_base.append(q)
                 n_done += 1

@@ -62,6 +62,8 @@ class QueryAP:
     n_visible: int
     n_positive_in_grid: int
     n_positive_visible: int
+    scene: str = ""
+    """Scene of the sample ("" when unknown): the unit a scene-level bootstrap resamples."""
 
 
 def query_ap(
@@ -72,6 +74,7 @@ def query_ap(
     token: str = "",
     query: str = "",
     split: str = "",
+    scene: str = "",
 ) -> QueryAP:
     """Both APs of one sample.
 
@@ -81,6 +84,7 @@ def query_ap(
         in_grid: ``(N,)`` bool, point inside the voxel grid.
         visible_idx: indices of the points visible in at least one camera (POP-3D ``matching_points``);
             None = all points count as visible.
+        token, query, split, scene: copied into the record (``scene`` lets a bootstrap resample whole scenes).
     """
     labels = np.asarray(labels).astype(bool).ravel()
     scores = np.asarray(scores, dtype=np.float64).ravel()
@@ -107,6 +111,7 @@ def query_ap(
         n_visible=int(vis.sum()),
         n_positive_in_grid=int((labels & in_grid).sum()),
         n_positive_visible=int((labels & vis).sum()),
+        scene=scene,
     )
 
 

@@ -38,6 +38,8 @@ def test_reducer_rows_score_the_teacher_in_the_reduced_space(tiny_dataroot, tiny
         assert [q["ap_visible"] for q in full["per_query"]] == pytest.approx([q["ap_visible"] for q in base["per_query"]],
                                                                          abs=1e-6, nan_ok=True)
         assert two["map_visible"] < base["map_visible"] - 0.05
+        train = {s.scene_name for s in FeatureCache(tiny_cache_dir).scenes() if s.split == "train"}
+        assert {q["scene"] for q in base["per_query"]} <= train and all(q["scene"] for q in base["per_query"])
         Reducer(U=Q[:, :4].astype(np.float32), teacher_id="another:teacher", vocabulary_hash="").save(tmp_path / "x.pt")
         with pytest.raises(SystemExit, match=r"--reducer .*x\.pt: .*another:teacher"):
             _run(mod, monkeypatch, *common, "--reducer", tmp_path / "x.pt")

@@ -8,6 +8,7 @@ import torch
 from click.testing import CliRunner
 
 from langocc.metrics import FREE_CLASS, OccupancyAccumulator
+from langocc.pipeline.feature_cache import FeatureCache
 
 
 @pytest.fixture
@@ -31,7 +32,6 @@ def test_ground_truth_of_the_tiny_world_through_evaluate_scores_one(tiny_mcap_di
     from langocc.model import VoxelOutputs, query_volume
     from langocc.pipeline.eval_scoring import voxel_centres
     from langocc.pipeline.evaluate import OCC3D_GRID, classify_points
-    from langocc.pipeline.feature_cache import FeatureCache
     from langocc.pipeline.mcap_reader import list_scenes, open_scene
 
     class OccGridModel:  # LangOccNet.query on the Occ3D grid
@@ -85,6 +85,8 @@ def test_evaluate_command_writes_metrics_tables_and_pictures(run_dir, tiny_cache
     assert [s["tau"] for s in d["tau_sweep"]] == [0.05, 0.1, 0.5]
     ret, base = d["retrieval"], d["baseline_teacher_projection"]
     assert ret["n_queries"] >= 1 and all(q["n_points"] > 0 for q in ret["per_query"])
+    scenes = {s.scene_name for s in FeatureCache(tiny_cache_dir).scenes() if s.split == "val"}
+    assert all(q["scene"] in scenes for q in ret["per_query"] + base["per_query"])  # what --resample scenes draws
     # queries with positives inside the (small) tiny grid get an AP; the others are counted, not averaged
     scored = [q for q in ret["per_query"] if q["n_positive_in_grid"] > 0]
     assert ret["n_without_positive"] == ret["n_queries"] - len(scored)

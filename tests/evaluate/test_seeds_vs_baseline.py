@@ -87,3 +87,37 @@ def test_a_row_name_with_a_plus_stays_one_part(svb, tmp_path):
     assert svb.split_parts(f"{val}+{test}") == [str(val), str(test)]
     name, recs = svb.read_joined(f"avg={val}#{row}+{test}#{row}")
     assert name == "avg" and [q.token for q in recs] == ["v0", "v1", "t0"]
+
+
+def test_the_scene_bootstrap_draws_whole_scenes(svb):
+    """Five copies of each of four scenes' differences: the query bootstrap counts 20 independent queries and is
+    too sure; drawing scenes knows there are four. With one query per scene both draw the same thing."""
+    d4 = np.array([0.30, -0.10, 0.05, 0.15])
+    diff, scenes = np.repeat(d4, 5), np.repeat(np.array(["s0", "s1", "s2", "s3"], dtype=object), 5)
+    q_lo, q_hi = svb.paired_interval(diff, 4000, 0)
+    s_lo, s_hi = svb.paired_interval(diff, 4000, 0, scenes)
+    assert s_lo < q_lo < diff.mean() < q_hi < s_hi
+    assert (s_hi - s_lo) > 1.5 * (q_hi - q_lo)
+    # unequal scene sizes: the statistic is the mean over queries, not the mean of the scenes' means
+    res = svb.compare(np.zeros(3), np.array([[0.3, 0.3, 0.0]]), 2000, 0, np.array(["a", "a", "b"], dtype=object))
+    assert res["runs"][0]["delta"] == pytest.approx(0.2) and res["n_scenes"] == 2
+    one = np.array([0.5, -0.2, 0.4, 0.1, -0.3, 0.25, 0.0, 0.35])
+    lo1, hi1 = svb.paired_interval(one, 4000, 0)
+    lo2, hi2 = svb.paired_interval(one, 4000, 0, np.array([f"s{i}" for i in range(8)], dtype=object))
+    assert lo2 == pytest.approx(lo1, abs=0.03) and hi2 == pytest.approx(hi1, abs=0.03)
+
+
+def test_the_script_resamples_scenes_and_needs_the_records_scenes(svb, tmp_path):
+    a = _eval(tmp_path / "a", [0.3, 0.5, 0.6, 0.2], [0.2, 0.4, 0.4, 0.3])
+    doc = json.loads((a / "eval.json").read_text())
+    for row in ("retrieval", "baseline_teacher_projection"):
+        for i, q in enumerate(doc[row]["per_query"]):
+            q["scene"] = f"scene-{i // 2}"
+    (a / "eval.json").write_text(json.dumps(doc))
+    md = tmp_path / "t.md"
+    assert svb.main(["--baseline", f"p={a}#baseline_teacher_projection", f"s={a}", "--resample", "scenes",
+                     "--resamples", "500", "--md", str(md)]) == 0
+    assert "interval over the 2 scenes of the 4 queries" in md.read_text().splitlines()[0]
+    old = _eval(tmp_path / "old", [0.3, 0.5], [0.2, 0.4])  # records written before they carried a scene
+    with pytest.raises(SystemExit, match=r"p=.*old.*query token v0 has no scene"):
+        svb.main(["--baseline", f"p={old}#baseline_teacher_projection", f"s={old}", "--resample", "scenes"])
