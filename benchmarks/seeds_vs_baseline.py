@@ -80,8 +80,7 @@ def read_joined(spec: str) -> tuple[str, list]:
 def aligned_aps(base: list, runs: list[list], names: list[str]) -> tuple[list[str], np.ndarray, np.ndarray]:
     """(tokens, baseline APs [Q], runs' APs [S, Q]) on the queries with a finite AP (v) in the baseline and every
     run, matched by token; a run that lacks one of the baseline's tokens exits with one line naming it (``names``:
-    the baseline's and the runs' specs, ``NAME=PATH...``, as the errors name them). The tokens' scenes are
-    :func:`scenes_of` the baseline's records."""
+    the baseline's and the runs' specs, ``NAME=PATH...``, as the errors name them)."""
     def by_token(recs, name):
         if any(getattr(q, "token", None) is None for q in recs):
             raise SystemExit(f"error: {name}: its per-query records carry no token to match the queries by")
@@ -108,8 +107,8 @@ def scenes_of(records: list, tokens: list[str], name: str) -> np.ndarray:
     missing = [t for t in tokens if not scene.get(t)]
     if missing:
         raise SystemExit(f"error: {name}: query token {missing[0]} has no scene ({len(missing)} without): "
-                         "--resample scenes needs records written by langocc evaluate or retrieval_ceiling.py of "
-                         "session 29 or later")
+                         "--resample scenes needs the records' scenes (rerun langocc evaluate or retrieval_ceiling.py, "
+                         "which write them)")
     return np.array([scene[t] for t in tokens], dtype=object)
 
 
