@@ -369,7 +369,7 @@ def main() -> None:
                     # the voxels score every point, as in langocc evaluate; a projection only the seen ones
                     score = similarity_to_score(cos) if name in VOXEL_ROWS else np.where(seen, similarity_to_score(cos), 0.0)
                     per[name].append(query_ap(labels, score, in_grid, vis, e.token, e.query, e.split,
-                                                        entry.scene_name))
+                                              entry.scene_name))
     rows = {name: retrieval_scores(q) for name, q in per.items()}
     for name, r in rows.items():
         print(f"{name:48s} mAP (v) {100 * r.map_visible:5.1f}   ({r.n_queries} queries)")

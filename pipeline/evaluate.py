@@ -438,8 +438,8 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
                         if e.query not in query_cache:
                             query_cache[e.query] = space.model_text([e.query])[0]
                         cos = text_similarity(pf, torch.from_numpy(query_cache[e.query])[None])[:, 0].cpu().numpy()
-                        per_query.append(query_ap(labels, similarity_to_score(cos), in_grid, vis, e.token, e.query, e.split,
-                                                    entry.scene_name))
+                        per_query.append(query_ap(labels, similarity_to_score(cos), in_grid, vis, e.token, e.query,
+                                                  e.split, entry.scene_name))
                         if opts.baseline:
                             if e.query not in baseline_query_cache:
                                 baseline_query_cache[e.query] = space.cache_text([e.query])[0]
