@@ -22,6 +22,9 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
 @click.option("--every", default=1, show_default=True, type=int,
               help="Score every N-th keyframe of each scene (keyframes with retrieval queries always).")
 @click.option("--bev-pictures", default=3, show_default=True, type=int, help="BEV prediction-vs-GT pictures to draw.")
+@click.option("--no-occupancy", is_flag=True,
+              help="Retrieval only: score the keyframes of the benchmark's entries, not the Occ3D labels "
+                   "(needs --retrieval; --every no longer matters).")
 @click.option("--no-baseline", is_flag=True, help="Skip the teacher-projection (MaskCLIP row) retrieval baseline.")
 @click.option("--no-ema", is_flag=True, help="Use the raw weights even if the checkpoint has EMA weights.")
 @click.option("--reducer", default=None, type=click.Path(dir_okay=False, exists=True),
@@ -35,7 +38,7 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
 @click.option("--name", "method_name", default=None, help="Row name in the tables (default LangOcc (Full|Reduced)).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="EVAL_DIR for eval.json, results.md and pictures/.")
 def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, retrieval_split, tau, taus, device, max_samples, every, bev_pictures,
-            no_baseline, no_ema, reducer, lifted_readout, input_frames, method_name, out_dir) -> None:
+            no_occupancy, no_baseline, no_ema, reducer, lifted_readout, input_frames, method_name, out_dir) -> None:
     """Score a checkpoint on Occ3D-format labels (IoU, mIoU, per class) and POP-3D retrieval (mAP, mAP(v))."""
     try:
         tau_list = tuple(float(t) for t in taus.split(",") if t.strip())
@@ -43,7 +46,8 @@ def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, retrieval_spl
         raise click.BadParameter(f"--taus must be comma-separated numbers, got {taus!r}") from None
     opts = EvaluateOptions(checkpoint=checkpoint, cache_dir=cache_dir, mcap_dir=mcap_dir, out_dir=out_dir,
                            retrieval_dir=retrieval_dir, split=split, retrieval_split=retrieval_split, tau=tau, taus=tau_list, device=device,
-                           max_samples=max_samples, every=every, n_bev_pictures=bev_pictures, baseline=not no_baseline,
+                           max_samples=max_samples, every=every, n_bev_pictures=bev_pictures, occupancy=not no_occupancy,
+                           baseline=not no_baseline,
                            use_ema=not no_ema, reducer=reducer, method_name=method_name,
                            lifted_readout=lifted_readout, input_frames=input_frames)
     result = evaluate(opts, progress=True)

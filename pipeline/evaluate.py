@@ -82,9 +82,12 @@ class EvaluateOptions:
     """Thresholds of the sweep picture."""
     device: str = "cpu"
     max_samples: Optional[int] = None
+    """Evaluate at most this many keyframes (None = the whole split)."""
     every: int = 1
     """Score every N-th keyframe of each scene (keyframes in the retrieval benchmark are always scored)."""
-    """Evaluate at most this many keyframes (None = the whole split)."""
+    occupancy: bool = True
+    """Score the Occ3D labels. False: retrieval only, on the keyframes of the benchmark's entries alone (no
+    occupancy metrics, tau sweep or BEV pictures; ``every`` no longer matters)."""
     n_bev_pictures: int = 3
     """BEV pictures (prediction vs GT) for the first keyframes."""
     pca_picture: bool = True
@@ -331,6 +334,9 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
 
     if opts.every < 1:
         raise ValueError(f"every must be >= 1, got {opts.every}")
+    if not opts.occupancy and opts.retrieval_dir is None:
+        raise ConfigError("nothing to evaluate: occupancy is off (--no-occupancy) and no retrieval benchmark "
+                          "(--retrieval) was given")
     t_start = time.time()
     out_dir = Path(opts.out_dir)
     pic_dir = out_dir / "pictures"
@@ -392,12 +398,12 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
                     break
                 entries = entries_by_token.get(gkf.sample_token, []) + (
                     entries_by_token.get(gkf.lidar.sample_data_token, []) if gkf.lidar is not None else [])
-                if opts.every > 1 and gkf.index % opts.every != 0 and not entries:
+                if not entries and (not opts.occupancy or (opts.every > 1 and gkf.index % opts.every != 0)):
                     bar.update(1)
                     continue
                 outputs = predict_keyframe(model, cfg, ckf, opts.device, previous)
                 # ---- occupancy
-                if gkf.occ is not None:
+                if opts.occupancy and gkf.occ is not None:
                     gt = np.asarray(gkf.occ.semantics)
                     if gt.shape != tuple(OCC3D_GRID.shape):
                         raise DataError(f"Occ3D labels of {gkf.sample_token} have shape {gt.shape}, expected {OCC3D_GRID.shape}")
@@ -455,7 +461,7 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
     bar.close()
     if n_done == 0:
         raise DataError(f"no keyframe of split {opts.split!r} of the cache was found in the MCAPs of {opts.mcap_dir}")
-    if n_occ == 0:
+    if n_occ == 0 and opts.occupancy:
         log.warning("no keyframe has Occ3D labels (ingest with --occ3d): occupancy metrics skipped")
     n_entries = sum(len(v) for v in entries_by_token.values())
     if opts.retrieval_dir is not None and len(per_query) < n_entries and opts.max_samples is None:
@@ -479,7 +485,8 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
         "reduced": space.reduced,
         "split": opts.split,
         "n_keyframes": n_done,
-        "every": opts.every,
+        "every": opts.every if opts.occupancy else None,
+        "occupancy_scored": bool(opts.occupancy),
         "n_keyframes_with_occ3d": n_occ,
         "n_retrieval_queries": len(per_query),
         "model_grid": {"bounds": list(cfg.grid.bounds), "shape": list(cfg.grid.shape)},

@@ -218,3 +218,33 @@ def test_evaluate_input_frames_feeds_previous_keyframes_and_records_it(run_dir, 
     assert len(fed) == 2 and fed[0][0] == fed[0][1] and fed[1][1] == fed[0][0] != fed[1][0]  # t=0: itself; t=1: 0
     res = CliRunner().invoke(cli, [*args, "--input-frames", "0", "--out", str(tmp_path / "f0")])
     assert res.exit_code != 0 and "--input-frames" in res.output and not (tmp_path / "f0").exists()
+
+
+def test_evaluate_no_occupancy_scores_the_same_queries_on_their_keyframes_alone(run_dir, tiny_cache_dir,
+                                                                                tiny_mcap_dir, tiny_dataroot, tmp_path):
+    """--no-occupancy: the same per-query APs (ours and the projection) as a full run, from the benchmark's
+    keyframes only, with no occupancy metrics or pictures; without --retrieval it is a one-line error."""
+    from langocc.cli.main import cli
+
+    args = ["evaluate", "--checkpoint", str(_checkpoint(run_dir)), "--cache", str(tiny_cache_dir),
+            "--mcap", str(tiny_mcap_dir), "--split", "val", "--taus", "0.1", "--bev-pictures", "1"]
+    bench = ["--retrieval", str(Path(tiny_dataroot) / "retrieval")]
+    runs = {}
+    for name, extra in (("full", []), ("ret", ["--no-occupancy"])):
+        res = CliRunner().invoke(cli, [*args, *bench, *extra, "--out", str(tmp_path / name)])
+        assert res.exit_code == 0, res.output
+        runs[name] = json.loads((tmp_path / name / "eval.json").read_text())
+    full, ret = runs["full"], runs["ret"]
+    assert full["occupancy"] is not None and ret["occupancy"] is None and ret["tau_sweep"] == []
+    assert not any(k.startswith("bev_") or k == "tau_sweep" for k in ret["files"])
+    assert ret["meta"]["occupancy_scored"] is False and ret["meta"]["every"] is None
+    for key in ("retrieval", "baseline_teacher_projection"):
+        a, b = full[key]["per_query"], ret[key]["per_query"]
+        assert len(a) == len(b) >= 1
+        assert [(q["token"], q["query"], q["ap_visible"]) for q in a] == [(q["token"], q["query"], q["ap_visible"])
+                                                                           for q in b]
+    assert ret["meta"]["n_keyframes"] == len({q["token"] for q in ret["retrieval"]["per_query"]})
+    assert ret["meta"]["n_keyframes"] < full["meta"]["n_keyframes"]
+    res = CliRunner().invoke(cli, [*args, "--no-occupancy", "--out", str(tmp_path / "none")])
+    assert res.exit_code != 0 and "--no-occupancy" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "none").exists()
