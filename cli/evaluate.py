@@ -45,9 +45,9 @@ def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, retrieval_spl
     except ValueError:
         raise click.BadParameter(f"--taus must be comma-separated numbers, got {taus!r}") from None
     opts = EvaluateOptions(checkpoint=checkpoint, cache_dir=cache_dir, mcap_dir=mcap_dir, out_dir=out_dir,
-                           retrieval_dir=retrieval_dir, split=split, retrieval_split=retrieval_split, tau=tau, taus=tau_list, device=device,
-                           max_samples=max_samples, every=every, n_bev_pictures=bev_pictures, occupancy=not no_occupancy,
-                           baseline=not no_baseline,
+                           retrieval_dir=retrieval_dir, split=split, retrieval_split=retrieval_split,
+                           tau=tau, taus=tau_list, device=device, max_samples=max_samples, every=every,
+                           n_bev_pictures=bev_pictures, occupancy=not no_occupancy, baseline=not no_baseline,
                            use_ema=not no_ema, reducer=reducer, method_name=method_name,
                            lifted_readout=lifted_readout, input_frames=input_frames)
     result = evaluate(opts, progress=True)
