@@ -51,7 +51,7 @@ def read_spec(spec: str) -> tuple[str, list]:
         if not all(k in q for k in AP_FIELDS):
             raise SystemExit(f"error: {path}#{row}: a per-query record lacks one of {list(AP_FIELDS)}")
         records.append(SimpleNamespace(**{k: q[k] for k in AP_FIELDS}, token=q.get("token"), query=q.get("query"),
-                                       scene=q.get("scene") or None))
+                                       scene=q.get("scene")))
     return name, records
 
 
