@@ -1,48 +1,39 @@
-"""Feature-cache storage versus the anchor's layout, and fidelity of the stored features, on the same data.
+"""Feature-cache storage against the reference layout, and fidelity of the stored features, on the same data.
 
     .venv/bin/python benchmarks/bench_cache_storage.py [--workdir DIR] [--scenes 1] [--frames 3]
         [--image-scale 0.5] [--maskclip] [--maskclip-keyframes 1]
 
-The anchor (the LangOcc authors' code) stores fp16 L-dim teacher features at every LiDAR-projected ray pixel:
-``bytes = sum_cameras M * L * 2`` per keyframe. Ours stores the teacher's native-stride map as int8 + one float32
-scale per cell (plus the image, poses and rays). For each keyframe we print both, and the cosine between our stored
-features at the ray pixels (bilinear on the stored int8 map) and the exact ones (bilinear on the float32 map the
-teacher produced, the anchor's "resize then sample"). Targets: feature bytes <= 1/4 of the anchor, cos >= 0.99.
+The reference layout (the LangOcc authors' code) stores fp16 L-dim teacher features at every LiDAR-projected ray
+pixel: ``bytes = sum_cameras M * L * 2`` per keyframe. Ours stores the teacher's native-stride map as int8 + one
+float32 scale per cell (plus the image, poses and rays). Both byte counts are taken from the same extracted cache,
+and their ratio (ours / reference) is the headline; beside it the cosine between our stored features at the ray
+pixels (bilinear on the stored int8 map) and the exact ones (bilinear on the float32 map the teacher produced, the
+reference's "resize then sample"). Targets: ratio <= 1/4, cos >= 0.99.
 
 Data: a synthetic world (``langocc synth``) at ``--image-scale`` (0.5 = 800 x 450 images; LiDAR 34,720 points,
 nuScenes-like); teacher ``oracle`` (L = 384, stride 16 at 800 px = a 28 x 50 map like ViT-B/16 MaskCLIP at 448 x
-800). ``--maskclip``: also the ``maskclip`` teacher with RANDOM weights (no CLIP weights on this machine: sizes and
-quantisation error are what it shows, not semantics) at its default input 416 x 736 (L = 512), and at 448 x 800
-with ``--maskclip-size 448x800``. The maskclip run embeds a 2-prompt vocabulary only (the 76 x 85 templated
-prompts take minutes through the CLIP text tower on a CPU and do not change any number printed here).
+800). ``--maskclip``: also the ``maskclip`` teacher with RANDOM weights (sizes and quantisation error are what it
+shows, not semantics) at its default input 416 x 736 (L = 512), or at ``--maskclip-size``. The maskclip run embeds
+a 2-prompt vocabulary only (the templated prompts take minutes through the CLIP text tower on a CPU and do not
+change any number printed here).
 """
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 
 import cv2
 import numpy as np
+from world import add_world_args, small_vocabulary, world_mcap  # benchmarks/world.py, beside this script
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _features_world import add_world_args, world_mcap  # noqa: E402
-
-from langocc.pipeline.extract_features import ExtractConfig, run_extraction  # noqa: E402
-from langocc.pipeline.feature_cache import FeatureCache  # noqa: E402
-from langocc.pipeline.feature_cache.encoding import sample_map  # noqa: E402
-from langocc.pipeline.mcap_reader import list_scenes, open_scene  # noqa: E402
-from langocc.pipeline.teachers import build_teacher  # noqa: E402
-from langocc.pipeline.teachers.base import TeacherView  # noqa: E402
-
-
-SMALL_VOCABULARY = """name: bench
-classes:
-  - {name: car, occ3d_index: 4, prompts: [car]}
-  - {name: background, occ3d_index: 0, prompts: [sky]}
-"""
+from langocc.pipeline.extract_features import ExtractConfig, run_extraction
+from langocc.pipeline.feature_cache import FeatureCache
+from langocc.pipeline.feature_cache.encoding import sample_map
+from langocc.pipeline.mcap_reader import list_scenes, open_scene
+from langocc.pipeline.teachers import build_teacher
+from langocc.pipeline.teachers.base import TeacherView
 
 
 def measure(mcap: str, out: str, teacher_name: str, options: dict, image_size, max_keyframes=None,
@@ -54,7 +45,7 @@ def measure(mcap: str, out: str, teacher_name: str, options: dict, image_size, m
     seconds = time.perf_counter() - t0
     cache = FeatureCache(out)
     L = cache.meta.feature_dim
-    anchor, ours_feat, ours_total, cos_all, n_kf, rays = 0, 0, 0, [], 0, 0
+    reference, ours_feat, ours_total, cos_all, n_kf, rays = 0, 0, 0, [], 0, 0
     manifest = cache.manifest
     for path, entry in zip(list_scenes(mcap), manifest["shards"]):
         ours_total += entry["bytes"]
@@ -66,7 +57,7 @@ def measure(mcap: str, out: str, teacher_name: str, options: dict, image_size, m
                 for cam in kf.cameras:
                     M = len(cam.ray_uv)
                     rays += M
-                    anchor += M * L * 2
+                    reference += M * L * 2
                     h, w = cam.map_size
                     ours_feat += h * w * (L + 4)
                     if max_keyframes is not None and k >= max_keyframes:
@@ -81,7 +72,7 @@ def measure(mcap: str, out: str, teacher_name: str, options: dict, image_size, m
                     cos_all.append((cam.ray_features * sample_map(exact, cam.ray_uv, cam.image_size)).sum(1))
     cos = np.concatenate(cos_all)
     return {"teacher": cache.meta.teacher_id, "L": L, "map": f"{h}x{w}", "keyframes": n_kf,
-            "rays_per_keyframe": rays / n_kf, "anchor_MB_per_kf": anchor / n_kf / 1e6,
+            "rays_per_keyframe": rays / n_kf, "reference_MB_per_kf": reference / n_kf / 1e6,
             "ours_feature_MB_per_kf": ours_feat / n_kf / 1e6, "ours_total_MB_per_kf": ours_total / n_kf / 1e6,
             "cos_min": float(cos.min()), "cos_p01": float(np.quantile(cos, 0.01)), "cos_mean": float(cos.mean()),
             "n_cos": int(cos.size), "extract_s": seconds}
@@ -102,21 +93,19 @@ def main() -> None:
     rows = [("oracle", measure(mcap, os.path.join(work, f"cache-oracle-{time.time_ns()}"), "oracle",
                                {"stride": stride}, size))]
     if args.maskclip:
-        vocab = os.path.join(work, "bench_vocabulary.yaml")
-        with open(vocab, "w") as f:
-            f.write(SMALL_VOCABULARY)
+        vocab = small_vocabulary(work)
         msize = tuple(int(v) for v in args.maskclip_size.split("x"))
         rows.append((f"maskclip {args.maskclip_size} (random weights)",
                      measure(mcap, os.path.join(work, f"cache-maskclip-{time.time_ns()}"), "maskclip",
                              {"input_size": msize}, size, max_keyframes=args.maskclip_keyframes, vocabulary=vocab)))
     print(f"world: {args.scenes} scene(s) x {args.frames} keyframes, image scale {args.image_scale}; cache images "
           f"{args.cache_size}; workdir {work}")
-    print("| teacher | L | map | rays/keyframe | anchor fp16@rays MB/kf | ours features MB/kf | ratio | "
-          "ours whole row MB/kf | cos min | cos p1 | cos mean |")
+    print("| teacher | L | map | rays/keyframe | reference fp16@rays MB/kf | ours features MB/kf | "
+          "ratio ours / reference | ours whole row MB/kf | cos min | cos p1 | cos mean |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, r in rows:
-        print(f"| {name} | {r['L']} | {r['map']} | {r['rays_per_keyframe']:.0f} | {r['anchor_MB_per_kf']:.2f} | "
-              f"{r['ours_feature_MB_per_kf']:.3f} | {r['ours_feature_MB_per_kf'] / r['anchor_MB_per_kf']:.3f} | "
+        print(f"| {name} | {r['L']} | {r['map']} | {r['rays_per_keyframe']:.0f} | {r['reference_MB_per_kf']:.2f} | "
+              f"{r['ours_feature_MB_per_kf']:.3f} | {r['ours_feature_MB_per_kf'] / r['reference_MB_per_kf']:.3f} | "
               f"{r['ours_total_MB_per_kf']:.3f} | {r['cos_min']:.5f} | {r['cos_p01']:.5f} | {r['cos_mean']:.5f} |")
 
 

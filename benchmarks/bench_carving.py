@@ -1,13 +1,13 @@
 """Speed of the carving labels (``loss.lidar_carving_weight`` with ``loss.carving_pixel_stride``): the blocked march
 of :mod:`langocc.lidar_carving` (samples from where each ray enters the grid, rays dropped at their return, at
-their first occupied voxel or where they leave the grid) against visiting every sample of every ray up to the
-longest range, 4096 rays at a time (the implementation before session 13, kept here as the baseline). Both run
+their first occupied voxel or where they leave the grid) against a dense march that visits every sample of every
+ray up to the longest range, 4096 rays at a time (the baseline, defined here). Both run
 :func:`langocc.pipeline.train.batch.lidar_carving_target` on the same real training windows, side by side, and must
 give identical labels.
 
     python benchmarks/bench_carving.py --cache QS/cache --config cpu --samples 6
 
-Prints the seconds per sample of each and their median ratio.
+Prints the seconds per sample of each and the headline: their median ratio (dense / blocked).
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ from langocc.pipeline.train.stream import temporal_windows
 
 
 def dense_carve_free(flat, o, u, step, s_max, s_limit, grid, *, stop_at_occupied, block=None, chunk=4096):
-    """The previous march, with :func:`langocc.lidar_carving._carve_free`'s signature: every sample
+    """The dense march (the baseline), with :func:`langocc.lidar_carving.carve_free`'s signature: every sample
     ``s_k = k step < s_max`` of every ray, ``chunk`` rays at a time."""
     s = torch.arange(0.0, s_max, step)
     if s_limit is None:
@@ -54,7 +54,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     cfg = load_config(args.config)
     if not cfg.loss.carving_pixel_stride:
-        cfg.loss.carving_pixel_stride = 2  # the quickstart's pretrain (CARVING_PRETRAIN_SETS)
+        cfg.loss.carving_pixel_stride = 2  # the quickstart's pretrain (langocc.pipeline.quickstart.CARVING_PRETRAIN)
     H, opts = cfg.data.horizon, carving_options(cfg)
     cache = FeatureCache(args.cache)
     entry = next(e for e in cache.scenes() if e.split == "train")
@@ -68,7 +68,7 @@ def main() -> None:
         frames = windows[t]
         out = {}
         for name in ("dense", "blocked"):
-            with mock.patch.object(carving, "_carve_free", dense_carve_free) if name == "dense" else nullcontext():
+            with mock.patch.object(carving, "carve_free", dense_carve_free) if name == "dense" else nullcontext():
                 t0 = time.perf_counter()
                 lab = lidar_carving_target(frames, frames[H], rng=np.random.default_rng(t), **opts)
                 out[name] = (time.perf_counter() - t0, lab)

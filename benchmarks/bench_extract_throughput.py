@@ -7,7 +7,8 @@
 on the same per-keyframe batches the extraction uses (6 images), timed. *Extraction*: ``run_extraction`` into a
 fresh folder; timed is its threaded loop (MCAP read, JPEG decode, resize, JPEG re-encode, ray projection, prepare,
 forward, int8 quantisation, Arrow writes with fsync), without the one-off teacher load and text table.
-Ratio = bare images/s over extraction images/s inverted: ``t_bare / t_extraction`` (target >= 0.90).
+Ratio = extraction images/s over bare images/s = ``t_bare / t_extraction`` (target >= 0.90), median over the
+``--repeats``, the two contenders alternating.
 The maskclip teacher runs with RANDOM weights (speed does not depend on the weights) at its default input
 416 x 736, with a 2-prompt vocabulary (the text table is outside the timed loop anyway).
 """
@@ -16,22 +17,18 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import tempfile
 import time
 
 import cv2
 import numpy as np
+from world import add_world_args, small_vocabulary, world_mcap  # benchmarks/world.py, beside this script
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _features_world import add_world_args, world_mcap  # noqa: E402
-from bench_cache_storage import SMALL_VOCABULARY  # noqa: E402
-
-from langocc.pipeline.extract_features import ExtractConfig, run_extraction  # noqa: E402
-from langocc.pipeline.mcap_reader import list_scenes, open_scene  # noqa: E402
-from langocc.pipeline.records import CAMERA_NAMES  # noqa: E402
-from langocc.pipeline.teachers import build_teacher  # noqa: E402
-from langocc.pipeline.teachers.base import TeacherView  # noqa: E402
+from langocc.pipeline.extract_features import ExtractConfig, run_extraction
+from langocc.pipeline.mcap_reader import list_scenes, open_scene
+from langocc.pipeline.records import CAMERA_NAMES
+from langocc.pipeline.teachers import build_teacher
+from langocc.pipeline.teachers.base import TeacherView
 
 
 def bare_forward_seconds(teacher, mcap: str) -> tuple[float, int]:
@@ -65,9 +62,7 @@ def main() -> None:
     args = ap.parse_args()
     work = args.workdir or tempfile.mkdtemp(prefix="bench_extract_")
     mcap = world_mcap(work, args.scenes, args.frames, args.image_scale)
-    vocab = os.path.join(work, "bench_vocabulary.yaml")
-    with open(vocab, "w") as f:
-        f.write(SMALL_VOCABULARY)
+    vocab = small_vocabulary(work)
     size = tuple(int(v) for v in args.cache_size.split("x"))
     setups = []
     if args.teacher in ("oracle", "both"):
@@ -76,7 +71,8 @@ def main() -> None:
         setups.append(("maskclip", {}))
     print(f"world: {args.scenes} scene(s) x {args.frames} keyframes x 6 cameras, image scale {args.image_scale}; "
           f"cache images {args.cache_size}; {os.cpu_count()} CPUs; workdir {work}")
-    print("| teacher | images | bare forward s | extraction loop s | bare img/s | extraction img/s | ratio |")
+    print("| teacher | images | bare forward s | extraction loop s | bare img/s | extraction img/s | "
+          "ratio t_bare / t_extraction |")
     print("|---|---|---|---|---|---|---|")
     for name, options in setups:
         teacher = build_teacher(name, **options)

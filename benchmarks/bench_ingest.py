@@ -3,9 +3,9 @@
     .venv/bin/python benchmarks/bench_ingest.py [--workdir DIR] [--dataroot DIR --version V [--occ3d DIR]]
         [--repeats 3] [--compression lz4] [--cache cold|warm|both]
 
-Without ``--dataroot`` it writes a nuScenes-format dataroot into ``--workdir`` (default: a temp folder):
-``--scenes`` scenes x ``--keyframes`` keyframes x 6 cameras at ``--width`` x ``--height`` (photo-like JPEGs),
-a 34,720-point LIDAR_TOP sweep with lidarseg and instance ids per keyframe, and Occ3D labels.
+Without ``--dataroot`` it writes a synthetic nuScenes-format world (``langocc synth``) into ``--workdir`` (default:
+a temp folder): ``--scenes`` scenes x ``--keyframes`` keyframes x 6 cameras at ``--image-scale`` (1.0 = 1600 x 900
+JPEGs, as nuScenes), a 34,720-point LIDAR_TOP sweep with lidarseg and instance ids per keyframe, and Occ3D labels.
 
 The set of input files is what one untimed ingest run opens (recorded with a ``sys.addaudithook`` "open" hook:
 the tables it loads, the keyframe JPEGs / PNGs / point files / label files, Occ3D labels.npz, splits.json,
@@ -31,9 +31,6 @@ import subprocess
 import sys
 import tempfile
 import time
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(HERE, "..", "tests", "ingest"))
 
 
 def _files_ingest_reads(cfg, roots: list[str]) -> dict[str, list[str]]:
@@ -140,8 +137,7 @@ def main() -> None:
     ap.add_argument("--occ3d", default=None)
     ap.add_argument("--scenes", type=int, default=3)
     ap.add_argument("--keyframes", type=int, default=10)
-    ap.add_argument("--width", type=int, default=1600)
-    ap.add_argument("--height", type=int, default=900)
+    ap.add_argument("--image-scale", type=float, default=1.0, help="of the generated world (1.0 = 1600 x 900)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compression", default="lz4", choices=["none", "lz4", "zstd"])
     ap.add_argument("--workers", type=int, default=1, help="ingest --workers (scene processes)")
@@ -158,12 +154,9 @@ def main() -> None:
     work = args.workdir or tempfile.mkdtemp(prefix="bench_ingest_")
     os.makedirs(work, exist_ok=True)
     if args.dataroot is None:
-        from minimal_dataroot import write_minimal_dataroot
+        from langocc.pipeline.synth import SynthConfig, generate_dataroot
 
-        from minimal_dataroot import VERSION
-
-        params = dict(n_scenes=args.scenes, n_keyframes=args.keyframes, width=args.width, height=args.height,
-                      n_points=34720, realistic=True)
+        params = dict(scenes=args.scenes, frames=args.keyframes, image_scale=args.image_scale)
         root = os.path.join(work, "dataroot")
         marker = os.path.join(work, "dataroot.params.json")
         if os.path.isfile(marker) and json.load(open(marker)) == params:
@@ -171,10 +164,10 @@ def main() -> None:
         else:
             shutil.rmtree(root, ignore_errors=True)
             t = time.perf_counter()
-            write_minimal_dataroot(root, **params)
+            generate_dataroot(SynthConfig(**params), root, progress=False)
             json.dump(params, open(marker, "w"))
             print(f"generated dataroot in {time.perf_counter() - t:.1f} s: {root}")
-        dataroot, version, occ3d = root, VERSION, os.path.join(root, "gts")
+        dataroot, version, occ3d = root, "v1.0-synth", os.path.join(root, "gts")
         if args.without_occ3d:
             occ3d = None
     else:

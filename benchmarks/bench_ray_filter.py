@@ -15,7 +15,7 @@ import numpy as np
 
 from langocc.config import load_config
 from langocc.pipeline.feature_cache import FeatureCache
-from langocc.pipeline.train.batch import _lidar_rays_kept, draw_rays, window_lidar
+from langocc.pipeline.train.batch import draw_rays, lidar_rays_kept, window_lidar
 from langocc.pipeline.train.stream import temporal_windows
 
 
@@ -36,7 +36,7 @@ def main() -> None:
             for row in window_lidar(frames, frames[H]):
                 for cam_lidar in row:
                     total += 0 if cam_lidar is None else len(cam_lidar.distance)
-                    kept += len(_lidar_rays_kept(cam_lidar, bounds, far))
+                    kept += len(lidar_rays_kept(cam_lidar, bounds, far))
     print(f"horizon {H}: {kept / max(total, 1):.4f} of {total} LiDAR points kept inside the grid and far={far:g}")
     entry = next(e for e in cache.scenes() if args.scene in (None, e.scene_name))
     windows = dict(temporal_windows(cache.load_scene(entry).keyframes, H))

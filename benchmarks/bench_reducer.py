@@ -10,25 +10,23 @@ Fits U on the cache's vocabulary text embeddings (76 prompts; ``langocc.reducer.
   ray pixels of the cache, and the fraction whose argmax over the vocabulary prompts is unchanged when both sides are
   reduced (``argmax_p <f', t'_p>`` vs ``argmax_p <f, t_p>``) -- what zero-shot occupancy depends on;
 * fit time (s) and epochs.
+The headline per L' is that argmax share: the reduced space against the full L on the same features, in one run.
 Without ``--cache`` a synthetic world is generated and extracted with the oracle teacher (L = 384).
 """
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 
 import numpy as np
 import torch
+from world import add_world_args, world_mcap  # benchmarks/world.py, beside this script
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _features_world import add_world_args, world_mcap  # noqa: E402
-
-from langocc.pipeline.extract_features import ExtractConfig, run_extraction  # noqa: E402
-from langocc.pipeline.feature_cache import FeatureCache  # noqa: E402
-from langocc.reducer import Reducer, fit_reducer  # noqa: E402
+from langocc.pipeline.extract_features import ExtractConfig, run_extraction
+from langocc.pipeline.feature_cache import FeatureCache
+from langocc.reducer import Reducer, fit_reducer
 
 
 def ray_features(cache: FeatureCache, n: int, seed: int = 0) -> np.ndarray:

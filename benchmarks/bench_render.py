@@ -4,9 +4,9 @@ One "training step" here = render the batch's rays from the voxel volumes (densi
 the config's grid and feature size), the cosine-guided MSE loss against unit teacher features, and backward to the
 volumes. The same rays, samples (same generator seed) and volumes go to both renderers.
 
-Rays: the six nuScenes cameras (``/work/shared/notes/nuscenes-calibration.json`` copied into this script's
-defaults), intrinsics scaled to ``model.image_size``, pixels drawn uniformly at random, spread over the frames of the
-temporal horizon (ego moved 2.5 m per keyframe along x, as at ~5 m/s and 2 Hz).
+Rays: the six nuScenes cameras (their calibration is in :data:`CAMERAS`), intrinsics scaled to
+``model.image_size``, pixels drawn uniformly at random, spread over the frames of the temporal horizon (ego moved
+2.5 m per keyframe along x, as at ~5 m/s and 2 Hz).
 
 Volumes (``--volume``):
   scene  a trained-model-like occupancy: ground (z < 0) and two rows of buildings (|y| > 12 m) plus cars with
@@ -22,8 +22,11 @@ above 64 KiB is its own mmap, returned to the OS on free); the peak resident set
 ``/proc/self/clear_refs`` right before the step and read after it, minus the resident set before the step. So the
 number is the extra memory the step needs on top of the volumes (activations, saved tensors, gradients).
 
-On CUDA (``--device cuda``, not measured in the session that wrote this) the peak is
-``torch.cuda.max_memory_allocated`` during the step minus the memory allocated before it, and rays/s are printed.
+On CUDA (``--device cuda``) the peak is ``torch.cuda.max_memory_allocated`` during the step minus the memory
+allocated before it, and rays/s are printed.
+
+Prints the speed-up (reference / fast step time) and the peak memory ratio (fast / reference), both measured in
+this one run, and the largest difference between the two renderers' outputs and gradients.
 
 Usage: python benchmarks/bench_render.py [--config cpu] [--volume scene] [--rays N] [--repeats 3] [--threads 2]
                                          [--device cpu] [--json out.json]
@@ -32,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import statistics
@@ -160,7 +162,8 @@ def _leaf_and_step(which, data, cfg):
     return step, clear, density, leaf
 
 
-def _sync(device: str) -> None:
+def sync_device(device: str) -> None:
+    """Wait for the device's queued work (CUDA); nothing on the CPU."""
     if device.startswith("cuda"):
         torch.cuda.synchronize()
 
@@ -175,11 +178,11 @@ def peak_extra_memory(step, device: str):
     """``(step(), peak extra bytes)``: on CUDA the allocator's peak above what was allocated before the call; on the
     CPU the resident high-water mark (reset through /proc/self/clear_refs) minus the resident set before it."""
     if device.startswith("cuda"):
-        _sync(device)
+        sync_device(device)
         base = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
         out = step()
-        _sync(device)
+        sync_device(device)
         return out, torch.cuda.max_memory_allocated() - base
     base = proc_status()["VmRSS"]
     with open("/proc/self/clear_refs", "w") as fh:
@@ -209,10 +212,10 @@ def child(args):
             clear()
         for _ in range(args.repeats):
             for w, (step, clear, _, _) in runs.items():
-                _sync(args.device)
+                sync_device(args.device)
                 t0 = time.perf_counter()
                 step()
-                _sync(args.device)
+                sync_device(args.device)
                 times[w].append(time.perf_counter() - t0)
                 clear()
         print("RESULT " + json.dumps({w: {"step_s": statistics.median(t), "times": t} for w, t in times.items()}))

@@ -32,7 +32,7 @@ import torch
 from langocc.cli.train import parse_overrides
 from langocc.config import load_config
 from langocc.pipeline.feature_cache import FeatureCache
-from langocc.pipeline.quickstart import CARVING_PRETRAIN_SETS
+from langocc.pipeline.quickstart import CARVING_PRETRAIN
 from langocc.pipeline.train.prefetch import planned_samples
 from langocc.pipeline.train.run import fit_to_cache_and_reducer, train_from_cache
 from langocc.pipeline.train.source import CacheSource
@@ -45,12 +45,12 @@ def seconds_per_step(history: list[dict]) -> float:
 
 
 def sample_digest(sample) -> str:
-    """sha1 of everything a sample holds that the model and the losses read."""
+    """sha1 of the sample's token and every array it holds (a TrainSample dataclass)."""
     h = hashlib.sha1(sample.sample_token.encode())
-    for name in ("images", "K", "T_ego0_cam", "origins", "directions", "targets", "ray_distance", "occupancy_target",
-                 "teacher_maps"):
-        value = getattr(sample, name)
-        if value is not None:
+    for field in dataclasses.fields(sample):
+        value = getattr(sample, field.name)
+        if isinstance(value, np.ndarray):
+            h.update(field.name.encode())
             h.update(np.ascontiguousarray(value).tobytes())
     return h.hexdigest()
 
@@ -72,8 +72,8 @@ def build_alone(cfg, cache_dir: Path, reducer: Path, n: int, workers: int) -> tu
     with plan_trainer(cfg, cache_dir, reducer) as trainer:
         t0 = time.perf_counter()
         data = trainer.cfg.data
-        with planned_samples(trainer._plan(0), trainer.source.iter_keyframes, trainer._build(0), data.horizon,
-                             workers=workers, prefetch=data.prefetch) as samples:
+        with planned_samples(trainer.epoch_plan(0), trainer.source.iter_keyframes, trainer.sample_builder(0),
+                             data.horizon, workers=workers, prefetch=data.prefetch) as samples:
             for sample in samples:
                 digests.append(sample_digest(sample))
                 if len(digests) == n:
@@ -89,7 +89,7 @@ def read_alone(cfg, cache_dir: Path, reducer: Path, n: int, workers: int) -> tup
     from langocc.pipeline.train.stream import stream_samples
 
     with plan_trainer(cfg, cache_dir, reducer) as trainer:
-        plan = trainer._plan(0)
+        plan = trainer.epoch_plan(0)
         plan = dataclasses.replace(plan, samples=plan.samples[:n])
         shares = [plan] if workers == 0 else [worker_share(plan, 0, w, workers) for w in range(workers)]
         t0 = time.perf_counter()
@@ -114,8 +114,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    stage = CARVING_PRETRAIN_SETS if args.stage == "pretrain" else ()
-    base = (*stage, f"train.max_steps={args.steps}", "train.max_minutes=null", "train.log_every=1",
+    stage = tuple(f"{section}.{key}={value}" for section, values in CARVING_PRETRAIN.items()
+                  for key, value in values.items()) if args.stage == "pretrain" else ()
+    base = (*stage, f"train.max_steps={args.steps}", "train.log_every=1",
             f"train.checkpoint_every={args.steps + 1}", f"train.num_threads={args.threads}",
             f"data.prefetch={args.prefetch}", *args.sets)
     cfg = load_config(args.config, parse_overrides(base))
@@ -146,7 +147,7 @@ def main() -> None:
             raise SystemExit(f"round {r}: the losses differ between workers values at one thread: {losses}")
         print(f"round {r}: largest relative loss difference to workers {args.workers[0]}: {diff:.1e}"
               + (" (several torch threads do not add up in a fixed order)" if args.threads > 1 else ""))
-    print(f"the {args.steps} samples of every workers value are identical (sha1 of rays, targets, images, labels)")
+    print(f"the {args.steps} samples of every workers value are identical (sha1 of every array they hold)")
     if args.repeats < 1:
         return
     ref = statistics.median(per_step[args.workers[0]])

@@ -59,7 +59,7 @@ def child(cache: str, config: str, mode: str, overrides: str) -> None:
     t0 = time.time()
     if mode == "train":
         tmp = tempfile.mkdtemp()
-        cfg.train.max_steps, cfg.train.epochs, cfg.train.max_minutes = None, 1, None
+        cfg.train.max_steps, cfg.train.epochs = None, 1
         res = train_from_cache(cfg, Path(cache), Path(tmp) / "run")
         n = res.steps
         shutil.rmtree(tmp)

@@ -39,14 +39,12 @@ import time
 from pathlib import Path
 
 import torch
+from bench_render import camera_rig, make_rays, peak_extra_memory, run_child, sync_device  # beside this script
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_render import _sync, camera_rig, make_rays, peak_extra_memory, run_child  # noqa: E402
-
-from langocc.config import load_config  # noqa: E402
-from langocc.losses import get_loss, ray_weights_from_opacity  # noqa: E402
-from langocc.model import LangOccNet  # noqa: E402
-from langocc.rendering import render_outputs  # noqa: E402
+from langocc.config import load_config
+from langocc.losses import get_loss, ray_weights_from_opacity
+from langocc.model import LangOccNet
+from langocc.rendering import render_outputs
 
 PATHS = ("reference", "fast")
 
@@ -92,10 +90,10 @@ def child(args):
             steps[w]()
         for _ in range(args.repeats):
             for w in PATHS:
-                _sync(args.device)
+                sync_device(args.device)
                 t0, c0 = time.perf_counter(), time.process_time()
                 steps[w]()
-                _sync(args.device)
+                sync_device(args.device)
                 times[w].append(time.perf_counter() - t0)
                 cpu[w].append(time.process_time() - c0)
         print("RESULT " + json.dumps({w: {"step_s": statistics.median(t), "times": t,
@@ -153,7 +151,7 @@ def main():
     torch.manual_seed(0)
     net = LangOccNet(cfg)
     if cfg.train.density_init is not None:
-        from langocc.pipeline.train.trainer import init_density_bias
+        from langocc.pipeline.train.initial_weights import init_density_bias
 
         init_density_bias(net, cfg.train.density_init)
     H, W = cfg.model.image_size

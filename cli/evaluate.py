@@ -29,16 +29,13 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
 @click.option("--no-ema", is_flag=True, help="Use the raw weights even if the checkpoint has EMA weights.")
 @click.option("--reducer", default=None, type=click.Path(dir_okay=False, exists=True),
               help="Reducer of a reduced cache (default: the copy in the cache folder).")
-@click.option("--lifted-readout", type=click.Choice(["voxels", "points"]), default=None,
-              help="model.lifted_image_head models: read the features from the voxel volume (voxels) or the lifted "
-                   "2D head at each point's own pixels (points). Default: the checkpoint's model.lifted_readout.")
 @click.option("--input-frames", type=click.IntRange(min=1), default=None,
               help="Keyframes the encoder sees: the current one and the previous N-1 (the paper's temporal input). "
                    "Default: the checkpoint's data.num_input_frames.")
 @click.option("--name", "method_name", default=None, help="Row name in the tables (default LangOcc (Full|Reduced)).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="EVAL_DIR for eval.json, results.md and pictures/.")
 def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, retrieval_split, tau, taus, device, max_samples, every, bev_pictures,
-            no_occupancy, no_baseline, no_ema, reducer, lifted_readout, input_frames, method_name, out_dir) -> None:
+            no_occupancy, no_baseline, no_ema, reducer, input_frames, method_name, out_dir) -> None:
     """Score a checkpoint on Occ3D-format labels (IoU, mIoU, per class) and POP-3D retrieval (mAP, mAP(v))."""
     try:
         tau_list = tuple(float(t) for t in taus.split(",") if t.strip())
@@ -48,8 +45,7 @@ def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, retrieval_spl
                            retrieval_dir=retrieval_dir, split=split, retrieval_split=retrieval_split,
                            tau=tau, taus=tau_list, device=device, max_samples=max_samples, every=every,
                            n_bev_pictures=bev_pictures, occupancy=not no_occupancy, baseline=not no_baseline,
-                           use_ema=not no_ema, reducer=reducer, method_name=method_name,
-                           lifted_readout=lifted_readout, input_frames=input_frames)
+                           use_ema=not no_ema, reducer=reducer, method_name=method_name, input_frames=input_frames)
     result = evaluate(opts, progress=True)
     from langocc.pipeline.eval_report import render_markdown
 

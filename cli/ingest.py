@@ -1,9 +1,6 @@
 """``langocc ingest``: nuScenes tables (+ Occ3D labels) -> one MCAP per scene and manifest.json."""
 from __future__ import annotations
 
-import json
-import os
-
 import click
 from tqdm import tqdm
 
@@ -42,11 +39,6 @@ def command(dataroot, version, occ3d_dir, scenes, sweeps, num_shards, shard_inde
     )
     stage = Ingest(cfg)
     selected = stage.selected_scenes()
-    os.makedirs(out_dir, exist_ok=True)
-    config_path = os.path.join(out_dir, f"ingest_config.shard{shard_index}.json")
-    with open(f"{config_path}.tmp-{os.getpid()}", "w") as f:
-        json.dump(vars(cfg), f, indent=1)
-    os.replace(f"{config_path}.tmp-{os.getpid()}", config_path)
     with tqdm(total=len(selected), unit="scene", desc="ingest") as bar:
         def on_scene(result) -> None:
             bar.set_postfix_str(f"{result.scene_name} {result.status}")

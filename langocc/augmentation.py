@@ -13,10 +13,8 @@ the same size, with the affine
 
 Since the last row of ``A`` is ``[0, 0, 1]``, a camera point ``x`` that projected to ``K x / z`` now projects to
 ``A K x / z``: the augmented intrinsics are ``K' = A K`` (a general 3x3 whose first two rows may mix; the lifting
-inverts it and the voxel sampler multiplies by it, so neither assumes the pinhole form). The rays and their teacher
-targets are untouched: they live in the ego frame, not in the input images. Teacher maps of the input cameras (the
-2D head's target) are warped by the same ``A`` at their own resolution, with zeros (= cells the loss leaves out)
-where the augmented image shows padding.
+inverts it, so it does not assume the pinhole form). The rays and their teacher targets are untouched: they live in
+the ego frame, not in the input images.
 
 **BDA** (BEV-data augmentation), one draw per sample: the ego frame is mirrored, ``F = diag(f_x, f_y, 1)``,
 ``f ~ {1, -1}`` each with probability 1/2. Everything three-dimensional goes through ``F``: camera poses
@@ -28,7 +26,7 @@ distances are unchanged (``F`` is an isometry).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -83,25 +81,6 @@ def warp_image(image: np.ndarray, A: np.ndarray) -> np.ndarray:
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-def map_affine(A: np.ndarray, image_hw: Sequence[int], map_hw: Sequence[int]) -> np.ndarray:
-    """``A`` of an ``image_hw`` image expressed on a feature map of ``map_hw`` that covers the same image:
-    ``M A M^-1`` with ``M: u -> (u + 0.5) w / W - 0.5`` per axis (pixel-centre convention on both grids)."""
-    (H, W), (h, w) = image_hw, map_hw
-    M = np.array([[w / W, 0.0, 0.5 * w / W - 0.5], [0.0, h / H, 0.5 * h / H - 0.5], [0.0, 0.0, 1.0]])
-    return M @ np.asarray(A, np.float64) @ np.linalg.inv(M)
-
-
-def warp_feature_map(fmap: np.ndarray, A: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
-    """A teacher map (h, w, L) of an ``image_hw`` image warped like the image by ``A`` (:func:`map_affine`,
-    bilinear); cells that fall outside the original image are 0, which the 2D distillation loss leaves out."""
-    Am = map_affine(A, image_hw, fmap.shape[:2])
-    x = np.asarray(fmap, dtype=np.float32)
-    # OpenCV warps at most 128 channels at a time
-    parts = [warp_image(np.ascontiguousarray(x[..., c:c + 128]), Am).reshape(*x.shape[:2], -1)
-             for c in range(0, x.shape[-1], 128)]
-    return np.concatenate(parts, axis=-1)
-
-
 def draw_bda(rng: np.random.Generator, enabled: bool) -> BdaFlip:
     """One BEV flip: x and y each mirrored with probability 1/2 when ``enabled`` (always identity otherwise)."""
     if not enabled:
@@ -138,16 +117,13 @@ def check_bda_grid(bounds: Sequence[float], where: str = "data.augment.bda_flip"
 
 
 def augment_inputs(images: np.ndarray, K: np.ndarray, rng: np.random.Generator, *, resize: Sequence[float],
-                   rotate_deg: float, flip: bool, maps: Optional[np.ndarray] = None):
-    """IDA of one sample's input cameras: images (N, H, W, 3) uint8 and K (N, 3, 3) -> warped images, ``A K``,
-    and the teacher ``maps`` (N, h, w, L) warped alike (None stays None). One :func:`ida_matrix` per camera."""
-    out_images, out_K, out_maps = [], [], []
+                   rotate_deg: float, flip: bool) -> tuple[np.ndarray, np.ndarray]:
+    """IDA of one sample's input cameras: images (N, H, W, 3) uint8 and K (N, 3, 3) -> warped images and ``A K``.
+    One :func:`ida_matrix` per camera."""
+    out_images, out_K = [], []
     hw = images.shape[1:3]
     for n in range(len(images)):
         A = ida_matrix(rng, hw, resize=resize, rotate_deg=rotate_deg, flip=flip)
         out_images.append(warp_image(images[n], A))
         out_K.append(A @ np.asarray(K[n], np.float64))
-        if maps is not None:
-            out_maps.append(warp_feature_map(maps[n], A, hw).astype(maps.dtype))
-    return (np.stack(out_images), np.stack(out_K).astype(np.asarray(K).dtype),
-            None if maps is None else np.stack(out_maps))
+    return np.stack(out_images), np.stack(out_K).astype(np.asarray(K).dtype)

@@ -39,9 +39,6 @@ class GridConfig:
 class ModelConfig:
     """Image backbone, neck, 2D-to-3D lifting, 3D decoder and heads."""
 
-    encoder: str = "lss"
-    """2D-to-3D encoder from langocc.model.lifting.ENCODERS (lss: LSS depth distribution x context, 3D pooling;
-    voxel_sampling: voxel centres projected into the cameras, features sampled there and averaged)."""
     backbone: str = "resnet50"
     """torchvision model name (resnet50 as in the paper; resnet18 for CPU)."""
     pretrained: bool = True
@@ -80,25 +77,6 @@ class ModelConfig:
     decoder (CoordConv-style positional input, as voxel/BEV query embeddings give other occupancy networks), so
     the decoder can carry what rays taught it about the layout (e.g. the ground height) to voxels few rays reach.
     Not in the paper."""
-    image_head: bool = False
-    """Add a 2D head (1x1 conv) that predicts the teacher's feature map from every camera's lifted context map
-    (``VoxelOutputs.image_features``), trained by ``loss.image_distill_weight``; it is not used at inference (unless
-    ``lifted_image_head``). Not in the paper."""
-    lifted_image_head: bool = False
-    """Add ``model.image_head``'s 1x1 map, applied to every voxel's lifted context channels, to the voxel language
-    feature: ``psi = W z + W_img V_ctx + b_img`` (then L2-normalised with ``unit_features``). A skip that carries
-    what the 2D head recognises straight to the voxels; without it the 3D decoder has to learn that again. Needs
-    ``image_head``, which then becomes part of the inference model; the feature volume is dense (not factored).
-    Not in the paper."""
-    lifted_readout: str = "voxels"
-    """How :meth:`LangOccNet.query` reads a ``lifted_image_head`` model's features at arbitrary points (retrieval at
-    LiDAR points, Occ3D at its voxel centres). ``voxels``: trilinear in the voxel volume ``psi`` (what the
-    rendering uses). ``points``: the lifted term taken at the point's own projections instead of interpolated from
-    the voxel centres', ``psi(x) = normalize(trilinear(h)(x) + W_img c(x) + b_img)`` with ``c(x)`` the mean over
-    the cameras that see x of the bilinearly sampled context maps (exactly the voxel value at a voxel centre).
-    The renderer reads the features the same way at its samples (``langocc.rendering.render_sample_features``), so
-    a model trained with ``points`` renders what it is queried on; the voxel volume (pictures, ``langocc query``)
-    stays the centres' values. Camera-only, needs ``encoder: voxel_sampling``. Not in the paper."""
 
 
 @dataclass
@@ -116,7 +94,7 @@ class RenderConfig:
     fast: bool = True
     """Use the fast renderer (False: the dense reference)."""
     density_scale: float = 1.0
-    """sigma = density_scale * density (1.0: the sigmoid density used directly as sigma, as in the anchor)."""
+    """sigma = density_scale * density (1.0: the sigmoid density used directly as sigma, as in the authors' code)."""
     early_stop_eps: float = 1e-5
     """Fast renderer: skip feature lookups once the transmittance is <= this (0 = exact reference)."""
 
@@ -129,39 +107,21 @@ class LossConfig:
     """cos_guided_mse | mse | cosine | rgb_mse."""
     weight: float = 1.0
     normalize_pred: bool = True
-    """L2-normalise the rendered feature before the loss (the anchor). False compares ``sum_i w_i psi_i`` itself
+    """L2-normalise the rendered feature before the loss (the paper). False compares ``sum_i w_i psi_i`` itself
     with the unit teacher feature; with ``model.unit_features`` a ray must then be opaque (``sum_i w_i = 1``) and
     its weight sit on features of the target's direction to reach zero loss (ignored by rgb_mse)."""
-    depth_weight: float = 0.0
-    """Weight of an auxiliary LiDAR depth loss on the rendered depth of LiDAR rays
-    (:func:`langocc.losses.lidar_depth_l1`); 0 = off, as in LangOcc's self-supervised training. Not the paper's
-    method: a stand-in for the depth-supervised initialisation it starts from (a BEVStereo checkpoint). Train a
-    model with it, then fine-tune from that run with ``train.init_from`` and ``depth_weight: 0``."""
-    lidar_occupancy_weight: float = 0.0
-    """Weight of an auxiliary LiDAR occupancy loss on the density itself (:func:`langocc.losses.occupancy_bce` at
-    the points of :func:`langocc.losses.lidar_occupancy_points`: occupied just behind each LiDAR return, free along
-    the beam in front of it); 0 = off. Like ``depth_weight``, only for the initialisation stand-in."""
     lidar_carving_weight: float = 0.0
     """Weight of a LiDAR space-carving loss on the density volume (:func:`langocc.losses.carving_bce` against the
     voxels that the window's LiDAR returns mark occupied and their beams mark free, :mod:`langocc.lidar_carving`;
-    no labels); 0 = off. Like ``depth_weight``: for a LiDAR-supervised initialisation, then fine-tune from it with
-    ``train.init_from`` and the weight at 0."""
+    no labels); 0 = off. Not the paper's method: a stand-in for the depth-supervised initialisation it starts from
+    (a BEVStereo checkpoint). Train a model with it, then fine-tune from that run with ``train.init_from`` and the
+    weight at 0 (the quickstart's LiDAR-assisted pretrain)."""
     carving_rays: int = 16384
     """Beams per sample that carve free space for ``lidar_carving_weight`` (every return marks its voxel)."""
     carving_pixel_stride: int = 0
     """> 0: the centre keyframe's camera rays through every N-th pixel (cache image) also carve free space up to
     the first occupied voxel (:func:`langocc.lidar_carving.carve_free_until_occupied`: the air seen against the
     sky, which no LiDAR beam crosses); 0 = LiDAR beams only."""
-    image_distill_weight: float = 0.0
-    """Weight of a 2D distillation loss (:func:`langocc.losses.image_distill_cosine`) between ``model.image_head``'s
-    per-camera prediction and the teacher's feature map of the centre keyframe's cameras; 0 = off. Not in the paper,
-    whose image encoder starts pretrained: with randomly initialised weights (no ImageNet or BEVStereo weights can be
-    had here) it teaches the 2D encoder what the teacher sees before rendering has to. Uses only the 2D teacher."""
-    image_distill_balance: float = 0.0
-    """> 0: a cosine threshold kappa that weighs every region of a teacher map alike in ``image_distill_weight``'s
-    loss (``balance`` of :func:`langocc.losses.image_distill_cosine`: each cell by 1 / the number of cells of its
-    map whose teacher feature is within kappa of its own), so small objects count as much as the road; 0 = every
-    cell alike."""
 
 
 @dataclass
@@ -169,10 +129,10 @@ class AugmentConfig:
     """Training-time augmentation (:mod:`langocc.augmentation`), as BEVDet / BEVStereo; all off by default."""
 
     ida_resize: tuple[float, float] = (0.0, 0.0)
-    """Per camera, scale the input by 1 + U(lo, hi) and crop / pad back to ``model.image_size`` (the anchor:
-    [-0.06, 0.11]); K follows."""
+    """Per camera, scale the input by 1 + U(lo, hi) and crop / pad back to ``model.image_size`` (the authors'
+    BEVStereo config: [-0.06, 0.11]); K follows."""
     ida_rotate_deg: float = 0.0
-    """Per camera, rotate the input by U(-r, r) degrees about its centre (the anchor: 5.4)."""
+    """Per camera, rotate the input by U(-r, r) degrees about its centre (the authors' config: 5.4)."""
     ida_flip: bool = False
     """Per camera, mirror the input left-right with probability 1/2."""
     bda_flip: bool = False
@@ -202,14 +162,14 @@ class DataConfig:
     """lidar (LiDAR-projected pixels, as the paper's code) | grid (camera pixel grid)."""
     rays_inside_grid: bool = True
     """lidar rays: draw only among LiDAR points inside the grid bounds (in ego(t0)) and within render.far of the
-    camera, as the anchor keeps only in-range points (a surface outside the volume can only be matched by density
+    camera, as the authors' code keeps only in-range points (a surface outside the volume can only be matched by density
     in free space)."""
     shuffle_buffer: int = 16
     """Cross-scene shuffle buffer size in samples."""
     num_input_frames: int = 1
     """Keyframes fed to the encoder: the current one and the previous ``num_input_frames - 1`` (clamped at the
     scene's first keyframe), every camera posed in ego(t0); the paper's temporal input (BEVStereo's previous
-    frames). The lifting and a points readout average over all of their views; 1 = the current keyframe only.
+    frames). The lifting averages over all of their views; 1 = the current keyframe only.
     ``langocc evaluate --input-frames`` overrides it at test time."""
     split: str = "train"
     """Cache split the trainer streams (scenes of other splits are never read)."""
@@ -232,8 +192,6 @@ class TrainConfig:
     epochs: int = 18
     max_steps: Optional[int] = None
     """Stop after this many steps (overrides epochs when set)."""
-    max_minutes: Optional[float] = None
-    """Stop after this wall-clock budget."""
     batch_size: int = 4
     lr: float = 1e-4
     weight_decay: float = 1e-2
@@ -250,7 +208,7 @@ class TrainConfig:
     num_threads: Optional[int] = None
     """torch CPU threads (None = torch default)."""
     hold_steps: int = 0
-    """Steps held at ``lr`` after the warmup before the cosine decay starts (the anchor holds to epoch 7 of 18)."""
+    """Steps held at ``lr`` after the warmup before the cosine decay starts (the authors' schedule holds to epoch 7 of 18)."""
     device: str = "auto"
     """auto (CUDA when available, else CPU) | cpu | cuda | cuda:N."""
     keep_checkpoints: int = 3
@@ -262,17 +220,6 @@ class TrainConfig:
     """A LangOcc checkpoint (``checkpoint.pt`` or ``checkpoints/*.pt`` of a run) whose model weights start this
     run (fresh optimiser, schedule and step count; replaces ``density_init``), as the paper starts from a pretrained
     checkpoint. The architecture and feature size must be the same."""
-    image_only: bool = False
-    """Train the 2D path alone: the image encoder and ``model.image_head`` by ``loss.image_distill_weight`` on the
-    current keyframe's teacher maps; no rays, no rendering, and the 3D decoder and heads keep their weights. The
-    stand-in for an image-pretrained backbone where none can be had: its checkpoint starts a full run through
-    ``init_from`` (with ``model.lifted_image_head`` the 2D head's content then reaches the voxels from step 0)."""
-    freeze: list[str] = field(default_factory=list)
-    """Submodules of the model (``LangOccNet`` attribute paths: ``encoder``, ``encoder.backbone``, ``image_head``,
-    ...) that this run does not train: their parameters get no gradient and no optimiser state, and they stay in
-    eval mode (batch-norm statistics fixed). E.g. ``[encoder, image_head]`` keeps an ``init_from`` 2D path as it is
-    while the 3D part learns on it; the 2D distillation term, which then has no gradient, is logged and not added
-    to the loss. Not in the paper."""
 
 
 @dataclass
@@ -396,6 +343,36 @@ def config_to_dict(cfg: ExperimentConfig) -> dict:
     return conv(dataclasses.asdict(cfg))
 
 
+CHECKPOINT_ONLY_KEYS: dict[str, dict[str, Any]] = {
+    "model": {"encoder": "lss", "image_head": False, "lifted_image_head": False, "lifted_readout": None},
+    "loss": {"depth_weight": None, "lidar_occupancy_weight": None, "image_distill_weight": None,
+             "image_distill_balance": None},
+    "train": {"max_minutes": None, "image_only": None, "freeze": None},
+}
+"""Keys that a checkpoint's config may hold and this schema does not (``section -> key -> value``). A key whose
+value here is None set only how the run trained, not the model it left, and is dropped whatever it holds; one with
+a value describes the architecture, and is dropped when it holds that value (the LSS model without a 2D head, which
+is what :class:`langocc.model.LangOccNet` builds), a ConfigError otherwise. YAML files and ``--set`` know none of
+them."""
+
+
+def _drop_checkpoint_only_keys(data: dict) -> dict:
+    out = dict(data)
+    for section, keys in CHECKPOINT_ONLY_KEYS.items():
+        if not isinstance(out.get(section), dict):
+            continue
+        sec = dict(out[section])
+        for key, plain in keys.items():
+            if key not in sec:
+                continue
+            value = sec.pop(key)
+            if plain is not None and value != plain:
+                raise ConfigError(f"checkpoint config: {section}.{key}={value!r} describes a model this version "
+                                  f"does not build (only {section}.{key}={plain!r})")
+        out[section] = sec
+    return out
+
+
 def config_from_dict(data: dict) -> ExperimentConfig:
-    """Inverse of :func:`config_to_dict` (used when resuming from a checkpoint)."""
-    return _from_dict(ExperimentConfig, data, where="checkpoint config")
+    """Inverse of :func:`config_to_dict` (a checkpoint's config; :data:`CHECKPOINT_ONLY_KEYS` are dropped)."""
+    return _from_dict(ExperimentConfig, _drop_checkpoint_only_keys(data), where="checkpoint config")

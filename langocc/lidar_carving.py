@@ -43,7 +43,7 @@ def ray_box_interval(o: torch.Tensor, u: torch.Tensor, bounds, s_max: float) -> 
     return near.amax(dim=1).clamp_min(0.0), far.amin(dim=1).clamp_max(s_max)
 
 
-def _carve_free(flat: torch.Tensor, o: torch.Tensor, u: torch.Tensor, step: float, s_max: float,
+def carve_free(flat: torch.Tensor, o: torch.Tensor, u: torch.Tensor, step: float, s_max: float,
                 s_limit: Optional[torch.Tensor], grid: GridConfig, *, stop_at_occupied: bool, block: int = BLOCK) -> None:
     """Mark ``FREE`` in ``flat`` (the grid's labels, flat view) the voxel of every sample ``o_r + s_k u_r``,
     ``s_k = k step`` up to ``s_max`` (``torch.arange(0, s_max, step)``), inside the grid with ``s_k <= s_limit_r``
@@ -85,7 +85,7 @@ def carve_occupancy(origins: np.ndarray, points: np.ndarray, grid: GridConfig, *
     returns ``points`` (N, 3) seen from ``origins`` (N, 3) or (3,).
 
     ``carve_rays``: carve free space along at most this many beams drawn at random (``rng``) from the N; every
-    return still marks its voxel occupied. Time is O(carve_rays x free path in the grid / step) (:func:`_carve_free`).
+    return still marks its voxel occupied. Time is O(carve_rays x free path in the grid / step) (:func:`carve_free`).
     """
     points = np.asarray(points, np.float32).reshape(-1, 3)
     origins = np.broadcast_to(np.asarray(origins, np.float32), points.shape)
@@ -103,7 +103,7 @@ def carve_occupancy(origins: np.ndarray, points: np.ndarray, grid: GridConfig, *
     o, u, reach = o[keep], (p - o)[keep] / length[keep, None].clamp_min(1e-12), length[keep] - margin
     flat = labels.view(-1)
     if len(o):
-        _carve_free(flat, o, u, step, float(reach.max()) + step, reach, grid, stop_at_occupied=False)
+        carve_free(flat, o, u, step, float(reach.max()) + step, reach, grid, stop_at_occupied=False)
     f, inside = frustum_voxel_index(torch.from_numpy(points), grid)
     flat[f[inside]] = OCCUPIED
     return labels.numpy()
@@ -120,13 +120,13 @@ def carve_free_until_occupied(labels: np.ndarray, origins: np.ndarray, direction
     return it labels the air in front of the sky, which no LiDAR beam crosses. Returns ``labels`` (modified in
     place; int8 (X, Y, Z) of ``grid`` as from :func:`carve_occupancy`).
 
-    The march (:func:`_carve_free`) visits each ray's samples from where it enters the grid to its first occupied
+    The march (:func:`carve_free`) visits each ray's samples from where it enters the grid to its first occupied
     voxel only; the labels are those of visiting every ``s_k``.
     """
     if step <= 0 or max_range <= 0:
         raise ValueError(f"step and max_range must be > 0, got {step}, {max_range}")
     o = torch.from_numpy(np.asarray(origins, np.float32).reshape(-1, 3))
     u = torch.from_numpy(np.asarray(directions, np.float32).reshape(-1, 3))
-    _carve_free(torch.from_numpy(labels).view(-1), o, u, step, max_range + 0.5 * step, None, grid,  # shares memory
+    carve_free(torch.from_numpy(labels).view(-1), o, u, step, max_range + 0.5 * step, None, grid,  # shares memory
                 stop_at_occupied=True, block=block)
     return labels

@@ -50,10 +50,10 @@ def pct(x: Optional[float], digits: int = 1) -> str:
 
 
 def occupancy_header() -> list[str]:
-    return ["Method", "Mode", "IoU", "mIoU"] + [SHORT_NAMES.get(c, c) for c in OCC3D_CLASS_NAMES[:17]]
+    return ["Method", "Train / test", "IoU", "mIoU"] + [SHORT_NAMES.get(c, c) for c in OCC3D_CLASS_NAMES[:17]]
 
 
-def occupancy_row(method: str, scores: OccupancyScores, mode: str = "C") -> list[str]:
+def occupancy_row(method: str, scores: OccupancyScores, mode: str) -> list[str]:
     """One row of the per-class table: IoU, mIoU (2 decimals) then each class IoU (1 decimal), in %."""
     return [method, mode, pct(scores.geometric_iou, 2), pct(scores.miou, 2)] + [
         pct(scores.per_class_iou.get(c)) for c in OCC3D_CLASS_NAMES[:17]
@@ -66,13 +66,78 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
+def modes(result) -> str:
+    """``train / test`` modality codes of the evaluated model, from its run's config (C = cameras, L = LiDAR)."""
+    m = result.modalities
+    return "-" if m is None else f"{m.code('train')} / {m.code('test')}"
+
+
+def interval(iv, digits: int = 1) -> str:
+    """``[lo, hi]`` in %, '' when there is no interval."""
+    if not iv or iv[0] is None:
+        return ""
+    return f" [{pct(iv[0], digits)}, {pct(iv[1], digits)}]"
+
+
+def signed_interval(iv, digits: int = 1) -> str:
+    """``[+lo, +hi]`` of a difference in points, '-' when there is none."""
+    if not iv or iv[0] is None:
+        return "-"
+    return f"[{100 * iv[0]:+.{digits}f}, {100 * iv[1]:+.{digits}f}]"
+
+
 def retrieval_rows(result) -> list[list[str]]:
+    iv = (result.intervals or {}).get("retrieval", {})
     rows = []
-    if result.baseline is not None:
-        rows.append(["Teacher projected onto LiDAR (MaskCLIP row)", "L", "-", pct(result.baseline.map_visible)])
     if result.retrieval is not None:
-        rows.append([result.method, "C", pct(result.retrieval.map), pct(result.retrieval.map_visible)])
+        rows.append([result.method, modes(result), pct(result.retrieval.map),
+                     pct(result.retrieval.map_visible) + interval(iv.get("map_visible"))])
+    if result.baseline is not None:
+        rows.append(["Teacher projected onto LiDAR (MaskCLIP row)", "- / C+L", "-",
+                     pct(result.baseline.map_visible) + interval(iv.get("baseline_map_visible"))])
+    if result.chance:
+        rows.append(["Chance (random ranking)", "- / -", pct(result.chance.get("map")),
+                     pct(result.chance.get("map_visible"))])
     return rows
+
+
+def occupancy_rows(result) -> list[list[str]]:
+    iv = (result.intervals or {}).get("occupancy", {})
+    row = occupancy_row(result.method, result.occupancy, modes(result))
+    row[2] += interval(iv.get("geometric_iou"), 2)
+    row[3] += interval(iv.get("miou"), 2)
+    rows = [row]
+    if result.ground_height is not None:
+        g = occupancy_row("Ground height (one layer at z = 0)", result.ground_height, "- / -")
+        g[2] += interval(iv.get("ground_height_geometric_iou"), 2)
+        rows.append(g)
+    return rows
+
+
+def _interval_note(result) -> str:
+    parts = []
+    for what, key in (("occupancy", "occupancy"), ("retrieval", "retrieval")):
+        iv = (result.intervals or {}).get(key)
+        if iv:
+            parts.append(f"{what}: over {iv['n_units']} {iv['unit']}s")
+    if not parts:
+        return ""
+    return (" Brackets: 95 % percentile-bootstrap intervals (" + "; ".join(parts) + "). Train / test: what the "
+            "model used (C cameras, L LiDAR), read from its run's config and its init_from chain.")
+
+
+def _difference_lines(result) -> list[str]:
+    iv = result.intervals or {}
+    occ, ret = iv.get("occupancy", {}), iv.get("retrieval", {})
+    lines = []
+    if occ.get("geometric_iou_minus_ground_height"):
+        lines.append(f"- ours - ground height, geometric IoU: {signed_interval(occ['geometric_iou_minus_ground_height'])} "
+                     f"points; mIoU: {signed_interval(occ.get('miou_minus_ground_height'), 2)}")
+    if ret.get("map_visible_minus_baseline"):
+        lines.append(f"- ours - teacher projection, mAP (v): {signed_interval(ret['map_visible_minus_baseline'])} points")
+    if ret.get("map_visible_minus_chance"):
+        lines.append(f"- ours - chance, mAP (v): {signed_interval(ret['map_visible_minus_chance'])} points")
+    return lines
 
 
 def _missing_note(result) -> str:
@@ -95,11 +160,14 @@ def render_markdown(result) -> str:
         f"labels, {m.get('n_retrieval_queries')} retrieval queries; {m.get('seconds')} s.",
         "",
     ]
+    if result.modalities is not None:
+        parts += [f"Uses at training time: {', '.join(result.modalities.train)}; at test time: "
+                  f"{', '.join(result.modalities.test)}.{_interval_note(result)}", ""]
     if result.occupancy is not None:
         parts += [
             f"## Zero-shot semantic occupancy (Occ3D, mask_camera, tau = {result.tau:g}), % IoU",
             "",
-            markdown_table(occupancy_header(), [occupancy_row(result.method, result.occupancy)]),
+            markdown_table(occupancy_header(), occupancy_rows(result)),
             "",
         ]
         if result.sweep:
@@ -118,9 +186,13 @@ def render_markdown(result) -> str:
             "mAP over LiDAR points inside the grid; mAP (v) over the in-grid points visible in a camera."
             + _missing_note(result),
             "",
-            markdown_table(["Method", "Mode", "mAP", "mAP (v)"], rows),
+            markdown_table(["Method", "Train / test", "mAP", "mAP (v)"], rows),
             "",
         ]
+    diffs = _difference_lines(result)
+    if diffs:
+        parts += ["Paired differences (95 % intervals, the same resamples for both):", ""]
+        parts += diffs + [""]
     if result.files:
         parts += ["## Files", ""] + [f"- {k}: `{v}`" for k, v in sorted(result.files.items())] + [""]
     return "\n".join(parts)

@@ -13,7 +13,7 @@ Shapes: N voxels or points, L feature dim (teacher L or reduced L'), P vocabular
 """
 from __future__ import annotations
 
-from typing import Callable, Optional, Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -148,11 +148,6 @@ def labels_from_scores(scores: torch.Tensor, density: torch.Tensor, prompt_label
     return torch.where(density.to(scores.device) < tau, torch.full_like(labels, FREE_CLASS), labels)
 
 
-def labels_for_taus(semantic: torch.Tensor, density: torch.Tensor, taus: Sequence[float]) -> list[torch.Tensor]:
-    """The label volume for several thresholds from one semantic argmax: ``where(density < tau, 17, semantic)``."""
-    return [torch.where(density < t, torch.full_like(semantic, FREE_CLASS), semantic) for t in taus]
-
-
 def project_teacher_onto_points(
     points_ego: np.ndarray,
     T_world_ego_ref: np.ndarray,
@@ -197,10 +192,3 @@ def project_teacher_onto_points(
     norm = np.linalg.norm(acc, axis=1, keepdims=True)
     acc = np.where(norm > 0, acc / np.maximum(norm, 1e-12), 0.0).astype(np.float32)
     return acc, seen
-
-
-def reduce_text(text: torch.Tensor, reduce: Optional[Callable[[np.ndarray], np.ndarray]]) -> torch.Tensor:
-    """Apply an optional reducer (L -> L') to text embeddings (P, L), re-normalised."""
-    if reduce is None:
-        return F.normalize(text.float(), dim=-1)
-    return F.normalize(torch.as_tensor(np.asarray(reduce(text.float().cpu().numpy())), dtype=torch.float32), dim=-1)

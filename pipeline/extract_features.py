@@ -37,6 +37,7 @@ from langocc.pipeline.feature_cache.schema import (
 from langocc.pipeline.feature_cache.writer import (
     ShardWriter, shard_path, sidecar_path, write_manifest, write_text_table,
 )
+from langocc.pipeline.formats.shards import shard_of
 from langocc.pipeline.records import CAMERA_NAMES
 from langocc.pipeline.teachers import Teacher, TeacherView, build_teacher
 from langocc.vocabulary import Vocabulary, load_vocabulary
@@ -104,9 +105,7 @@ def scene_name_of(path: str) -> str:
 
 
 def assigned(names: list[str], num_shards: int, shard_index: int) -> list[str]:
-    """Scenes of this worker: ingest's rule (sha1 of the scene name mod num_shards)."""
-    from langocc.pipeline.ingest import shard_of
-
+    """Scenes of this worker: ingest's rule (:func:`~langocc.pipeline.formats.shards.shard_of`)."""
     return [n for n in names if num_shards == 1 or shard_of(n, num_shards) == shard_index]
 
 

@@ -14,7 +14,7 @@ Every stage after ingest reads scenes only through this module::
 Poses come from ``/tf`` at each sensor's own timestamp (T_world_ego: world -> base_link, T_ego_sensor:
 base_link -> channel), intrinsics from ``/<camera>/camera_info``. Messages are streamed in log-time order and
 grouped into keyframes by the ``keyframes`` metadata record, so memory holds about one keyframe at a time.
-Each file is read with the layout it names (its ``scene`` metadata ``schema``): v2, which ingest writes now, or
+Each file is read with the layout it names (its ``scene`` metadata ``schema``): v2, which ingest writes, or
 v1 (the same topics; only the order of the /occupancy/gt cells differs).
 """
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """``langocc query``: the similarity of every voxel of one keyframe to any text, as PNGs and a Foxglove MCAP.
 
 ``similarity(v) = cos(f_v, t)`` with f_v the model's language feature of voxel v and t the text embedded by the
-cache's teacher (templates averaged, reduced like the model; :class:`langocc.pipeline.evaluate.TextSpace`).
+cache's teacher (templates averaged, reduced like the model; :class:`langocc.pipeline.eval_text.TextSpace`).
 Voxels with density < tau count as free and are not drawn.
 
 Outputs (``OUT/<slug>`` for each text):
@@ -83,9 +83,10 @@ def run_query(
     reducer: Optional[Path] = None,
 ) -> QueryResult:
     """Query one keyframe with one or more texts; writes the PNGs, volumes and the MCAP (see module doc)."""
-    from langocc.pipeline.evaluate import TextSpace, load_for_inference, predict_keyframe
+    from langocc.pipeline.eval_inference import load_for_inference, predict_keyframe
+    from langocc.pipeline.eval_text import TextSpace
     from langocc.pipeline.feature_cache import FeatureCache
-    from langocc.pipeline.train.batch import input_keyframes
+    from langocc.pipeline.formats.model_input import input_keyframes
     from langocc.pipeline.viz import save_query_bev, save_query_perspective
 
     texts = [t for t in texts if t.strip()]

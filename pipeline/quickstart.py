@@ -4,19 +4,21 @@
           -> train (rendering only, from the pretrain's weights; cpu config, reduced) -> evaluate
 
 ``pretrain`` is the stand-in for the supervised checkpoint the paper starts from, without labels: the config's
-rendering loss plus a LiDAR space-carving BCE on the density (``loss.lidar_carving_weight``); ``train`` is LangOcc's
-self-supervised training from those weights (``train.init_from``) at a low learning rate, as the paper fine-tunes
-its checkpoint at 1e-4. ``init="none"`` trains from random weights in one stage instead (docs/training.md has both).
+rendering loss plus a LiDAR space-carving BCE on the density (``loss.lidar_carving_weight``), so this recipe uses
+LiDAR at training time (never at test time); ``train`` is LangOcc's self-supervised rendering training from those
+weights (``train.init_from``) at a low learning rate, as the paper fine-tunes its checkpoint. ``init="none"``
+trains from random weights in one stage instead, with no LiDAR loss. Budgets are steps, never minutes: the same
+command gives the same figures on a busy machine.
 
-Each stage runs through its own ``langocc`` command (the same code path a user runs by hand) with outputs under
-``OUT/``::
+Each stage calls its pipeline function directly (the one its ``langocc`` command calls) and prints the equivalent
+command, so a user can rerun any stage by hand. Outputs under ``OUT/``::
 
     OUT/dataroot/   OUT/mcap/   OUT/cache/   OUT/reducer.pt   OUT/pretrain/   OUT/run/   OUT/eval/   OUT/quickstart.json
 
 A stage is skipped when its outputs are complete: its key output exists and ``OUT/.stages/<stage>.json`` (written
 after the stage returned successfully) records the same arguments. Changing an option reruns that stage and every
-stage after it. Each stage also resumes its own partial work (the stages' own resume logic; a training stage
-gets ``--resume`` when it was interrupted with the same arguments, ``--overwrite`` when they changed).
+stage after it. Each stage also resumes its own partial work (a training stage continues with ``--resume`` when
+it was interrupted with the same arguments and starts over with ``--overwrite`` when they changed).
 """
 from __future__ import annotations
 
@@ -32,12 +34,12 @@ from typing import Callable, Optional
 log = logging.getLogger(__name__)
 
 
-CARVING_PRETRAIN_SETS = ("loss.lidar_carving_weight=1.0", "loss.carving_pixel_stride=2")
+CARVING_PRETRAIN = {"loss": {"lidar_carving_weight": 1.0, "carving_pixel_stride": 2}}
 """The ``pretrain`` stage's overrides of the config: its rendering loss plus LiDAR space carving of the density
-(beams and the current cameras' rays every 2nd pixel); ``benchmarks/run_experiments.py --init lidar-carving``
-pretrains its rows with the same."""
+(beams and the current cameras' rays every 2nd pixel)."""
 FINETUNE_LR = 3e-4
-"""The ``train`` stage's learning rate from the pretrain's weights (docs/training.md, session 9)."""
+"""The ``train`` stage's learning rate from the pretrain's weights (3e-4 keeps the pretrain's geometry; 1e-3
+drifts away from it: docs/training.md)."""
 
 
 @dataclass
@@ -52,16 +54,14 @@ class QuickstartOptions:
     seed: int = 0
     image_scale: float = 0.25
     config: str = "cpu"
-    train_minutes: Optional[float] = None
-    """Wall-clock budget of each training stage (None = the config's ``train.max_minutes``)."""
     init: str = "lidar-carving"
     """``lidar-carving``: a ``pretrain`` stage, then ``train`` from its weights (module docstring); ``none``: one
     ``train`` stage from random weights with the config's own schedule."""
     pretrain_steps: Optional[int] = 150
     finetune_steps: Optional[int] = 150
     finetune_lr: float = FINETUNE_LR
-    """Steps of the two stages (None = the config's schedule) and the learning rate of ``train`` after a pretrain
-    (docs/training.md, "Session 9": 3e-4 holds the geometry, 1e-3 drifts away from it)."""
+    """Steps of the two stages (None = the config's schedule) and the learning rate of ``train`` after a
+    pretrain."""
     reducer_dim: int = 128
     """L' of the reducer (the paper: 128)."""
     reduced: bool = True
@@ -75,21 +75,24 @@ class QuickstartOptions:
         if not self.tiny:
             return self
         return QuickstartOptions(out=self.out, tiny=True, scenes=2, frames=4, seed=self.seed, image_scale=0.1,
-                                 config="tiny", train_minutes=self.train_minutes, reducer_dim=min(self.reducer_dim, 32),
-                                 reduced=self.reduced, eval_every=1, device=self.device, workers=self.workers,
-                                 init=self.init, pretrain_steps=None, finetune_steps=None,
-                                 finetune_lr=self.finetune_lr)
+                                 config="tiny", reducer_dim=min(self.reducer_dim, 32), reduced=self.reduced,
+                                 eval_every=1, device=self.device, workers=self.workers, init=self.init,
+                                 pretrain_steps=None, finetune_steps=None, finetune_lr=self.finetune_lr)
 
 
 @dataclass
 class Stage:
     name: str
     args: list[str]
+    """The equivalent ``langocc`` command line (printed, and hashed to tell whether the stage is complete)."""
     output: Path
     """The stage is complete when this exists (and the recorded arguments match)."""
+    call: Callable[[Optional[str]], None]
+    """Runs the stage through its pipeline function; gets the training flag (``--resume`` / ``--overwrite``) of a
+    training stage, None otherwise."""
     trains: bool = False
-    """A ``langocc train`` stage: rerun after an interruption with the same arguments it gets ``--resume``, with
-    others ``--overwrite`` (its ``--out`` may hold the partial run; :func:`training_flag`)."""
+    """A training stage: rerun after an interruption with the same arguments it resumes, with others it starts
+    over (its output folder may hold the partial run; :func:`training_flag`)."""
 
 
 @dataclass
@@ -102,59 +105,134 @@ class QuickstartReport:
     results_md: Optional[Path] = None
 
 
-def _model_image_size(config: str) -> str:
+def _flatten(overrides: dict, prefix: str = "") -> list[str]:
+    """``{"train": {"lr": 3e-4}}`` -> ``["train.lr=0.0003"]`` (the ``--set`` form of the same overrides)."""
+    out = []
+    for k, v in overrides.items():
+        key = f"{prefix}{k}"
+        out += _flatten(v, key + ".") if isinstance(v, dict) else [f"{key}={v}"]
+    return out
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _synth_stage(o: QuickstartOptions, dataroot: Path) -> Stage:
+    def call(_flag) -> None:
+        from langocc.pipeline.synth import SynthConfig, generate_dataroot
+
+        cfg = SynthConfig(scenes=o.scenes, frames=o.frames, seed=o.seed, image_scale=o.image_scale,
+                          workers=o.workers)
+        cfg.validate()
+        generate_dataroot(cfg, dataroot, progress=True)
+
+    args = ["synth", "--out", str(dataroot), "--scenes", str(o.scenes), "--frames", str(o.frames), "--seed",
+            str(o.seed), "--image-scale", str(o.image_scale), "--workers", str(o.workers)]
+    return Stage("synth", args, dataroot / "splits.json", call)
+
+
+def _ingest_stage(dataroot: Path, mcap: Path) -> Stage:
+    def call(_flag) -> None:
+        from tqdm import tqdm
+
+        from langocc.pipeline.ingest import Ingest, IngestConfig
+
+        stage = Ingest(IngestConfig(dataroot=str(dataroot), version="v1.0-synth", out_dir=str(mcap),
+                                    occ3d_dir=str(dataroot / "gts")))
+        with tqdm(total=len(stage.selected_scenes()), unit="scene", desc="ingest") as bar:
+            stage.run(on_scene=lambda _result: bar.update(1))
+
+    args = ["ingest", "--dataroot", str(dataroot), "--version", "v1.0-synth", "--occ3d", str(dataroot / "gts"),
+            "--out", str(mcap)]
+    return Stage("ingest", args, mcap / "manifest.json", call)
+
+
+def _extract_stage(o: QuickstartOptions, mcap: Path, cache: Path) -> Stage:
     from langocc.config import load_config
 
-    h, w = load_config(config).model.image_size
-    return f"{h}x{w}"
+    h, w = load_config(o.config).model.image_size
+
+    def call(_flag) -> None:
+        from tqdm import tqdm
+
+        from langocc.pipeline.extract_features import ExtractConfig, run_extraction
+
+        cfg = ExtractConfig(mcap_dir=str(mcap), out_dir=str(cache), teacher="oracle",
+                            teacher_options={"device": o.device}, image_size=(h, w))
+        with tqdm(unit="img", desc="extract-features") as bar:
+            run_extraction(cfg, on_images=bar.update)
+
+    args = ["extract-features", "--mcap", str(mcap), "--out", str(cache), "--teacher", "oracle", "--image-size",
+            f"{h}x{w}", "--device", o.device]
+    return Stage("extract-features", args, cache / "manifest.json", call)
+
+
+def _reducer_stage(o: QuickstartOptions, cache: Path, reducer: Path) -> Stage:
+    def call(_flag) -> None:
+        from langocc.pipeline.fit_reducer import FitReducerConfig, run_fit_reducer
+
+        run_fit_reducer(FitReducerConfig(cache_dir=str(cache), out=str(reducer), dim=o.reducer_dim))
+
+    args = ["fit-reducer", "--cache", str(cache), "--dim", str(o.reducer_dim), "--out", str(reducer)]
+    return Stage("fit-reducer", args, reducer, call)
+
+
+def _train_stage(name: str, o: QuickstartOptions, cache: Path, reducer: Optional[Path], dest: Path,
+                 overrides: dict) -> Stage:
+    def call(flag) -> None:
+        from langocc.config import load_config
+        from langocc.pipeline.train.run import train_from_cache
+
+        train_from_cache(load_config(o.config, overrides), cache, dest, reducer_path=reducer,
+                         resume=flag == "--resume", overwrite=flag == "--overwrite", progress=True)
+
+    args = ["train", "--cache", str(cache), "--config", o.config, "--out", str(dest)]
+    if reducer is not None:
+        args += ["--reducer", str(reducer)]
+    for kv in _flatten(overrides):
+        args += ["--set", kv]
+    return Stage(name, args, dest / "checkpoint.pt", call, trains=True)
+
+
+def _evaluate_stage(o: QuickstartOptions, run: Path, cache: Path, mcap: Path, dataroot: Path, ev: Path) -> Stage:
+    def call(_flag) -> None:
+        from langocc.pipeline.evaluate import EvaluateOptions, evaluate
+
+        evaluate(EvaluateOptions(checkpoint=run / "checkpoint.pt", cache_dir=cache, mcap_dir=mcap, out_dir=ev,
+                                 retrieval_dir=dataroot / "retrieval", split="val", device=o.device,
+                                 every=o.eval_every), progress=True)
+
+    args = ["evaluate", "--checkpoint", str(run / "checkpoint.pt"), "--cache", str(cache), "--mcap", str(mcap),
+            "--retrieval", str(dataroot / "retrieval"), "--split", "val", "--device", o.device, "--every",
+            str(o.eval_every), "--out", str(ev)]
+    return Stage("evaluate", args, ev / "eval.json", call)
 
 
 def plan(opts: QuickstartOptions) -> list[Stage]:
-    """The stages with their exact ``langocc`` arguments."""
+    """The stages, each with its pipeline call and its equivalent ``langocc`` arguments."""
     o = opts.resolved()
     out = Path(o.out)
     dataroot, mcap, cache = out / "dataroot", out / "mcap", out / "cache"
     reducer, pre, run, ev = out / "reducer.pt", out / "pretrain", out / "run", out / "eval"
     if o.init not in ("lidar-carving", "none"):
         raise ValueError(f"init must be lidar-carving or none, got {o.init!r}")
+    red = reducer if o.reduced else None
 
-    def train_args(dest: Path, steps: Optional[int], *sets: str) -> list[str]:
-        args = ["train", "--cache", str(cache), "--config", o.config, "--out", str(dest)]
-        if o.reduced:
-            args += ["--reducer", str(reducer)]
-        if o.train_minutes is not None:
-            args += ["--set", f"train.max_minutes={o.train_minutes}"]
-        if steps is not None:
-            args += ["--set", f"train.max_steps={steps}"]
-        for kv in sets:
-            args += ["--set", kv]
-        return args
+    def steps(n: Optional[int]) -> dict:
+        return {} if n is None else {"train": {"max_steps": n}}
 
-    training = [Stage("train", train_args(run, None), run / "checkpoint.pt", trains=True)]
+    training = [_train_stage("train", o, cache, red, run, {})]
     if o.init == "lidar-carving":
-        training = [
-            Stage("pretrain", train_args(pre, o.pretrain_steps, *CARVING_PRETRAIN_SETS), pre / "checkpoint.pt",
-                  trains=True),
-            Stage("train", train_args(run, o.finetune_steps, f"train.init_from={pre / 'checkpoint.pt'}",
-                                      f"train.lr={o.finetune_lr}"), run / "checkpoint.pt", trains=True),
-        ]
-    stages = [
-        Stage("synth", ["synth", "--out", str(dataroot), "--scenes", str(o.scenes), "--frames", str(o.frames),
-                        "--seed", str(o.seed), "--image-scale", str(o.image_scale), "--workers", str(o.workers)],
-              dataroot / "splits.json"),
-        Stage("ingest", ["ingest", "--dataroot", str(dataroot), "--version", "v1.0-synth", "--occ3d",
-                         str(dataroot / "gts"), "--out", str(mcap)], mcap / "manifest.json"),
-        Stage("extract-features", ["extract-features", "--mcap", str(mcap), "--out", str(cache), "--teacher", "oracle",
-                                   "--image-size", _model_image_size(o.config), "--device", o.device],
-              cache / "manifest.json"),
-        Stage("fit-reducer", ["fit-reducer", "--cache", str(cache), "--dim", str(o.reducer_dim), "--out", str(reducer)],
-              reducer),
-        *training,
-        Stage("evaluate", ["evaluate", "--checkpoint", str(run / "checkpoint.pt"), "--cache", str(cache), "--mcap",
-                           str(mcap), "--retrieval", str(dataroot / "retrieval"), "--split", "val", "--device",
-                           o.device, "--every", str(o.eval_every), "--out", str(ev)], ev / "eval.json"),
-    ]
-    return stages
+        finetune = _merge(steps(o.finetune_steps), {"train": {"init_from": str(pre / "checkpoint.pt"),
+                                                              "lr": o.finetune_lr}})
+        training = [_train_stage("pretrain", o, cache, red, pre, _merge(steps(o.pretrain_steps), CARVING_PRETRAIN)),
+                    _train_stage("train", o, cache, red, run, finetune)]
+    return [_synth_stage(o, dataroot), _ingest_stage(dataroot, mcap), _extract_stage(o, mcap, cache),
+            _reducer_stage(o, cache, reducer), *training, _evaluate_stage(o, run, cache, mcap, dataroot, ev)]
 
 
 def _args_hash(args: list[str]) -> str:
@@ -209,14 +287,12 @@ def _write_marker(out: Path, stage: Stage, seconds: float) -> None:
                                       "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
 
 
-def run_langocc(args: list[str]) -> None:
-    """Run one ``langocc`` command in this process (its errors propagate as exceptions)."""
-    from langocc.cli.main import cli
-
-    cli.main(args=list(args), prog_name="langocc", standalone_mode=False)
+def call_stage(stage: Stage, args: list[str]) -> None:
+    """Run one stage through its pipeline function (``args[-1]`` is a training stage's flag)."""
+    stage.call(args[-1] if stage.trains else None)
 
 
-def run_quickstart(opts: QuickstartOptions, runner: Callable[[list[str]], None] = run_langocc,
+def run_quickstart(opts: QuickstartOptions, runner: Callable[[Stage, list[str]], None] = call_stage,
                    echo: Callable[[str], None] = print) -> QuickstartReport:
     """Run (or resume) every stage; returns what ran, what was skipped and where the results are."""
     out = Path(opts.out)
@@ -237,7 +313,7 @@ def run_quickstart(opts: QuickstartOptions, runner: Callable[[list[str]], None] 
             _write_started(out, stage)
         echo(f"[{i}/{len(stages)}] {stage.name}: langocc {' '.join(args)}")
         t0 = time.time()
-        runner(args)
+        runner(stage, args)
         dt = time.time() - t0
         if not stage.output.exists():
             from langocc.errors import DataError

@@ -1,37 +1,36 @@
-# CPU preset: trains on the quickstart synthetic world (6 scenes x 20 keyframes) in <= 10 minutes on 2 cores.
-# Measured margins and the commands that reproduce them: docs/training.md. lr 5e-3 and 4096 rays per sample (a
-# step costs the same as with 1024: the image backbone dominates) gave IoU 0.212 vs 0.171 and depth delta<1.25 0.57 vs 0.17;
-# position_channels and the paper's horizon 12 then 0.322 (150 steps; 0.340 after the 9-minute budget).
+# CPU preset: the paper's method scaled to train on the quickstart synthetic world on 2 CPU cores (docs/training.md
+# has the measurements behind each change). What it changes from the paper, and why:
 inherit: paper
 name: cpu
+# grid: 80 x 80 x 16 voxels (1 m in x, y) instead of 200 x 200 x 16: 6x fewer voxels for the 3D decoder and heads
 grid: {bounds: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], shape: [80, 80, 16]}
 model:
-  backbone: resnet18
-  pretrained: false
-  image_size: [128, 224]
-  neck_channels: 64
-  feature_stride: 8
-  depth_bins: [1.0, 41.0, 1.0]
+  backbone: resnet18            # ResNet-18, not ResNet-50: the image backbone dominates a CPU step
+  pretrained: false             # random init: ImageNet weights are not assumed to be on the machine
+  image_size: [128, 224]        # 1/6 of the pixels of the paper's 256 x 704 input
+  neck_channels: 64             # narrower neck, lifting, decoder and heads: they scale with the grid and the cores
+  feature_stride: 8             # stride 8, not 16: 16 x 28 context cells per camera at this input (8 x 14 at 16)
+  depth_bins: [1.0, 41.0, 1.0]  # 40 bins of 1 m (the voxel size) instead of 88 of 0.5 m
   lift_channels: 16
   decoder_channels: [16, 32]
   decoder_out: 32
   head_hidden: 32
   head_layers: 2
-  unit_features: true
-  position_channels: true
-render: {near: 0.05, far: 40.0, n_samples: 48, stratified: true}
-# |psi| = 1 per voxel and MSE on the unnormalised rendered feature: rays must become opaque to match the teacher
-# (the anchor's normalised cos-guided loss, loss {name: cos_guided_mse, normalize_pred: true} with
-# unit_features false, left the density without geometry at this budget; docs/training.md has both measured)
+  unit_features: true           # |psi| <= 1 per voxel: with the unnormalised loss below, rays must turn opaque
+  position_channels: true       # voxel coordinates into the decoder: the layout carries to voxels few rays reach
+render: {near: 0.05, far: 40.0, n_samples: 48, stratified: true}  # 48 samples per ray instead of 100
+# MSE on the unnormalised rendered feature (with unit_features): at this budget the paper's normalised
+# cos-guided loss leaves the density without geometry (docs/training.md has both measured)
 loss: {name: mse, normalize_pred: false}
 data:
+  # 4096 rays per sample: the backbone dominates a step, so more rays cost little; no augmentation at this budget;
+  # no sample workers: on 2 cores a worker process takes a core from torch's two threads
   {horizon: 12, rays_per_sample: 4096, ray_source: lidar, shuffle_buffer: 8,
    augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false},
-   # on 2 cores a worker process takes a core from torch's two threads (docs/training.md, "Sample workers")
    workers: 0}
+# 6 epochs at batch 1 and lr 5e-3 (short warmup, no EMA): the budget of a CPU run, a larger step for fewer of them
 train:
   epochs: 6
-  max_minutes: 9.0
   batch_size: 1
   lr: 5.0e-3
   weight_decay: 1.0e-2
@@ -39,7 +38,7 @@ train:
   min_lr: 1.0e-5
   grad_clip: 5.0
   ema: false
-  density_init: 0.03
+  density_init: 0.03            # start nearly transparent, so rays reach far surfaces early
   checkpoint_every: 100
   log_every: 10
   num_threads: 2

@@ -18,7 +18,7 @@ data:
   horizon: 12
   rays_per_sample: 8192
   ray_source: lidar
-  # the anchor's (BEVDet) augmentation: per camera resize / crop, rotation and flip; per sample a BEV flip
+  # the authors' (BEVDet) augmentation: per camera resize / crop, rotation and flip; per sample a BEV flip
   augment: {ida_resize: [-0.06, 0.11], ida_rotate_deg: 5.4, ida_flip: true, bda_flip: true}
   # samples (rays, teacher targets) built by 4 worker processes per GPU while it steps (docs/training.md,
   # "Sample workers"); the samples do not change

@@ -1,4 +1,6 @@
-# Tiny preset for tests and CI: a few seconds per step on one CPU core; proves the plumbing, not the science.
+# Tiny preset for tests and CI: the paper's pipeline at toy sizes, a few seconds per step on one CPU core; it proves
+# the plumbing, not the science. It shrinks every size of the paper's setting (grid, input, widths, samples, rays),
+# uses horizon 1 and stops after 4 steps.
 inherit: paper
 name: tiny
 grid: {bounds: [-20.0, -20.0, -1.0, 20.0, 20.0, 5.4], shape: [20, 20, 4]}

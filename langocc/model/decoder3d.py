@@ -1,9 +1,9 @@
 """3D CNN decoder: residual 3D stages at strides 1, 2, 4, ... fused FPN-style back to full resolution.
 
-Mirrors the anchor's CustomResNet3D ([1, 2, 4] blocks, widths [32, 64, 128]) + LSSFPN3D + a final Conv3d:
+Mirrors the authors' CustomResNet3D ([1, 2, 4] blocks, widths [32, 64, 128]) + LSSFPN3D + a final Conv3d:
 stage s has ``blocks[s]`` basic residual blocks of width ``channels[s]`` (the first with stride 2 for s > 0);
 all stage outputs are trilinearly resized to the input grid, concatenated, fused by a 1x1x1 conv to
-``channels[0]`` (LSSFPN3D) and lifted by a 3x3x3 conv to ``out_channels`` (the anchor's final Conv3d). Works for any grid shape (odd sizes included).
+``channels[0]`` (LSSFPN3D) and lifted by a 3x3x3 conv to ``out_channels`` (the authors' final Conv3d). Works for any grid shape (odd sizes included).
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ __all__ = ["ResBlock3D", "Decoder3D", "stage_blocks"]
 
 
 def stage_blocks(n_stages: int) -> list[int]:
-    """Blocks per stage: 1, 2, 4, ... (the anchor's [1, 2, 4] for three stages)."""
+    """Blocks per stage: 1, 2, 4, ... (the authors' [1, 2, 4] for three stages)."""
     return [2 ** i for i in range(n_stages)]
 
 

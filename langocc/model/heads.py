@@ -12,7 +12,7 @@ __all__ = ["MLP", "DensityHead", "LanguageHead", "SemiOrthogonalLinear", "SHColo
 
 
 class MLP(nn.Module):
-    """``n_hidden`` x (Linear + Softplus) then Linear to ``c_out`` (the anchor's heads: 3 x 256)."""
+    """``n_hidden`` x (Linear + Softplus) then Linear to ``c_out`` (the authors' heads: 3 x 256)."""
 
     def __init__(self, c_in: int, hidden: int, n_hidden: int, c_out: int):
         super().__init__()

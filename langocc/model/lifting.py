@@ -12,14 +12,8 @@ For every camera n, feature-map cell (i, j) and depth bin k the network predicts
 
 Pooling is a single scatter-add (:func:`pool_frustum_to_voxels`, via the fused ``weighted_voxel_sum`` of the
 renderer) over precomputed flat voxel indices: no Python loop over points and no (points x C) temporary.
-
-Encoders are pluggable (the paper: "any other 2D-to-3D encoder could be used"): register a class in
-:data:`ENCODERS` with ``forward(images [B,N,3,H,W], K [B,N,3,3], T_ego_cam [B,N,4,4]) -> [B, C, X, Y, Z]`` and
-an ``out_channels`` attribute, and select it with ``model.encoder``.
 """
 from __future__ import annotations
-
-from typing import Callable
 
 import torch
 import torch.nn as nn
@@ -29,9 +23,7 @@ from langocc.model.backbone import ResNetBackbone
 from langocc.model.neck import FPNNeck
 from langocc.rendering.fast import weighted_voxel_sum
 
-__all__ = ["depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "CameraEncoderBase",
-           "LSSEncoder",
-           "ENCODERS", "register_encoder", "build_encoder"]
+__all__ = ["depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "LSSEncoder"]
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -107,9 +99,11 @@ def pool_frustum_to_voxels(depth_prob: torch.Tensor, context: torch.Tensor, poin
     return pooled.view(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
 
 
-class CameraEncoderBase(nn.Module):
-    """What every built-in encoder shares: ImageNet normalisation, a torchvision ResNet and the FPN neck
-    (:meth:`neck_features`), and the per-camera head shape ``3x3 conv-BN-ReLU -> 1x1 conv`` (:meth:`make_head`)."""
+class LSSEncoder(nn.Module):
+    """ResNet + FPN neck + LSS depth/context head + voxel pooling (BEVDet/BEVStereo-style).
+
+    Images are ImageNet-normalised; the per-camera head after the neck is ``3x3 conv-BN-ReLU -> 1x1 conv`` with
+    D depth logits and C = ``model.lift_channels`` context channels."""
 
     def __init__(self, model: ModelConfig, grid: GridConfig):
         super().__init__()
@@ -118,27 +112,17 @@ class CameraEncoderBase(nn.Module):
         self.neck = FPNNeck(self.backbone.out_channels, self.backbone.strides, model.neck_channels, model.feature_stride)
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-
-    def make_head(self, model: ModelConfig, out_channels: int) -> nn.Sequential:
+        self.register_buffer("depths", depth_bin_centres(model.depth_bins), persistent=False)
+        self.n_depth = int(self.depths.numel())
+        self.out_channels = model.lift_channels
         c = model.neck_channels
-        return nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
-                             nn.Conv2d(c, out_channels, 1))
+        self.depth_net = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c),
+                                       nn.ReLU(inplace=True), nn.Conv2d(c, self.n_depth + model.lift_channels, 1))
 
     def neck_features(self, images: torch.Tensor) -> torch.Tensor:
         """images [B, N, 3, H, W] in [0, 1] -> neck maps [B N, neck_channels, h, w]."""
         B, N, _, H, W = images.shape
         return self.neck(self.backbone((images.reshape(B * N, 3, H, W) - self.mean) / self.std))
-
-
-class LSSEncoder(CameraEncoderBase):
-    """ResNet + FPN neck + LSS depth/context head + voxel pooling (BEVDet/BEVStereo-style, single frame)."""
-
-    def __init__(self, model: ModelConfig, grid: GridConfig):
-        super().__init__(model, grid)
-        self.register_buffer("depths", depth_bin_centres(model.depth_bins), persistent=False)
-        self.n_depth = int(self.depths.numel())
-        self.out_channels = model.lift_channels
-        self.depth_net = self.make_head(model, self.n_depth + model.lift_channels)
 
     def depth_and_context(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """images [B, N, 3, H, W] -> depth distribution [B, N, D, h, w] and context maps [B, N, C, h, w]."""
@@ -148,13 +132,10 @@ class LSSEncoder(CameraEncoderBase):
         depth_prob = out[:, : self.n_depth].softmax(dim=1).view(B, N, self.n_depth, h, w)
         return depth_prob, out[:, self.n_depth:].reshape(B, N, self.out_channels, h, w)
 
-    def context_maps(self, images: torch.Tensor) -> torch.Tensor:
-        """The per-camera context maps [B, N, C, h, w] that :meth:`encode` lifts (no lifting)."""
-        return self.depth_and_context(images)[1]
-
-    def encode(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(volume [B, C, X, Y, Z], per-camera context maps [B, N, C, h, w] that were lifted).
+    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1
+                ) -> torch.Tensor:
+        """The lifted volume [B, C, X, Y, Z] of images [B, N, 3, H, W] (K [B, N, 3, 3] at (H, W), T_ego_cam
+        [B, N, 4, 4]).
 
         With ``n_frames`` F > 1 the N cameras are F keyframes' (``data.num_input_frames``, posed in ego(t0)): the
         sum-pooled volume is divided by F, the mean of the F keyframes' volumes, to keep one keyframe's scale."""
@@ -162,32 +143,4 @@ class LSSEncoder(CameraEncoderBase):
         depth_prob, context = self.depth_and_context(images)
         points = frustum_points(K, T_ego_cam, (H, W), tuple(context.shape[-2:]), self.depths)
         vol = pool_frustum_to_voxels(depth_prob, context, points, self.grid)
-        return (vol if n_frames == 1 else vol / n_frames), context
-
-    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1
-                ) -> torch.Tensor:
-        return self.encode(images, K, T_ego_cam, n_frames)[0]
-
-
-ENCODERS: dict[str, Callable[[ModelConfig, GridConfig], nn.Module]] = {"lss": LSSEncoder}
-
-
-def register_encoder(name: str, builder: Callable[[ModelConfig, GridConfig], nn.Module]) -> None:
-    """Make another 2D-to-3D encoder selectable as ``model.encoder: <name>``."""
-    ENCODERS[name] = builder
-
-
-def build_encoder(model: ModelConfig, grid: GridConfig) -> nn.Module:
-    try:
-        return ENCODERS[model.encoder](model, grid)
-    except KeyError:
-        raise ValueError(f"unknown encoder {model.encoder!r} (known: {', '.join(sorted(ENCODERS))})") from None
-
-
-def _voxel_sampling(model: ModelConfig, grid: GridConfig) -> nn.Module:
-    from langocc.model.voxel_sampling import VoxelSamplingEncoder
-
-    return VoxelSamplingEncoder(model, grid)
-
-
-register_encoder("voxel_sampling", _voxel_sampling)
+        return vol if n_frames == 1 else vol / n_frames

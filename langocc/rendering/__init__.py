@@ -19,7 +19,6 @@ from langocc.rendering.fast import render_rays
 from langocc.rendering.rays import camera_to_reference, rays_from_cameras, rays_from_pixels
 from langocc.rendering.reference import render_rays_reference, weights_from_density
 from langocc.rendering.result import RenderResult
-from langocc.rendering.sampling import inside_grid
 
 __all__ = [
     "RenderResult",
@@ -28,7 +27,6 @@ __all__ = [
     "render_rays_batched",
     "render_with_config",
     "render_outputs",
-    "render_sample_features",
     "rays_from_pixels",
     "rays_from_cameras",
     "camera_to_reference",
@@ -59,27 +57,6 @@ def render_rays_batched(density: torch.Tensor, features: torch.Tensor, origins: 
             for b in range(density.shape[0])]
 
 
-def render_sample_features(features_at, result: RenderResult, origins: torch.Tensor, directions: torch.Tensor,
-                           grid: GridConfig, eps: float = 1e-5) -> dict:
-    """Rendered features from a feature field read at the samples themselves:
-
-        F_r = sum_i w_i psi(o_r + t_i d_r)
-
-    with the weights ``w_i`` and distances ``t_i`` of ``result`` (a render of the same rays; gradients flow through
-    both) and ``features_at(points [P, 3]) -> [P, L]``. Samples outside the grid (density 0 there, ``w_i = 0``) and
-    with ``w_i <= eps`` are not looked up. Returns the fields to replace in ``result`` (features,
-    n_feature_samples)."""
-    w, t = result.weights, result.t
-    R, S = w.shape
-    with torch.no_grad():
-        pts = origins[:, None, :].to(t.dtype) + t[..., None] * directions[:, None, :].to(t.dtype)  # (R, S, 3)
-        keep = (inside_grid(pts, grid) & (w > eps)).reshape(-1).nonzero().squeeze(1)
-    psi = features_at(pts.reshape(-1, 3)[keep])  # (P, L)
-    rendered = torch.zeros(R, psi.shape[1], dtype=psi.dtype, device=psi.device)
-    rendered = rendered.index_add(0, torch.div(keep, S, rounding_mode="floor"), w.reshape(-1)[keep, None] * psi)
-    return {"features": rendered, "n_feature_samples": int(keep.numel())}
-
-
 def render_outputs(outputs, origins: Sequence[torch.Tensor], directions: Sequence[torch.Tensor], grid: GridConfig,
                    render: RenderConfig, training: bool = True,
                    generator: Optional[torch.Generator] = None) -> list[RenderResult]:
@@ -91,18 +68,9 @@ def render_outputs(outputs, origins: Sequence[torch.Tensor], directions: Sequenc
     ray's result is projected to L, ``F_r = [W | b] sum_i w_i basis(p_i) = sum_i w_i psi(p_i)`` (the output layer is
     affine and the trilinear weights sum to 1), so the dense L-channel volume and its gradient are never formed.
     Otherwise (``render.fast: false``, the dense reference, or a dense ``features``): ``outputs.features`` (the head
-    evaluated at every voxel) rendered by :func:`render_rays_batched`. Outputs with a ``point_readout``
-    (``model.lifted_readout: points``): the features are read at the samples themselves
-    (:func:`render_sample_features`), the weights from the density as always.
+    evaluated at every voxel) rendered by :func:`render_rays_batched`.
     """
     density = outputs.density.float()
-    readout = getattr(outputs, "point_readout", None)
-    if readout is not None:  # model.lifted_readout: points (features read at the samples themselves)
-        shape = torch.zeros_like(density[:, None])  # weights only: a 1-channel stand-in for the features
-        results = render_rays_batched(density, shape, origins, directions, grid, render, training, generator)
-        return [replace(r, **render_sample_features(lambda p, b=b: readout.sample(b, p), r, origins[b], directions[b],
-                                                    grid, render.early_stop_eps))
-                for b, r in enumerate(results)]
     if render.fast and getattr(outputs, "factored", False):
         results = render_rays_batched(density, outputs.basis.float(), origins, directions, grid, render, training,
                                       generator)

@@ -67,7 +67,7 @@ def render_rays_reference(
 ) -> RenderResult:
     """Volume-render voxel features along rays (dense reference).
 
-    ``sigma_i = density_scale * density(r(t_i))`` (the sigmoid density used directly as in the anchor, scale 1),
+    ``sigma_i = density_scale * density(r(t_i))`` (the sigmoid density used directly as in the authors' code, scale 1),
     0 outside the grid bounds; ``psi_i = features(r(t_i))``; both trilinear (see :mod:`.sampling`).
     Rendered feature ``sum_i w_i psi_i``, depth ``sum_i w_i t_i``, opacity ``sum_i w_i``.
 

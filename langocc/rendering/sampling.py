@@ -176,7 +176,7 @@ def plan_samples(density: torch.Tensor, origins: torch.Tensor, directions: torch
                  density_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The sample distances ``t`` and lengths ``delta`` (R, S') both renderers use (S' = n_samples + importance).
 
-    Without importance sampling: :func:`sample_along_rays`. With it (the anchor: 50 uniform + 100 importance
+    Without importance sampling: :func:`sample_along_rays`. With it (the authors' code: 50 uniform + 100 importance
     samples): the uniform samples' weights (density looked up without gradient) give a PDF, ``importance_samples``
     more distances are drawn from it (:func:`importance_resample`), all distances are sorted and each sample gets
     the interval between the midpoints to its neighbours (:func:`intervals_from_sorted`). Rendering then uses all

@@ -34,13 +34,3 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
             h.update(b)
     return h.hexdigest()
 
-
-def remove_stale_tmp(folder: Path) -> int:
-    """Delete ``*.tmp-*`` leftovers of interrupted runs in a folder; returns how many were removed."""
-    n = 0
-    if folder.is_dir():
-        for p in folder.iterdir():
-            if ".tmp-" in p.name:
-                p.unlink(missing_ok=True)
-                n += 1
-    return n

@@ -1,4 +1,4 @@
-"""Rays of the feature cache: LiDAR keyframe points projected into a camera (the anchor's ray source)."""
+"""Rays of the feature cache: LiDAR keyframe points projected into a camera."""
 from __future__ import annotations
 
 import numpy as np

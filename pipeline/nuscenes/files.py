@@ -32,7 +32,7 @@ def read_bytes(path: str, what: str) -> bytes:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
         try:
             size = os.fstat(fd).st_size
-            data = os.read(fd, size + 1)  # one byte more: a file that grew since the stat is still read whole
+            data = os.read(fd, size + 1)  # one byte more: a file that grew after the stat is still read whole
             if len(data) > size:
                 data += _read_rest(fd)
             elif len(data) < size:  # short read (or the file shrank): read on to EOF
@@ -85,15 +85,6 @@ def read_lidar_bin(path: str) -> bytes:
     if len(data) % (4 * LIDAR_POINT_DIMS):
         raise DataError(f"truncated LiDAR sweep {path}: {len(data)} bytes is not a multiple of {4 * LIDAR_POINT_DIMS}")
     return data
-
-
-def read_point_labels(path: str, n_points: int, dtype: np.dtype, what: str) -> np.ndarray:
-    """A flat per-point label file (lidarseg uint8 or instance uint16) of exactly n_points entries."""
-    data = read_bytes(path, what)
-    labels = np.frombuffer(data, dtype=dtype)
-    if len(data) % np.dtype(dtype).itemsize or labels.shape[0] != n_points:
-        raise DataError(f"{what} {path} has {len(data)} bytes; expected {n_points} {np.dtype(dtype).name} (one per LiDAR point)")
-    return labels
 
 
 def read_occ3d(path: str) -> tuple[bytes, dict[str, np.ndarray]]:

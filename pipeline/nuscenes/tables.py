@@ -99,9 +99,6 @@ class NuScenesTables:
     def table_path(self, name: str) -> str:
         return os.path.join(self.table_dir, f"{name}.json")
 
-    def has_table(self, name: str) -> bool:
-        return name in TABLE_NAMES or os.path.isfile(self.table_path(name))
-
     def rows(self, name: str) -> list[dict]:
         """All rows of a table (loaded and checked on first access); an absent optional table is empty."""
         if name not in self._rows:
@@ -167,11 +164,6 @@ class NuScenesTables:
                 _check_timestamp(row, self.table_path(name))
 
     # ------------------------------------------------------------ convenience
-    def channel_of(self, sample_data: dict) -> str:
-        """Sensor channel (e.g. "CAM_FRONT") of a sample_data row."""
-        cs = self.get("calibrated_sensor", sample_data["calibrated_sensor_token"])
-        return self.get("sensor", cs["sensor_token"])["channel"]
-
     def scene_by_name(self) -> dict[str, dict]:
         return {row["name"]: row for row in self.rows("scene")}
 

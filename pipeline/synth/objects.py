@@ -96,89 +96,130 @@ class ObjectModel:
 
 def build_model(kind: str, rng: np.random.Generator, mats: MaterialTable, rgb) -> ObjectModel:
     """Procedural model of ``kind`` with body colour ``rgb``; sizes are drawn from ``rng``."""
+    if kind not in _MODELS:
+        raise ValueError(f"unknown object kind {kind!r}")
     rubber = mats.add((25, 25, 28), PATTERN_RUBBER, 0.1)
     glass = mats.add((40, 55, 75), PATTERN_GLASS, 0.2)
     body = mats.add(rgb, PATTERN_PLAIN, 0.6)
     u = lambda a, b: float(rng.uniform(a, b))  # noqa: E731
-    if kind == "car":
-        l, w, h = u(3.9, 4.8), u(1.7, 1.95), u(1.4, 1.65)
-        parts = [_box(l, w, 0.62, 0, 0, 0.3, body),
-                 _box(0.55 * l, 0.92 * w, h - 0.92, -0.06 * l, 0, 0.92, glass),
-                 _box(0.5 * l, 0.94 * w, 0.06, -0.06 * l, 0, h - 0.03, body, voxelize=False)]
-        parts += _wheels(l, w, 0.32, 0.24, rubber)
-        return ObjectModel(parts, (w, l, h))
-    if kind == "truck":
-        l, w, h = u(6.5, 9.0), u(2.3, 2.5), u(2.9, 3.5)
-        cab = 1.9
-        parts = [_box(cab, w, h - 0.6, l / 2 - cab / 2, 0, 0.6, body),
-                 _box(0.5, 0.9 * w, 0.8, l / 2 - 0.23, 0, h - 1.4, glass, voxelize=False),
-                 _box(l - cab - 0.2, w, h - 0.9, -cab / 2 - 0.1, 0, 0.9, mats.add((220, 220, 215), PATTERN_METAL, 0.7))]
-        parts += _wheels(l, w, 0.48, 0.35, rubber, n_axles=3)
-        return ObjectModel(parts, (w, l, h))
-    if kind == "bus":
-        l, w, h = u(10.5, 12.5), u(2.45, 2.55), u(3.0, 3.3)
-        parts = [_box(l, w, h - 0.35, 0, 0, 0.35, body),
-                 _box(l * 0.96, w + 0.02, 0.9, 0, 0, 1.45, glass, voxelize=False)]
-        parts += _wheels(l, w, 0.5, 0.3, rubber)
-        return ObjectModel(parts, (w, l, h))
-    if kind == "trailer":
-        l, w, h = u(5.0, 8.0), u(2.2, 2.5), u(2.4, 3.2)
-        parts = [_box(l - 1.2, w, h - 0.8, -0.6, 0, 0.8, body),
-                 _box(1.4, 0.12, 0.12, l / 2 - 0.7, 0, 0.55, mats.add((60, 60, 60), PATTERN_METAL, 0.5))]
-        parts += _wheels(l - 1.2, w, 0.4, 0.3, rubber, n_axles=2)
-        for p in parts[2:]:
-            p.T_obj_part = p.T_obj_part.copy()
-            p.T_obj_part[0, 3] -= 0.6
-        return ObjectModel(parts, (w, l, h))
-    if kind == "construction_vehicle":
-        yellow = mats.add((222, 180, 30), PATTERN_PLAIN, 0.6)
-        l, w = u(6.0, 7.5), u(2.6, 3.0)
-        parts = [_box(l * 0.7, 0.7, 0.9, 0, w / 2 - 0.35, 0.0, rubber),
-                 _box(l * 0.7, 0.7, 0.9, 0, -w / 2 + 0.35, 0.0, rubber),
-                 _box(l * 0.6, w * 0.9, 1.0, -0.3, 0, 0.9, yellow),
-                 _box(1.4, 1.2, 1.3, -0.1, -0.4, 1.9, glass),
-                 _box(3.2, 0.5, 0.5, 0.25 * l + 0.6, 0.3, 2.2, yellow, pitch=0.6),
-                 _box(0.9, 1.1, 0.8, 0.5 * l - 0.2, 0.3, 0.2, mats.add((90, 90, 90), PATTERN_METAL, 0.5))]
-        return ObjectModel(parts, (w, l, 3.4))
-    if kind == "motorcycle":
-        l = u(1.9, 2.2)
-        parts = [Part("cylinder", np.array([0.62, 0.62, 0.14]), _T(x, 0, 0.31, roll=np.pi / 2), rubber)
-                 for x in (0.7, -0.7)]
-        parts += [_box(1.2, 0.35, 0.45, 0, 0, 0.45, body), _box(0.6, 0.3, 0.12, -0.3, 0, 0.9, rubber),
-                  _box(0.1, 0.7, 0.08, 0.55, 0, 1.05, mats.add((150, 150, 150), PATTERN_METAL, 0.6))]
-        return ObjectModel(parts, (0.8, l, 1.2))
-    if kind == "bicycle":
-        metal = body
-        parts = [Part("cylinder", np.array([0.68, 0.68, 0.06]), _T(x, 0, 0.34, roll=np.pi / 2), rubber)
-                 for x in (0.53, -0.53)]
-        parts += [_box(1.0, 0.05, 0.06, 0, 0, 0.62, metal), _box(0.06, 0.05, 0.5, -0.2, 0, 0.36, metal),
-                  _box(0.05, 0.55, 0.05, 0.45, 0, 1.0, metal), _box(0.25, 0.12, 0.06, -0.25, 0, 0.92, rubber)]
-        return ObjectModel(parts, (0.6, 1.75, 1.1))
-    if kind == "pedestrian":
-        h = u(1.55, 1.9)
-        skin = mats.add((205, 160, 130), PATTERN_PLAIN, 0.4)
-        trousers = mats.add((50, 50, 70), PATTERN_PLAIN, 0.3)
-        leg = 0.47 * h
-        parts = [_box(0.16, 0.14, leg, 0, 0.1, 0, trousers), _box(0.16, 0.14, leg, 0, -0.1, 0, trousers),
-                 _box(0.26, 0.44, 0.36 * h, 0, 0, leg, body),
-                 Part("ellipsoid", np.array([0.2, 0.18, 0.24]), _T(0, 0, h - 0.12), skin)]
-        return ObjectModel(parts, (0.6, 0.6, h))
-    if kind == "traffic_cone":
-        orange = mats.add((235, 110, 20), PATTERN_CONE, 0.9)
-        h = u(0.6, 0.8)
-        parts = [_box(0.4, 0.4, 0.04, 0, 0, 0, orange), Part("cone", np.array([0.3, 0.3, h]), _T(0, 0, h / 2), orange)]
-        return ObjectModel(parts, (0.4, 0.4, h))
-    if kind == "barrier":
-        concrete = rng.random() < 0.5
-        mat = (mats.add((175, 172, 165), PATTERN_PLAIN, 0.5) if concrete
-               else mats.add((200, 30, 30), PATTERN_STRIPES, 0.8))
-        l = u(1.8, 2.6)
-        parts = [_box(l, 0.6, 0.3, 0, 0, 0, mat), _box(l, 0.25, 0.6, 0, 0, 0.3, mat)]
-        return ObjectModel(parts, (0.6, l, 0.9))
-    if kind == "bin":
-        parts = [_box(0.6, 0.7, 0.95, 0, 0, 0, body), _box(0.66, 0.76, 0.06, 0, 0, 0.95, body)]
-        return ObjectModel(parts, (0.76, 0.66, 1.01))
-    raise ValueError(f"unknown object kind {kind!r}")
+    return _MODELS[kind](u, rng, mats, body, glass, rubber)
+
+
+def _model_car(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    l, w, h = u(3.9, 4.8), u(1.7, 1.95), u(1.4, 1.65)
+    parts = [_box(l, w, 0.62, 0, 0, 0.3, body),
+             _box(0.55 * l, 0.92 * w, h - 0.92, -0.06 * l, 0, 0.92, glass),
+             _box(0.5 * l, 0.94 * w, 0.06, -0.06 * l, 0, h - 0.03, body, voxelize=False)]
+    parts += _wheels(l, w, 0.32, 0.24, rubber)
+    return ObjectModel(parts, (w, l, h))
+
+
+def _model_truck(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    l, w, h = u(6.5, 9.0), u(2.3, 2.5), u(2.9, 3.5)
+    cab = 1.9
+    parts = [_box(cab, w, h - 0.6, l / 2 - cab / 2, 0, 0.6, body),
+             _box(0.5, 0.9 * w, 0.8, l / 2 - 0.23, 0, h - 1.4, glass, voxelize=False),
+             _box(l - cab - 0.2, w, h - 0.9, -cab / 2 - 0.1, 0, 0.9, mats.add((220, 220, 215), PATTERN_METAL, 0.7))]
+    parts += _wheels(l, w, 0.48, 0.35, rubber, n_axles=3)
+    return ObjectModel(parts, (w, l, h))
+
+
+def _model_bus(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    l, w, h = u(10.5, 12.5), u(2.45, 2.55), u(3.0, 3.3)
+    parts = [_box(l, w, h - 0.35, 0, 0, 0.35, body),
+             _box(l * 0.96, w + 0.02, 0.9, 0, 0, 1.45, glass, voxelize=False)]
+    parts += _wheels(l, w, 0.5, 0.3, rubber)
+    return ObjectModel(parts, (w, l, h))
+
+
+def _model_trailer(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    l, w, h = u(5.0, 8.0), u(2.2, 2.5), u(2.4, 3.2)
+    parts = [_box(l - 1.2, w, h - 0.8, -0.6, 0, 0.8, body),
+             _box(1.4, 0.12, 0.12, l / 2 - 0.7, 0, 0.55, mats.add((60, 60, 60), PATTERN_METAL, 0.5))]
+    parts += _wheels(l - 1.2, w, 0.4, 0.3, rubber, n_axles=2)
+    for p in parts[2:]:
+        p.T_obj_part = p.T_obj_part.copy()
+        p.T_obj_part[0, 3] -= 0.6
+    return ObjectModel(parts, (w, l, h))
+
+
+def _model_construction_vehicle(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    yellow = mats.add((222, 180, 30), PATTERN_PLAIN, 0.6)
+    l, w = u(6.0, 7.5), u(2.6, 3.0)
+    parts = [_box(l * 0.7, 0.7, 0.9, 0, w / 2 - 0.35, 0.0, rubber),
+             _box(l * 0.7, 0.7, 0.9, 0, -w / 2 + 0.35, 0.0, rubber),
+             _box(l * 0.6, w * 0.9, 1.0, -0.3, 0, 0.9, yellow),
+             _box(1.4, 1.2, 1.3, -0.1, -0.4, 1.9, glass),
+             _box(3.2, 0.5, 0.5, 0.25 * l + 0.6, 0.3, 2.2, yellow, pitch=0.6),
+             _box(0.9, 1.1, 0.8, 0.5 * l - 0.2, 0.3, 0.2, mats.add((90, 90, 90), PATTERN_METAL, 0.5))]
+    return ObjectModel(parts, (w, l, 3.4))
+
+
+def _model_motorcycle(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    l = u(1.9, 2.2)
+    parts = [Part("cylinder", np.array([0.62, 0.62, 0.14]), _T(x, 0, 0.31, roll=np.pi / 2), rubber)
+             for x in (0.7, -0.7)]
+    parts += [_box(1.2, 0.35, 0.45, 0, 0, 0.45, body), _box(0.6, 0.3, 0.12, -0.3, 0, 0.9, rubber),
+              _box(0.1, 0.7, 0.08, 0.55, 0, 1.05, mats.add((150, 150, 150), PATTERN_METAL, 0.6))]
+    return ObjectModel(parts, (0.8, l, 1.2))
+
+
+def _model_bicycle(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    metal = body
+    parts = [Part("cylinder", np.array([0.68, 0.68, 0.06]), _T(x, 0, 0.34, roll=np.pi / 2), rubber)
+             for x in (0.53, -0.53)]
+    parts += [_box(1.0, 0.05, 0.06, 0, 0, 0.62, metal), _box(0.06, 0.05, 0.5, -0.2, 0, 0.36, metal),
+              _box(0.05, 0.55, 0.05, 0.45, 0, 1.0, metal), _box(0.25, 0.12, 0.06, -0.25, 0, 0.92, rubber)]
+    return ObjectModel(parts, (0.6, 1.75, 1.1))
+
+
+def _model_pedestrian(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    h = u(1.55, 1.9)
+    skin = mats.add((205, 160, 130), PATTERN_PLAIN, 0.4)
+    trousers = mats.add((50, 50, 70), PATTERN_PLAIN, 0.3)
+    leg = 0.47 * h
+    parts = [_box(0.16, 0.14, leg, 0, 0.1, 0, trousers), _box(0.16, 0.14, leg, 0, -0.1, 0, trousers),
+             _box(0.26, 0.44, 0.36 * h, 0, 0, leg, body),
+             Part("ellipsoid", np.array([0.2, 0.18, 0.24]), _T(0, 0, h - 0.12), skin)]
+    return ObjectModel(parts, (0.6, 0.6, h))
+
+
+def _model_traffic_cone(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    orange = mats.add((235, 110, 20), PATTERN_CONE, 0.9)
+    h = u(0.6, 0.8)
+    parts = [_box(0.4, 0.4, 0.04, 0, 0, 0, orange), Part("cone", np.array([0.3, 0.3, h]), _T(0, 0, h / 2), orange)]
+    return ObjectModel(parts, (0.4, 0.4, h))
+
+
+def _model_barrier(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    concrete = rng.random() < 0.5
+    mat = (mats.add((175, 172, 165), PATTERN_PLAIN, 0.5) if concrete
+           else mats.add((200, 30, 30), PATTERN_STRIPES, 0.8))
+    l = u(1.8, 2.6)
+    parts = [_box(l, 0.6, 0.3, 0, 0, 0, mat), _box(l, 0.25, 0.6, 0, 0, 0.3, mat)]
+    return ObjectModel(parts, (0.6, l, 0.9))
+
+
+def _model_bin(u, rng, mats: MaterialTable, body: int, glass: int, rubber: int) -> ObjectModel:
+    parts = [_box(0.6, 0.7, 0.95, 0, 0, 0, body), _box(0.66, 0.76, 0.06, 0, 0, 0.95, body)]
+    return ObjectModel(parts, (0.76, 0.66, 1.01))
+
+
+_MODELS = {
+    "car": _model_car,
+    "truck": _model_truck,
+    "bus": _model_bus,
+    "trailer": _model_trailer,
+    "construction_vehicle": _model_construction_vehicle,
+    "motorcycle": _model_motorcycle,
+    "bicycle": _model_bicycle,
+    "pedestrian": _model_pedestrian,
+    "traffic_cone": _model_traffic_cone,
+    "barrier": _model_barrier,
+    "bin": _model_bin,
+}
+"""Object kind -> model builder ``(u, rng, mats, body, glass, rubber)`` (``u(a, b)``: a uniform draw; the three
+material ids are added first, in that order)."""
 
 
 def build_static_model(kind: str, rng: np.random.Generator, mats: MaterialTable, dims: dict) -> ObjectModel:

@@ -18,9 +18,10 @@ from .config import IDS_PER_SCENE, SynthConfig
 from .constants import CAMERA_NAMES, CAMERA_OFFSETS_US, FULL_HEIGHT, FULL_WIDTH, LIDAR_NAME, LIDARSEG_CATEGORIES, \
     OCC3D_CLASSES, nuscenes_calibration
 from .files import make_token, npy_bytes, npz_bytes, write_bytes
+from .layout import build_world
 from .meshes import dynamic_soup, static_soup
 from .raycast import MeshScene
-from .world import ZONE_CLASS, World, build_world
+from .world import ZONE_CLASS, World
 
 KEYFRAME_PERIOD_US = 500_000
 BASE_TIMESTAMP_US = 1_533_151_603_547_590
@@ -133,77 +134,122 @@ def bev_image(semantics: np.ndarray) -> np.ndarray:
 
 def render_scene(job: SceneJob, progress=None) -> SceneResult:
     """Render scene ``job.scene_index`` into ``job.root``; return its records. ``progress()`` is called per frame."""
-    cfg, i = job.config, job.scene_index
-    root = Path(job.root)
-    world = build_world(cfg.seed, i, cfg.frames)
-    n_local = len(world.instances)
-    if n_local >= IDS_PER_SCENE:
-        raise ValueError(f"scene {i} has {n_local} objects; at most {IDS_PER_SCENE - 1} fit its id range "
-                         f"(use fewer --frames)")
-    id_offset = i * IDS_PER_SCENE
-    names = scene_names(cfg, i)
-    seed = cfg.seed
-    W, H = cfg.image_size
-    calib = sensor_calibration(cfg)
-    cs_tokens = {ch: make_token("calibrated_sensor", seed, i, ch) for ch in calib}
-    mat_rgb, mat_pattern, mat_refl = world.materials.arrays()
-    static = MeshScene(static_soup(world, id_offset))
-    rng_t = np.random.default_rng([seed, i, 11])
-    start_us = BASE_TIMESTAMP_US + seed * 7_919_000_000 + i * 60_000_000 + int(rng_t.integers(0, 1_000_000))
-    centres = occ3d_labels.voxel_centres()
-    centres_flat = centres.reshape(-1, 3)
-    lidar_lookup = occ3d_labels.lidar_beam_lookup(centres_flat, calib[LIDAR_NAME]["T_ego_sensor"])
-    cam_candidates = [occ3d_labels.camera_candidates(centres_flat, calib[ch]["T_ego_sensor"], calib[ch]["K"], W, H)
-                      for ch in CAMERA_NAMES]
-    res = SceneResult(i)
-    t = {k: [] for k in ("sample", "sample_data", "ego_pose", "sample_annotation", "lidarseg")}
-    sample_tokens = [make_token("sample", seed, i, k) for k in range(cfg.frames)]
-    sd_tokens = {ch: [make_token("sample_data", seed, i, k, ch) for k in range(cfg.frames)] for ch in calib}
-    inst_by_local = {inst.local_id: inst for inst in world.instances}
-    ann_per_instance: dict[int, list[str]] = {}
-    retrieval_frames = [k for k in range(cfg.frames) if k % 2 == 1 or cfg.frames == 1]
-    class_counts = np.zeros(18, np.int64)
-    occ_infos = {}
-    seg_lut = np.zeros(id_offset + IDS_PER_SCENE, np.uint8)
-    for inst in world.instances:
-        seg_lut[id_offset + inst.local_id] = inst.lidarseg_index
-    for k in range(cfg.frames):
-        t0_us = start_us + k * KEYFRAME_PERIOD_US + (int(rng_t.integers(-3000, 3001)) if k else 0)
-        t0 = (t0_us - start_us) / 1e6
-        T_world_ego0 = ego_pose(world, t0)
-        dyn = {}
+    scene = _SceneRender(job)
+    for k in range(job.config.frames):
+        scene.render_frame(k)
+        if progress is not None:
+            progress()
+    return scene.finish()
 
-        def scenes_at(tt: float):
-            if tt not in dyn:
-                dyn[tt] = MeshScene(dynamic_soup(world, tt, id_offset))
-            return [static, dyn[tt]]
 
-        # --- LiDAR
-        T_world_lidar = T_world_ego0 @ calib[LIDAR_NAME]["T_ego_sensor"]
-        sweep = lidar.scan(scenes_at(t0), T_world_lidar, mat_refl)
-        lidar_basename = f"{names['logfile']}__{LIDAR_NAME}__{t0_us}"
+class _SceneRender:
+    """One scene's world, sensors and records while its keyframes are rendered (the steps of :func:`render_scene`).
+
+    Randomness: the world from ``(seed, scene)``, the sensor time jitter from ``(seed, scene, 11)`` (scene start,
+    then per keyframe its LiDAR time and the six camera times), camera noise per (keyframe, camera).
+    """
+
+    def __init__(self, job: SceneJob):
+        cfg, i = job.config, job.scene_index
+        self.job, self.cfg, self.i = job, cfg, i
+        self.root = Path(job.root)
+        world = self.world = build_world(cfg.seed, i, cfg.frames)
+        n_local = len(world.instances)
+        if n_local >= IDS_PER_SCENE:
+            raise ValueError(f"scene {i} has {n_local} objects; at most {IDS_PER_SCENE - 1} fit its id range "
+                             f"(use fewer --frames)")
+        self.id_offset = id_offset = i * IDS_PER_SCENE
+        self.names = scene_names(cfg, i)
+        self.seed = seed = cfg.seed
+        self.W, self.H = cfg.image_size
+        self.calib = calib = sensor_calibration(cfg)
+        self.cs_tokens = {ch: make_token("calibrated_sensor", seed, i, ch) for ch in calib}
+        self.mat_rgb, self.mat_pattern, self.mat_refl = world.materials.arrays()
+        self.static = MeshScene(static_soup(world, id_offset))
+        self.rng_t = np.random.default_rng([seed, i, 11])
+        self.start_us = (BASE_TIMESTAMP_US + seed * 7_919_000_000 + i * 60_000_000
+                         + int(self.rng_t.integers(0, 1_000_000)))
+        self.centres = occ3d_labels.voxel_centres()
+        self.centres_flat = self.centres.reshape(-1, 3)
+        self.lidar_lookup = occ3d_labels.lidar_beam_lookup(self.centres_flat, calib[LIDAR_NAME]["T_ego_sensor"])
+        self.cam_candidates = [
+            occ3d_labels.camera_candidates(self.centres_flat, calib[ch]["T_ego_sensor"], calib[ch]["K"], self.W, self.H)
+            for ch in CAMERA_NAMES]
+        self.res = SceneResult(i)
+        self.t = {k: [] for k in ("sample", "sample_data", "ego_pose", "sample_annotation", "lidarseg")}
+        self.sample_tokens = [make_token("sample", seed, i, k) for k in range(cfg.frames)]
+        self.sd_tokens = {ch: [make_token("sample_data", seed, i, k, ch) for k in range(cfg.frames)] for ch in calib}
+        self.inst_by_local = {inst.local_id: inst for inst in world.instances}
+        self.ann_per_instance: dict[int, list[str]] = {}
+        self.retrieval_frames = [k for k in range(cfg.frames) if k % 2 == 1 or cfg.frames == 1]
+        self.class_counts = np.zeros(18, np.int64)
+        self.occ_infos = {}
+        self.seg_lut = np.zeros(id_offset + IDS_PER_SCENE, np.uint8)
+        for inst in world.instances:
+            self.seg_lut[id_offset + inst.local_id] = inst.lidarseg_index
+        self._dynamic: dict[float, MeshScene] = {}
+
+    def _scenes_at(self, tt: float) -> list[MeshScene]:
+        """The static mesh and the moving objects' mesh at scene time ``tt`` (built once per time and keyframe)."""
+        if tt not in self._dynamic:
+            self._dynamic[tt] = MeshScene(dynamic_soup(self.world, tt, self.id_offset))
+        return [self.static, self._dynamic[tt]]
+
+    def render_frame(self, k: int) -> None:
+        """Keyframe ``k``: LiDAR, cameras, Occ3D labels, its table records, annotations, retrieval sample."""
+        t0_us = self.start_us + k * KEYFRAME_PERIOD_US + (int(self.rng_t.integers(-3000, 3001)) if k else 0)
+        t0 = (t0_us - self.start_us) / 1e6
+        T_world_ego0 = ego_pose(self.world, t0)
+        self._dynamic = {}
+        sweep, T_world_lidar, lidar_file = self._lidar(k, t0_us, t0, T_world_ego0)
+        sensor_times = {LIDAR_NAME: (t0_us, T_world_ego0, lidar_file, "pcd", 0, 0)}
+        cams = self._cameras(k, t0_us, sensor_times)
+        gt_rel = self._occ3d(k, t0, T_world_ego0, cams, sweep)
+        self._sample_records(k, t0_us, sensor_times)
+        self._annotations(k, t0, T_world_ego0, sweep, cams)
+        if k in self.retrieval_frames:
+            row = _retrieval_sample(self.cfg, self.i, k, self.sample_tokens[k], self.job.split, sweep, T_world_lidar,
+                                    cams, self.inst_by_local, self.id_offset, self.root)
+            if row is not None:
+                self.res.retrieval.append(row)
+        tokens = self.sample_tokens
+        self.occ_infos[tokens[k]] = {
+            "timestamp": int(t0_us), "gt_path": gt_rel,
+            "prev": tokens[k - 1] if k else "", "next": tokens[k + 1] if k + 1 < self.cfg.frames else "",
+            "ego_pose": {"translation": [float(v) for v in T_world_ego0[:3, 3]],
+                         "rotation": matrix_to_quat_wxyz(T_world_ego0[:3, :3])}}
+
+    def _lidar(self, k: int, t0_us: int, t0: float, T_world_ego0: np.ndarray):
+        """Cast the keyframe sweep; write the .pcd.bin, its instance ids and its lidarseg file."""
+        root, cfg = self.root, self.cfg
+        T_world_lidar = T_world_ego0 @ self.calib[LIDAR_NAME]["T_ego_sensor"]
+        sweep = lidar.scan(self._scenes_at(t0), T_world_lidar, self.mat_refl)
+        lidar_basename = f"{self.names['logfile']}__{LIDAR_NAME}__{t0_us}"
         lidar_file = f"samples/{LIDAR_NAME}/{lidar_basename}.pcd.bin"
         write_bytes(root / lidar_file, sweep.points.tobytes())
         write_bytes(root / f"synthetic/instances/{LIDAR_NAME}/{lidar_basename}.bin", sweep.instance.tobytes())
-        lidarseg = seg_lut[sweep.instance]
-        lidar_sd = sd_tokens[LIDAR_NAME][k]
+        lidarseg = self.seg_lut[sweep.instance]
+        lidar_sd = self.sd_tokens[LIDAR_NAME][k]
         seg_file = f"lidarseg/{cfg.version}/{lidar_sd}_lidarseg.bin"
         write_bytes(root / seg_file, lidarseg.tobytes())
-        t["lidarseg"].append({"token": lidar_sd, "sample_data_token": lidar_sd, "filename": seg_file})
-        sensor_times = {LIDAR_NAME: (t0_us, T_world_ego0, lidar_file, "pcd", 0, 0)}
-        # --- cameras
+        self.t["lidarseg"].append({"token": lidar_sd, "sample_data_token": lidar_sd, "filename": seg_file})
+        return sweep, T_world_lidar, lidar_file
+
+    def _cameras(self, k: int, t0_us: int, sensor_times: dict) -> list[dict]:
+        """Render the six cameras at their own times; write the JPEGs and instance PNGs."""
+        world, root, seed, i, W, H = self.world, self.root, self.seed, self.i, self.W, self.H
         cams = []
         for c_idx, ch in enumerate(CAMERA_NAMES):
-            tc_us = t0_us + CAMERA_OFFSETS_US[ch] + int(rng_t.integers(-1500, 1501))
-            tc = (tc_us - start_us) / 1e6
+            tc_us = t0_us + CAMERA_OFFSETS_US[ch] + int(self.rng_t.integers(-1500, 1501))
+            tc = (tc_us - self.start_us) / 1e6
             T_world_ego_c = ego_pose(world, tc)
-            T_world_cam = T_world_ego_c @ calib[ch]["T_ego_sensor"]
-            K = calib[ch]["K"]
-            img = camera_render.render_camera(scenes_at(tc), K, W, H, T_world_cam, mat_rgb, mat_pattern,
+            T_world_cam = T_world_ego_c @ self.calib[ch]["T_ego_sensor"]
+            K = self.calib[ch]["K"]
+            img = camera_render.render_camera(self._scenes_at(tc), K, W, H, T_world_cam, self.mat_rgb, self.mat_pattern,
                                               world.sun_direction, np.random.default_rng([seed, i, k, c_idx, 3]))
-            base = f"{names['logfile']}__{ch}__{tc_us}"
+            base = f"{self.names['logfile']}__{ch}__{tc_us}"
             cam_file = f"samples/{ch}/{base}.jpg"
-            ok, jpg = cv2.imencode(".jpg", img.rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+            ok, jpg = cv2.imencode(".jpg", img.rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
             assert ok
             write_bytes(root / cam_file, jpg.tobytes())
             ok, png = cv2.imencode(".png", img.instance)
@@ -212,38 +258,49 @@ def render_scene(job: SceneJob, progress=None) -> SceneResult:
             sensor_times[ch] = (tc_us, T_world_ego_c, cam_file, "jpg", W, H)
             cams.append({"name": ch, "T_world_cam": T_world_cam, "T_world_ego": T_world_ego_c, "K": K,
                          "distance": img.distance, "rgb": img.rgb})
-        # --- Occ3D labels
-        sem, vox_inst = occ3d_labels.voxelize(world, T_world_ego0, t0, id_offset, centres)
+        return cams
+
+    def _occ3d(self, k: int, t0: float, T_world_ego0: np.ndarray, cams: list[dict], sweep) -> str:
+        """Voxelise the keyframe with its camera and LiDAR visibility masks; write labels.npz (and the preview of
+        keyframe 0); returns the labels' path under the dataroot."""
+        sem, vox_inst = occ3d_labels.voxelize(self.world, T_world_ego0, t0, self.id_offset, self.centres)
         T_ego0_world = invert_transform(T_world_ego0)
         T_ego0_cams = [T_ego0_world @ c["T_world_cam"] for c in cams]
-        mask_cam = occ3d_labels.camera_visibility_mask(centres_flat, T_ego0_cams, [c["K"] for c in cams],
-                                                       [c["distance"] for c in cams], candidates=cam_candidates)
-        mask_lid = occ3d_labels.lidar_visibility_mask(centres_flat, calib[LIDAR_NAME]["T_ego_sensor"],
-                                                      sweep.range_image, lookup=lidar_lookup)
+        mask_cam = occ3d_labels.camera_visibility_mask(self.centres_flat, T_ego0_cams, [c["K"] for c in cams],
+                                                       [c["distance"] for c in cams], candidates=self.cam_candidates)
+        mask_lid = occ3d_labels.lidar_visibility_mask(self.centres_flat, self.calib[LIDAR_NAME]["T_ego_sensor"],
+                                                      sweep.range_image, lookup=self.lidar_lookup)
         shape = occ3d_labels.GRID_SHAPE
-        gt_rel = f"gts/{names['scene_name']}/{sample_tokens[k]}/labels.npz"
-        write_bytes(root / gt_rel, npz_bytes(semantics=sem, mask_lidar=mask_lid.reshape(shape).astype(np.uint8),
-                                             mask_camera=mask_cam.reshape(shape).astype(np.uint8)))
-        class_counts += np.bincount(sem.ravel(), minlength=18)
-        if job.write_preview and k == 0:
-            _write_preview(root / "synthetic/preview.png", cams, sem, mask_cam.reshape(shape))
-        # --- records: sample, sample_data, ego_pose
-        t["sample"].append({"token": sample_tokens[k], "timestamp": int(t0_us),
-                            "prev": sample_tokens[k - 1] if k else "",
-                            "next": sample_tokens[k + 1] if k + 1 < cfg.frames else "",
-                            "scene_token": names["scene_token"]})
+        gt_rel = f"gts/{self.names['scene_name']}/{self.sample_tokens[k]}/labels.npz"
+        write_bytes(self.root / gt_rel, npz_bytes(semantics=sem, mask_lidar=mask_lid.reshape(shape).astype(np.uint8),
+                                                  mask_camera=mask_cam.reshape(shape).astype(np.uint8)))
+        self.class_counts += np.bincount(sem.ravel(), minlength=18)
+        if self.job.write_preview and k == 0:
+            _write_preview(self.root / "synthetic/preview.png", cams, sem, mask_cam.reshape(shape))
+        return gt_rel
+
+    def _sample_records(self, k: int, t0_us: int, sensor_times: dict) -> None:
+        """The keyframe's sample row and each sensor's sample_data and ego_pose rows."""
+        tokens, sd_tokens, n = self.sample_tokens, self.sd_tokens, self.cfg.frames
+        self.t["sample"].append({"token": tokens[k], "timestamp": int(t0_us),
+                                 "prev": tokens[k - 1] if k else "",
+                                 "next": tokens[k + 1] if k + 1 < n else "",
+                                 "scene_token": self.names["scene_token"]})
         for ch, (ts, T_we, fname, fmt, w_, h_) in sensor_times.items():
             tok = sd_tokens[ch][k]
-            t["ego_pose"].append(_pose_record(tok, ts, T_we))
-            t["sample_data"].append({
-                "token": tok, "sample_token": sample_tokens[k], "ego_pose_token": tok,
-                "calibrated_sensor_token": cs_tokens[ch], "timestamp": int(ts), "fileformat": fmt,
+            self.t["ego_pose"].append(_pose_record(tok, ts, T_we))
+            self.t["sample_data"].append({
+                "token": tok, "sample_token": tokens[k], "ego_pose_token": tok,
+                "calibrated_sensor_token": self.cs_tokens[ch], "timestamp": int(ts), "fileformat": fmt,
                 "is_key_frame": True, "height": h_, "width": w_, "filename": fname,
                 "prev": sd_tokens[ch][k - 1] if k else "",
-                "next": sd_tokens[ch][k + 1] if k + 1 < cfg.frames else ""})
-        # --- annotations
+                "next": sd_tokens[ch][k + 1] if k + 1 < n else ""})
+
+    def _annotations(self, k: int, t0: float, T_world_ego0: np.ndarray, sweep, cams: list[dict]) -> None:
+        """sample_annotation rows of the annotated objects within :data:`ANNOTATION_RANGE` of the ego."""
+        seed, i, id_offset = self.seed, self.i, self.id_offset
         n_pts = np.bincount(sweep.instance, minlength=id_offset + IDS_PER_SCENE)
-        for inst in world.objects():
+        for inst in self.world.objects():
             if not inst.annotated:
                 continue
             T_wo = inst.T_world_obj(t0)
@@ -253,66 +310,65 @@ def render_scene(job: SceneJob, progress=None) -> SceneResult:
             tok = make_token("sample_annotation", seed, i, inst.local_id, k)
             centre = transform_points(T_wo, np.array([[0.0, 0.0, h_ / 2]]))[0]
             vis = _box_visibility(T_wo, inst.model.wlh, h_ / 2, cams)
-            t["sample_annotation"].append({
-                "token": tok, "sample_token": sample_tokens[k],
+            self.t["sample_annotation"].append({
+                "token": tok, "sample_token": self.sample_tokens[k],
                 "instance_token": make_token("instance", seed, i, inst.local_id),
                 "visibility_token": _visibility_token(vis),
                 "attribute_tokens": [make_token("attribute", inst.attribute)] if inst.attribute else [],
                 "translation": [float(v) for v in centre], "size": [float(w_), float(l_), float(h_)],
                 "rotation": matrix_to_quat_wxyz(T_wo[:3, :3]), "prev": "", "next": "",
                 "num_lidar_pts": int(n_pts[id_offset + inst.local_id]), "num_radar_pts": 0})
-            ann_per_instance.setdefault(inst.local_id, []).append(tok)
-        # --- POP-3D retrieval sample
-        if k in retrieval_frames:
-            row = _retrieval_sample(cfg, i, k, sample_tokens[k], job.split, sweep, T_world_lidar, cams,
-                                    inst_by_local, id_offset, root)
-            if row is not None:
-                res.retrieval.append(row)
-        occ_infos[sample_tokens[k]] = {
-            "timestamp": int(t0_us), "gt_path": gt_rel,
-            "prev": sample_tokens[k - 1] if k else "", "next": sample_tokens[k + 1] if k + 1 < cfg.frames else "",
-            "ego_pose": {"translation": [float(v) for v in T_world_ego0[:3, 3]],
-                         "rotation": matrix_to_quat_wxyz(T_world_ego0[:3, :3])}}
-        if progress is not None:
-            progress()
-    # link annotation chains
-    by_token = {a["token"]: a for a in t["sample_annotation"]}
-    instance_records = []
-    for local_id, toks in ann_per_instance.items():
-        for a, b in zip(toks[:-1], toks[1:]):
-            by_token[a]["next"], by_token[b]["prev"] = b, a
-        inst = inst_by_local[local_id]
-        instance_records.append({"token": make_token("instance", seed, i, local_id),
-                                 "category_token": make_token("category", LIDARSEG_CATEGORIES[inst.lidarseg_index]),
-                                 "nbr_annotations": len(toks), "first_annotation_token": toks[0],
-                                 "last_annotation_token": toks[-1]})
-    res.tables = {
-        "scene": [{"token": names["scene_token"], "log_token": names["log_token"], "nbr_samples": cfg.frames,
-                   "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
-                   "name": names["scene_name"], "description": world.description}],
-        "log": [{"token": names["log_token"], "logfile": names["logfile"], "vehicle": "synth-ego",
-                 "date_captured": "2018-08-01", "location": "synthetic-town"}],
-        "map": [{"token": names["map_token"], "log_tokens": [names["log_token"]], "category": "semantic_prior",
-                 "filename": f"maps/{names['map_token']}.png"}],
-        "calibrated_sensor": [{"token": cs_tokens[ch], "sensor_token": make_token("sensor", ch),
-                               "translation": calib[ch]["translation"], "rotation": calib[ch]["rotation"],
-                               "camera_intrinsic": calib[ch]["K"].tolist() if "K" in calib[ch] else []}
-                              for ch in (LIDAR_NAME,) + CAMERA_NAMES],
-        "instance": instance_records, **t}
-    ok, png = cv2.imencode(".png", ZONE_CLASS_PALETTE_BGR[world.ground.zone[::-1]])
-    write_bytes(root / f"maps/{names['map_token']}.png", png.tobytes())
-    for inst in world.instances:
-        res.instances.append({
-            "id": id_offset + inst.local_id, "scene_name": names["scene_name"], "scene_token": names["scene_token"],
+            self.ann_per_instance.setdefault(inst.local_id, []).append(tok)
+
+    def finish(self) -> SceneResult:
+        """Link the annotation chains; the scene's tables, map image and instance table rows."""
+        res = self.res
+        res.tables = self._tables()
+        ok, png = cv2.imencode(".png", ZONE_CLASS_PALETTE_BGR[self.world.ground.zone[::-1]])
+        write_bytes(self.root / f"maps/{self.names['map_token']}.png", png.tobytes())
+        res.instances = self._instance_rows()
+        res.occ3d_info = self.occ_infos
+        res.class_voxel_counts = self.class_counts.tolist()
+        return res
+
+    def _tables(self) -> dict[str, list[dict]]:
+        cfg, seed, i, names, calib, cs_tokens = self.cfg, self.seed, self.i, self.names, self.calib, self.cs_tokens
+        by_token = {a["token"]: a for a in self.t["sample_annotation"]}
+        instance_records = []
+        for local_id, toks in self.ann_per_instance.items():
+            for a, b in zip(toks[:-1], toks[1:]):
+                by_token[a]["next"], by_token[b]["prev"] = b, a
+            inst = self.inst_by_local[local_id]
+            instance_records.append({"token": make_token("instance", seed, i, local_id),
+                                     "category_token": make_token("category", LIDARSEG_CATEGORIES[inst.lidarseg_index]),
+                                     "nbr_annotations": len(toks), "first_annotation_token": toks[0],
+                                     "last_annotation_token": toks[-1]})
+        return {
+            "scene": [{"token": names["scene_token"], "log_token": names["log_token"], "nbr_samples": cfg.frames,
+                       "first_sample_token": self.sample_tokens[0], "last_sample_token": self.sample_tokens[-1],
+                       "name": names["scene_name"], "description": self.world.description}],
+            "log": [{"token": names["log_token"], "logfile": names["logfile"], "vehicle": "synth-ego",
+                     "date_captured": "2018-08-01", "location": "synthetic-town"}],
+            "map": [{"token": names["map_token"], "log_tokens": [names["log_token"]], "category": "semantic_prior",
+                     "filename": f"maps/{names['map_token']}.png"}],
+            "calibrated_sensor": [{"token": cs_tokens[ch], "sensor_token": make_token("sensor", ch),
+                                   "translation": calib[ch]["translation"], "rotation": calib[ch]["rotation"],
+                                   "camera_intrinsic": calib[ch]["K"].tolist() if "K" in calib[ch] else []}
+                                  for ch in (LIDAR_NAME,) + CAMERA_NAMES],
+            "instance": instance_records, **self.t}
+
+    def _instance_rows(self) -> list[dict]:
+        """Rows of synthetic/instances.json for this scene (global ids: ``scene * IDS_PER_SCENE + local id``)."""
+        names, seed, i = self.names, self.seed, self.i
+        return [{
+            "id": self.id_offset + inst.local_id,
+            "scene_name": names["scene_name"], "scene_token": names["scene_token"],
             "kind": inst.kind, "description": inst.description, "colour": inst.colour, "occ3d_class": inst.occ3d_class,
             "occ3d_name": OCC3D_CLASSES[inst.occ3d_class], "lidarseg_index": inst.lidarseg_index,
             "lidarseg_name": LIDARSEG_CATEGORIES[inst.lidarseg_index],
-            "instance_token": make_token("instance", seed, i, inst.local_id) if inst.local_id in ann_per_instance
+            "instance_token": make_token("instance", seed, i, inst.local_id) if inst.local_id in self.ann_per_instance
             else None,
-            "moving": bool(inst.moving)})
-    res.occ3d_info = occ_infos
-    res.class_voxel_counts = class_counts.tolist()
-    return res
+            "moving": bool(inst.moving)} for inst in self.world.instances]
 
 
 ZONE_CLASS_PALETTE_BGR = OCC3D_PALETTE[ZONE_CLASS][:, ::-1].copy()

@@ -52,8 +52,8 @@ class MaskCLIPConfig:
     """Local weights file or open_clip pretrained tag; None = random weights (tests only)."""
     input_size: tuple[int, int] = (416, 736)
     """(H, W) each image is resized to before the forward pass (multiples of the patch size). 416 x 736 (a 26 x 46
-    map, 16:9) is the largest such size whose int8 map stays within 1/4 of the anchor's fp16-at-ray-pixels bytes at
-    nuScenes LiDAR density (~15k rays per keyframe; docs/features.md)."""
+    map, 16:9) is the largest such size whose int8 map stays within 1/4 of the bytes of fp16 features stored at the
+    ray pixels at nuScenes LiDAR density (~15k rays per keyframe; docs/features.md)."""
     window: Optional[int] = None
     """Sliding-window crop size in input pixels (square); None = whole image at once."""
     window_stride: Optional[int] = None

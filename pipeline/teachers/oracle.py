@@ -15,17 +15,17 @@ To behave like a real dense CLIP teacher the map is degraded; every knob is in :
    car <-> truck, ...), so a whole object is mislabelled consistently in that view, as CLIP does;
 4. per-view noise: i.i.d. Gaussian noise of ``noise_std`` per dimension and cell, plus one random offset of norm
    ``view_bias`` shared by all cells of a view;
-5. grounding (``visible`` by default, since session 19): an instance's embedding is not that of its own
-   description but the normalised mean embedding of every description the world could have drawn for an object of
-   the same kind and rendered colour (:func:`~langocc.pipeline.synth.phrases.visible_alternatives`). The synthetic
-   renderer draws the description's template independently of the object's shape and materials ("a red hatchback"
-   and "a red coupe" look the same), so a teacher that only sees pixels, as MaskCLIP does, can know no more.
-   ``description`` (the default before session 19) gives each instance its own description's embedding: a teacher
-   that knows the hidden template, which a student can never learn from the images (docs/features.md);
+5. grounding (``visible`` by default): an instance's embedding is not that of its own description but the
+   normalised mean embedding of every description the world could have drawn for an object of the same kind and
+   rendered colour (:func:`~langocc.pipeline.formats.phrases.visible_alternatives`). The synthetic renderer draws
+   the description's template independently of the object's shape and materials ("a red hatchback" and "a red
+   coupe" look the same), so a teacher that only sees pixels, as MaskCLIP does, can know no more.
+   ``description`` gives each instance its own description's embedding: a teacher that knows the hidden
+   template, which a student can never learn from the images (docs/features.md);
 6. appearance (off by default): ``appearance * a(cell)`` is added, where ``a`` is a unit vector computed from the
    cell's own pixels (mean colour and luminance contrast) through fixed random Fourier features and a fixed random
    projection to L. A real dense CLIP feature also moves with local appearance inside one class (paint, shadow,
-   texture); since the synthetic world's patterns, light and shadows live in world space, this term is consistent
+   texture); as the synthetic world's patterns, light and shadows live in world space, this term is consistent
    between views and frames and carries the multi-view parallax that the piecewise-constant description
    embeddings lack over large uniform regions such as the ground;
 
@@ -223,7 +223,7 @@ class OracleTeacher(Teacher):
         """Normalised mean embedding of the descriptions an instance's kind and rendered colour admit (its own
         description when the kind has no phrase set), cached per (kind, colour); ``fields`` =
         ``instance_fields(record)``."""
-        from langocc.pipeline.synth.phrases import visible_alternatives
+        from langocc.pipeline.formats.phrases import visible_alternatives
 
         if "colour" not in record or "kind" not in record:
             raise DataError(f"scene {scene_name}: instance {fields[0]} has no kind/colour; "

@@ -13,36 +13,39 @@ Two ray sources (``DataConfig.ray_source``):
 
 * ``lidar`` -- the cache's LiDAR-projected pixels (``ray_uv``) with their stored features (``ray_features``), drawn
   uniformly from the union of all rays in the window (what the paper's code does). Each ray also knows its LiDAR
-  distance (``ray_distance``, metres along the ray), used by tests and diagnostics and never by the feature loss;
-  only the optional LiDAR losses of an initialisation run (``loss.depth_weight``, ``loss.lidar_occupancy_weight``,
-  off by default) read it.
+  distance (``ray_distance``, metres along the ray), kept for diagnostics and never read by the loss.
 
 * ``grid`` -- pixel centres drawn uniformly over (frame, camera, pixel) of the camera images, targets bilinearly
   sampled from the stored feature map (``features_at``); no LiDAR needed, ``ray_distance`` is NaN.
 
 With ``carving`` (``loss.lidar_carving_weight`` > 0) a sample also holds ``occupancy_target``: the model grid
 labelled free / occupied / unknown by carving along the beams of every LiDAR-projected pixel of the window
-(:func:`lidar_carving_target`); no labels, only where the LiDAR returns lie. With ``loss.image_distill_weight`` > 0
-it holds the teacher maps of the input cameras (:func:`teacher_maps`).
+(:func:`lidar_carving_target`); no labels, only where the LiDAR returns lie.
+
+The model input itself (:func:`langocc.pipeline.formats.model_input.model_inputs`) is the format evaluation and
+queries share.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
-import cv2
 import numpy as np
 import torch
 
 from langocc.augmentation import augment_inputs, draw_bda, flip_pose, flip_vectors, flip_volume
 from langocc.errors import DataError
-from langocc.geometry import scale_intrinsics
 from langocc.lidar_carving import carve_free_until_occupied, carve_occupancy
+from langocc.pipeline.formats.model_input import model_inputs
 from langocc.rendering.rays import camera_to_reference, rays_from_pixels
 
 from .stream import SampleKey
 
 RAY_SOURCES = ("lidar", "grid")
+
+_RAY_DTYPES = {"origins": np.float32, "directions": np.float32, "targets": np.float16, "ray_offset": np.int16,
+               "ray_distance": np.float32, "ray_slot": np.int16, "ray_cam": np.int16, "ray_index": np.int64}
+"""The arrays :func:`draw_rays` returns and their dtypes."""
 
 
 @dataclass
@@ -63,7 +66,6 @@ class TrainSample:
     ray_offset: np.ndarray  # (R,) int16 frame offset in -H..H each ray was drawn from (before clamping)
     ray_distance: np.ndarray  # (R,) float32 LiDAR distance along the ray (NaN for grid rays)
     occupancy_target: Optional[np.ndarray] = None  # (X, Y, Z) int8 -1 unknown / 0 free / 1 occupied (carving)
-    teacher_maps: Optional[np.ndarray] = None  # (N, h, w, L) float16 teacher maps of the centre keyframe's cameras
 
     @property
     def n_rays(self) -> int:
@@ -82,68 +84,17 @@ class Batch:
     targets: torch.Tensor  # (B, R, L) float32
     sample_tokens: list[str]
     keys: list[SampleKey]
-    ray_distance: Optional[torch.Tensor] = None  # (B, R) LiDAR distance along each ray (NaN for grid rays)
     occupancy_target: Optional[torch.Tensor] = None  # (B, X, Y, Z) int8 carving labels (-1 unknown)
-    teacher_maps: Optional[torch.Tensor] = None  # (B, N, L, h, w) float32 teacher maps of the input cameras
 
     def to(self, device: torch.device) -> "Batch":
         move = lambda t: None if t is None else t.to(device, non_blocking=True)  # noqa: E731
         return Batch(move(self.images), move(self.K), move(self.T_ego_cam), move(self.origins),
                      move(self.directions), move(self.targets), self.sample_tokens, self.keys,
-                     move(self.ray_distance), move(self.occupancy_target), move(self.teacher_maps))
+                     move(self.occupancy_target))
 
     @property
     def n_rays(self) -> int:
         return int(self.origins.shape[0] * self.origins.shape[1])
-
-
-def input_keyframes(keyframes: Sequence, index: int, n_frames: int) -> list:
-    """The keyframes the encoder sees for keyframe ``index`` of a scene (``data.num_input_frames`` = F): the
-    keyframe itself, then t-1, ..., t-F+1, clamped at the scene's first keyframe (the first keyframes repeat it,
-    as the rendering horizon clamps at the scene's ends)."""
-    if n_frames < 1:
-        raise ValueError(f"data.num_input_frames must be >= 1, got {n_frames}")
-    return [keyframes[max(0, index - k)] for k in range(n_frames)]
-
-
-def frames_kwargs(n_frames: int) -> dict:
-    """The keyword for ``LangOccNet.forward`` of an input of ``n_frames`` keyframes: ``{"n_frames": F}`` for F > 1,
-    none for one keyframe (a model of one keyframe, e.g. a custom ``model_factory``'s, need not take it)."""
-    return {"n_frames": n_frames} if n_frames > 1 else {}
-
-
-def model_inputs(keyframe, image_size: tuple[int, int], previous: Sequence = ()
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The keyframe's cameras as network input: images (N, H, W, 3) uint8 resized to ``image_size`` = (H, W)
-    (cv2 INTER_AREA), K (N, 3, 3) rescaled to that size (pixel-centre convention,
-    :func:`langocc.geometry.scale_intrinsics`), and T_ego0_cam (N, 4, 4).
-
-    ``previous`` keyframes (``data.num_input_frames`` > 1, :func:`input_keyframes` without the first) append their
-    cameras after the keyframe's own, posed in the keyframe's ego frame:
-    ``T_ego0_cam = inv(T_world_ego(t0 LiDAR)) T_world_ego(t_cam) T_ego_cam``."""
-    H, W = image_size
-    images, Ks, Ts = [], [], []
-    for cam in [c for kf in (keyframe, *previous) for c in kf.cameras]:
-        img = np.asarray(cam.image)
-        h, w = img.shape[:2]
-        if (h, w) != (H, W):
-            img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if H < h else cv2.INTER_LINEAR)
-            K = scale_intrinsics(cam.K, W / w, H / h)
-        else:
-            K = np.asarray(cam.K, dtype=np.float64)
-        images.append(img)
-        Ks.append(K)
-        Ts.append(camera_to_reference(keyframe.T_world_ego_lidar, cam.T_world_ego, cam.T_ego_cam))
-    return (np.stack(images).astype(np.uint8), np.stack(Ks).astype(np.float32), np.stack(Ts).astype(np.float32))
-
-
-def model_input_tensors(keyframe, image_size: tuple[int, int], previous: Sequence = ()
-                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`model_inputs` of one keyframe (and its ``previous`` ones) as a batch of one for the network:
-    images [1, N, 3, H, W] float in [0, 1], K [1, N, 3, 3], T_ego0_cam [1, N, 4, 4]."""
-    images, K, T = model_inputs(keyframe, image_size, previous)
-    return (torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)[None], torch.from_numpy(K)[None],
-            torch.from_numpy(T)[None])
 
 
 def _split_counts(total_per_slot: np.ndarray, n_rays: int, rng: np.random.Generator) -> np.ndarray:
@@ -205,7 +156,7 @@ def window_lidar(frames: Sequence, center) -> list[list[Optional[CameraLidar]]]:
     return out
 
 
-def _lidar_rays_kept(lidar: Optional[CameraLidar], keep_inside: Optional[Sequence[float]],
+def lidar_rays_kept(lidar: Optional[CameraLidar], keep_inside: Optional[Sequence[float]],
                      max_distance: Optional[float]) -> np.ndarray:
     """Rows of a camera's ``ray_uv`` (as :class:`CameraLidar`) with a finite LiDAR distance whose return lies
     inside ``keep_inside`` = (x0, y0, z0, x1, y1, z1) in ego(t0) and within ``max_distance`` of the camera
@@ -241,7 +192,7 @@ def draw_rays(
 
     ``keep_inside`` = (x0, y0, z0, x1, y1, z1) and ``max_distance`` (LiDAR rays only): draw only among the LiDAR
     points that lie inside these bounds in ego(``center``) and within ``max_distance`` of the camera, as the
-    anchor keeps only in-range points: a ray whose surface lies outside the volume (or beyond the renderer's far
+    authors' code keeps only in-range points: a ray whose surface lies outside the volume (or beyond the renderer's far
     plane) can only be matched by density put in front of it, in free space.
 
     ``target``: ``features`` (teacher features, L) or ``rgb`` (the pixel's colour in [0, 1], for the RGB-rendering
@@ -261,7 +212,7 @@ def draw_rays(
     slots = [(s, c) for s in range(len(frames)) for c in range(len(frames[s].cameras))]
     if source == "lidar":
         lidar = window_lidar(frames, center) if lidar is None else lidar
-        kept = [_lidar_rays_kept(lidar[s][c], keep_inside, max_distance) for s, c in slots]
+        kept = [lidar_rays_kept(lidar[s][c], keep_inside, max_distance) for s, c in slots]
         sizes = np.array([len(k) for k in kept], dtype=np.int64)
         flat = _split_counts(sizes, n_rays, rng)
         if flat.size == 0:
@@ -272,8 +223,7 @@ def draw_rays(
         slot_of = np.searchsorted(starts, flat, side="right") - 1
     else:
         slot_of = np.sort(rng.integers(len(slots), size=n_rays))
-    parts = {k: [] for k in ("origins", "directions", "targets", "ray_offset", "ray_distance", "ray_slot",
-                             "ray_cam", "ray_index")}
+    parts = {k: [] for k in _RAY_DTYPES}
     for si in np.unique(slot_of):
         s, c = slots[si]
         cam = frames[s].cameras[c]
@@ -293,26 +243,13 @@ def draw_rays(
             distance = np.full(m, np.nan)
         # the cache's ray_features are features_at(ray_uv); sampling only the drawn pixels avoids decoding all M
         targets = sample_image(cam.image, uv) if target == "rgb" else np.asarray(cam.features_at(uv.astype(np.float32)))
-        parts["origins"].append(o)
-        parts["directions"].append(d)
-        parts["targets"].append(targets)
-        parts["ray_offset"].append(np.full(len(uv), s - horizon))
-        parts["ray_distance"].append(distance)
-        parts["ray_slot"].append(np.full(len(uv), s))
-        parts["ray_cam"].append(np.full(len(uv), c))
-        parts["ray_index"].append(idx)
-    out = {k: np.concatenate(v) for k, v in parts.items()}
-    perm = rng.permutation(len(out["origins"]))  # rays of one slot are not contiguous in the batch
-    return {
-        "origins": out["origins"][perm].astype(np.float32),
-        "directions": out["directions"][perm].astype(np.float32),
-        "targets": out["targets"][perm].astype(np.float16),
-        "ray_offset": out["ray_offset"][perm].astype(np.int16),
-        "ray_distance": out["ray_distance"][perm].astype(np.float32),
-        "ray_slot": out["ray_slot"][perm].astype(np.int16),
-        "ray_cam": out["ray_cam"][perm].astype(np.int16),
-        "ray_index": out["ray_index"][perm].astype(np.int64),
-    }
+        n = len(uv)
+        for k, v in (("origins", o), ("directions", d), ("targets", targets), ("ray_offset", np.full(n, s - horizon)),
+                     ("ray_distance", distance), ("ray_slot", np.full(n, s)), ("ray_cam", np.full(n, c)),
+                     ("ray_index", idx)):
+            parts[k].append(v)
+    perm = rng.permutation(sum(len(v) for v in parts["origins"]))  # rays of one slot are not contiguous in the batch
+    return {k: np.concatenate(v)[perm].astype(_RAY_DTYPES[k]) for k, v in parts.items()}
 
 
 def lidar_carving_target(frames: Sequence, center, grid, *, step: float, margin: float, carve_rays: int,
@@ -352,30 +289,15 @@ def lidar_carving_target(frames: Sequence, center, grid, *, step: float, margin:
     return labels
 
 
-def teacher_maps(keyframe, reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> np.ndarray:
-    """(N, h, w, L) float16: the stored teacher map of every camera of ``keyframe`` (cells as stored), through
-    ``reduce`` when given (the reducer the rays' targets go through)."""
-    maps = [np.asarray(cam.feature_map(), dtype=np.float32) for cam in keyframe.cameras]
-    if len({m.shape for m in maps}) != 1:
-        raise DataError(f"keyframe {keyframe.sample_token}: teacher maps of different sizes "
-                        f"{sorted({m.shape for m in maps})}")
-    out = np.stack(maps)
-    if reduce is not None:
-        n, h, w, L = out.shape
-        out = np.asarray(reduce(out.reshape(-1, L)), dtype=np.float32).reshape(n, h, w, -1)
-    return out.astype(np.float16)
-
-
-def _apply_ida(images: np.ndarray, K: np.ndarray, maps: Optional[np.ndarray], augment,
-               augment_rng: Optional[np.random.Generator]) -> tuple:
-    """The config's IDA (when ``augment.ida``) on the images, K and teacher maps alike, drawn from ``augment_rng``
-    (drawn before BDA, so a sample's draws do not depend on which builder made it)."""
+def _apply_ida(images: np.ndarray, K: np.ndarray, augment, augment_rng: Optional[np.random.Generator]
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The config's IDA (when ``augment.ida``) on the images and K, drawn from ``augment_rng``."""
     if augment_rng is None:
         raise ValueError("augment needs augment_rng")
     if not augment.ida:
-        return images, K, maps
+        return images, K
     return augment_inputs(images, K, augment_rng, resize=augment.ida_resize, rotate_deg=augment.ida_rotate_deg,
-                          flip=augment.ida_flip, maps=maps)
+                          flip=augment.ida_flip)
 
 
 def build_sample(
@@ -392,7 +314,6 @@ def build_sample(
     keep_inside: Optional[Sequence[float]] = None,
     max_distance: Optional[float] = None,
     carving: Optional[dict] = None,
-    with_teacher_maps: bool = False,
     augment=None,
     augment_rng: Optional[np.random.Generator] = None,
     previous: Sequence = (),
@@ -400,16 +321,15 @@ def build_sample(
     """A :class:`TrainSample` for the centre keyframe of ``frames`` (a temporal window of length 2H+1).
 
     ``previous`` keyframes (t-1, t-2, ...; ``data.num_input_frames`` > 1) add their cameras to the model input
-    after the centre's (:func:`model_inputs`); rays, carving labels and teacher maps stay the window's and the
-    centre's.
+    after the centre's (:func:`~langocc.pipeline.formats.model_input.model_inputs`); rays and carving labels stay
+    the window's.
 
     ``reduce`` maps (R, L) teacher features to (R, L') (the reducer, applied on the fly when the cache is full-L);
     ``target="rgb"`` supervises pixel colours instead (RGB-rendering baseline); ``carving`` = the keyword arguments
-    of :func:`lidar_carving_target` but ``rng`` adds the sample's ``occupancy_target``; ``with_teacher_maps`` adds
-    the centre keyframe's teacher maps (:func:`teacher_maps`, for ``loss.image_distill_weight``).
+    of :func:`lidar_carving_target` but ``rng`` adds the sample's ``occupancy_target``.
 
     ``augment`` (a :class:`langocc.config.AugmentConfig`, drawn from ``augment_rng``, a stream of its own so that the
-    rays do not change with it): IDA warps the input images, K and teacher maps; BDA mirrors the camera poses, the
+    rays do not change with it): IDA warps the input images and K; BDA mirrors the camera poses, the
     rays and the carving labels (:mod:`langocc.augmentation`). Ray targets and distances are unchanged.
     """
     center = frames[horizon]
@@ -423,16 +343,15 @@ def build_sample(
     if not np.isfinite(targets.astype(np.float32)).all():
         raise DataError(f"sample {center.sample_token}: non-finite teacher features in the cache")
     occupancy = None if carving is None else lidar_carving_target(frames, center, rng=rng, lidar=lidar, **carving)
-    maps = teacher_maps(center, reduce) if with_teacher_maps else None
     origins, directions = rays["origins"], rays["directions"]
     if augment is not None and augment.enabled:
-        # the centre's cameras (with their teacher maps) and the BDA draw first, so they do not depend on F; the
-        # previous keyframes' cameras after them
+        # the centre's cameras and the BDA draw first, so they do not depend on F; the previous keyframes' cameras
+        # after them
         n = len(center.cameras)
-        now_images, now_K, maps = _apply_ida(images[:n], K[:n], maps, augment, augment_rng)
+        now_images, now_K = _apply_ida(images[:n], K[:n], augment, augment_rng)
         flip = draw_bda(augment_rng, augment.bda_flip)
         if len(images) > n:
-            prev_images, prev_K, _ = _apply_ida(images[n:], K[n:], None, augment, augment_rng)
+            prev_images, prev_K = _apply_ida(images[n:], K[n:], augment, augment_rng)
             now_images, now_K = np.concatenate([now_images, prev_images]), np.concatenate([now_K, prev_K])
         images, K = now_images, now_K
         if not flip.identity:
@@ -440,27 +359,7 @@ def build_sample(
             occupancy = None if occupancy is None else flip_volume(occupancy, flip)
     return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
                        origins=origins, directions=directions, targets=targets,
-                       ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy,
-                       teacher_maps=maps)
-
-
-def build_image_sample(key: SampleKey, center, *, image_size: tuple[int, int],
-                       reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None, augment=None,
-                       augment_rng: Optional[np.random.Generator] = None) -> TrainSample:
-    """A :class:`TrainSample` of keyframe ``center`` for the 2D path alone (``train.image_only``): its images, K,
-    poses and teacher maps (:func:`teacher_maps`, through ``reduce``), IDA-warped alike when ``augment`` has it;
-    no rays (R = 0). BDA is not drawn: it changes nothing in 2D."""
-    images, K, T = model_inputs(center, image_size)
-    maps = teacher_maps(center, reduce)
-    if not np.isfinite(maps.astype(np.float32)).all():
-        raise DataError(f"sample {center.sample_token}: non-finite teacher maps in the cache")
-    if augment is not None and augment.ida:
-        images, K, maps = _apply_ida(images, K, maps, augment, augment_rng)
-    L = maps.shape[-1]
-    return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
-                       origins=np.zeros((0, 3), np.float32), directions=np.zeros((0, 3), np.float32),
-                       targets=np.zeros((0, L), np.float16), ray_offset=np.zeros(0, np.int16),
-                       ray_distance=np.zeros(0, np.float32), teacher_maps=maps)
+                       ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy)
 
 
 def ray_limits(cfg) -> dict:
@@ -491,7 +390,4 @@ def collate(samples: Sequence[TrainSample]) -> Batch:
     return Batch(images=images.contiguous(), K=stack("K"), T_ego_cam=stack("T_ego0_cam"), origins=stack("origins"),
                  directions=stack("directions"), targets=stack("targets"),
                  sample_tokens=[s.sample_token for s in samples], keys=[s.key for s in samples],
-                 ray_distance=stack("ray_distance"),
-                 occupancy_target=None if samples[0].occupancy_target is None else stack("occupancy_target", torch.int8),
-                 teacher_maps=None if samples[0].teacher_maps is None else
-                 stack("teacher_maps").permute(0, 1, 4, 2, 3).contiguous())
+                 occupancy_target=None if samples[0].occupancy_target is None else stack("occupancy_target", torch.int8))

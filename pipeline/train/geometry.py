@@ -76,7 +76,7 @@ def forward_keyframe(model, cfg, kf, device: str = "cpu", grey: bool = False, pr
     """The network's :class:`~langocc.model.VoxelOutputs` for one cached keyframe's cameras at ``cfg.model.image_size``
     (``grey``: every pixel 0.5 instead of the images, for image-dependence checks); ``previous``: its keyframes
     t-1, ... the encoder also sees (``data.num_input_frames``)."""
-    from langocc.pipeline.train.batch import frames_kwargs, model_input_tensors
+    from langocc.pipeline.formats.model_input import frames_kwargs, model_input_tensors
 
     x, K, T = model_input_tensors(kf, tuple(cfg.model.image_size), previous)
     if grey:
@@ -164,8 +164,9 @@ def geometry_report(checkpoint: Path, cache_dir: Path, mcap_dir: Path, split: st
                     seed: int = 0) -> GeometryReport:
     """Score a checkpoint's density on the keyframes of ``split`` (see the module docstring)."""
     from langocc.pipeline.feature_cache import FeatureCache
-    from langocc.pipeline.train.batch import draw_rays, input_keyframes
-    from langocc.pipeline.train.checkpoint import load_model
+    from langocc.pipeline.formats.checkpoint import load_model
+    from langocc.pipeline.formats.model_input import input_keyframes
+    from langocc.pipeline.train.batch import draw_rays
     from langocc.rendering import render_outputs
 
     model, cfg, _ = load_model(Path(checkpoint), use_ema=use_ema)

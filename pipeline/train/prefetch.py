@@ -1,8 +1,8 @@
 """Building training samples in worker processes while the model steps (``data.workers``).
 
 A sample's rays, carving labels and teacher targets are numpy / torch work on the CPU
-(:func:`.batch.build_sample`); built in the training loop, the accelerator waits for them at every step (the
-anchors' complaint: CPU-bound ray generation). :func:`planned_samples` hands them to ``torch.utils.data.DataLoader``
+(:func:`.batch.build_sample`); built in the training loop, the accelerator waits for them at every step (CPU-bound
+ray generation). :func:`planned_samples` hands them to ``torch.utils.data.DataLoader``
 worker processes instead. Worker ``w`` of ``W`` streams the cache itself and builds the planned samples
 ``w, w + W, w + 2W, ...`` of the epoch (:func:`worker_share`); the DataLoader takes one sample from each worker in
 turn, which restores the plan's order. Each worker keeps up to ``ceil(prefetch / W)`` samples ready.

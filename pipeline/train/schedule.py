@@ -6,7 +6,7 @@ For optimiser step s (0-based) with warmup W, hold P and total S steps:
     lr(s) = lr                                                 for W <= s < W + P
     lr(s) = min_lr + (lr - min_lr) * (1 + cos(pi * p)) / 2,    p = (s - W - P) / max(1, S - W - P)  (clamped to 1)
 
-The anchor warms up for 200 steps, holds until epoch 7 of 18, then decays to 1e-6 (prior-art notes).
+The authors' schedule warms up for 200 steps, holds until epoch 7 of 18, then decays to 1e-6.
 """
 from __future__ import annotations
 

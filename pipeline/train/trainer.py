@@ -2,60 +2,60 @@
 
 One step (per rank):
 
-1. the next ``batch_size`` samples of the epoch plan (:mod:`.stream`, :mod:`.batch`);
+1. the next ``batch_size`` samples of the epoch plan (:mod:`.stream`, :mod:`.batch`, built in worker processes
+   with ``data.workers``, :mod:`.prefetch`);
 2. ``LangOccNet(images, K, T_ego_cam) -> density [B, X, Y, Z], features [B, L, X, Y, Z]`` (autocast bf16 on CUDA
    when ``train.amp``);
-3. volume rendering of each sample's rays in fp32 (:func:`langocc.rendering.render_outputs`), loss by name
-   (:mod:`langocc.losses`) with zero weight for rays that never hit the volume, averaged over the batch;
+3. volume rendering of each sample's rays in fp32 (:func:`langocc.rendering.render_outputs`) and the objective
+   (:mod:`.objective`: the rendering distillation, plus the LiDAR carving term when ``loss.lidar_carving_weight``
+   > 0);
 4. non-finite loss -> :class:`TrainingDiverged` (names the step and sample tokens; no checkpoint is written after
-   it, so the last good one stays); else backward, gradient clipping, AdamW, LR schedule, EMA;
-5. every ``log_every`` steps a JSONL line (and TensorBoard scalars where installed), every ``checkpoint_every``
-   steps an atomic checkpoint; at the end ``RUN_DIR/checkpoint.pt`` and ``RUN_DIR/loss.png``.
+   it, so the last good one stays); else backward, gradient clipping, AdamW, LR schedule (:mod:`.schedule`), EMA
+   (:mod:`.ema`);
+5. every ``log_every`` steps a metrics record (:mod:`.metrics_log`), every ``checkpoint_every`` steps an atomic
+   checkpoint (:mod:`langocc.pipeline.formats.checkpoint`); at the end ``RUN_DIR/checkpoint.pt`` and
+   ``RUN_DIR/loss.png``.
+
+The run stops after ``train.max_steps`` steps, or after ``train.epochs`` epochs when that is not set.
 
 Determinism: sample content is seeded by (seed, epoch, scene, keyframe), the order by (seed, epoch, rank), the
 stratified jitter by a torch.Generator whose state is checkpointed, so ``--resume`` reproduces the losses of an
 uninterrupted run on CPU. Multi-process: under ``torchrun`` (WORLD_SIZE > 1) the model is wrapped in DDP (gloo on
-CPU, nccl on CUDA), every rank streams its own scenes and only rank 0 writes files.
+CPU, nccl on CUDA, :mod:`.distributed`), every rank streams its own scenes and only rank 0 writes files.
 """
 from __future__ import annotations
 
-import copy
-import functools
-import json
 import logging
-import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Optional, Protocol, Sequence
+from typing import Callable, Iterable, Iterator, Optional, Protocol
 
 import numpy as np
 import torch
 import torch.distributed as dist
 
-from langocc.augmentation import check_bda_grid
-from langocc.config import ExperimentConfig, config_from_dict, config_to_dict
-from langocc.errors import ConfigError, DataError, LangOccError
-from langocc.losses import (carving_bce, get_loss, image_distill_cosine, lidar_depth_l1, lidar_occupancy_points,
-                            occupancy_bce, ray_weights_from_opacity)
+from langocc.config import ExperimentConfig, config_to_dict
+from langocc.errors import ConfigError, LangOccError
+from langocc.pipeline.formats.checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
+from langocc.pipeline.formats.model_input import frames_kwargs
 from langocc.rendering import render_outputs
 
-from .batch import (Batch, TrainSample, build_image_sample, build_sample, carving_options, collate, frames_kwargs,
-                    ray_limits)
-from .checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
+from .batch import Batch, TrainSample, build_sample, carving_options, collate, ray_limits
+from .checks import check_train_config, input_window
+from .distributed import all_ranks_agree, device_kind, init_distributed, resolve_device
+from .ema import EMA
+from .initial_weights import init_density_bias, load_init_weights
+from .metrics_log import MetricsLog, plot_loss_curves
+from .objective import feature_loss, lidar_carving, render_target, rendering_distillation
 from .prefetch import planned_samples
-from .region_weights import RegionWeightCache
+from .resume import check_resumable
 from .schedule import make_scheduler
 from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch
 
 log = logging.getLogger(__name__)
 
-RESUMABLE_CHANGES = ("train.max_steps", "train.max_minutes", "train.epochs", "train.checkpoint_every",
-                     "train.log_every", "train.keep_checkpoints", "train.num_threads", "train.device",
-                     "data.workers", "data.prefetch")
-"""Config keys that may differ between a checkpoint and the ``--resume`` invocation (bookkeeping / stopping, and how
-samples are built, which does not change them)."""
+__all__ = ["Trainer", "TrainResult", "TrainingDiverged", "SceneSource"]
 
 
 class TrainingDiverged(LangOccError):
@@ -77,153 +77,8 @@ class TrainResult:
     steps: int
     last_loss: float
     metrics_path: Path
-    stopped_by: str  # "steps" | "epochs" | "time"
+    stopped_by: str  # "steps" | "epochs"
     history: list[dict] = field(default_factory=list)
-
-
-@dataclass
-class _Dist:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def _init_distributed(device_kind: str) -> _Dist:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return _Dist()
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
-    return _Dist(rank=dist.get_rank(), world_size=dist.get_world_size(),
-                 local_rank=int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    if name == "auto":
-        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"train.device={name} but CUDA is not available (use auto or cpu)")
-    if name == "cuda":
-        return torch.device(f"cuda:{local_rank}")
-    return torch.device(name)
-
-
-def init_density_bias(model: torch.nn.Module, density: float) -> None:
-    """Set the density head's output bias to ``logit(density)`` (ConfigError if the model has no such head).
-
-    With the head's hidden layers at their random init the initial density is then close to ``density`` in every
-    voxel (sigmoid(logit(p) + small)).
-    """
-    if not 0.0 < density < 1.0:
-        raise ConfigError(f"train.density_init must be in (0, 1), got {density}")
-    head = getattr(model, "density_head", None)
-    last = None
-    if head is not None:
-        linears = [m for m in head.modules() if isinstance(m, torch.nn.Linear)]
-        last = linears[-1] if linears else None
-    if last is None or last.bias is None or last.out_features != 1:
-        raise ConfigError("train.density_init: the model has no density_head ending in a Linear(., 1)")
-    with torch.no_grad():
-        last.bias.fill_(math.log(density / (1.0 - density)))
-
-
-def frozen_modules(model: torch.nn.Module, names) -> list[torch.nn.Module]:
-    """Freeze the submodules ``names`` of ``model`` (``train.freeze``): ``requires_grad = False`` on their
-    parameters. Returns the modules (the caller keeps them in eval mode); an unknown name is a ConfigError."""
-    if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) and n for n in names):
-        raise ConfigError(f"train.freeze must be a list of submodule names, e.g. [encoder, image_head]; got {names!r}")
-    mods = []
-    for name in names:
-        try:
-            mod = model.get_submodule(name)
-        except AttributeError:
-            top = sorted(n for n, _ in model.named_children())
-            raise ConfigError(f"train.freeze: the model has no submodule {name!r} (top level: {', '.join(top)})") from None
-        for p in mod.parameters():
-            p.requires_grad_(False)
-        mods.append(mod)
-    return mods
-
-
-def load_init_weights(model: torch.nn.Module, path: Path, feature_space: Optional[dict] = None) -> None:
-    """Start ``model`` from the model weights of the LangOcc checkpoint ``path`` (``train.init_from``). A missing or
-    unreadable file, weights of another architecture or feature size, or a checkpoint whose language features live
-    in another space (teacher, dimension, reducer) than ``feature_space`` is a one-line ConfigError naming the file."""
-    try:
-        state = load_checkpoint(path)
-    except DataError as e:
-        raise ConfigError(f"train.init_from: {e}") from None
-    theirs = state.get("model_feature_space")
-    if feature_space is not None and theirs is not None and theirs != feature_space:
-        raise ConfigError(f"train.init_from: {path} predicts features in {theirs}, this run in {feature_space} "
-                          f"(another teacher, dimension or reducer)")
-    # model.image_head is a training aid: its weights may be absent on either side (a fresh head, or one dropped),
-    # unless model.lifted_image_head makes it part of the voxel features
-    lifted = bool(getattr(getattr(model, "cfg", None), "lifted_image_head", False))
-    aid = lambda k: k.startswith("image_head.") and not lifted  # noqa: E731
-    own = model.state_dict()
-    weights = {k: v for k, v in state["model"].items() if not aid(k) or k in own}
-    weights.update({k: v for k, v in own.items() if aid(k) and k not in weights})
-    missing = sorted(set(own) - set(weights))
-    extra = sorted(set(weights) - set(own))
-    shape = sorted(k for k in set(own) & set(weights) if tuple(own[k].shape) != tuple(weights[k].shape))
-    if missing or extra or shape:
-        first = (f"missing {missing[0]}" if missing else f"unexpected {extra[0]}" if extra else
-                 f"{shape[0]} has shape {tuple(weights[shape[0]].shape)}, the model {tuple(own[shape[0]].shape)}")
-        raise ConfigError(f"train.init_from: {path} does not fit this model ({len(missing)} missing, {len(extra)} "
-                          f"unexpected, {len(shape)} mismatched tensors; {first})")
-    model.load_state_dict(weights)
-    log.info("model weights from %s", path)
-
-
-class EMA:
-    """Exponential moving average of a model's floating-point state: ``e <- d e + (1 - d) p`` after each step.
-
-    The decay warms up as ``min(d, (1 + n) / (10 + n))`` over the first updates so early weights do not dominate.
-    """
-
-    def __init__(self, model: torch.nn.Module, decay: float):
-        self.decay = decay
-        self.updates = 0
-        self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-
-    @torch.no_grad()
-    def update(self, model: torch.nn.Module) -> None:
-        self.updates += 1
-        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        for k, v in model.state_dict().items():
-            if v.dtype.is_floating_point:
-                self.state[k].mul_(d).add_(v.detach(), alpha=1 - d)
-            else:
-                self.state[k].copy_(v)
-
-    def state_dict(self) -> dict:
-        return {"decay": self.decay, "updates": self.updates, "state": self.state}
-
-    def load_state_dict(self, sd: dict) -> None:
-        self.decay, self.updates = sd["decay"], sd["updates"]
-        for k, v in sd["state"].items():
-            self.state[k].copy_(v)
-
-
-def _diff_keys(a: dict, b: dict, prefix: str = "") -> list[str]:
-    out = []
-    for k in sorted(set(a) | set(b)):
-        key = f"{prefix}{k}"
-        va, vb = a.get(k), b.get(k)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out += _diff_keys(va, vb, key + ".")
-        elif va != vb:
-            out.append(key)
-    return out
 
 
 def _batches(samples: Iterator[TrainSample], batch_size: int) -> Iterator[list[TrainSample]]:
@@ -235,39 +90,6 @@ def _batches(samples: Iterator[TrainSample], batch_size: int) -> Iterator[list[T
             buf = []
 
 
-def plot_loss_curves(history: Sequence[dict], path: Path) -> None:
-    """PNG of the training loss (raw and smoothed) and the learning rate against the step (atomic write)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    if not history:
-        return
-    steps = np.array([h["step"] for h in history])
-    loss = np.array([h["loss"] for h in history])
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(steps, loss, lw=0.8, alpha=0.5, label="loss")
-    if len(loss) >= 5:
-        k = max(2, len(loss) // 20)
-        smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
-        ax.plot(steps[k - 1 :], smooth, lw=1.8, label=f"loss (mean of {k})")
-    ax.set_xlabel("step")
-    ax.set_ylabel("loss")
-    ax.set_yscale("log" if loss.min() > 0 else "linear")
-    ax.grid(alpha=0.3)
-    ax2 = ax.twinx()
-    ax2.plot(steps, [h["lr"] for h in history], color="gray", lw=0.8, ls="--", label="lr")
-    ax2.set_ylabel("learning rate")
-    ax.legend(loc="upper right")
-    ax.set_title("training loss")
-    fig.tight_layout()
-    tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
 class Trainer:
     """Holds the model, optimiser and bookkeeping of one run (see the module docstring)."""
 
@@ -275,6 +97,7 @@ class Trainer:
                  reduce: Optional[Callable[[np.ndarray], np.ndarray]] = None, extra_state: Optional[dict] = None,
                  resume: bool = False, progress: bool = False,
                  model_factory: Optional[Callable[[ExperimentConfig], torch.nn.Module]] = None):
+        check_train_config(cfg)
         self.cfg = cfg
         self.source = source
         self.run_dir = Path(run_dir)
@@ -284,59 +107,15 @@ class Trainer:
         tc = cfg.train
         if tc.num_threads:
             torch.set_num_threads(tc.num_threads)
-        kind = "cuda" if tc.device.startswith("cuda") or (tc.device == "auto" and torch.cuda.is_available()) else "cpu"
-        self.dist = _init_distributed(kind)
+        self.dist = init_distributed(device_kind(tc.device))
         self.device = resolve_device(tc.device, self.dist.local_rank)
         if self.device.type == "cuda":
             torch.cuda.set_device(self.device)
         self.amp = bool(tc.amp and self.device.type == "cuda")
-        self.loss_fn = get_loss(cfg.loss.name)
-        if cfg.loss.name != "rgb_mse":
-            self.loss_fn = functools.partial(self.loss_fn, normalize_pred=cfg.loss.normalize_pred)
-        self.target = "rgb" if cfg.loss.name == "rgb_mse" else "features"
-        if cfg.data.ray_source not in ("lidar", "grid"):
-            raise ConfigError(f"data.ray_source must be lidar or grid, got {cfg.data.ray_source!r}")
-        for key in ("depth_weight", "lidar_occupancy_weight"):
-            w = getattr(cfg.loss, key)
-            if w < 0 or (w > 0 and cfg.data.ray_source != "lidar"):
-                raise ConfigError(f"loss.{key}={w} needs a value >= 0 and, when > 0, data.ray_source=lidar "
-                                  f"(grid rays have no LiDAR distance)")
-        if cfg.loss.lidar_carving_weight < 0 or cfg.loss.carving_rays < 1:
-            raise ConfigError(f"loss.lidar_carving_weight={cfg.loss.lidar_carving_weight} must be >= 0 and "
-                              f"loss.carving_rays={cfg.loss.carving_rays} >= 1")
-        if cfg.loss.image_distill_weight < 0 or (cfg.loss.image_distill_weight > 0) != cfg.model.image_head:
-            raise ConfigError(f"loss.image_distill_weight={cfg.loss.image_distill_weight} must be >= 0, and > 0 exactly "
-                              f"when model.image_head=true (the head is trained by that loss alone)")
-        if not 0.0 <= cfg.loss.image_distill_balance <= 1.0 or (cfg.loss.image_distill_balance > 0
-                                                               and cfg.loss.image_distill_weight <= 0):
-            raise ConfigError(f"loss.image_distill_balance={cfg.loss.image_distill_balance} must be a cosine "
-                              f"threshold in [0, 1] (0 = off), and needs loss.image_distill_weight > 0 (it weighs "
-                              f"that loss's cells)")
-        if tc.image_only:
-            if not cfg.model.image_head:
-                raise ConfigError("train.image_only trains the 2D path alone: it needs model.image_head=true and "
-                                  "loss.image_distill_weight > 0")
-            lidar = [k for k in ("depth_weight", "lidar_occupancy_weight", "lidar_carving_weight")
-                     if getattr(cfg.loss, k) > 0]
-            if lidar:
-                raise ConfigError(f"train.image_only trains no 3D part: loss.{lidar[0]} must be 0")
-        if cfg.data.num_input_frames < 1:
-            raise ConfigError(f"data.num_input_frames must be >= 1 (1 = the current keyframe only), got "
-                              f"{cfg.data.num_input_frames}")
-        self.horizon = 0 if tc.image_only else max(cfg.data.horizon, cfg.data.num_input_frames - 1)
-        """Frames either side of a sample's keyframe that its window streams (none for the 2D path alone): the
-        rendering horizon, or the previous keyframes the encoder sees if they reach further back."""
-        a = cfg.data.augment
-        if a.ida_resize[0] > a.ida_resize[1] or a.ida_resize[0] <= -1.0 or a.ida_rotate_deg < 0:
-            raise ConfigError(f"data.augment: ida_resize={list(a.ida_resize)} must be [lo, hi] with -1 < lo <= hi "
-                              f"and ida_rotate_deg={a.ida_rotate_deg} >= 0")
-        if a.bda_flip:
-            check_bda_grid(cfg.grid.bounds)
-        if cfg.data.workers < 0 or cfg.data.prefetch < 1:
-            raise ConfigError(f"data.workers={cfg.data.workers} must be >= 0 and data.prefetch={cfg.data.prefetch} >= 1")
-        kappa = cfg.loss.image_distill_balance
-        self.region_weights = RegionWeightCache(kappa) if kappa > 0 and not a.ida else None
-        """The region-balanced loss's weights per keyframe (its maps are the same at every visit without IDA)."""
+        self.loss_fn = feature_loss(cfg.loss)
+        self.target = render_target(cfg.loss)
+        self.horizon = input_window(cfg)
+        """Frames either side of a sample's keyframe that its window streams (:func:`.checks.input_window`)."""
         self.scenes = source.lengths()
         if not self.scenes:
             raise ConfigError(f"no scenes of split {cfg.data.split!r} to train on")
@@ -351,16 +130,8 @@ class Trainer:
             init_density_bias(self.model, tc.density_init)
         if tc.init_from and not resume:
             load_init_weights(self.model, Path(tc.init_from), self.extra_state.get("model_feature_space"))
-        self.frozen = frozen_modules(self.model, tc.freeze)
-        # the 2D head's maps come from the encoder's context maps and image_head: with both frozen the distillation
-        # term has no gradient (and builds no graph), so it is only logged, not added to the loss
-        two_d = [getattr(self.model, name, None) for name in ("encoder", "image_head")]
-        self.distill_trains = any(p.requires_grad for m in two_d if m is not None for p in m.parameters())
         self.ema = EMA(self.model, tc.ema_decay) if tc.ema else None
-        trained = [p for p in self.model.parameters() if p.requires_grad]
-        if not trained:
-            raise ConfigError(f"train.freeze={list(tc.freeze)} leaves no parameter to train")
-        self.optimizer = torch.optim.AdamW(trained, lr=tc.lr, weight_decay=tc.weight_decay)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.total_steps = self._total_steps()
         self.scheduler = make_scheduler(self.optimizer, lr=tc.lr, min_lr=tc.min_lr, warmup_steps=tc.warmup_steps,
                                         total_steps=self.total_steps, hold_steps=tc.hold_steps)
@@ -370,20 +141,27 @@ class Trainer:
         self.step = 0
         self.epoch = 0
         self.step_in_epoch = 0
-        self.history: list[dict] = []
+        self.metrics = MetricsLog(self.run_dir, self.dist.is_main)
         self.last_good: Optional[Path] = None
         if resume:
             self._resume()
         self.net = self.model
         if self.dist.enabled:
             self.net = torch.nn.parallel.DistributedDataParallel(
-                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                find_unused_parameters=tc.image_only)  # the 2D path alone leaves the 3D part without gradients
-        self.metrics_path = self.run_dir / "metrics.jsonl"
-        self.tb = None
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+
+    @property
+    def history(self) -> list[dict]:
+        """The metric records of the run so far (those of the checkpoint it resumed from included)."""
+        return self.metrics.history
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.metrics.path
 
     # ---- planning -------------------------------------------------------------------------------------------
-    def _plan(self, epoch: int) -> EpochPlan:
+    def epoch_plan(self, epoch: int) -> EpochPlan:
+        """This rank's sample order of ``epoch`` (:func:`.stream.plan_epoch`)."""
         tc, dc = self.cfg.train, self.cfg.data
         return plan_epoch(self.scenes, seed=tc.seed, epoch=epoch, batch_size=tc.batch_size,
                           shuffle_buffer=dc.shuffle_buffer, rank=self.dist.rank, world_size=self.dist.world_size,
@@ -393,24 +171,17 @@ class Trainer:
         tc = self.cfg.train
         if tc.max_steps is not None:
             return int(tc.max_steps)
-        total = sum(self._plan(e).n_steps for e in range(tc.epochs))
+        total = sum(self.epoch_plan(e).n_steps for e in range(tc.epochs))
         if total == 0:
             raise ConfigError(f"no training steps: {sum(s.n_keyframes for s in self.scenes)} keyframes on "
                               f"{self.dist.world_size} rank(s) is less than train.batch_size={tc.batch_size}")
         return total
 
-    def _build(self, epoch: int) -> Callable[[SampleKey, list], TrainSample]:
-        dc, tc = self.cfg.data, self.cfg.train
-
-        carving = carving_options(self.cfg) if self.cfg.loss.lidar_carving_weight > 0 else None
-        if tc.image_only:
-            def build_2d(key: SampleKey, frames: list) -> TrainSample:
-                return build_image_sample(key, frames[0], image_size=tuple(self.cfg.model.image_size),
-                                          reduce=self.reduce, augment=dc.augment, augment_rng=np.random.default_rng(
-                                              derive_seed(tc.seed, epoch, key.scene_name, key.index, "augment")))
-
-            return build_2d
-
+    def sample_builder(self, epoch: int) -> Callable[[SampleKey, list], TrainSample]:
+        """``build(key, window) -> TrainSample`` for ``epoch``: ``window`` holds the keyframes t-W..t+W of the
+        sample's keyframe t (W = :attr:`horizon`); rays, carving and augmentation are seeded by the sample's key."""
+        dc, tc, cfg = self.cfg.data, self.cfg.train, self.cfg
+        carving = carving_options(cfg) if cfg.loss.lidar_carving_weight > 0 else None
         window = self.horizon
 
         def build(key: SampleKey, frames: list) -> TrainSample:
@@ -418,10 +189,9 @@ class Trainer:
             previous = [frames[window - k] for k in range(1, dc.num_input_frames)]  # t-1, ... (clamped)
             frames = frames[window - dc.horizon:window + dc.horizon + 1]
             return build_sample(key, frames, horizon=dc.horizon, previous=previous, n_rays=dc.rays_per_sample,
-                                source=dc.ray_source, image_size=tuple(self.cfg.model.image_size), rng=rng, reduce=self.reduce,
-                                target=self.target, carving=carving, **ray_limits(self.cfg),
-                                with_teacher_maps=self.cfg.loss.image_distill_weight > 0, augment=dc.augment,
-                                augment_rng=np.random.default_rng(
+                                source=dc.ray_source, image_size=tuple(cfg.model.image_size), rng=rng,
+                                reduce=self.reduce, target=self.target, carving=carving, **ray_limits(cfg),
+                                augment=dc.augment, augment_rng=np.random.default_rng(
                                     derive_seed(tc.seed, epoch, key.scene_name, key.index, "augment")))
 
         return build
@@ -446,15 +216,7 @@ class Trainer:
             log.info("--resume: no checkpoint in %s, starting from scratch", self.run_dir)
             return
         state = load_checkpoint(path, map_location=self.device)
-        # through the dataclasses, so a field added since the checkpoint was written counts as its default
-        saved = config_to_dict(config_from_dict(state["config"]))
-        diff = [k for k in _diff_keys(saved, config_to_dict(self.cfg)) if k not in RESUMABLE_CHANGES]
-        if diff:
-            raise ConfigError(f"{path}: --resume with a different config ({', '.join(diff[:6])}); "
-                              f"use the run's config.yaml or a new --out")
-        if state.get("world_size", 1) != self.dist.world_size:
-            raise ConfigError(f"{path}: written by {state.get('world_size')} process(es), resuming with "
-                              f"{self.dist.world_size}; the data order would change")
+        check_resumable(state, self.cfg, self.dist.world_size, path)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -465,7 +227,7 @@ class Trainer:
         if "cuda" in state["rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["rng"]["cuda"])
         self.step, self.epoch, self.step_in_epoch = state["step"], state["epoch"], state["step_in_epoch"]
-        self.history = list(state.get("history", []))
+        self.metrics.history = list(state.get("history", []))
         self.last_good = path
         log.info("resumed from %s at step %d (epoch %d, step %d of it)", path, self.step, self.epoch,
                  self.step_in_epoch)
@@ -480,208 +242,36 @@ class Trainer:
 
     # ---- one step -------------------------------------------------------------------------------------------
     def loss_of(self, batch: Batch, training: bool = True) -> tuple[torch.Tensor, dict]:
-        """Forward + render + loss for one batch; returns the scalar loss and per-batch statistics."""
-        if self.cfg.train.image_only:
-            return self._image_loss(batch)
+        """Forward + render + the objective's terms for one batch; returns the scalar loss and per-batch
+        statistics (``opacity``, ``density_mean``, ``carving_loss`` when that term is on, and ``finite``)."""
+        cfg = self.cfg
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
-            out = self.net(batch.images, batch.K, batch.T_ego_cam, **frames_kwargs(self.cfg.data.num_input_frames))
+            out = self.net(batch.images, batch.K, batch.T_ego_cam, **frames_kwargs(cfg.data.num_input_frames))
         density = out.density.float()
         # render.fast: from the factored feature volume (the dense [L, X, Y, Z] one is never formed); else the dense
         # reference (the head at every voxel, render_rays_reference)
-        results = render_outputs(out, list(batch.origins), list(batch.directions), self.cfg.grid, self.cfg.render,
+        results = render_outputs(out, list(batch.origins), list(batch.directions), cfg.grid, cfg.render,
                                  training=training, generator=self.generator)
-        losses, opacity = [], []
-        for b, rr in enumerate(results):
-            w = ray_weights_from_opacity(rr.opacity)
-            pred = rr.features
-            if self.cfg.model.rgb_head:  # geometry baseline: rendered SH coefficients -> colour along the ray
-                pred = self.model.features_to_rgb(pred, batch.directions[b])
-            losses.append(self.loss_fn(pred, batch.targets[b], w) * self.cfg.loss.weight)
-            opacity.append(rr.opacity.detach().mean())
-        loss = torch.stack(losses).mean()
-        depth_loss = None
-        if self.cfg.loss.depth_weight > 0 and batch.ray_distance is not None:
-            depth_loss = torch.stack([lidar_depth_l1(rr.depth, rr.opacity, batch.ray_distance[b], self.cfg.render.far)
-                                      for b, rr in enumerate(results)]).mean()
-            loss = loss + self.cfg.loss.depth_weight * depth_loss
-        occ_loss = None
-        if self.cfg.loss.lidar_occupancy_weight > 0 and batch.ray_distance is not None:
-            occ_loss = torch.stack([self._lidar_occupancy_loss(density[b:b + 1], batch, b)
-                                    for b in range(len(results))]).mean()
-            loss = loss + self.cfg.loss.lidar_occupancy_weight * occ_loss
-        carve_loss = None
-        if self.cfg.loss.lidar_carving_weight > 0 and batch.occupancy_target is not None:
-            carve_loss = carving_bce(density, batch.occupancy_target)
-            loss = loss + self.cfg.loss.lidar_carving_weight * carve_loss
-        distill_loss = None
-        if self.cfg.loss.image_distill_weight > 0 and batch.teacher_maps is not None:
-            distill_loss = image_distill_cosine(out.image_features.float().flatten(0, 1),
-                                                batch.teacher_maps.flatten(0, 1), self.cfg.loss.image_distill_balance,
-                                                self._region_weights(batch))
-            if self.distill_trains:  # a frozen 2D path (train.freeze): logged only
-                loss = loss + self.cfg.loss.image_distill_weight * distill_loss
+        to_rgb = None
+        if cfg.model.rgb_head:  # geometry baseline: rendered SH coefficients -> colour along the ray
+            to_rgb = lambda sh, b: self.model.features_to_rgb(sh, batch.directions[b])  # noqa: E731
+        loss = cfg.loss.weight * rendering_distillation(results, batch.targets, self.loss_fn, to_rgb)
+        stats = {"opacity": float(torch.stack([rr.opacity.detach().mean() for rr in results]).mean()),
+                 "density_mean": float(density.detach().mean())}
+        if cfg.loss.lidar_carving_weight > 0 and batch.occupancy_target is not None:
+            carve = lidar_carving(density, batch.occupancy_target)
+            loss = loss + cfg.loss.lidar_carving_weight * carve
+            stats["carving_loss"] = float(carve.detach())
         # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
         # check the network outputs too
-        finite = bool(torch.isfinite(loss.detach())) and out.is_finite()
-        stats = {"opacity": float(torch.stack(opacity).mean()), "density_mean": float(density.detach().mean()),
-                 "finite": finite}
-        if depth_loss is not None:
-            stats["depth_loss"] = float(depth_loss.detach())
-        if occ_loss is not None:
-            stats["occupancy_loss"] = float(occ_loss.detach())
-        if carve_loss is not None:
-            stats["carving_loss"] = float(carve_loss.detach())
-        if distill_loss is not None:
-            stats["image_distill_loss"] = float(distill_loss.detach())
+        stats["finite"] = bool(torch.isfinite(loss.detach())) and out.is_finite()
         return loss, stats
-
-    def _image_loss(self, batch: Batch) -> tuple[torch.Tensor, dict]:
-        """``train.image_only``: the 2D head's distillation loss on the keyframe's teacher maps, nothing rendered."""
-        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
-            pred = self.net(batch.images, batch.K, batch.T_ego_cam, image_only=True)
-        distill = image_distill_cosine(pred.float().flatten(0, 1), batch.teacher_maps.flatten(0, 1),
-                                       self.cfg.loss.image_distill_balance, self._region_weights(batch))
-        loss = self.cfg.loss.image_distill_weight * distill
-        finite = bool(torch.isfinite(loss.detach())) and bool(torch.isfinite(pred.detach()).all())
-        return loss, {"image_distill_loss": float(distill.detach()), "finite": finite}
-
-    def _region_weights(self, batch: Batch) -> Optional[torch.Tensor]:
-        """The batch's region-balanced loss weights from :attr:`region_weights`; None (the loss computes them) when
-        the loss is not balanced or IDA is on."""
-        if self.region_weights is None:
-            return None
-        return self.region_weights(batch.sample_tokens, batch.teacher_maps)
-
-    def _lidar_occupancy_loss(self, density: torch.Tensor, batch: Batch, b: int) -> torch.Tensor:
-        """``loss.lidar_occupancy_weight``'s term for sample ``b``: occupied half the finest voxel size behind each
-        LiDAR return, 4 free points per beam up to the coarsest voxel size in front of it."""
-        from langocc.model.langocc_net import query_density
-        from langocc.rendering.sampling import inside_grid
-
-        grid = self.cfg.grid
-        vs = grid.voxel_size
-        occupied, free = lidar_occupancy_points(batch.origins[b], batch.directions[b], batch.ray_distance[b],
-                                                near=self.cfg.render.near, n_free=4, behind=0.5 * min(vs),
-                                                margin=max(vs), generator=self.generator)
-        occupied = occupied[inside_grid(occupied, grid)]  # outside the volume the density is 0 by definition
-        free = free[inside_grid(free, grid)]
-        return occupancy_bce(query_density(density, occupied[None], grid)[0],
-                             query_density(density, free[None], grid)[0])
-
-    def _all_finite(self, finite: bool) -> bool:
-        ok = torch.tensor([1.0 if finite else 0.0])
-        if self.dist.enabled:
-            dist.all_reduce(ok, op=dist.ReduceOp.MIN)
-        return bool(ok.item() > 0)
-
-    def _stop_for_time(self, t_start: float) -> bool:
-        mm = self.cfg.train.max_minutes
-        flag = torch.tensor([1.0 if (mm is not None and (time.time() - t_start) / 60.0 >= mm) else 0.0])
-        if self.dist.enabled:
-            dist.broadcast(flag, src=0)
-        return bool(flag.item() > 0)
-
-    def _log(self, record: dict) -> None:
-        self.history.append(record)
-        if not self.dist.is_main:
-            return
-        with open(self.metrics_path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-        if self.tb is not None:
-            for k, v in record.items():
-                if isinstance(v, (int, float)) and k != "step":
-                    self.tb.add_scalar(f"train/{k}", v, record["step"])
-
-    def _open_tensorboard(self) -> None:
-        if not self.dist.is_main:
-            return
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except Exception:  # tensorboard is optional
-            return
-        self.tb = SummaryWriter(log_dir=str(self.run_dir / "tensorboard"))
-
-    # ---- the loop -------------------------------------------------------------------------------------------
-    def fit(self) -> TrainResult:
-        tc = self.cfg.train
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self._open_tensorboard()
-        if self.step == 0 and self.dist.is_main and self.metrics_path.exists():
-            self.metrics_path.unlink()  # a fresh run (not --resume) starts a fresh log
-        if self.step > 0 and self.dist.is_main:  # drop log lines written after the checkpoint we resumed from
-            self._rewrite_metrics()
-        bar = None
-        if self.progress and self.dist.is_main:
-            from tqdm import tqdm
-
-            bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True)
-        t_start = time.time()
-        stopped_by = "steps" if tc.max_steps is not None else "epochs"
-        last_loss = float("nan")
-        self.model.train()
-        for m in self.frozen:  # frozen modules keep their batch-norm statistics
-            m.eval()
-        done = self.step >= self.total_steps
-        while not done:
-            if tc.max_steps is None and self.epoch >= tc.epochs:
-                break
-            plan = self._plan(self.epoch)
-            if plan.n_steps == 0:
-                raise ConfigError(f"epoch {self.epoch} has no full batch (batch_size={tc.batch_size})")
-            with planned_samples(plan, self.source.iter_keyframes, self._build(self.epoch), self.horizon,
-                                 skip=self.step_in_epoch * tc.batch_size, workers=self.cfg.data.workers,
-                                 prefetch=self.cfg.data.prefetch) as samples:
-                t_step = time.time()
-                for group in _batches(samples, tc.batch_size):
-                    batch = collate(group).to(self.device)
-                    last_loss, grad_norm, stats = self._optimizer_step(batch)
-                    self.step += 1
-                    self.step_in_epoch += 1
-                    dt = time.time() - t_step
-                    t_step = time.time()
-                    # throughput: rays per second, camera images per second for the 2D path alone
-                    n = batch.images.shape[0] * batch.images.shape[1] if tc.image_only else batch.n_rays
-                    rate = n * self.dist.world_size / max(dt, 1e-9)
-                    if self.step % tc.log_every == 0 or self.step == 1 or self.step == self.total_steps:
-                        self._log({"step": self.step, "epoch": self.epoch, "loss": last_loss,
-                                   "lr": self.optimizer.param_groups[0]["lr"], "grad_norm": grad_norm,
-                                   "images_per_s" if tc.image_only else "rays_per_s": rate, "step_s": dt,
-                                   "time_s": time.time() - t_start, **stats})
-                    if bar is not None:
-                        bar.update(1)
-                        key, fmt = ("img_s", ".1f") if tc.image_only else ("rays_s", ",.0f")
-                        bar.set_postfix({"loss": f"{last_loss:.4f}", key: f"{rate:{fmt}}"})
-                    if self.step % tc.checkpoint_every == 0:
-                        self.save()
-                        t_step = time.time()  # checkpoint I/O is not part of the next step's rays/s
-                    if self.step >= self.total_steps:
-                        done = True
-                        break
-                    if self._stop_for_time(t_start):
-                        stopped_by, done = "time", True
-                        break
-            if not done:
-                self.epoch += 1
-                self.step_in_epoch = 0
-        if bar is not None:
-            bar.close()
-        final = None
-        if self.dist.is_main:
-            self.save()
-            final = self.run_dir / "checkpoint.pt"
-            atomic_link(self.run_dir / "checkpoints" / "last.pt", final)
-        if self.tb is not None:
-            self.tb.close()
-        if self.dist.enabled:
-            dist.barrier()
-        return TrainResult(self.run_dir, final, self.step, last_loss, self.metrics_path, stopped_by,
-                           list(self.history))
 
     def _optimizer_step(self, batch: Batch) -> tuple[float, float, dict]:
         """One step on ``batch``: loss, finite check (``TrainingDiverged`` naming the step and samples), backward,
         clipping, optimizer, scheduler, EMA. Returns (loss, gradient norm, the loss's stats)."""
         loss, stats = self.loss_of(batch)
-        if not self._all_finite(stats.pop("finite")):
+        if not all_ranks_agree(stats.pop("finite"), self.dist):
             where = f"{self.last_good}" if self.last_good else "none written yet"
             raise TrainingDiverged(
                 f"non-finite loss or network output (loss {float(loss.detach())}) at step {self.step + 1} (epoch {self.epoch}), "
@@ -695,8 +285,72 @@ class Trainer:
             self.ema.update(self.model)
         return float(loss.detach()), float(grad_norm), stats
 
-    def _rewrite_metrics(self) -> None:
-        lines = [json.dumps(h) for h in self.history]
-        tmp = self.metrics_path.with_name(f"metrics.jsonl.tmp-{os.getpid()}")
-        tmp.write_text("".join(line + "\n" for line in lines))
-        os.replace(tmp, self.metrics_path)
+    def _record(self, loss: float, grad_norm: float, stats: dict, n_rays: int, step_s: float, time_s: float,
+                bar) -> None:
+        """Log the step just taken (every ``log_every`` steps, the first and the last) and update the bar."""
+        rate = n_rays * self.dist.world_size / max(step_s, 1e-9)
+        if self.step % self.cfg.train.log_every == 0 or self.step == 1 or self.step == self.total_steps:
+            self.metrics.log({"step": self.step, "epoch": self.epoch, "loss": loss,
+                              "lr": self.optimizer.param_groups[0]["lr"], "grad_norm": grad_norm,
+                              "rays_per_s": rate, "step_s": step_s, "time_s": time_s, **stats})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix({"loss": f"{loss:.4f}", "rays_s": f"{rate:,.0f}"})
+
+    # ---- the loop -------------------------------------------------------------------------------------------
+    def _run_epoch(self, bar, t_start: float, last_loss: float) -> tuple[bool, float]:
+        """Steps of the current epoch from ``step_in_epoch`` on; returns (the run is done, the last step's loss:
+        ``last_loss`` when the epoch had no step left)."""
+        tc = self.cfg.train
+        plan = self.epoch_plan(self.epoch)
+        if plan.n_steps == 0:
+            raise ConfigError(f"epoch {self.epoch} has no full batch (batch_size={tc.batch_size})")
+        with planned_samples(plan, self.source.iter_keyframes, self.sample_builder(self.epoch), self.horizon,
+                             skip=self.step_in_epoch * tc.batch_size, workers=self.cfg.data.workers,
+                             prefetch=self.cfg.data.prefetch) as samples:
+            t_step = time.time()
+            for group in _batches(samples, tc.batch_size):
+                batch = collate(group).to(self.device)
+                last_loss, grad_norm, stats = self._optimizer_step(batch)
+                self.step += 1
+                self.step_in_epoch += 1
+                dt = time.time() - t_step
+                self._record(last_loss, grad_norm, stats, batch.n_rays, dt, time.time() - t_start, bar)
+                if self.step % tc.checkpoint_every == 0:
+                    self.save()
+                t_step = time.time()  # checkpoint I/O is not part of the next step's rays/s
+                if self.step >= self.total_steps:
+                    return True, last_loss
+        return False, last_loss
+
+    def fit(self) -> TrainResult:
+        tc = self.cfg.train
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.metrics.open(fresh=self.step == 0)
+        bar = None
+        if self.progress and self.dist.is_main:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True)
+        t_start = time.time()
+        stopped_by = "steps" if tc.max_steps is not None else "epochs"
+        last_loss = float("nan")
+        self.model.train()
+        done = self.step >= self.total_steps
+        while not done and (tc.max_steps is not None or self.epoch < tc.epochs):
+            done, last_loss = self._run_epoch(bar, t_start, last_loss)
+            if not done:
+                self.epoch += 1
+                self.step_in_epoch = 0
+        if bar is not None:
+            bar.close()
+        final = None
+        if self.dist.is_main:
+            self.save()
+            final = self.run_dir / "checkpoint.pt"
+            atomic_link(self.run_dir / "checkpoints" / "last.pt", final)
+        self.metrics.close()
+        if self.dist.enabled:
+            dist.barrier()
+        return TrainResult(self.run_dir, final, self.step, last_loss, self.metrics_path, stopped_by,
+                           list(self.history))

@@ -31,7 +31,8 @@ def test_ground_truth_of_the_tiny_world_through_evaluate_scores_one(tiny_mcap_di
     evaluate's own path (prompt scores, trilinear query at the Occ3D voxel centres, argmax, tau) give 1."""
     from langocc.model import VoxelOutputs, query_volume
     from langocc.pipeline.eval_scoring import voxel_centres
-    from langocc.pipeline.evaluate import OCC3D_GRID, classify_points
+    from langocc.pipeline.eval_inference import classify_points
+    from langocc.pipeline.evaluate import OCC3D_GRID
     from langocc.pipeline.mcap_reader import list_scenes, open_scene
 
     class OccGridModel:  # LangOccNet.query on the Occ3D grid
@@ -95,7 +96,7 @@ def test_evaluate_command_writes_metrics_tables_and_pictures(run_dir, tiny_cache
     for key in ("bev_00", "feature_pca", "tau_sweep"):
         assert Path(d["files"][key]).stat().st_size > 1000, key
     md = (out / "results.md").read_text()
-    assert "| Method | Mode | IoU | mIoU | others |" in md and "mAP (v)" in md
+    assert "| Method | Train / test | IoU | mIoU | others |" in md and "mAP (v)" in md
     assert str(out / "eval.json") in res.output
 
 
@@ -149,7 +150,8 @@ def test_an_objects_own_description_ranks_its_points_first(trained_run_dir, tiny
     from langocc.geometry import transform_points
     from langocc.metrics import average_precision, points_in_grid
     from langocc.pipeline.eval_scoring import text_similarity
-    from langocc.pipeline.evaluate import TextSpace, load_for_inference, predict_keyframe, query_points
+    from langocc.pipeline.eval_inference import load_for_inference, predict_keyframe, query_points
+    from langocc.pipeline.eval_text import TextSpace
     from langocc.pipeline.feature_cache import FeatureCache
     from langocc.pipeline.mcap_reader import list_scenes, open_scene
 
@@ -181,19 +183,6 @@ def test_an_objects_own_description_ranks_its_points_first(trained_run_dir, tiny
             assert sim[labels].mean() > sim[~labels].mean()
             checked += 1
     assert checked > 0
-
-
-def test_evaluate_lifted_readout_points_on_a_model_without_the_lifted_head_is_a_one_line_error(
-        run_dir, tiny_cache_dir, tiny_mcap_dir, tmp_path):
-    from langocc.cli.main import cli
-
-    ckpt = _checkpoint(run_dir)
-    res = CliRunner().invoke(cli, ["evaluate", "--checkpoint", str(ckpt), "--cache", str(tiny_cache_dir),
-                                   "--mcap", str(tiny_mcap_dir), "--lifted-readout", "points",
-                                   "--out", str(tmp_path / "eval")])
-    assert res.exit_code != 0
-    assert str(ckpt) in res.output and "lifted_image_head" in res.output and "Traceback" not in res.output
-    assert not (tmp_path / "eval" / "eval.json").exists()
 
 
 def test_evaluate_input_frames_feeds_previous_keyframes_and_records_it(run_dir, tiny_cache_dir, tiny_mcap_dir,

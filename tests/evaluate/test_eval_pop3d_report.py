@@ -49,27 +49,38 @@ def test_read_benchmark(tmp_path):
 
 
 def _result():
+    from langocc.pipeline.run_modalities import Modalities
+
     acc = OccupancyAccumulator()
     gt = np.array([0, 4, 4, 11, 17, 17])
     acc.add(np.array([0, 4, 11, 11, 17, 4]), gt)
     q = query_ap(np.array([1, 0, 1]), np.array([0.9, 0.2, 0.8]), np.ones(3, bool), None, "t", "a car", "val")
+    mods = Modalities(train=["camera", "2D teacher features", "LiDAR (which pixels are rendered)"], test=["camera"])
     return EvaluationResult("LangOcc (Full)", acc.scores(), 0.1, [{"tau": 0.1, "geometric_iou": 0.8, "miou": 0.5}],
-                            retrieval_scores([q]), None, {"split": "val"}, {"json": "x/eval.json"})
+                            retrieval_scores([q]), None, {"split": "val"}, {"json": "x/eval.json"}, modalities=mods)
 
 
 def test_markdown_table_is_laid_out_like_the_paper(tmp_path):
     r = _result()
     header = occupancy_header()
-    assert header[:4] == ["Method", "Mode", "IoU", "mIoU"] and len(header) == 4 + 17
-    row = occupancy_row(r.method, r.occupancy)
-    assert row[1] == "C" and row[4] == "100.0"  # others: perfect
+    assert header[:4] == ["Method", "Train / test", "IoU", "mIoU"] and len(header) == 4 + 17
+    row = occupancy_row(r.method, r.occupancy, "C+L / C")
+    assert row[1] == "C+L / C" and row[4] == "100.0"  # others: perfect
     assert row[3] == f"{100 * r.occupancy.miou:.2f}"
     md = render_markdown(r)
-    assert "| LangOcc (Full) | C |" in md and "mAP (v)" in md and "| barrier |" in md
+    assert "| LangOcc (Full) | C+L / C |" in md and "mAP (v)" in md and "| barrier |" in md
+    assert "at test time: camera" in md
     p = write_json(r.to_dict(), tmp_path / "eval.json")
     d = json.loads(p.read_text())
     assert d["occupancy"]["per_class_iou"]["barrier"] is None  # nan -> null
     assert d["retrieval"]["map"] == 1.0
+    assert d["modalities"]["test"] == ["camera"]
+
+
+def test_the_mode_label_follows_the_run_config_not_a_fixed_letter():
+    r = _result()
+    r.modalities.train = ["camera", "2D teacher features"]
+    assert "| LangOcc (Full) | C / C |" in render_markdown(r)
 
 
 def test_query_voxel_grid_layout():

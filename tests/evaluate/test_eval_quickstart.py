@@ -27,11 +27,23 @@ def test_plan_chains_the_stages_through_their_outputs(tmp_path):
     assert not any("init_from" in a or "max_steps" in a for a in scratch[4].args)
 
 
+def test_the_quickstart_runs_below_the_command_layer_and_has_no_wall_clock_budget(tmp_path):
+    import ast
+    import inspect
+
+    import langocc.pipeline.quickstart as qs
+
+    imported = [n.module for n in ast.walk(ast.parse(inspect.getsource(qs))) if isinstance(n, ast.ImportFrom)]
+    assert not any(m.startswith("langocc.cli") for m in imported)
+    for stage in plan(QuickstartOptions(out=tmp_path)):
+        assert not any("max_minutes" in a for a in stage.args)
+
+
 def test_an_interrupted_training_stage_resumes_and_a_changed_one_starts_over(tmp_path):
     calls: list[list[str]] = []
     interrupted: list[bool] = []
 
-    def runner(args: list[str]) -> None:  # a stand-in for the langocc commands: writes each stage's output
+    def runner(stage, args: list[str]) -> None:  # a stand-in for the pipeline calls: writes each stage's output
         calls.append(args)
         out = Path(args[args.index("--out") + 1])
         if args[0] == "train" and out.name == "pretrain" and not interrupted:
@@ -65,7 +77,7 @@ def test_quickstart_tiny_runs_every_stage_and_resumes(tmp_path):
     out = tmp_path / "qs"
     res = CliRunner().invoke(cli, ["quickstart", "--out", str(out), "--tiny"])
     assert res.exit_code == 0, res.output
-    assert "| Method | Mode | IoU | mIoU |" in res.output and "mAP (v)" in res.output
+    assert "| Method | Train / test | IoU | mIoU |" in res.output and "mAP (v)" in res.output
     summary = json.loads((out / "quickstart.json").read_text())
     assert summary["ran"] == ["synth", "ingest", "extract-features", "fit-reducer", "pretrain", "train", "evaluate"]
     ev = json.loads((out / "eval" / "eval.json").read_text())
@@ -73,4 +85,4 @@ def test_quickstart_tiny_runs_every_stage_and_resumes(tmp_path):
     res2 = CliRunner().invoke(cli, ["quickstart", "--out", str(out), "--tiny"])
     assert res2.exit_code == 0, res2.output
     assert json.loads((out / "quickstart.json").read_text())["skipped"] == summary["ran"]
-    assert "| Method | Mode | IoU | mIoU |" in res2.output
+    assert "| Method | Train / test | IoU | mIoU |" in res2.output

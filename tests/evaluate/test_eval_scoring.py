@@ -8,7 +8,6 @@ from langocc.metrics import FREE_CLASS, OccupancyAccumulator
 from langocc.vocabulary import load_vocabulary
 from langocc.pipeline.eval_scoring import (
     classify_voxels,
-    labels_for_taus,
     project_teacher_onto_points,
     prompt_labels,
     sample_volume,
@@ -72,9 +71,6 @@ def test_tau_sets_free_space_and_sweep_matches_single_calls():
     density = torch.tensor([0.9, 0.05, 0.5, 0.2])
     out = classify_voxels(feats, density, text, plabel, tau=0.1)
     assert out.tolist() == [4, FREE_CLASS, 0, 4]
-    sem = classify_voxels(feats, density, text, plabel, tau=0.0)
-    for tau, lab in zip([0.1, 0.3, 0.6], labels_for_taus(sem, density, [0.1, 0.3, 0.6])):
-        assert lab.tolist() == classify_voxels(feats, density, text, plabel, tau=tau).tolist()
 
 
 def test_sample_volume_is_trilinear_between_centres():
@@ -128,7 +124,7 @@ class _GridModel:
 
 def test_ground_truth_through_evaluates_prompt_score_path_scores_one():
     from langocc.model import VoxelOutputs
-    from langocc.pipeline.evaluate import classify_points
+    from langocc.pipeline.eval_inference import classify_points
 
     rng = np.random.default_rng(4)
     vocab = load_vocabulary()
@@ -159,7 +155,7 @@ def test_ground_truth_through_evaluates_prompt_score_path_scores_one():
 
 
 def test_checkpoint_reducer_maps_text_into_the_reduced_space():
-    from langocc.pipeline.evaluate import _checkpoint_reducer
+    from langocc.pipeline.eval_text import checkpoint_reducer as _checkpoint_reducer
     from langocc.reducer import Reducer
 
     rng = np.random.default_rng(5)

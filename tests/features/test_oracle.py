@@ -1,4 +1,4 @@
-"""The oracle teacher on the tiny synthetic world: fidelity to the instance table, degradations, refusals."""
+"""The oracle teacher on the tiny synthetic world: degradations, grounding, refusals."""
 from __future__ import annotations
 
 import copy
@@ -12,28 +12,12 @@ from langocc.errors import DataError
 from langocc.pipeline.mcap_reader import list_scenes, open_scene
 from langocc.pipeline.records import SceneInfo
 from langocc.pipeline.teachers.base import TeacherView
-from langocc.pipeline.teachers.oracle_check import oracle_agreement
-
-# measured on the full tiny world (all pixels) with stride 8: see docs/features.md
-DESCRIPTION_ACCURACY_MIN = 0.85  # measured 0.92 with confusion 0
-CLASS_ACCURACY_MIN = 0.60  # measured 0.67 with confusion 0 (the sentence model vs the paper's prompts)
 
 
 def _with(teacher, **changes):
     t = copy.copy(teacher)
     t.config = dataclasses.replace(teacher.config, **changes)
     return t
-
-
-def test_pixels_match_their_object(oracle_teacher, tiny_mcap_dir):
-    paths = list_scenes(str(tiny_mcap_dir))
-    oracle_teacher = _with(oracle_teacher, grounding="description")  # fidelity to each instance's own description
-    clean = oracle_agreement(_with(oracle_teacher, confusion_rate=0.0), paths, max_keyframes=1, pixel_step=3)
-    assert clean.pixels > 10_000
-    assert clean.description_accuracy >= DESCRIPTION_ACCURACY_MIN
-    assert clean.class_accuracy >= CLASS_ACCURACY_MIN
-    confused = oracle_agreement(_with(oracle_teacher, confusion_rate=0.5), paths, max_keyframes=1, pixel_step=3)
-    assert confused.description_accuracy < clean.description_accuracy - 0.05
 
 
 def _first_view(tiny_mcap_dir):
@@ -117,7 +101,7 @@ def test_appearance_term_follows_the_pixels_not_the_view(oracle_teacher, tiny_mc
 
 
 def test_visible_grounding_embeds_what_the_pixels_show(oracle_teacher, tiny_mcap_dir):
-    from langocc.pipeline.synth.phrases import PHRASES
+    from langocc.pipeline.formats.phrases import PHRASES
 
     info, rgb, ids = _first_view(tiny_mcap_dir)
     assert oracle_teacher.config.grounding == "visible"  # the default: a teacher that knows what the pixels show

@@ -83,6 +83,18 @@ def test_bad_jpeg_in_second_scene_keeps_first(minimal_copy, tmp_path, damage):
     manifest = read_manifest(str(out))
     assert list(manifest["scenes"]) == ["scene-0000"]
     assert os.path.isfile(out / "scene-0000.mcap") and not os.path.exists(out / "scene-0001.mcap")
+    assert os.path.isfile(out / "ingest_config.shard0.json")  # recorded once the first scene was final
+
+
+def test_a_run_whose_first_scene_fails_leaves_no_files(minimal_copy, tmp_path):
+    out = tmp_path / "out"
+    sd = _scene_files(minimal_copy, 0, ".jpg")[2]
+    path = os.path.join(minimal_copy.root, sd["filename"])
+    data = open(path, "rb").read()
+    with open(path, "wb") as f:
+        f.write(data[: len(data) // 2])
+    assert path in _error_line(_run(minimal_copy, out))
+    assert sorted(os.listdir(out)) in ([], [".manifest.lock"]), os.listdir(out)
 
 
 def test_failed_rerun_leaves_finished_scenes_byte_identical(minimal_copy, tmp_path):

@@ -12,7 +12,8 @@ from minimal_dataroot import load_table
 
 from langocc.errors import DataError, SchemaMismatchError
 from langocc.geometry import make_transform
-from langocc.pipeline.ingest import Ingest, IngestConfig, read_manifest, shard_of
+from langocc.pipeline.formats.shards import shard_of
+from langocc.pipeline.ingest import Ingest, IngestConfig, read_manifest
 from langocc.pipeline.mcap_reader import list_scenes, open_scene
 from langocc.pipeline.records import CAMERA_NAMES
 
@@ -174,6 +175,19 @@ def test_shards_partition_scenes_and_share_one_manifest(minimal_root, tmp_path):
     assert sorted(written) == sorted(names)
     assert {shard_of(n, 3) for n in names} <= {0, 1, 2}
     assert [os.path.basename(p) for p in list_scenes(str(tmp_path))] == [f"{n}.mcap" for n in names]
+    for i in range(3):  # each shard records its options, also one that got no scene
+        assert json.loads((tmp_path / f"ingest_config.shard{i}.json").read_text())["shard_index"] == i
+
+
+def test_the_run_records_its_options(ingested, minimal_root, tmp_path):
+    _, out, _ = ingested
+    recorded = json.loads((out / "ingest_config.shard0.json").read_text())
+    cfg = IngestConfig(dataroot=minimal_root.root, version=minimal_root.version, out_dir=str(out), occ3d_dir=minimal_root.occ3d_dir)
+    assert recorded == json.loads(json.dumps(vars(cfg)))
+    seen = []
+    Ingest(IngestConfig(dataroot=minimal_root.root, version=minimal_root.version, out_dir=str(tmp_path), occ3d_dir=None, workers=2)).run(
+        on_scene=lambda r: seen.append((r.scene_name, (tmp_path / "ingest_config.shard0.json").is_file())))
+    assert sorted(seen) == [(n, True) for n in minimal_root.scene_names]  # written before the first callback
 
 
 def test_reader_errors(ingested, tmp_path):

@@ -68,7 +68,7 @@ def test_round_trip_equals_tables(tiny_dataroot, tiny_mcap_dir):
 
 
 def test_geometry_agrees_across_the_chain(tiny_mcap_dir):
-    """Measured on the tiny world (see docs/ingest.md for the figures); a wrong extrinsic falls far below."""
+    """Agreement fractions on the tiny world (figures in docs/ingest.md); a wrong extrinsic falls far below."""
     good = measure(str(tiny_mcap_dir))
     print("\ningest geometry agreement:", good.summary())
     assert good.total("points") > 10_000 and good.total("voxels_centre") > 5_000

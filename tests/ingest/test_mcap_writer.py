@@ -13,6 +13,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
 from langocc.pipeline import mcap_writer as mw
+from langocc.pipeline import mcap_writer_payloads as payloads
 from langocc.pipeline.mcap_reader import occupancy_arrays
 from langocc.schemas import load_schema
 
@@ -33,7 +34,7 @@ def _write(compression: str) -> bytes:
     w.write_chunk(w.occupancy_chunk(10, arrays))
     for t in range(20, 30):
         w.write_camera_image("CAM_FRONT", t, b"\xff\xd8" + bytes(rng.integers(0, 255, 3000, dtype=np.uint8)) + b"\xff\xd9")
-    w.write_lidar(25, mw.pack_lidar(rng.normal(size=(7, 5)).astype(np.float32).tobytes(), {"lidarseg": np.arange(7, dtype=np.uint8)}))
+    w.write_lidar(25, payloads.pack_lidar(rng.normal(size=(7, 5)).astype(np.float32).tobytes(), {"lidarseg": np.arange(7, dtype=np.uint8)}))
     w.write_sample(30, {"index": 0})
     w.finish()
     assert w.n_messages == 14 and w.n_bytes == len(out.getvalue())
@@ -42,15 +43,15 @@ def _write(compression: str) -> bytes:
 
 def test_spliced_payload_fields_equal_protobuf_serialisation():
     data = bytes(range(256)) * 3
-    head, tail = CompressedImage(timestamp=mw.stamp(1_500_001)), CompressedImage(format="jpeg", frame_id="CAM_FRONT")
-    full = CompressedImage(timestamp=mw.stamp(1_500_001), data=data, format="jpeg", frame_id="CAM_FRONT")
-    assert b"".join(mw.bytes_field_pieces(head, 2, memoryview(data), tail)) == full.SerializeToString()
-    assert b"".join(mw.bytes_field_pieces(head, 2, b"", tail)) == CompressedImage(timestamp=mw.stamp(1_500_001), format="jpeg", frame_id="CAM_FRONT").SerializeToString()
+    head, tail = CompressedImage(timestamp=payloads.stamp(1_500_001)), CompressedImage(format="jpeg", frame_id="CAM_FRONT")
+    full = CompressedImage(timestamp=payloads.stamp(1_500_001), data=data, format="jpeg", frame_id="CAM_FRONT")
+    assert b"".join(payloads.bytes_field_pieces(head, 2, memoryview(data), tail)) == full.SerializeToString()
+    assert b"".join(payloads.bytes_field_pieces(head, 2, b"", tail)) == CompressedImage(timestamp=payloads.stamp(1_500_001), format="jpeg", frame_id="CAM_FRONT").SerializeToString()
     pc = PointCloud(frame_id="LIDAR_TOP", point_stride=20)
-    assert b"".join(mw.bytes_field_pieces(pc, 6, data)) == PointCloud(frame_id="LIDAR_TOP", point_stride=20, data=data).SerializeToString()
+    assert b"".join(payloads.bytes_field_pieces(pc, 6, data)) == PointCloud(frame_id="LIDAR_TOP", point_stride=20, data=data).SerializeToString()
     big = bytes(300_000)  # multi-byte length varint
     vg = VoxelGrid(row_count=200, column_count=200)
-    assert b"".join(mw.bytes_field_pieces(vg, 11, big)) == VoxelGrid(row_count=200, column_count=200, data=big).SerializeToString()
+    assert b"".join(payloads.bytes_field_pieces(vg, 11, big)) == VoxelGrid(row_count=200, column_count=200, data=big).SerializeToString()
 
 
 def test_occupancy_payload_cell_order():
@@ -58,15 +59,15 @@ def test_occupancy_payload_cell_order():
     rng = np.random.default_rng(1)
     names = ("semantics", "mask_lidar", "mask_camera")
     arrays = {k: rng.integers(0, 18, (200, 200, 16), dtype=np.uint8) for k in names}
-    data = np.frombuffer(mw.occupancy_payload(arrays), np.uint8)
+    data = np.frombuffer(payloads.occupancy_payload(arrays), np.uint8)
     X, Y, Z = 200, 200, 16
     for x, y, z in [(0, 0, 0), (199, 0, 3), (5, 177, 15), (123, 45, 7)]:
         for f, k in enumerate(names):
             assert data[(((X - 1 - x) * Y + y) * Z + z) * 3 + f] == arrays[k][x, y, z]
     other = {k: rng.integers(0, 18, (200, 200, 16), dtype=np.uint8) for k in arrays}
     stacked = [np.stack([a[k] for k in names], -1)[::-1].tobytes() for a in (arrays, other)]
-    assert bytes(mw.occupancy_payload(arrays, reuse=True)) == stacked[0] == data.tobytes()
-    assert bytes(mw.occupancy_payload(other, reuse=True)) == stacked[1]  # the thread's scratch buffers, reused
+    assert bytes(payloads.occupancy_payload(arrays, reuse=True)) == stacked[0] == data.tobytes()
+    assert bytes(payloads.occupancy_payload(other, reuse=True)) == stacked[1]  # the thread's scratch buffers, reused
     back = occupancy_arrays(data.tobytes(), load_schema("mcap_topics.v2")["topics"]["occupancy"])
     assert all(np.array_equal(back[k], arrays[k]) for k in names)
     v1_data = np.stack([arrays[k] for k in names], -1).transpose(2, 1, 0, 3).tobytes()  # files written before v2
@@ -89,7 +90,7 @@ def test_voxel_grid_places_cells_where_occ3d_has_them():
     arrays = {"semantics": (idx % 251).astype(np.uint8).reshape(X, Y, Z), "mask_lidar": (idx // 251 % 251).astype(np.uint8).reshape(X, Y, Z),
               "mask_camera": (idx // 63001).astype(np.uint8).reshape(X, Y, Z)}  # the three fields identify a cell
     w = mw.SceneMcapWriter(_Keep(), compression="none")
-    grid = VoxelGrid.FromString(b"".join(bytes(p) for p in w._voxel_grid_pieces(5, mw.occupancy_payload(arrays))))
+    grid = VoxelGrid.FromString(b"".join(bytes(p) for p in w._voxel_grid_pieces(5, payloads.occupancy_payload(arrays))))
     assert grid.frame_id == "base_link" and grid.timestamp.nanos == 5000 and len(grid.data) == X * Y * Z * grid.cell_stride
     assert (grid.row_stride, grid.slice_stride) == (grid.column_count * grid.cell_stride, grid.row_count * grid.column_count * grid.cell_stride)
     R, t = _quat_matrix(grid.pose.orientation), np.array([grid.pose.position.x, grid.pose.position.y, grid.pose.position.z])
@@ -115,7 +116,7 @@ def test_cached_message_parts_equal_protobuf_serialisation():
     for t_us in (1_500_000_000_123_456, 1_500_000_000_000_000, 7):
         w.write_camera_info("CAM_FRONT", t_us, K, 800, 450)
         w.write_tf(t_us, [("world", "base_link", [1.5, -2.0, 0.0], [0.9, 0.1, 0.0, -0.1]), ("base_link", "CAM_FRONT", [1.0, 0.0, 1.6], [0.5, -0.5, 0.5, -0.5])])
-        w.write_lidar(t_us, mw.pack_lidar(np.arange(35, dtype=np.float32).tobytes(), {"lidarseg": np.arange(7, dtype=np.uint8), "instance": np.arange(7, dtype=np.uint16) * 300}))
+        w.write_lidar(t_us, payloads.pack_lidar(np.arange(35, dtype=np.float32).tobytes(), {"lidarseg": np.arange(7, dtype=np.uint8), "instance": np.arange(7, dtype=np.uint16) * 300}))
     w.finish()
     from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
     from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms

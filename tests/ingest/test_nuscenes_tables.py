@@ -7,7 +7,7 @@ import os
 import pytest
 
 from langocc.errors import DataError
-from langocc.pipeline.ingest import shard_of
+from langocc.pipeline.formats.shards import shard_of
 from langocc.pipeline.nuscenes.splits import SplitResolver, official_splits
 from langocc.pipeline.nuscenes.tables import TABLE_NAMES, NuScenesTables
 
@@ -37,7 +37,8 @@ def test_tables_index_and_lookups(minimal_root):
     t.validate()
     assert len(t.rows("scene")) == 2 and t.get("scene", "scene-1")["name"] == "scene-0001"
     sd = t.rows("sample_data")[0]
-    assert t.channel_of(sd) in ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "LIDAR_TOP")
+    cs = t.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    assert t.get("sensor", cs["sensor_token"])["channel"] in ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "LIDAR_TOP")
     with pytest.raises(DataError, match="nope.*sample.json"):
         t.get("sample", "nope")
     assert set(TABLE_NAMES) <= {f[:-5] for f in os.listdir(os.path.join(minimal_root.root, minimal_root.version))}

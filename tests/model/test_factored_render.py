@@ -63,9 +63,9 @@ def test_voxel_outputs_factored_features_and_projection():
     z = torch.randn(2, 3, 5, 2, 4, generator=g)  # (B, X, Y, Z, K)
     basis = torch.cat([z, torch.ones(2, 3, 5, 2, 1)], -1).permute(0, 4, 1, 2, 3)
     out = VoxelOutputs(torch.rand(2, 3, 5, 2, generator=g), basis=basis, projection=proj)
-    assert out.factored and out.is_finite()
+    assert out.factored and out.is_finite() and not out.formed
     dense = proj(z).permute(0, 4, 1, 2, 3)
-    assert torch.allclose(out.features, dense) and out.features.permute(0, 2, 3, 4, 1).is_contiguous()
+    assert torch.allclose(out.features, dense) and out.formed and out.features.permute(0, 2, 3, 4, 1).is_contiguous()
     # projecting a weighted sum of basis rows == the weighted sum of the dense features (weights need not sum to 1)
     w = torch.rand(7, 30, generator=g)
     rows = basis[0].permute(1, 2, 3, 0).reshape(30, 5)
@@ -76,24 +76,6 @@ def test_voxel_outputs_factored_features_and_projection():
     assert not bad.is_finite()
     with pytest.raises(ValueError):
         VoxelOutputs(out.density)
-
-
-def test_voxel_outputs_with_compute_form_the_dense_volume_only_when_read():
-    """VoxelOutputs(compute=f, inputs=...): f runs once, at the first read of features; is_finite checks the inputs
-    until then."""
-    g = torch.Generator().manual_seed(1)
-    src = torch.randn(1, 3, 4, 2, 5, generator=g)
-    calls = []
-
-    def f():
-        calls.append(1)
-        return src * 3
-    out = VoxelOutputs(torch.rand(1, 4, 2, 5, generator=g), compute=f, inputs=(src,))
-    assert not out.factored and not out.formed and out.is_finite() and not calls
-    assert torch.equal(out.features, src * 3) and torch.equal(out.features, src * 3) and len(calls) == 1
-    assert out.formed and out.is_finite()
-    bad = VoxelOutputs(out.density, compute=lambda: src, inputs=(src * float("nan"),))
-    assert not bad.is_finite() and not bad.formed
 
 
 def test_lazy_features_follow_the_grad_mode_of_the_forward():

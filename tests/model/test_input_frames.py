@@ -1,4 +1,4 @@
-"""data.num_input_frames: the encoder and the points readout over the cameras of several keyframes."""
+"""data.num_input_frames: the encoder over the cameras of several keyframes, and their model input."""
 import numpy as np
 import pytest
 import torch
@@ -6,7 +6,7 @@ from fixtures.model import ring_cameras
 
 from langocc.config import GridConfig, ModelConfig
 from langocc.model import LangOccNet
-from langocc.pipeline.train.batch import input_keyframes, model_inputs
+from langocc.pipeline.formats.model_input import frames_kwargs, input_keyframes, model_inputs
 
 torch.set_num_threads(2)
 
@@ -16,7 +16,7 @@ GRID = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
 def _model(**over) -> LangOccNet:
     m = dict(backbone="resnet18", pretrained=False, image_size=(64, 176), neck_channels=32,
              depth_bins=(1.0, 41.0, 2.0), lift_channels=8, decoder_channels=(8, 16, 32), decoder_out=32,
-             head_hidden=16, head_layers=2, feature_dim=24, encoder="voxel_sampling", image_head=True)
+             head_hidden=16, head_layers=2, feature_dim=24)
     m.update(over)
     torch.manual_seed(0)
     return LangOccNet(ModelConfig(**m), GRID).eval()
@@ -29,46 +29,22 @@ def _cams(N, x=1.0):
     return K, T
 
 
-@pytest.mark.parametrize("over", [dict(encoder="lss", image_head=False),
-                                  dict(lifted_image_head=True, lifted_readout="points")])
-def test_a_keyframe_repeated_as_its_own_previous_one_changes_nothing(over):
-    """The volume is the mean over (keyframe, camera) views, the count channel (and LSS's sum) divided by F: the same
-    cameras given twice (F = 2) give exactly the one-keyframe output, density, features and points readout."""
-    net = _model(**over)
+def test_a_keyframe_repeated_as_its_own_previous_one_changes_nothing():
+    """The LSS volume is divided by F: the same cameras given twice (F = 2) give exactly the one-keyframe output,
+    density and features; F must divide the cameras."""
+    net = _model()
     K, T = _cams(3)
     images = torch.rand(1, 3, 3, 64, 176)
     pts = torch.rand(1, 500, 3) * torch.tensor([14.0, 14.0, 3.0]) + torch.tensor([-7.0, -7.0, -0.9])
     with torch.no_grad():
         one = net(images, K, T)
-        two = net(images.repeat(1, 2, 1, 1, 1), K.repeat(1, 2, 1, 1), T.repeat(1, 2, 1, 1), n_frames=2)
+        two = net(images.repeat(1, 2, 1, 1, 1), K.repeat(1, 2, 1, 1), T.repeat(1, 2, 1, 1), **frames_kwargs(2))
         assert torch.allclose(one.density, two.density, atol=1e-5)
         assert torch.allclose(one.features, two.features, atol=1e-5)
         assert torch.allclose(net.query(pts, one)[1], net.query(pts, two)[1], atol=1e-5)
-    if net.image_head is not None:
-        assert two.image_features.shape == one.image_features.shape  # the current keyframe's cameras only
-        assert torch.allclose(one.image_features, two.image_features, atol=1e-5)
-
-
-def test_a_previous_keyframe_adds_its_views_to_the_points_readout_mean():
-    """At a point seen by the current camera and by the previous keyframe's camera (1 m behind), the lifted term is
-    the mean of the two cameras' 2D-head predictions; a point only the previous camera sees reads that camera."""
-    net = _model(lifted_image_head=True, lifted_readout="points")
-    K, T_now = _cams(1, x=1.0)
-    _, T_prev = _cams(1, x=0.0)
-    images = torch.rand(1, 2, 3, 64, 176)
-    with torch.no_grad():
-        both = net(images, K.repeat(1, 2, 1, 1), torch.cat([T_now, T_prev], 1), n_frames=2)
-        now = net(images[:, :1], K, T_now)
-        prev = net(images[:, 1:], K, T_prev)
-    pts = torch.tensor([[8.0, 0.3, 1.0], [0.5, 0.0, 1.6]])  # ahead of both cameras; behind the current one only
-    lifted = both.point_readout.parts(0, pts)[1]
-    c_now, c_prev = now.point_readout.parts(0, pts)[1], prev.point_readout.parts(0, pts)[1]
-    assert not torch.allclose(c_now[0], c_prev[0], atol=1e-3)
-    assert torch.allclose(lifted[0], (c_now[0] + c_prev[0]) / 2, atol=1e-5)
-    assert torch.allclose(c_now[1], net.image_head.bias, atol=1e-6)  # the current camera does not see it
-    assert torch.allclose(lifted[1], c_prev[1], atol=1e-5)
-    with pytest.raises(ValueError, match="n_frames=4 must divide the 2 cameras"):
-        net(images, K.repeat(1, 2, 1, 1), torch.cat([T_now, T_prev], 1), n_frames=4)
+        with pytest.raises(ValueError, match="n_frames=4 must divide the 6 cameras"):
+            net(images.repeat(1, 2, 1, 1, 1), K.repeat(1, 2, 1, 1), T.repeat(1, 2, 1, 1), n_frames=4)
+    assert frames_kwargs(1) == {} and frames_kwargs(3) == {"n_frames": 3}
 
 
 class _Cam:

@@ -1,14 +1,12 @@
 """LangOccNet: output shapes for paper and CPU-like configs, any grid / image size / feature dim, query()."""
 import logging
-from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 from langocc.config import ExperimentConfig, GridConfig, ModelConfig, load_config
-from langocc.geometry import scale_intrinsics, voxel_centres
-from langocc.model import ENCODERS, LangOccNet, VoxelOutputs, register_encoder
+from langocc.geometry import scale_intrinsics
+from langocc.model import LangOccNet, VoxelOutputs
 from langocc.model.heads import sh_basis, sh_to_rgb
 from langocc.model.langocc_net import resize_inputs
 
@@ -115,31 +113,6 @@ def test_query_trilinear_at_voxel_centres_and_zero_density_outside():
     assert torch.allclose(d_last[0, 0], last.density[0, 0, 0, 0])
 
 
-def test_encoder_is_pluggable():
-    class MeanColourEncoder(torch.nn.Module):
-        """Test encoder: the mean image colour of all cameras, broadcast over the grid."""
-
-        def __init__(self, model, grid):
-            super().__init__()
-            self.grid, self.out_channels = grid, 3
-            self.scale = torch.nn.Parameter(torch.ones(1))
-
-        def forward(self, images, K, T):
-            colour = images.mean(dim=(1, 3, 4)) * self.scale  # (B, 3)
-            return colour[:, :, None, None, None].expand(-1, -1, *self.grid.shape).contiguous()
-
-    register_encoder("mean_colour_test", MeanColourEncoder)
-    try:
-        grid = GridConfig(shape=(10, 10, 2))
-        net = LangOccNet(_cpu_like(encoder="mean_colour_test"), grid)
-        K, T = _cams(1, 2, 64, 176)
-        assert net(torch.rand(1, 2, 3, 64, 176), K, T).features.shape == (1, 24, 10, 10, 2)
-        with pytest.raises(ValueError, match="unknown encoder"):
-            LangOccNet(_cpu_like(encoder="nope"), grid)
-    finally:
-        ENCODERS.pop("mean_colour_test")
-
-
 def test_missing_imagenet_weights_fall_back_to_random_with_a_warning(caplog):
     from langocc.model.backbone import ResNetBackbone, _local_imagenet_state
 
@@ -167,12 +140,13 @@ def test_paper_config_structure():
 
 @pytest.mark.parametrize("stride", [4, 8, 16, 32])
 def test_feature_stride_sets_the_context_map_size_and_only_its_levels_have_weights(stride):
-    cfg = load_config("tiny", {"model": {"encoder": "voxel_sampling", "feature_stride": stride, "image_size": [64, 128]}})
+    cfg = load_config("tiny", {"model": {"feature_stride": stride, "image_size": [64, 128]}})
     net = LangOccNet(cfg).eval()
     H, W = cfg.model.image_size
     with torch.no_grad():
-        ctx = net.encoder.context_maps(torch.rand(1, 2, 3, H, W))
+        depth, ctx = net.encoder.depth_and_context(torch.rand(1, 2, 3, H, W))
     assert ctx.shape == (1, 2, cfg.model.lift_channels, H // stride, W // stride)
+    assert depth.shape == (1, 2, net.encoder.n_depth, H // stride, W // stride)
     # the neck fuses the backbone levels from the stride up: a stride-8 model has the laterals of 8, 16 and 32 only,
     # so its parameters (and its checkpoints) are those of a backbone without the stride-4 level
     assert len(net.encoder.neck.lateral) == len([s for s in (4, 8, 16, 32) if s >= stride])
@@ -206,206 +180,8 @@ def test_position_channels_reach_the_decoder_and_let_the_output_depend_on_positi
         assert first.shape[1] == net.encoder.out_channels + (3 if on else 0)
         assert "positions" not in net.state_dict()  # a buffer computed from the grid, not a weight
         # a constant lifted volume: without positions a z level is constant in x, y away from the padded borders
-        net.encoder.forward = lambda images, K, T, c=net.encoder.out_channels: torch.ones(1, c, 48, 48, 8)
+        net.encoder.forward = lambda images, K, T, n_frames=1, c=net.encoder.out_channels: torch.ones(1, c, 48, 48, 8)
         with torch.no_grad():
             d = net(torch.zeros(1, 1, 3, 64, 176), K, T).density[0, 18:30, 18:30, 4]
         spread[on] = float(d.max() - d.min())
     assert spread[False] < 1e-6 and spread[True] > 1e-5
-
-
-@pytest.mark.parametrize("encoder", ["lss", "voxel_sampling"])
-def test_image_head_predicts_a_teacher_space_map_per_camera_from_the_lifted_context(encoder):
-    grid = GridConfig(shape=(40, 40, 8))
-    net = LangOccNet(_cpu_like(encoder=encoder, image_head=True), grid)
-    plain = LangOccNet(_cpu_like(encoder=encoder), grid)
-    B, N = 2, 3
-    K, T = _cams(B, N, 64, 176)
-    images = torch.rand(B, N, 3, 64, 176)
-    out = net(images, K, T)
-    assert out.image_features.shape == (B, N, 24, 4, 11)  # the default feature stride 16 of the 64 x 176 input
-    assert plain(images, K, T).image_features is None and "image_head.weight" not in plain.state_dict()
-    out.image_features.pow(2).mean().backward()
-    for name in ("image_head.weight", "encoder.backbone.stem.0.weight"):  # the gradient reaches the image encoder
-        assert dict(net.named_parameters())[name].grad.abs().sum() > 0, name
-    # the head reads the very context maps that the encoder lifts
-    vol, ctx = net.encoder.encode(images, K, T)
-    assert torch.allclose(vol, net.encoder(images, K, T)) and torch.allclose(ctx, net.encoder.context_maps(images))
-    ref = torch.einsum("lc,bnchw->bnlhw", net.image_head.weight[:, :, 0, 0], ctx) + net.image_head.bias[:, None, None]
-    assert torch.allclose(ref, net(images, K, T).image_features, atol=1e-5)
-    with pytest.raises(ValueError, match="rgb_head"):
-        LangOccNet(_cpu_like(encoder=encoder, image_head=True, rgb_head=True), grid)
-
-
-@pytest.mark.parametrize("unit", [False, True])
-def test_lifted_image_head_adds_the_2d_heads_prediction_at_each_voxels_projection(unit):
-    """psi = h + W_img c + b_img: at a voxel one camera sees, the added term is the 2D head's map sampled
-    bilinearly at the voxel centre's projection (computed here from K and T by hand)."""
-    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
-    over = dict(encoder="voxel_sampling", image_head=True, unit_features=unit, head_hidden=16)
-    net = LangOccNet(_cpu_like(lifted_image_head=True, **over), grid).eval()
-    plain = LangOccNet(_cpu_like(**over), grid).eval()
-    plain.load_state_dict(net.state_dict())
-    K, T = _cams(1, 1, 64, 176)
-    images = torch.rand(1, 1, 3, 64, 176)
-    with torch.no_grad():
-        out, ref = net(images, K, T), plain(images, K, T)
-    assert not out.factored and ref.factored and out.features.shape == (1, 24, 16, 16, 4)
-    centres = torch.from_numpy(voxel_centres(grid.bounds, grid.shape).reshape(-1, 3).astype("float32"))
-    cam = (centres - T[0, 0, :3, 3]) @ T[0, 0, :3, :3]  # ego -> camera (R^T (x - t))
-    uv = (cam @ K[0, 0].T)[:, :2] / cam[:, 2:]
-    seen = (cam[:, 2] > 0.1) & (uv[:, 0] >= -0.5) & (uv[:, 0] < 175.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 63.5)
-    g = torch.stack([(uv[:, 0] + 0.5) / 176 * 2 - 1, (uv[:, 1] + 0.5) / 64 * 2 - 1], -1)[seen]
-    term = torch.nn.functional.grid_sample(out.image_features[0], g[None, None], padding_mode="border",
-                                             align_corners=False)[0, :, 0].T
-    h = ref.features[0].flatten(1).T[seen]  # the 3D head's own features at the seen voxels, (P, L)
-    want = torch.nn.functional.normalize(h + term, dim=-1) if unit else h + term
-    assert seen.sum() > 50
-    assert torch.allclose(out.features[0].flatten(1).T[seen], want, atol=1e-4)
-    unseen = out.features[0].flatten(1).T[~seen]  # no camera: the lifted context is 0, the term is the bias alone
-    bias = net.image_head.bias
-    h0 = ref.features[0].flatten(1).T[~seen]
-    assert torch.allclose(unseen, torch.nn.functional.normalize(h0 + bias, dim=-1) if unit else h0 + bias, atol=1e-5)
-    out = net.train()(images, K, T)
-    out.features.pow(2).sum().backward()  # the voxel features train the 2D head and the encoder
-    for name in ("image_head.weight", "encoder.context.0.weight", "feature_head.net.0.weight"):
-        assert dict(net.named_parameters())[name].grad.abs().sum() > 0, name
-    with pytest.raises(ValueError, match="needs model.image_head=true"):
-        LangOccNet(_cpu_like(encoder="voxel_sampling", lifted_image_head=True), grid)
-    if unit:  # the LSS volume (depth-weighted context sums) takes the same map: unit, dense features
-        lss = LangOccNet(_cpu_like(lifted_image_head=True, **{**over, "encoder": "lss"}), grid).eval()
-        with torch.no_grad():
-            feats = lss(images, K, T).features
-        assert feats.shape == (1, 24, 16, 16, 4) and torch.allclose(feats.norm(dim=1), torch.ones(1), atol=1e-5)
-
-
-@pytest.mark.parametrize("unit", [False, True])
-def test_lifted_readout_points_reads_the_2d_head_at_each_points_own_pixels(unit):
-    """model.lifted_readout=points: psi(x) = normalize(trilinear(h)(x) + W_img c(x) + b_img) with the 2D head's
-    map sampled at x's own projection (by hand here); at voxel centres it is the voxel volume itself."""
-    from langocc.model.langocc_net import check_lifted_readout, query_volume
-
-    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
-    over = dict(encoder="voxel_sampling", image_head=True, unit_features=unit, head_hidden=16)
-    net = LangOccNet(_cpu_like(lifted_image_head=True, lifted_readout="points", **over), grid).eval()
-    vox = LangOccNet(_cpu_like(lifted_image_head=True, **over), grid).eval()
-    plain = LangOccNet(_cpu_like(**over), grid).eval()
-    vox.load_state_dict(net.state_dict())
-    plain.load_state_dict(net.state_dict())
-    K, T = _cams(2, 1, 64, 176)
-    T[1, 0, :3, 3] = torch.tensor([0.5, -1.0, 1.4])  # the second sample's camera sits elsewhere
-    images = torch.rand(2, 1, 3, 64, 176)
-    with torch.no_grad():
-        out, ref_vox, ref_h = net(images, K, T), vox(images, K, T), plain(images, K, T)
-    assert out.point_readout is not None and ref_vox.point_readout is None
-    assert torch.allclose(out.features, ref_vox.features)  # the volume (rendering) is the same either way
-    centres = torch.from_numpy(voxel_centres(grid.bounds, grid.shape).reshape(-1, 3).astype("float32"))
-    at_centres = net.query(centres[None].repeat(2, 1, 1), out)[1]  # (2, P, L)
-    assert torch.allclose(at_centres, ref_vox.features.flatten(2).transpose(1, 2), atol=1e-4)
-
-    gen = torch.Generator().manual_seed(0)
-    pts = torch.rand(2, 2000, 3, generator=gen) * torch.tensor([13.5, 15.0, 3.0]) + torch.tensor([-6.0, -7.5, -0.9])
-    got = net.query(pts, out)[1]
-    h = query_volume(ref_h, pts, grid)[1]  # trilinear 3D-head features (the plain net's factored volume)
-    for b in range(2):
-        cam = (pts[b] - T[b, 0, :3, 3]) @ T[b, 0, :3, :3]
-        uv = (cam @ K[b, 0].T)[:, :2] / cam[:, 2:]
-        seen = (cam[:, 2] > 0.1) & (uv[:, 0] >= -0.5) & (uv[:, 0] < 175.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 63.5)
-        g = torch.stack([(uv[:, 0] + 0.5) / 176 * 2 - 1, (uv[:, 1] + 0.5) / 64 * 2 - 1], -1)
-        term = torch.nn.functional.grid_sample(out.image_features[b], g[None, None], padding_mode="border",
-                                                 align_corners=False)[0, :, 0].T
-        term = torch.where(seen[:, None], term, net.image_head.bias)  # unseen: the bias alone
-        want = h[b] + term
-        want = torch.nn.functional.normalize(want, dim=-1) if unit else want
-        assert 50 < seen.sum() < 1950  # seen and unseen points both
-        assert torch.allclose(got[b], want, atol=1e-4)
-    assert not torch.allclose(got, vox.query(pts, ref_vox)[1], atol=1e-3)  # off the centres it reads other pixels
-    for bad, match in [(dict(lifted_readout="nearest"), "'voxels' or 'points'"),
-                       (dict(lifted_readout="points", **over), "lifted_image_head"),
-                       (dict(lifted_readout="points", lifted_image_head=True, **{**over, "encoder": "lss"}),
-                        "voxel_sampling")]:
-        with pytest.raises(ValueError, match=match):
-            check_lifted_readout(_cpu_like(**bad))
-        with pytest.raises(ValueError, match=match):
-            LangOccNet(_cpu_like(**bad), grid)
-
-
-def test_classify_points_scores_prompts_at_the_points_with_the_points_readout():
-    """classify_points: with the points readout the labels at voxel centres are the voxel volume's (same features
-    there); the density does not depend on the readout."""
-    from langocc.pipeline.evaluate import classify_points
-
-    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
-    over = dict(encoder="voxel_sampling", image_head=True, unit_features=True, head_hidden=16, lifted_image_head=True)
-    torch.manual_seed(0)
-    net = LangOccNet(_cpu_like(lifted_readout="points", **over), grid).eval()
-    vox = LangOccNet(_cpu_like(**over), grid).eval()
-    with torch.no_grad():
-        net.image_head.bias.zero_()  # the random 2D head's bias would give every point the same best prompt
-        net.image_head.weight.mul_(10.0)
-    vox.load_state_dict(net.state_dict())
-    K, T = _cams(1, 1, 64, 176)
-    images = torch.rand(1, 1, 3, 64, 176)
-    prompts = torch.randn(7, 24, generator=torch.Generator().manual_seed(1))
-    plabel = np.arange(7) % 3
-    centres = voxel_centres(grid.bounds, grid.shape).reshape(-1, 3).astype("float32")
-    with torch.no_grad():
-        lab_p, den_p = classify_points(net, net(images, K, T), centres, prompts, plabel, chunk=300)
-        lab_v, den_v = classify_points(vox, vox(images, K, T), centres, prompts, plabel, chunk=300)
-    assert np.array_equal(den_p, den_v)
-    assert (lab_p == lab_v).mean() > 0.99  # equal up to near-ties of float rounding
-    assert len(set(lab_p.tolist())) > 1
-    pts = centres + 0.3  # off the centres: the prompt of the best cosine at each point's own features
-    with torch.no_grad():
-        out = net(images, K, T)
-        lab, _ = classify_points(net, out, pts, prompts, plabel, chunk=300)
-        f = net.query(torch.from_numpy(pts)[None], out)[1][0]
-    want = plabel[(torch.nn.functional.normalize(f, dim=-1) @ torch.nn.functional.normalize(prompts, dim=-1).T).argmax(1)]
-    assert (lab == want).mean() > 0.99
-
-
-def test_a_points_readout_model_renders_its_features_at_the_samples_and_trains_through_them():
-    from langocc.config import RenderConfig
-    from langocc.rendering import render_outputs, render_sample_features
-
-    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(16, 16, 4))
-    over = dict(encoder="voxel_sampling", image_head=True, unit_features=True, head_hidden=16, lifted_image_head=True)
-    net = LangOccNet(_cpu_like(lifted_readout="points", **over), grid).train()
-    K, T = _cams(1, 1, 64, 176)
-    images = torch.rand(1, 1, 3, 64, 176)
-    g = torch.Generator().manual_seed(3)
-    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=g) * torch.tensor([0.3, 1.0, 0.2])
-                                      + torch.tensor([1.0, 0.0, -0.1]), dim=1)  # rays into the camera's view
-    o = torch.tensor([[1.0, 0.0, 1.6]]).repeat(300, 1)
-    render = RenderConfig(near=0.05, far=20.0, n_samples=32, stratified=False)
-    out = net(images, K, T)
-    res = render_outputs(out, [o], [d], grid, render)[0]
-    want = render_sample_features(lambda p: out.point_readout.sample(0, p), res, o, d, grid, render.early_stop_eps)
-    assert torch.allclose(res.features, want["features"]) and res.n_feature_samples == want["n_feature_samples"] > 0
-    assert out.is_finite() and not out.formed  # neither the render nor the check formed the dense volume
-    vox_out = VoxelOutputs(out.density, out.features)  # the same model read from its voxel volume
-    assert out.formed and out.features.requires_grad  # formed on first read, under the forward's grad mode
-    vox = render_outputs(vox_out, [o], [d], grid, render)[0]
-    assert torch.allclose(res.opacity, vox.opacity) and not torch.allclose(res.features, vox.features, atol=1e-3)
-    (res.features.pow(2).sum() + res.depth.sum()).backward()
-    params = dict(net.named_parameters())
-    for name in ("image_head.weight", "encoder.context.0.weight", "feature_head.net.0.weight"):
-        assert params[name].grad.abs().sum() > 0, name
-    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in params.items() if n.startswith("density_head"))
-
-
-def test_a_lifted_volume_read_after_the_forward_is_formed_as_inside_it_under_autocast():
-    """The dense volume is formed lazily, but under the forward's autocast state: read outside an autocast forward,
-    it equals the one read inside it (bf16 math), and differs from a plain fp32 forward's."""
-    grid = GridConfig(bounds=(-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), shape=(8, 8, 2))
-    over = dict(encoder="voxel_sampling", image_head=True, unit_features=True, head_hidden=16, lifted_image_head=True)
-    net = LangOccNet(_cpu_like(**over), grid).eval()
-    K, T = _cams(1, 1, 64, 176)
-    images = torch.rand(1, 1, 3, 64, 176)
-    with torch.no_grad():
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            late = net(images, K, T)
-            now = net(images, K, T)
-            inside = now.features
-        plain = net(images, K, T).features
-    assert not late.formed
-    assert torch.equal(late.features, inside) and not torch.equal(late.features.float(), plain.float())

@@ -109,28 +109,3 @@ def test_fast_matches_reference_with_importance_samples():
     assert ref.t.shape == (200, 96 + 48) and torch.equal(ref.t, fast.t)
     for a, b in [(ref.features, fast.features), (ref.depth, fast.depth), (gd_ref, gd_fast), (gf_ref, gf_fast)]:
         assert torch.allclose(a, b, atol=1e-4, rtol=1e-4), (a - b).abs().max().item()
-
-
-def test_features_read_at_the_samples_render_like_the_volume_they_are_read_from():
-    """render_sample_features with psi(x) = the volume's trilinear value gives the renderer's own features and the
-    same gradients (eps 0, float64); with eps 1e-5 it skips most samples and stays within 1e-4."""
-    from langocc.model import VoxelOutputs, query_volume
-    from langocc.rendering import render_sample_features
-
-    density, feats, o, d = _scene(torch.float64, R=200, C=6, seed=2)
-    def at(p):
-        return query_volume(VoxelOutputs(density[None], feats[None]), p[None], GRID)[1][0]
-
-    kw = dict(near=0.05, far=20.0, n_samples=96, stratified=True, generator=torch.Generator().manual_seed(5))
-    ref = render_rays(density, feats, o, d, GRID, early_stop_eps=0.0, **kw)
-    target = torch.randn(ref.features.shape, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
-    g_ref = torch.autograd.grad(((ref.features - target) ** 2).sum(), [density, feats])
-    for eps, tol in [(0.0, 1e-10), (1e-5, 1e-4)]:
-        kw["generator"] = torch.Generator().manual_seed(5)
-        shape = render_rays(density, torch.zeros_like(density[None]), o, d, GRID, early_stop_eps=0.0, **kw)
-        got = render_sample_features(at, shape, o, d, GRID, eps=eps)
-        assert 0 < got["n_feature_samples"] < shape.weights.numel()
-        assert torch.allclose(got["features"], ref.features, atol=tol)
-        g = torch.autograd.grad(((got["features"] - target) ** 2).sum(), [density, feats])
-        for a, b in zip(g, g_ref):
-            assert torch.allclose(a, b, atol=tol * 10)

@@ -7,7 +7,7 @@ import numpy as np
 from langocc.geometry import transform_points
 from langocc.pipeline.synth import occ3d_labels as occ
 from langocc.pipeline.synth.checks import instance_agreement
-from langocc.pipeline.synth.world import build_world
+from langocc.pipeline.synth.layout import build_world
 from fixtures.world import TINY_WORLD
 
 def _keyframes(tw):

@@ -81,7 +81,7 @@ def test_all_16_classes_in_default_world(tmp_path):
 
 
 def test_instance_table(tiny_world):
-    from langocc.pipeline.synth.phrases import COLOURED_KINDS, visible_alternatives
+    from langocc.pipeline.formats.phrases import COLOURED_KINDS, visible_alternatives
 
     ids = sorted(tiny_world.instances)
     for rec in tiny_world.instances.values():  # the rendered colour is recorded, and the description is one of its

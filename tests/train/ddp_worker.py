@@ -1,6 +1,5 @@
 """Run by tests/train/test_train_ddp.py under torchrun (2 processes, gloo, CPU): train the tiny model on in-memory
-scenes and write what each rank saw and its final weights' checksum to OUT/rank<r>.json. A second argument
-``image_only`` trains the 2D path alone (``train.image_only``: the 3D part gets no gradients)."""
+scenes and write what each rank saw and its final weights' checksum to OUT/rank<r>.json."""
 import json
 import sys
 from pathlib import Path
@@ -15,13 +14,9 @@ from langocc.config import load_config  # noqa: E402
 from langocc.pipeline.train.trainer import Trainer  # noqa: E402
 
 
-def main(out: str, mode: str = "full") -> None:
+def main(out: str) -> None:
     over = {"model": {"feature_dim": 8}, "data": {"rays_per_sample": 64},
             "train": {"max_steps": 3, "checkpoint_every": 2, "log_every": 1, "num_threads": 1, "device": "cpu"}}
-    if mode == "image_only":
-        over["model"]["image_head"] = True
-        over["loss"] = {"image_distill_weight": 1.0}
-        over["train"]["image_only"] = True
     cfg = load_config("tiny", over)
     src = CountingScenes([make_scene(f"s{i}", n_keyframes=3, seed=i, image_hw=(64, 112), n_points=600)
                           for i in range(4)])

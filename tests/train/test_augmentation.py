@@ -1,12 +1,12 @@
-"""Training-time augmentation (langocc.augmentation): the warped images, intrinsics and teacher maps agree with
-one another, the BEV flip mirrors cameras, rays and carving labels alike, and the trainer applies both."""
+"""Training-time augmentation (langocc.augmentation): the warped images and intrinsics agree with one another,
+the BEV flip mirrors cameras, rays and carving labels alike, and the trainer applies both."""
 import numpy as np
 import pytest
 import torch
 from fake_cache import CountingScenes, make_scene
 
 from langocc.augmentation import (BdaFlip, augment_inputs, check_bda_grid, draw_bda, flip_pose, flip_vectors,
-                                  flip_volume, ida_matrix, map_affine, warp_feature_map, warp_image)
+                                  flip_volume, ida_matrix, warp_image)
 from langocc.config import AugmentConfig, GridConfig, load_config
 from langocc.errors import ConfigError
 from langocc.geometry import invert_transform, transform_points
@@ -16,7 +16,7 @@ from langocc.pipeline.train.batch import build_sample
 from langocc.pipeline.train.stream import SampleKey, temporal_windows
 from langocc.pipeline.train.trainer import Trainer
 
-ANCHOR = dict(resize=(-0.06, 0.11), rotate_deg=5.4, flip=True)  # the authors' config
+AUTHORS = dict(resize=(-0.06, 0.11), rotate_deg=5.4, flip=True)  # the authors' config
 
 
 def _centroid(image: np.ndarray) -> np.ndarray:
@@ -34,7 +34,7 @@ def _homog(A, u):
 @pytest.mark.parametrize("seed", range(6))
 def test_the_warp_moves_the_content_of_pixel_u_to_A_u(seed):
     H, W = 48, 80
-    A = ida_matrix(np.random.default_rng(seed), (H, W), **ANCHOR)
+    A = ida_matrix(np.random.default_rng(seed), (H, W), **AUTHORS)
     img = np.zeros((H, W), np.float32)
     img[19:22, 29:32] = 1.0  # a 3 x 3 blob centred on pixel (30, 20)
     moved = warp_image(img, A)
@@ -44,7 +44,7 @@ def test_the_warp_moves_the_content_of_pixel_u_to_A_u(seed):
 def test_draws_stay_in_their_ranges_and_off_is_the_identity():
     rng = np.random.default_rng(0)
     np.testing.assert_array_equal(ida_matrix(rng, (48, 80)), np.eye(3))
-    As = [ida_matrix(rng, (48, 80), **ANCHOR) for _ in range(300)]
+    As = [ida_matrix(rng, (48, 80), **AUTHORS) for _ in range(300)]
     scale = np.array([np.sqrt(abs(np.linalg.det(A[:2, :2]))) for A in As])
     assert 0.94 - 1e-9 <= scale.min() and scale.max() <= 1.11 + 1e-9 and scale.std() > 0.03
     flipped = np.array([np.linalg.det(A[:2, :2]) < 0 for A in As])
@@ -65,35 +65,14 @@ def test_augmented_intrinsics_project_a_camera_point_onto_its_warped_pixel():
     img = np.zeros((1, H, W, 3), np.uint8)
     img[0, 19:22, 29:32] = 255
     for seed in range(4):
-        out, K2, _ = augment_inputs(img, K[None].astype(np.float32), np.random.default_rng(seed), **ANCHOR)
+        out, K2 = augment_inputs(img, K[None].astype(np.float32), np.random.default_rng(seed), **AUTHORS)
         p = K2[0].astype(np.float64) @ x
         np.testing.assert_allclose(_centroid(out[0, ..., 0]), p[:2] / p[2], atol=0.15)
 
 
-def test_teacher_maps_are_warped_like_the_image_at_their_own_resolution():
-    H, W, h, w = 48, 80, 12, 20
-    # a map whose first channels are the image coordinates of each cell's centre (linear: bilinear is exact)
-    j, i = np.meshgrid(np.arange(w), np.arange(h))
-    cu, cv = (j + 0.5) * W / w - 0.5, (i + 0.5) * H / h - 0.5
-    fmap = np.concatenate([np.stack([cu, cv, np.ones_like(cu)], -1), np.ones((h, w, 130))], -1).astype(np.float32)
-    A = ida_matrix(np.random.default_rng(3), (H, W), **ANCHOR)
-    out = warp_feature_map(fmap, A, (H, W))
-    assert out.shape == fmap.shape  # more than OpenCV's 128 channels per call
-    src = np.linalg.inv(A) @ np.stack([cu.ravel(), cv.ravel(), np.ones(h * w)])  # where each output cell came from
-    src = (src[:2] / src[2]).T.reshape(h, w, 2)
-    Am = map_affine(A, (H, W), (h, w))
-    src_cell = np.linalg.inv(Am) @ np.stack([j.ravel(), i.ravel(), np.ones(h * w)])
-    inside = ((src_cell[0] >= 0) & (src_cell[0] <= w - 1) & (src_cell[1] >= 0) & (src_cell[1] <= h - 1)).reshape(h, w)
-    assert 0.5 < inside.mean() < 1.0
-    # OpenCV interpolates at 1/32 of a cell (4 px here): up to 0.125 px off
-    np.testing.assert_allclose(out[inside][:, :2], src[inside], atol=0.13)
-    outside = ((src_cell[0] < -1) | (src_cell[0] > w) | (src_cell[1] < -1) | (src_cell[1] > h)).reshape(h, w)
-    assert outside.any() and (out[outside] == 0).all()  # padding: cells the distillation loss leaves out
-
-
 def test_resize_rescales_a_general_intrinsic_matrix():
     K = np.array([[50.0, 0, 39.5], [0, 50.0, 23.5], [0, 0, 1]])
-    A = ida_matrix(np.random.default_rng(1), (48, 80), **ANCHOR)
+    A = ida_matrix(np.random.default_rng(1), (48, 80), **AUTHORS)
     x = np.array([2.0, -0.5, 7.0])
     for Kin in (K, A @ K):
         _, K2 = resize_inputs(torch.zeros(1, 1, 3, 48, 80), torch.tensor(Kin, dtype=torch.float64)[None, None],
@@ -137,7 +116,7 @@ def test_build_sample_augments_inputs_and_mirrors_rays_but_keeps_targets():
     frames = dict(temporal_windows(scene.keyframes, 1))[1]
     g = GridConfig((-20.0, -20.0, -1.0, 20.0, 20.0, 5.0), (20, 20, 6))
     carving = {"grid": g, "step": 1.0, "margin": 1.0, "carve_rays": 500}
-    common = dict(horizon=1, n_rays=64, source="lidar", image_size=(48, 80), carving=carving, with_teacher_maps=True)
+    common = dict(horizon=1, n_rays=64, source="lidar", image_size=(48, 80), carving=carving)
     plain = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5), **common)
     cfg = AugmentConfig(ida_resize=(-0.06, 0.11), ida_rotate_deg=5.4, ida_flip=True, bda_flip=True)
     seen = set()
@@ -154,7 +133,6 @@ def test_build_sample_augments_inputs_and_mirrors_rays_but_keeps_targets():
         np.testing.assert_allclose(aug.T_ego0_cam, flip_pose(plain.T_ego0_cam, flip), atol=1e-6)
         np.testing.assert_array_equal(aug.occupancy_target, flip_volume(plain.occupancy_target, flip))
         assert not np.array_equal(aug.images, plain.images) and not np.allclose(aug.K, plain.K)
-        assert aug.teacher_maps.shape == plain.teacher_maps.shape
     assert len(seen) >= 3  # both axes and their combinations are drawn
     with pytest.raises(ValueError, match="augment_rng"):
         build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5), augment=cfg, **common)
@@ -185,29 +163,12 @@ def test_the_trainer_augments_deterministically_and_refuses_bad_settings(tmp_pat
         Trainer(_cfg(ida_resize=[0.1, -0.1]), _source(), tmp_path / "bad2")
 
 
-def test_the_preview_projects_through_the_augmented_camera_and_writes_a_png(tmp_path):
-    from langocc.pipeline.viz.augment import camera_pixels, save_augmentation_preview
-
-    K = np.array([[50.0, 0, 39.5], [0, 50.0, 23.5], [0, 0, 1]])
-    A = ida_matrix(np.random.default_rng(2), (48, 80), **ANCHOR)
-    T = np.eye(4)
-    T[:3, 3] = [0.5, -0.2, 1.0]  # camera -> ego
-    x_cam = np.array([[0.3, -0.1, 6.0], [0.0, 0.0, -3.0]])  # in front of the camera, behind it
-    uv, z, ok = camera_pixels(x_cam + T[:3, 3], A @ K, T, (48, 80))
-    np.testing.assert_allclose(uv[0], _homog(A @ K, x_cam[0] / x_cam[0, 2]), atol=1e-9)
-    assert ok.tolist() == [True, False] and z[0] == pytest.approx(6.0)
-    img = np.zeros((48, 80, 3), np.uint8)
-    out = save_augmentation_preview([img], [img], [(uv[ok], z[ok])], [(uv[ok], z[ok])], ["CAM_FRONT"],
-                                    tmp_path / "p.png")
-    assert out.stat().st_size > 1000
-
-
 def test_previous_keyframes_cameras_are_warped_after_the_current_ones_and_leave_their_draws_alone():
-    """With data.num_input_frames > 1 the current keyframe's cameras draw their IDA first, so they, their K and the
-    teacher maps are those of the same sample without previous keyframes; t-1's cameras are appended, warped too."""
+    """With data.num_input_frames > 1 the current keyframe's cameras draw their IDA first, so they and their K are
+    those of the same sample without previous keyframes; t-1's cameras are appended, warped too."""
     scene = make_scene("aug", n_keyframes=3, feature_dim=8, image_hw=(48, 80))
     frames = dict(temporal_windows(scene.keyframes, 1))[1]
-    common = dict(horizon=1, n_rays=64, source="lidar", image_size=(48, 80), with_teacher_maps=True,
+    common = dict(horizon=1, n_rays=64, source="lidar", image_size=(48, 80),
                   augment=AugmentConfig(ida_resize=(-0.06, 0.11), ida_rotate_deg=5.4, ida_flip=True, bda_flip=True))
     one = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5),
                        augment_rng=np.random.default_rng(3), **common)
@@ -216,9 +177,8 @@ def test_previous_keyframes_cameras_are_warped_after_the_current_ones_and_leave_
     plain = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5), previous=[frames[0]],
                          **{**common, "augment": None})
     n = len(frames[1].cameras)
-    assert two.images.shape[0] == 2 * n and two.teacher_maps.shape == one.teacher_maps.shape
+    assert two.images.shape[0] == 2 * n
     np.testing.assert_array_equal(two.images[:n], one.images)
-    np.testing.assert_array_equal(two.teacher_maps, one.teacher_maps)
     np.testing.assert_allclose(two.K[:n], one.K)
     assert not np.allclose(two.K[n:], plain.K[n:])  # t-1's cameras are warped as well
     np.testing.assert_allclose(two.T_ego0_cam[:n], one.T_ego0_cam, atol=1e-6)

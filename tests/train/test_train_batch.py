@@ -7,8 +7,8 @@ from fake_cache import make_scene
 from langocc.config import GridConfig
 from langocc.errors import DataError
 from langocc.geometry import invert_transform, transform_points
-from langocc.pipeline.train.batch import (build_sample, collate, draw_rays, lidar_carving_target, model_inputs,
-                                            window_lidar)
+from langocc.pipeline.formats.model_input import model_inputs
+from langocc.pipeline.train.batch import build_sample, collate, draw_rays, lidar_carving_target, window_lidar
 from langocc.pipeline.train.stream import SampleKey, temporal_windows
 
 
@@ -155,21 +155,10 @@ def test_build_sample_and_collate_shapes_and_reducer():
     again = build_sample(SampleKey("b", 0), w[0], horizon=1, n_rays=64, source="lidar", image_size=(48, 80),
                          rng=np.random.default_rng(0))
     np.testing.assert_array_equal(again.origins, samples[0].origins)
-    assert batch.teacher_maps is None and samples[0].teacher_maps is None
-
-
-def test_teacher_maps_are_the_centre_cameras_maps_through_the_reducer():
-    scene = make_scene("m", n_keyframes=3, feature_dim=8)
-    w = _windows(scene, 1)
-    proj = np.random.default_rng(0).normal(size=(8, 3)).astype(np.float32)
-    s = build_sample(SampleKey("m", 1), w[1], horizon=1, n_rays=16, source="lidar", image_size=(48, 80),
-                     rng=np.random.default_rng(0), reduce=lambda x: x @ proj, with_teacher_maps=True)
-    centre = w[1][1]
-    expect = np.stack([cam.feature_map() @ proj for cam in centre.cameras])  # (N, h, w, 3)
-    np.testing.assert_allclose(s.teacher_maps.astype(np.float32), expect, rtol=1e-2, atol=1e-2)
-    batch = collate([s, s])
-    assert tuple(batch.teacher_maps.shape) == (2, len(centre.cameras), 3) + expect.shape[1:3]  # (B, N, L, h, w)
-    np.testing.assert_allclose(batch.teacher_maps[0, 2].permute(1, 2, 0).numpy(), expect[2], rtol=1e-2, atol=1e-2)
+    # the reducer maps the drawn rays' teacher features: (R, 8) -> (R, 3)
+    np.testing.assert_allclose(samples[0].targets.astype(np.float32), again.targets.astype(np.float32) @ proj,
+                               rtol=1e-2, atol=1e-2)
+    assert batch.occupancy_target is None and samples[0].occupancy_target is None
 
 
 def test_no_lidar_rays_is_a_data_error_naming_the_sample():

@@ -1,6 +1,5 @@
 """``langocc train`` on the real tiny cache: outputs, resolved config, --resume, --set, bad input."""
 import json
-import shutil
 from pathlib import Path
 
 import pytest
@@ -10,7 +9,7 @@ from click.testing import CliRunner
 from langocc.cli.main import cli
 from langocc.cli.train import parse_overrides
 from langocc.errors import ConfigError
-from langocc.pipeline.train.checkpoint import load_checkpoint
+from langocc.pipeline.formats.checkpoint import load_checkpoint
 
 
 def _train(*args):

@@ -8,15 +8,14 @@ from pathlib import Path
 
 import pytest
 
-from langocc.pipeline.train.checkpoint import load_checkpoint
+from langocc.pipeline.formats.checkpoint import load_checkpoint
 
 
-@pytest.mark.parametrize("mode", ["full", "image_only"])
-def test_torchrun_two_processes_gloo(tmp_path, mode):
+def test_torchrun_two_processes_gloo(tmp_path):
     worker = Path(__file__).with_name("ddp_worker.py")
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                           str(worker), str(tmp_path), mode], capture_output=True, text=True, env=env, timeout=600)
+                           str(worker), str(tmp_path)], capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     ranks = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1)]
     assert all(r["world"] == 2 and r["backend"] == "gloo" and r["ddp"] and r["steps"] == 3 for r in ranks)

@@ -9,7 +9,7 @@ from fake_cache import rounded_losses as _losses
 from fake_cache import two_scene_source as _source
 
 from langocc.errors import ConfigError, DataError
-from langocc.pipeline.train.checkpoint import load_checkpoint
+from langocc.pipeline.formats.checkpoint import load_checkpoint
 from langocc.pipeline.train.prefetch import planned_samples, worker_share
 from langocc.pipeline.train.stream import plan_epoch
 from langocc.pipeline.train.trainer import Trainer

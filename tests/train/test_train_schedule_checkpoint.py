@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from langocc.errors import DataError
-from langocc.pipeline.train import checkpoint as ckpt
-from langocc.pipeline.train.checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
+from langocc.pipeline.formats import checkpoint as ckpt
+from langocc.pipeline.formats.checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
 from langocc.pipeline.train.schedule import lr_at, make_scheduler
 
 

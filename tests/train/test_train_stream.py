@@ -5,7 +5,6 @@ from langocc.errors import DataError
 from fake_cache import CountingScenes, make_scene
 
 from langocc.pipeline.train.stream import (
-    SampleKey,
     SceneLength,
     plan_epoch,
     shuffle_buffer_order,

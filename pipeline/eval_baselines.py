@@ -1,0 +1,46 @@
+"""The trivial baselines every evaluation figure is reported beside.
+
+* **ground-height geometry** (uses nothing at test time): every column of the Occ3D grid is occupied in the one
+  voxel layer that holds the ego's ground plane ``z = 0`` (the ego frame's origin is on the ground), labelled
+  driveable surface; every other voxel is free. A model that finds only the road scores about this.
+* **teacher projected onto LiDAR** (uses camera + LiDAR at test time): the 2D teacher's features sampled at each
+  LiDAR point's pixels (the paper's MaskCLIP row); scored in :mod:`langocc.pipeline.evaluate`.
+* **chance** (retrieval): a scorer that ranks points at random has expected AP equal to the query's positive rate,
+  ``E[AP] = n_pos / n``; chance mAP is its mean over the queries.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from langocc.config import GridConfig
+from langocc.metrics.occupancy import FREE_CLASS, OCC3D_CLASS_NAMES
+from langocc.metrics.retrieval import QueryAP
+
+GROUND_CLASS = OCC3D_CLASS_NAMES.index("driveable_surface")
+"""The class the ground-height baseline predicts for its occupied voxels."""
+
+
+def ground_height_prediction(grid: GridConfig, ground_z: float = 0.0) -> np.ndarray:
+    """``(X, Y, Z)`` uint8 labels: ``GROUND_CLASS`` in the layer k with ``z_k <= ground_z < z_{k+1}``, free
+    (``FREE_CLASS``) elsewhere; ``z_k = z_min + k dz``. Raises ValueError when ``ground_z`` is outside the grid."""
+    z_min, z_max, nz = grid.bounds[2], grid.bounds[5], grid.shape[2]
+    if not z_min <= ground_z < z_max:
+        raise ValueError(f"ground height {ground_z} m is outside the grid's z range [{z_min}, {z_max})")
+    layer = min(int(np.floor((ground_z - z_min) / grid.voxel_size[2])), nz - 1)
+    pred = np.full(tuple(grid.shape), FREE_CLASS, dtype=np.uint8)
+    pred[:, :, layer] = GROUND_CLASS
+    return pred
+
+
+def chance_ap(query: QueryAP, visible: bool = True) -> float:
+    """Expected AP of a random ranking of the query's scored points: ``n_pos / n`` (nan without a positive)."""
+    n_pos, n = ((query.n_positive_visible, query.n_visible) if visible
+                else (query.n_positive_in_grid, query.n_in_grid))
+    return float(n_pos) / n if n and n_pos else float("nan")
+
+
+def chance_aps(per_query: Sequence[QueryAP], visible: bool = True) -> list[float]:
+    """:func:`chance_ap` of every query."""
+    return [chance_ap(q, visible) for q in per_query]

@@ -1,0 +1,1 @@
+"""Formats shared between stages."""
