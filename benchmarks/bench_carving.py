@@ -47,14 +47,12 @@ def dense_carve_free(flat, o, u, step, s_max, s_limit, grid, *, stop_at_occupied
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cache", required=True)
-    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--config", default="cpu-lidar-pretrain")
     ap.add_argument("--samples", type=int, default=6, help="windows to time (spread over the first train scene)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = load_config(args.config)
-    if not cfg.loss.carving_pixel_stride:
-        cfg.loss.carving_pixel_stride = 2  # the quickstart's pretrain (langocc.pipeline.quickstart.CARVING_PRETRAIN)
     H, opts = cfg.data.horizon, carving_options(cfg)
     cache = FeatureCache(args.cache)
     entry = next(e for e in cache.scenes() if e.split == "train")

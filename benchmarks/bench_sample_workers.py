@@ -32,7 +32,7 @@ import torch
 from langocc.cli.train import parse_overrides
 from langocc.config import load_config
 from langocc.pipeline.feature_cache import FeatureCache
-from langocc.pipeline.quickstart import CARVING_PRETRAIN
+from langocc.pipeline.quickstart import PRETRAIN_CONFIG
 from langocc.pipeline.train.prefetch import planned_samples
 from langocc.pipeline.train.run import fit_to_cache_and_reducer, train_from_cache
 from langocc.pipeline.train.source import CacheSource
@@ -114,12 +114,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    stage = tuple(f"{section}.{key}={value}" for section, values in CARVING_PRETRAIN.items()
-                  for key, value in values.items()) if args.stage == "pretrain" else ()
-    base = (*stage, f"train.max_steps={args.steps}", "train.log_every=1",
+    config = PRETRAIN_CONFIG.get(args.config, args.config) if args.stage == "pretrain" else args.config
+    base = (f"train.max_steps={args.steps}", "train.log_every=1",
             f"train.checkpoint_every={args.steps + 1}", f"train.num_threads={args.threads}",
             f"data.prefetch={args.prefetch}", *args.sets)
-    cfg = load_config(args.config, parse_overrides(base))
+    cfg = load_config(config, parse_overrides(base))
     digests = {}
     for w in args.workers:
         data_s, digests[w] = build_alone(cfg, args.cache, args.reducer, args.steps, w)
@@ -135,7 +134,7 @@ def main() -> None:
     for r in range(args.repeats):
         losses = {}
         for w in args.workers:
-            cfg = load_config(args.config, parse_overrides(base + (f"data.workers={w}",)))
+            cfg = load_config(config, parse_overrides(base + (f"data.workers={w}",)))
             with tempfile.TemporaryDirectory() as tmp:
                 result = train_from_cache(cfg, args.cache, Path(tmp) / "run", reducer_path=args.reducer)
             losses[w] = np.array([h["loss"] for h in result.history])

@@ -84,7 +84,10 @@ class RenderConfig:
     """Ray sampling and volume rendering."""
 
     near: float = 0.05
+    """Distance (m) along each ray where sampling starts."""
     far: float = 40.0
+    """Distance (m) along each ray where sampling ends; with ``data.rays_inside_grid`` also the range limit of the
+    LiDAR rays drawn."""
     n_samples: int = 100
     """Samples per ray."""
     stratified: bool = True
@@ -106,6 +109,7 @@ class LossConfig:
     name: str = "cos_guided_mse"
     """cos_guided_mse | mse | cosine | rgb_mse."""
     weight: float = 1.0
+    """Weight of the rendering distillation term (``loss.name``) in the total loss."""
     normalize_pred: bool = True
     """L2-normalise the rendered feature before the loss (the paper). False compares ``sum_i w_i psi_i`` itself
     with the unit teacher feature; with ``model.unit_features`` a ray must then be opaque (``sum_i w_i = 1``) and
@@ -190,25 +194,39 @@ class TrainConfig:
     """Optimisation and bookkeeping."""
 
     epochs: int = 18
+    """Passes over the training scenes; the budget when ``max_steps`` is not set."""
     max_steps: Optional[int] = None
     """Stop after this many steps (overrides epochs when set)."""
     batch_size: int = 4
+    """Samples (keyframes) per optimiser step on each rank."""
     lr: float = 1e-4
+    """Peak AdamW learning rate, reached at the end of the warmup."""
     weight_decay: float = 1e-2
+    """AdamW weight decay."""
     warmup_steps: int = 200
+    """Steps of linear warmup: ``lr(s) = lr (s + 1) / warmup_steps``."""
     min_lr: float = 1e-6
+    """Learning rate at the end of the cosine decay."""
     grad_clip: float = 5.0
+    """Clip the gradient's global L2 norm to this value."""
     ema: bool = False
+    """Keep an exponential moving average of the weights (saved in checkpoints; evaluation uses it unless
+    ``--no-ema``)."""
     ema_decay: float = 0.999
+    """EMA decay d (warmed up as ``min(d, (1 + n) / (10 + n))`` over the first n updates)."""
     amp: bool = True
     """Mixed precision on CUDA (ignored on CPU)."""
     seed: int = 0
+    """Seed of the initial weights, the sample order, the rays and the render jitter."""
     checkpoint_every: int = 500
+    """Steps between checkpoints (``checkpoints/step_*.pt``, ``last.pt``)."""
     log_every: int = 10
+    """Steps between ``metrics.jsonl`` records."""
     num_threads: Optional[int] = None
     """torch CPU threads (None = torch default)."""
     hold_steps: int = 0
-    """Steps held at ``lr`` after the warmup before the cosine decay starts (the authors' schedule holds to epoch 7 of 18)."""
+    """Steps held at ``lr`` after the warmup before the cosine decay starts (the authors' schedule holds to epoch 7
+    of 18)."""
     device: str = "auto"
     """auto (CUDA when available, else CPU) | cpu | cuda | cuda:N."""
     keep_checkpoints: int = 3
@@ -227,6 +245,7 @@ class ExperimentConfig:
     """The whole training configuration (one YAML file)."""
 
     name: str = "paper"
+    """Name of the preset / run, recorded in checkpoints and in eval.json (``meta.config_name``)."""
     grid: GridConfig = field(default_factory=GridConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     render: RenderConfig = field(default_factory=RenderConfig)

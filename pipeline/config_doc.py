@@ -21,7 +21,7 @@ from typing import Any, Optional
 
 ROOT_CLASS = "ExperimentConfig"
 DEFAULT_OUT = Path("docs/config.md")
-PRESETS = ("paper", "cpu", "tiny")
+PRESETS = ("paper", "cpu", "tiny", "cpu-lidar-pretrain", "tiny-lidar-pretrain")
 
 __all__ = ["FieldDoc", "SectionDoc", "generate", "main", "parse_config_source", "preset_values", "render_markdown"]
 
@@ -180,7 +180,8 @@ The training configuration (`langocc train --config`, `langocc.config.load_confi
 sections are the dataclasses of `langocc/config.py`. A file may start with `inherit: <preset or path>` and set
 any subset of fields; `--set key=value` overrides one field on the command line (the value parsed as YAML,
 e.g. `--set grid.shape=[80,80,16]`). Unknown keys and wrong types are a one-line `ConfigError` naming the key.
-The presets `paper`, `cpu` and `tiny` live in `langocc/configs/`; the last table lists what they set.
+The presets `paper`, `cpu` and `tiny`, and the LiDAR-assisted pretrain presets `cpu-lidar-pretrain` and
+`tiny-lidar-pretrain`, live in `langocc/configs/`; the last table lists what they set.
 """
 
 

@@ -6,6 +6,8 @@ import json
 import math
 import os
 from pathlib import Path
+
+import numpy as np
 from typing import Optional, Sequence
 
 from langocc.metrics.occupancy import OCC3D_CLASS_NAMES, OccupancyScores
@@ -119,24 +121,37 @@ def _interval_note(result) -> str:
     for what, key in (("occupancy", "occupancy"), ("retrieval", "retrieval")):
         iv = (result.intervals or {}).get(key)
         if iv:
-            parts.append(f"{what}: over {iv['n_units']} {iv['unit']}s")
+            unit = {"query": "queries"}.get(iv["unit"], iv["unit"] + "s")
+            parts.append(f"{what}: over {iv['n_units']} {unit}")
     if not parts:
         return ""
     return (" Brackets: 95 % percentile-bootstrap intervals (" + "; ".join(parts) + "). Train / test: what the "
             "model used (C cameras, L LiDAR), read from its run's config and its init_from chain.")
 
 
+def _difference(point_a, point_b, iv, digits: int = 1) -> str:
+    """``ours - baseline`` in points with its paired interval."""
+    if point_a is None or point_b is None or not np.isfinite(point_a) or not np.isfinite(point_b):
+        return signed_interval(iv, digits)
+    return f"{100 * (point_a - point_b):+.{digits}f} {signed_interval(iv, digits)}"
+
+
 def _difference_lines(result) -> list[str]:
     iv = result.intervals or {}
     occ, ret = iv.get("occupancy", {}), iv.get("retrieval", {})
     lines = []
-    if occ.get("geometric_iou_minus_ground_height"):
-        lines.append(f"- ours - ground height, geometric IoU: {signed_interval(occ['geometric_iou_minus_ground_height'])} "
-                     f"points; mIoU: {signed_interval(occ.get('miou_minus_ground_height'), 2)}")
-    if ret.get("map_visible_minus_baseline"):
-        lines.append(f"- ours - teacher projection, mAP (v): {signed_interval(ret['map_visible_minus_baseline'])} points")
-    if ret.get("map_visible_minus_chance"):
-        lines.append(f"- ours - chance, mAP (v): {signed_interval(ret['map_visible_minus_chance'])} points")
+    if occ.get("geometric_iou_minus_ground_height") and result.occupancy and result.ground_height:
+        o, g = result.occupancy, result.ground_height
+        lines.append("- ours - ground height: geometric IoU "
+                     f"{_difference(o.geometric_iou, g.geometric_iou, occ['geometric_iou_minus_ground_height'])} points, "
+                     f"mIoU {_difference(o.miou, g.miou, occ.get('miou_minus_ground_height'), 2)} points")
+    r = result.retrieval
+    if ret.get("map_visible_minus_baseline") and r and result.baseline:
+        lines.append("- ours - teacher projection: mAP (v) "
+                     f"{_difference(r.map_visible, result.baseline.map_visible, ret['map_visible_minus_baseline'])} points")
+    if ret.get("map_visible_minus_chance") and r and result.chance:
+        lines.append("- ours - chance: mAP (v) "
+                     f"{_difference(r.map_visible, result.chance.get('map_visible'), ret['map_visible_minus_chance'])} points")
     return lines
 
 

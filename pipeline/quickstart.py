@@ -3,9 +3,9 @@
     synth -> ingest (--occ3d) -> extract-features (oracle) -> fit-reducer -> pretrain (LiDAR carving)
           -> train (rendering only, from the pretrain's weights; cpu config, reduced) -> evaluate
 
-``pretrain`` is the stand-in for the supervised checkpoint the paper starts from, without labels: the config's
-rendering loss plus a LiDAR space-carving BCE on the density (``loss.lidar_carving_weight``), so this recipe uses
-LiDAR at training time (never at test time); ``train`` is LangOcc's self-supervised rendering training from those
+``pretrain`` is the stand-in for the supervised checkpoint the paper starts from, without labels: the LiDAR-assisted
+preset ``cpu-lidar-pretrain`` (the ``cpu`` preset's rendering loss plus a LiDAR space-carving BCE on the density,
+``loss.lidar_carving_weight``), so this recipe uses LiDAR at training time (never at test time); ``train`` is LangOcc's self-supervised rendering training from those
 weights (``train.init_from``) at a low learning rate, as the paper fine-tunes its checkpoint. ``init="none"``
 trains from random weights in one stage instead, with no LiDAR loss. Budgets are steps, never minutes: the same
 command gives the same figures on a busy machine.
@@ -34,9 +34,9 @@ from typing import Callable, Optional
 log = logging.getLogger(__name__)
 
 
-CARVING_PRETRAIN = {"loss": {"lidar_carving_weight": 1.0, "carving_pixel_stride": 2}}
-"""The ``pretrain`` stage's overrides of the config: its rendering loss plus LiDAR space carving of the density
-(beams and the current cameras' rays every 2nd pixel)."""
+PRETRAIN_CONFIG = {"cpu": "cpu-lidar-pretrain", "tiny": "tiny-lidar-pretrain"}
+"""The LiDAR-assisted preset of the ``pretrain`` stage for each training preset: the same config plus LiDAR space
+carving of the density (``loss.lidar_carving_weight``, beams and the current cameras' rays every 2nd pixel)."""
 FINETUNE_LR = 3e-4
 """The ``train`` stage's learning rate from the pretrain's weights (3e-4 keeps the pretrain's geometry; 1e-3
 drifts away from it: docs/training.md)."""
@@ -181,16 +181,15 @@ def _reducer_stage(o: QuickstartOptions, cache: Path, reducer: Path) -> Stage:
     return Stage("fit-reducer", args, reducer, call)
 
 
-def _train_stage(name: str, o: QuickstartOptions, cache: Path, reducer: Optional[Path], dest: Path,
-                 overrides: dict) -> Stage:
+def _train_stage(name: str, config: str, cache: Path, reducer: Optional[Path], dest: Path, overrides: dict) -> Stage:
     def call(flag) -> None:
         from langocc.config import load_config
         from langocc.pipeline.train.run import train_from_cache
 
-        train_from_cache(load_config(o.config, overrides), cache, dest, reducer_path=reducer,
+        train_from_cache(load_config(config, overrides), cache, dest, reducer_path=reducer,
                          resume=flag == "--resume", overwrite=flag == "--overwrite", progress=True)
 
-    args = ["train", "--cache", str(cache), "--config", o.config, "--out", str(dest)]
+    args = ["train", "--cache", str(cache), "--config", config, "--out", str(dest)]
     if reducer is not None:
         args += ["--reducer", str(reducer)]
     for kv in _flatten(overrides):
@@ -225,12 +224,15 @@ def plan(opts: QuickstartOptions) -> list[Stage]:
     def steps(n: Optional[int]) -> dict:
         return {} if n is None else {"train": {"max_steps": n}}
 
-    training = [_train_stage("train", o, cache, red, run, {})]
+    training = [_train_stage("train", o.config, cache, red, run, {})]
     if o.init == "lidar-carving":
+        if o.config not in PRETRAIN_CONFIG:
+            raise ValueError(f"no LiDAR-assisted pretrain preset for config {o.config!r} "
+                             f"(known: {', '.join(PRETRAIN_CONFIG)})")
         finetune = _merge(steps(o.finetune_steps), {"train": {"init_from": str(pre / "checkpoint.pt"),
                                                               "lr": o.finetune_lr}})
-        training = [_train_stage("pretrain", o, cache, red, pre, _merge(steps(o.pretrain_steps), CARVING_PRETRAIN)),
-                    _train_stage("train", o, cache, red, run, finetune)]
+        training = [_train_stage("pretrain", PRETRAIN_CONFIG[o.config], cache, red, pre, steps(o.pretrain_steps)),
+                    _train_stage("train", o.config, cache, red, run, finetune)]
     return [_synth_stage(o, dataroot), _ingest_stage(dataroot, mcap), _extract_stage(o, mcap, cache),
             _reducer_stage(o, cache, reducer), *training, _evaluate_stage(o, run, cache, mcap, dataroot, ev)]
 

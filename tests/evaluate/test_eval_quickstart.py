@@ -15,12 +15,13 @@ def test_plan_chains_the_stages_through_their_outputs(tmp_path):
     by = {s.name: s for s in stages}
     assert str(tmp_path / "dataroot") in by["ingest"].args and str(tmp_path / "mcap") in by["extract-features"].args
     assert str(tmp_path / "reducer.pt") in by["train"].args and "tiny" in by["train"].args
-    assert "loss.lidar_carving_weight=1.0" in by["pretrain"].args
+    assert by["pretrain"].args[by["pretrain"].args.index("--config") + 1] == "tiny-lidar-pretrain"
     assert f"train.init_from={tmp_path / 'pretrain' / 'checkpoint.pt'}" in by["train"].args
     assert not any("carving" in a for a in by["train"].args)  # the training proper is rendering only
     assert not any(stage_complete(tmp_path, s) for s in stages)
     full = {s.name: s for s in plan(QuickstartOptions(out=tmp_path, reduced=False))}
     assert "--reducer" not in full["train"].args and "cpu" in full["train"].args
+    assert "cpu-lidar-pretrain" in full["pretrain"].args
     assert "train.max_steps=150" in full["pretrain"].args and "train.lr=0.0003" in full["train"].args
     scratch = plan(QuickstartOptions(out=tmp_path, init="none"))
     assert "pretrain" not in [s.name for s in scratch]
@@ -86,3 +87,20 @@ def test_quickstart_tiny_runs_every_stage_and_resumes(tmp_path):
     assert res2.exit_code == 0, res2.output
     assert json.loads((out / "quickstart.json").read_text())["skipped"] == summary["ran"]
     assert "| Method | Train / test | IoU | mIoU |" in res2.output
+
+
+def test_the_lidar_assisted_presets_are_the_training_presets_plus_carving():
+    """cpu-lidar-pretrain / tiny-lidar-pretrain: their base preset with only the LiDAR carving loss switched on, and
+    the recorded modalities say LiDAR at training time."""
+    from langocc.config import config_to_dict, load_config
+    from langocc.pipeline.run_modalities import LIDAR_CARVING, run_modalities
+
+    for base in ("cpu", "tiny"):
+        a, b = config_to_dict(load_config(base)), config_to_dict(load_config(f"{base}-lidar-pretrain"))
+        assert b["loss"]["lidar_carving_weight"] == 1.0 and b["loss"]["carving_pixel_stride"] == 2
+        b["loss"].update(lidar_carving_weight=a["loss"]["lidar_carving_weight"],
+                         carving_pixel_stride=a["loss"]["carving_pixel_stride"])
+        b["name"] = a["name"]
+        assert a == b
+        assert LIDAR_CARVING in run_modalities(config_to_dict(load_config(f"{base}-lidar-pretrain"))).train
+        assert LIDAR_CARVING not in run_modalities(config_to_dict(load_config(base))).train
