@@ -191,6 +191,40 @@ def peak_extra_memory(step, device: str):
     return out, proc_status()["VmHWM"] - base
 
 
+def time_steps(steps: dict, repeats: int, device: str) -> dict:
+    """Wall and CPU seconds of each named step closure: one warm-up call each, then ``repeats`` rounds that call
+    every closure once in turn (interleaved, so a load change on the machine hits all of them alike). Returns
+    ``{name: {"step_s", "times", "cpu_s", "cpu_times"}}`` with medians."""
+    import statistics
+
+    times = {k: [] for k in steps}
+    cpu = {k: [] for k in steps}
+    for step in steps.values():
+        step()
+    for _ in range(repeats):
+        for k, step in steps.items():
+            sync_device(device)
+            t0, c0 = time.perf_counter(), time.process_time()
+            step()
+            sync_device(device)
+            times[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: {"step_s": statistics.median(t), "times": t, "cpu_s": statistics.median(cpu[k]), "cpu_times": cpu[k]}
+            for k, t in times.items()}
+
+
+def render_loss(net, cfg, data: dict, loss_fn, device: str):
+    """One forward of ``net`` on ``data``'s cameras, rendered at its rays (fixed jitter) and scored against its
+    targets: ``(RenderResult, loss)``."""
+    from langocc.losses import ray_weights_from_opacity
+    from langocc.rendering import render_outputs
+
+    out = net(data["images"], data["K"], data["T_ego_cam"])
+    res = render_outputs(out, [data["origins"]], [data["directions"]], cfg.grid, cfg.render, training=True,
+                         generator=torch.Generator(device=device).manual_seed(1))[0]
+    return res, loss_fn(res.features, data["target"], ray_weights_from_opacity(res.opacity)) * cfg.loss.weight
+
+
 def run_child(cmd: list, env: dict, which: str) -> dict:
     """Run one measurement subprocess and return the JSON of its ``RESULT`` line (exit with its stderr if none)."""
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)

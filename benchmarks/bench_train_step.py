@@ -32,19 +32,16 @@ import argparse
 import copy
 import json
 import os
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import torch
-from bench_render import camera_rig, make_rays, peak_extra_memory, run_child, sync_device  # beside this script
+from bench_render import camera_rig, make_rays, peak_extra_memory, render_loss, run_child, time_steps  # beside this script
 
 from langocc.config import load_config
-from langocc.losses import get_loss, ray_weights_from_opacity
+from langocc.losses import get_loss
 from langocc.model import LangOccNet
-from langocc.rendering import render_outputs
 
 PATHS = ("reference", "fast")
 
@@ -64,14 +61,10 @@ def _make_step(which, data, args):
     net.load_state_dict(data["state"])
     net.train()
     loss_fn = get_loss(cfg.loss.name)
-    images, K, T = data["images"], data["K"], data["T_ego_cam"]
 
     def step():
         net.zero_grad(set_to_none=True)
-        out = net(images, K, T)
-        res = render_outputs(out, [data["origins"]], [data["directions"]], cfg.grid, cfg.render, training=True,
-                             generator=torch.Generator(device=args.device).manual_seed(1))[0]
-        loss = loss_fn(res.features, data["target"], ray_weights_from_opacity(res.opacity)) * cfg.loss.weight
+        res, loss = render_loss(net, cfg, data, loss_fn, args.device)
         loss.backward()
         return res, loss
 
@@ -84,21 +77,7 @@ def child(args):
     data = {k: (v.to(args.device) if torch.is_tensor(v) else v) for k, v in data.items()}
     if args.child == "time":
         steps = {w: _make_step(w, data, args)[0] for w in PATHS}
-        times = {w: [] for w in PATHS}
-        cpu = {w: [] for w in PATHS}
-        for w in PATHS:  # warm-up
-            steps[w]()
-        for _ in range(args.repeats):
-            for w in PATHS:
-                sync_device(args.device)
-                t0, c0 = time.perf_counter(), time.process_time()
-                steps[w]()
-                sync_device(args.device)
-                times[w].append(time.perf_counter() - t0)
-                cpu[w].append(time.process_time() - c0)
-        print("RESULT " + json.dumps({w: {"step_s": statistics.median(t), "times": t,
-                                          "cpu_s": statistics.median(cpu[w]), "cpu_times": cpu[w]}
-                                      for w, t in times.items()}))
+        print("RESULT " + json.dumps(time_steps(steps, args.repeats, args.device)))
         return
 
     step, net = _make_step(args.child, data, args)

@@ -93,6 +93,9 @@ class Stage:
     trains: bool = False
     """A training stage: rerun after an interruption with the same arguments it resumes, with others it starts
     over (its output folder may hold the partial run; :func:`training_flag`)."""
+    settings: dict = field(default_factory=dict)
+    """What the arguments do not show but the output depends on (a training stage: its whole resolved config, so
+    an edited preset reruns it); hashed with ``args``."""
 
 
 @dataclass
@@ -189,12 +192,15 @@ def _train_stage(name: str, config: str, cache: Path, reducer: Optional[Path], d
         train_from_cache(load_config(config, overrides), cache, dest, reducer_path=reducer,
                          resume=flag == "--resume", overwrite=flag == "--overwrite", progress=True)
 
+    from langocc.config import config_to_dict, load_config
+
     args = ["train", "--cache", str(cache), "--config", config, "--out", str(dest)]
     if reducer is not None:
         args += ["--reducer", str(reducer)]
     for kv in _flatten(overrides):
         args += ["--set", kv]
-    return Stage(name, args, dest / "checkpoint.pt", call, trains=True)
+    return Stage(name, args, dest / "checkpoint.pt", call, trains=True,
+                 settings=config_to_dict(load_config(config, overrides)))
 
 
 def _evaluate_stage(o: QuickstartOptions, run: Path, cache: Path, mcap: Path, dataroot: Path, ev: Path) -> Stage:
@@ -237,8 +243,9 @@ def plan(opts: QuickstartOptions) -> list[Stage]:
             _reducer_stage(o, cache, reducer), *training, _evaluate_stage(o, run, cache, mcap, dataroot, ev)]
 
 
-def _args_hash(args: list[str]) -> str:
-    return hashlib.sha256(json.dumps(args).encode()).hexdigest()[:16]
+def _args_hash(stage: Stage) -> str:
+    key = stage.args if not stage.settings else [stage.args, stage.settings]
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _marker(out: Path, stage: Stage) -> Path:
@@ -251,7 +258,7 @@ def stage_complete(out: Path, stage: Stage) -> bool:
     if not (stage.output.exists() and m.is_file()):
         return False
     try:
-        return json.loads(m.read_text()).get("args_hash") == _args_hash(stage.args)
+        return json.loads(m.read_text()).get("args_hash") == _args_hash(stage)
     except (OSError, ValueError):
         return False
 
@@ -262,10 +269,11 @@ def _started_marker(out: Path, stage: Stage) -> Path:
 
 def training_flag(out: Path, stage: Stage) -> str:
     """``--resume`` when the stage's last start had the same arguments (its partial run continues where it
-    stopped), else ``--overwrite`` (the options changed: the old run in its ``--out`` is replaced)."""
+    stopped), else ``--overwrite`` (the options changed: the old run in its ``--out`` is replaced). Used for the
+    first stage that reruns; a training stage after a stage that reran in the same call always starts over."""
     m = _started_marker(out, stage)
     try:
-        same = m.is_file() and json.loads(m.read_text()).get("args_hash") == _args_hash(stage.args)
+        same = m.is_file() and json.loads(m.read_text()).get("args_hash") == _args_hash(stage)
     except (OSError, ValueError):
         same = False
     return "--resume" if same else "--overwrite"
@@ -280,11 +288,11 @@ def _write_json(path: Path, obj: dict) -> None:
 
 
 def _write_started(out: Path, stage: Stage) -> None:
-    _write_json(_started_marker(out, stage), {"stage": stage.name, "args_hash": _args_hash(stage.args)})
+    _write_json(_started_marker(out, stage), {"stage": stage.name, "args_hash": _args_hash(stage)})
 
 
 def _write_marker(out: Path, stage: Stage, seconds: float) -> None:
-    _write_json(_marker(out, stage), {"stage": stage.name, "args": stage.args, "args_hash": _args_hash(stage.args),
+    _write_json(_marker(out, stage), {"stage": stage.name, "args": stage.args, "args_hash": _args_hash(stage),
                                       "seconds": round(seconds, 1),
                                       "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
 
@@ -311,7 +319,8 @@ def run_quickstart(opts: QuickstartOptions, runner: Callable[[Stage, list[str]],
         rerun_rest = True  # later stages depend on this one's outputs
         args = list(stage.args)
         if stage.trains:
-            args.append(training_flag(out, stage))
+            # a stage whose inputs were rebuilt in this run starts over; only an interrupted one resumes
+            args.append("--overwrite" if report.ran else training_flag(out, stage))
             _write_started(out, stage)
         echo(f"[{i}/{len(stages)}] {stage.name}: langocc {' '.join(args)}")
         t0 = time.time()

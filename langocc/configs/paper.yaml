@@ -3,6 +3,10 @@ name: paper
 grid: {bounds: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], shape: [200, 200, 16]}
 model:
   backbone: resnet50
+  pretrained: true
+  # ImageNet weights: a torchvision state-dict file (e.g. resnet50-0676ba61.pth); unset, torchvision's cached file
+  # when present, else random init with a warning
+  backbone_weights: null
   image_size: [256, 704]
   neck_channels: 256
   feature_stride: 16

@@ -19,14 +19,11 @@ import torch
 import torch.nn as nn
 
 from langocc.config import GridConfig, ModelConfig
-from langocc.model.backbone import ResNetBackbone
+from langocc.model.backbone import build_backbone
 from langocc.model.neck import FPNNeck
 from langocc.rendering.fast import weighted_voxel_sum
 
 __all__ = ["depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "LSSEncoder"]
-
-_IMAGENET_MEAN = (0.485, 0.456, 0.406)
-_IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def depth_bin_centres(depth_bins: tuple[float, float, float]) -> torch.Tensor:
@@ -100,18 +97,16 @@ def pool_frustum_to_voxels(depth_prob: torch.Tensor, context: torch.Tensor, poin
 
 
 class LSSEncoder(nn.Module):
-    """ResNet + FPN neck + LSS depth/context head + voxel pooling (BEVDet/BEVStereo-style).
+    """Image backbone + FPN neck + LSS depth/context head + voxel pooling (BEVDet/BEVStereo-style).
 
-    Images are ImageNet-normalised; the per-camera head after the neck is ``3x3 conv-BN-ReLU -> 1x1 conv`` with
-    D depth logits and C = ``model.lift_channels`` context channels."""
+    Images go in in [0, 1] (the backbone applies its own normalisation); the per-camera head after the neck is
+    ``3x3 conv-BN-ReLU -> 1x1 conv`` with D depth logits and C = ``model.lift_channels`` context channels."""
 
     def __init__(self, model: ModelConfig, grid: GridConfig):
         super().__init__()
         self.grid = grid
-        self.backbone = ResNetBackbone(model.backbone, model.pretrained)
+        self.backbone = build_backbone(model.backbone, model.pretrained, model.backbone_weights)
         self.neck = FPNNeck(self.backbone.out_channels, self.backbone.strides, model.neck_channels, model.feature_stride)
-        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("depths", depth_bin_centres(model.depth_bins), persistent=False)
         self.n_depth = int(self.depths.numel())
         self.out_channels = model.lift_channels
@@ -122,7 +117,7 @@ class LSSEncoder(nn.Module):
     def neck_features(self, images: torch.Tensor) -> torch.Tensor:
         """images [B, N, 3, H, W] in [0, 1] -> neck maps [B N, neck_channels, h, w]."""
         B, N, _, H, W = images.shape
-        return self.neck(self.backbone((images.reshape(B * N, 3, H, W) - self.mean) / self.std))
+        return self.neck(self.backbone(images.reshape(B * N, 3, H, W)))
 
     def depth_and_context(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """images [B, N, 3, H, W] -> depth distribution [B, N, D, h, w] and context maps [B, N, C, h, w]."""

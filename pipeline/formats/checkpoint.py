@@ -110,14 +110,17 @@ def latest_checkpoint(run_dir: Path) -> Optional[Path]:
 def load_model(path: Path, map_location: Any = "cpu", use_ema: bool = True):
     """Inference helper: ``(model, config, checkpoint)`` from a checkpoint (EMA weights when present and asked for).
 
-    The architecture comes from the checkpoint's own config; the model is returned in eval mode.
+    The architecture comes from the checkpoint's own config; the model is returned in eval mode. The backbone is
+    built without its ImageNet weights (the checkpoint's replace them), so no weights file or package is read.
     """
+    import dataclasses
+
     from langocc.config import config_from_dict
     from langocc.model import LangOccNet
 
     state = load_checkpoint(path, map_location=map_location)
     cfg = config_from_dict(state["config"])
-    model = LangOccNet(cfg)
+    model = LangOccNet(dataclasses.replace(cfg.model, pretrained=False, backbone_weights=None), cfg.grid)
     weights = state["ema"] if (use_ema and state.get("ema") is not None) else state["model"]
     try:
         model.load_state_dict(weights)

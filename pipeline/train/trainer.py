@@ -111,6 +111,11 @@ class Trainer:
         self.device = resolve_device(tc.device, self.dist.local_rank)
         if self.device.type == "cuda":
             torch.cuda.set_device(self.device)
+        else:
+            # CPU runs are bit-identical for a seed and thread count: without this, some multi-threaded torch
+            # kernels accumulate in a scheduling-dependent order (at 2 threads two runs of the cpu preset differ
+            # in the 4th digit of the loss after 5 steps; with it they match, at no measurable cost)
+            torch.use_deterministic_algorithms(True, warn_only=True)
         self.amp = bool(tc.amp and self.device.type == "cuda")
         self.loss_fn = feature_loss(cfg.loss)
         self.target = render_target(cfg.loss)

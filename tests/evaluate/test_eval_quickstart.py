@@ -69,6 +69,11 @@ def test_an_interrupted_training_stage_resumes_and_a_changed_one_starts_over(tmp
     run_quickstart(QuickstartOptions(out=tmp_path, tiny=True, finetune_lr=1e-3), runner=runner,
                    echo=lambda _: None)
     assert [c[0] for c in calls] == ["train", "evaluate"] and calls[0][-1] == "--overwrite"  # its options changed
+    calls.clear()
+    (tmp_path / ".stages" / "fit-reducer.json").unlink()  # an upstream stage reruns: the trainings start over,
+    run_quickstart(opts, runner=runner, echo=lambda _: None)  # although their own arguments are the same
+    assert [c[0] for c in calls] == ["fit-reducer", "train", "train", "evaluate"]
+    assert [c[-1] for c in calls[1:3]] == ["--overwrite", "--overwrite"]
 
 
 @pytest.mark.slow
@@ -104,3 +109,23 @@ def test_the_lidar_assisted_presets_are_the_training_presets_plus_carving():
         assert a == b
         assert LIDAR_CARVING in run_modalities(config_to_dict(load_config(f"{base}-lidar-pretrain"))).train
         assert LIDAR_CARVING not in run_modalities(config_to_dict(load_config(base))).train
+
+
+def test_an_edited_preset_reruns_its_training_stage(tmp_path, monkeypatch):
+    """The completeness check hashes a training stage's resolved config, not only its command line."""
+    import langocc.pipeline.quickstart as qs
+
+    before = {s.name: qs._args_hash(s) for s in plan(QuickstartOptions(out=tmp_path, tiny=True))}
+    from langocc import config as config_mod
+
+    real = config_mod.load_config
+
+    def edited(name, overrides=None):
+        cfg = real(name, overrides)
+        cfg.train.lr *= 2
+        return cfg
+
+    monkeypatch.setattr(config_mod, "load_config", edited)
+    after = {s.name: qs._args_hash(s) for s in plan(QuickstartOptions(out=tmp_path, tiny=True))}
+    assert after["train"] != before["train"] and after["pretrain"] != before["pretrain"]
+    assert after["synth"] == before["synth"] and after["evaluate"] == before["evaluate"]

@@ -48,7 +48,8 @@ def test_inherit_merges_a_file_over_its_parent_and_unknown_presets_are_named(tmp
     assert cfg.name == "mine" and cfg.train.lr == 0.5 and cfg.train.max_steps == tiny.train.max_steps
     assert cfg.data.augment.ida_flip and cfg.data.augment.ida_rotate_deg == tiny.data.augment.ida_rotate_deg
     assert cfg.grid == tiny.grid
-    with pytest.raises(ConfigError, match=r"unknown config preset 'papr' \(presets: cpu, paper, tiny"):
+    presets = r"cpu, cpu-lidar-pretrain, paper, tiny, tiny-lidar-pretrain"
+    with pytest.raises(ConfigError, match=rf"unknown config preset 'papr' \(presets: {presets}"):
         load_config("papr")
     with pytest.raises(ConfigError, match="config file not found"):
         load_config(str(tmp_path / "missing.yaml"))

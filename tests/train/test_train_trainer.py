@@ -32,6 +32,19 @@ def test_same_seed_same_losses_and_outputs(tmp_path):
     assert isinstance(model, LangOccNet) and not model.training
 
 
+def test_cpu_training_is_bit_identical_at_two_threads(tmp_path):
+    """The trainer turns on torch's deterministic kernels on the CPU, so two runs agree exactly (not only
+    rounded) at the thread count the cpu preset uses."""
+    threads = torch.get_num_threads()
+    try:
+        a = Trainer(_cfg(num_threads=2), _source(), tmp_path / "a").fit()
+        assert torch.are_deterministic_algorithms_enabled()
+        b = Trainer(_cfg(num_threads=2), _source(), tmp_path / "b").fit()
+    finally:
+        torch.set_num_threads(threads)
+    assert [h["loss"] for h in a.history] == [h["loss"] for h in b.history]
+
+
 def test_resume_continues_with_the_same_losses(tmp_path):
     full = Trainer(_cfg(), _source(), tmp_path / "full").fit()
     run = tmp_path / "cut"
