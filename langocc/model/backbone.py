@@ -140,6 +140,16 @@ def _resnet(name: str, pretrained: bool, weights: Optional[str]):
     return net, path
 
 
+def _init_input(module: nn.Module, name: str, weights_path: Optional[Path], mean, std) -> None:
+    """A backbone's input normalisation ``(x - mean) / std`` (non-persistent buffers) and whether it loaded
+    ImageNet weights (``pretrained_loaded``; logged with their file)."""
+    module.pretrained_loaded = weights_path is not None
+    if weights_path is not None:
+        log.info("loaded ImageNet weights for %s from %s", name, weights_path)
+    module.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+    module.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+
+
 class ResNetBackbone(nn.Module):
     """``forward(x [B', 3, H, W] in [0, 1]) -> [c2 (stride 4), c3 (stride 8), c4 (stride 16), c5 (stride 32)]``
     (ImageNet mean / std normalisation inside)."""
@@ -153,11 +163,7 @@ class ResNetBackbone(nn.Module):
         if spec.family != "resnet":
             raise ValueError(f"{name} is not a ResNet")
         net, path = built if built is not None else _resnet(name, pretrained, weights)
-        self.pretrained_loaded = path is not None
-        if path is not None:
-            log.info("loaded ImageNet weights for %s from %s", name, path)
-        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        _init_input(self, name, path, _IMAGENET_MEAN, _IMAGENET_STD)
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool)
         self.layer1, self.layer2, self.layer3, self.layer4 = net.layer1, net.layer2, net.layer3, net.layer4
         self.out_channels = spec.channels
@@ -250,11 +256,7 @@ class EfficientNetLiteBackbone(nn.Module):
         if spec.family != "efficientnet_lite":
             raise ValueError(f"{name} is not an EfficientNet-Lite")
         net, path = built if built is not None else _lite(name, pretrained, weights)
-        self.pretrained_loaded = path is not None
-        if path is not None:
-            log.info("loaded ImageNet weights for %s from %s", name, path)
-        self.register_buffer("mean", torch.tensor(_LITE_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_LITE_STD).view(1, 3, 1, 1), persistent=False)
+        _init_input(self, name, path, _LITE_MEAN, _LITE_STD)
         self.conv_stem, self.bn1, self.blocks = net.conv_stem, net.bn1, net.blocks
         # the stage that ends each of the strides 4, 8, 16, 32 (timm's feature_info: one entry per reduction)
         level = {info["reduction"]: info for info in net.feature_info}
