@@ -28,7 +28,8 @@ import tempfile
 from pathlib import Path
 
 import torch
-from bench_render import camera_rig, make_rays, peak_extra_memory, render_loss, run_child, time_steps  # beside this script
+from bench_render import (camera_rig, load_step_data, make_rays, peak_extra_memory, render_loss,  # beside this script
+                          run_child, time_steps)
 
 from langocc.config import load_config
 from langocc.losses import get_loss
@@ -75,8 +76,7 @@ def _make_step(backbone, data, args):
 
 def child(args):
     torch.set_num_threads(args.threads)
-    data = torch.load(args.data, weights_only=False)
-    data = {k: (v.to(args.device) if torch.is_tensor(v) else v) for k, v in data.items()}
+    data = load_step_data(args.data, args.device)
     if args.child == "time":
         steps = {b: _make_step(b, data, args)[0] for b in args.backbones}
         print("RESULT " + json.dumps(time_steps(steps, args.repeats, args.device)))

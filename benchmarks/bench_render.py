@@ -191,6 +191,12 @@ def peak_extra_memory(step, device: str):
     return out, proc_status()["VmHWM"] - base
 
 
+def load_step_data(path: str, device: str) -> dict:
+    """The inputs a measurement subprocess gets from its parent (``torch.save``d dict), tensors on ``device``."""
+    data = torch.load(path, weights_only=False)
+    return {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in data.items()}
+
+
 def time_steps(steps: dict, repeats: int, device: str) -> dict:
     """Wall and CPU seconds of each named step closure: one warm-up call each, then ``repeats`` rounds that call
     every closure once in turn (interleaved, so a load change on the machine hits all of them alike). Returns
@@ -236,7 +242,7 @@ def run_child(cmd: list, env: dict, which: str) -> dict:
 
 def child(args):
     torch.set_num_threads(args.threads)
-    data = {k: v.to(args.device) for k, v in torch.load(args.data, weights_only=False).items()}
+    data = load_step_data(args.data, args.device)
     cfg = load_config(args.config)
     if args.child == "time":  # both renderers in one process, steps interleaved: load changes hit both alike
         runs = {w: _leaf_and_step(w, data, cfg) for w in ("reference", "fast")}

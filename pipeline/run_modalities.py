@@ -61,7 +61,7 @@ def _of_config(cfg: dict) -> list[str]:
 def _read_config(path: Path) -> dict:
     from langocc.pipeline.formats.checkpoint import load_checkpoint
 
-    return load_checkpoint(path, map_location="cpu").get("config", {})
+    return load_checkpoint(path, map_location="cpu", mmap=True).get("config", {})
 
 
 def run_modalities(cfg: dict, read_config: Callable[[Path], dict] = _read_config, max_depth: int = 8) -> Modalities:

@@ -5,7 +5,7 @@ name: cpu
 # grid: 80 x 80 x 16 voxels (1 m in x, y) instead of 200 x 200 x 16: 6x fewer voxels for the 3D decoder and heads
 grid: {bounds: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], shape: [80, 80, 16]}
 model:
-  backbone: resnet18            # ResNet-18, not ResNet-50: the image backbone dominates a CPU step
+  backbone: resnet18            # ResNet-18, not ResNet-50: a smaller encoder for a CPU step
   pretrained: false             # random init: ImageNet weights are not assumed to be on the machine
   image_size: [128, 224]        # 1/6 of the pixels of the paper's 256 x 704 input
   neck_channels: 64             # narrower neck, lifting, decoder and heads: they scale with the grid and the cores
@@ -23,7 +23,7 @@ render: {near: 0.05, far: 40.0, n_samples: 48, stratified: true}  # 48 samples p
 # cos-guided loss leaves the density without geometry (docs/training.md has both measured)
 loss: {name: mse, normalize_pred: false}
 data:
-  # 4096 rays per sample: the backbone dominates a step, so more rays cost little; no augmentation at this budget;
+  # 4096 rays per sample: rendering is a small part of a step, so more rays cost little; no augmentation here;
   # no sample workers: on 2 cores a worker process takes a core from torch's two threads
   {horizon: 12, rays_per_sample: 4096, ray_source: lidar, shuffle_buffer: 8,
    augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false},

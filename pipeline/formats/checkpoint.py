@@ -82,13 +82,14 @@ def save_checkpoint(state: dict, run_dir: Path, keep: int = 3) -> Path:
     return path
 
 
-def load_checkpoint(path: Path, map_location: Any = "cpu") -> dict:
-    """Read a checkpoint written by :func:`save_checkpoint`; a missing, truncated or foreign file is a DataError."""
+def load_checkpoint(path: Path, map_location: Any = "cpu", mmap: bool = False) -> dict:
+    """Read a checkpoint written by :func:`save_checkpoint`; a missing, truncated or foreign file is a DataError.
+    ``mmap``: map the tensors' storage instead of reading it (for a caller that needs only the config)."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"checkpoint not found: {path}")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
+        state = torch.load(path, map_location=map_location, weights_only=False, mmap=mmap)
     except Exception as exc:  # torch raises several types for truncated / non-zip files
         raise DataError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
