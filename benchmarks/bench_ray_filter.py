@@ -1,6 +1,6 @@
-"""What ``data.rays_inside_grid`` drops and costs: share of LiDAR points kept and draw time, with vs without.
+"""What ``data.ray_filter: grid`` drops and costs: share of LiDAR points kept and draw time, with vs without.
 
-    python benchmarks/bench_ray_filter.py --cache QS/cache [--config cpu] [--scene scene-0001]
+    python benchmarks/bench_ray_filter.py --cache QS/cache [--config cpu] [--scene synth-0001]
 
 Prints the share of the cache's LiDAR points (all cameras of every frame of horizon-H windows centred at keyframes
 0, 10, 19 of each scene) that lie inside the grid in ego(t0) and within ``render.far``, and the time of

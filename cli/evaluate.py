@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import click
 
-from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
+DEFAULT_TAUS = "0.02,0.05,0.1,0.15,0.2,0.3,0.4,0.5,0.6,0.7,0.8,0.9"
+"""``--taus`` default: :data:`langocc.pipeline.evaluate.DEFAULT_TAUS` as text (a test keeps them equal; the
+pipeline module is imported only when the command runs, so ``langocc --help`` does not load torch)."""
 
 
 @click.command("evaluate")
@@ -16,7 +18,7 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
 @click.option("--retrieval-split", default=None,
               help="retrieval_anns_<this>.csv (default: --split if all/train/val/test, else all).")
 @click.option("--tau", default=0.1, show_default=True, type=float, help="Density threshold below which a voxel is free.")
-@click.option("--taus", default=",".join(f"{t:g}" for t in DEFAULT_TAUS), show_default=True, help="Thresholds of the sweep picture (comma-separated).")
+@click.option("--taus", default=DEFAULT_TAUS, show_default=True, help="Thresholds of the sweep picture (comma-separated).")
 @click.option("--device", default="cpu", show_default=True, help="torch device (cpu, cuda, cuda:1).")
 @click.option("--max-samples", default=None, type=int, help="Evaluate at most this many keyframes.")
 @click.option("--every", default=1, show_default=True, type=int,
@@ -37,6 +39,8 @@ from langocc.pipeline.evaluate import DEFAULT_TAUS, EvaluateOptions, evaluate
 def command(checkpoint, cache_dir, mcap_dir, retrieval_dir, split, retrieval_split, tau, taus, device, max_samples, every, bev_pictures,
             no_occupancy, no_baseline, no_ema, reducer, input_frames, method_name, out_dir) -> None:
     """Score a checkpoint on Occ3D-format labels (IoU, mIoU, per class) and POP-3D retrieval (mAP, mAP(v))."""
+    from langocc.pipeline.evaluate import EvaluateOptions, evaluate
+
     try:
         tau_list = tuple(float(t) for t in taus.split(",") if t.strip())
     except ValueError:

@@ -38,17 +38,21 @@ def parse_hw(value: str | None, what: str) -> tuple[int, int] | None:
               help="Reducer from `langocc fit-reducer`: write an L'-dim cache.")
 @click.option("--vocabulary", default=None, type=click.Path(dir_okay=False, exists=True),
               help="Vocabulary YAML (default: the paper's).")
-@click.option("--num-shards", default=1, show_default=True, type=int, help="Split the scenes across machines.")
-@click.option("--shard-index", default=0, show_default=True, type=int, help="This machine's share (0-based).")
-@click.option("--batch-size", default=6, show_default=True, type=int, help="Images per teacher forward.")
+@click.option("--num-shards", default=1, show_default=True, type=click.IntRange(min=1),
+              help="Split the scenes across machines.")
+@click.option("--shard-index", default=0, show_default=True, type=click.IntRange(min=0),
+              help="This machine's share (0-based).")
+@click.option("--batch-size", default=6, show_default=True, type=click.IntRange(min=1),
+              help="Images per teacher forward.")
 @click.option("--min-depth", default=1.0, show_default=True, type=float, help="Rays: minimum camera depth (m).")
 @click.option("--jpeg-quality", default=90, show_default=True, type=int, help="Quality of the cached JPEGs.")
 def command(mcap_dir, out_dir, teacher, checkpoint, random_weights, teacher_size, stride, confusion_rate,
             teacher_option, device, image_size, reducer, vocabulary, num_shards, shard_index, batch_size, min_depth,
             jpeg_quality) -> None:
-    """Run a dense teacher over every camera image and write the feature cache (resumable, shardable)."""
-    from langocc.pipeline.extract_features import ExtractConfig, FeatureExtraction
-    from langocc.pipeline.mcap_reader import open_scene
+    """Run a dense teacher over every camera image and write the feature cache (resumable, shardable; one run per
+    share of the scenes writes into a folder at a time)."""
+    from langocc.pipeline.extract_features import STAGE, ExtractConfig
+    from langocc.pipeline.locks import share_lock
 
     options: dict = {}
     for item in teacher_option:
@@ -74,6 +78,14 @@ def command(mcap_dir, out_dir, teacher, checkpoint, random_weights, teacher_size
                         image_size=parse_hw(image_size, "--image-size"), reducer=reducer, vocabulary=vocabulary,
                         num_shards=num_shards, shard_index=shard_index, batch_size=batch_size, min_depth=min_depth,
                         jpeg_quality=jpeg_quality)
+    with share_lock(out_dir, STAGE, num_shards, shard_index):  # refused at once, before the teacher is built
+        _extract(cfg)
+
+
+def _extract(cfg) -> None:
+    from langocc.pipeline.extract_features import FeatureExtraction
+    from langocc.pipeline.mcap_reader import open_scene
+
     paths = {}
     stage = FeatureExtraction(cfg)
     for p in stage.scene_paths:
@@ -83,7 +95,7 @@ def command(mcap_dir, out_dir, teacher, checkpoint, random_weights, teacher_size
     for name in todo:
         with open_scene(paths[name]) as scene:
             total += scene.info.n_keyframes * len(CAMERA_NAMES)
-    with tqdm(total=total, unit="img", desc=f"extract-features ({stage.teacher.name})") as bar:
+    with tqdm(total=total, unit="img", desc=f"extract-features ({stage.teacher.name})", disable=None) as bar:
         stage.on_images = bar.update
         report = stage.run()
     rate = report.images / report.seconds if report.seconds > 0 else 0.0

@@ -4,8 +4,10 @@ Only commands that work are registered here (add one import line per command mod
 """
 from __future__ import annotations
 
+import errno
 import importlib
 import logging
+import os
 import sys
 
 import click
@@ -23,17 +25,42 @@ COMMAND_MODULES = [
     "evaluate",
     "query",
     "quickstart",
+    "benchmark",
 ]
 
 
+FILE_ERRORS = {errno.EACCES: "permission denied", errno.EPERM: "permission denied",
+               errno.EROFS: "read-only file system", errno.ENOSPC: "no space left on device"}
+"""OSError numbers of a file or folder that cannot be written (or read): one line, exit 2, no traceback."""
+
+
+def file_error_line(exc: OSError) -> str:
+    """``error: PATH: REASON (folder FOLDER)``; FOLDER is the nearest existing folder on PATH's way up (for an
+    ``--out`` that cannot be created, the folder that would hold it)."""
+    reason = FILE_ERRORS[exc.errno]
+    if exc.filename is None:
+        return f"error: {reason}: {exc}"
+    path = os.fsdecode(exc.filename)
+    folder = os.path.abspath(path)
+    while not os.path.isdir(folder) and os.path.dirname(folder) != folder:
+        folder = os.path.dirname(folder)
+    return f"error: {path}: {reason} (folder {folder})"
+
+
 class _Group(click.Group):
-    """Reports project data errors as one line on stderr with exit code 2, never a traceback."""
+    """Reports project data errors, and files or folders that cannot be written (read-only ``--out``, full disk),
+    as one line on stderr with exit code 2, never a traceback."""
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except LangOccError as exc:
             click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+        except OSError as exc:
+            if exc.errno not in FILE_ERRORS:
+                raise
+            click.echo(file_error_line(exc), err=True)
             sys.exit(2)
 
 

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import click
 
-from langocc.pipeline.query import run_query
 from langocc.pipeline.records import CAMERA_NAMES
 
 
@@ -22,6 +21,12 @@ from langocc.pipeline.records import CAMERA_NAMES
 @click.argument("texts", nargs=-1, required=True)
 def command(checkpoint, cache_dir, sample_token, tau, camera, device, reducer, no_mcap, out_dir, texts) -> None:
     """Write the similarity of every voxel to each TEXT (e.g. "a metal pole") as BEV and camera PNGs and an MCAP."""
+    for i, text in enumerate(texts, 1):
+        if not text.strip():
+            raise click.BadParameter(f"text {i} of {len(texts)} is empty; give what to look for, e.g. \"a metal pole\"",
+                                     param_hint="TEXTS")
+    from langocc.pipeline.query import run_query
+
     res = run_query(checkpoint, cache_dir, sample_token, list(texts), out_dir, tau=tau, device=device, camera=camera,
                     write_mcap=not no_mcap, reducer=reducer)
     occupied = res.density >= tau

@@ -16,18 +16,26 @@ import click
 @click.option("--image-scale", default=0.25, show_default=True, type=float,
               help="Camera images are 1600x900 times this scale.")
 @click.option("--val-scenes", default=-1.0, show_default="round(scenes/3)", type=float,
-              help="Validation scenes: a count, or a fraction in (0, 1). The last scenes are validation.")
-@click.option("--version-name", default="synth", show_default=True, help="Tables go to v1.0-<name>/.")
+              help="Validation scenes: a count, or a fraction in (0, 1). They follow the training scenes.")
+@click.option("--test-scenes", default=0, show_default=True, type=int,
+              help="Test scenes: the last scenes, after the validation scenes (0 = none).")
+@click.option("--version", "version", default="v1.0-synth", show_default=True,
+              help="Table folder to write, v1.0-<name> (what `langocc ingest --version` reads).")
+@click.option("--version-name", "version_name", default=None, hidden=True, help="Deprecated: --version v1.0-<name>.")
 @click.option("--workers", default=2, show_default=True, type=int,
               help="Processes rendering scenes in parallel (does not change the output).")
 def command(out: Path, scenes: int, frames: int, seed: int, image_scale: float, val_scenes: float,
-            version_name: str, workers: int) -> None:
+            test_scenes: int, version: str, version_name: str | None, workers: int) -> None:
     """Render a procedural driving world: nuScenes tables, camera JPEGs, LiDAR, lidarseg, Occ3D gts/,
     a POP-3D retrieval benchmark and synthetic instance images (see docs/synthetic-world.md)."""
     from langocc.pipeline.synth import SynthConfig, generate_dataroot
 
+    if version_name is None:
+        version_name = version[len("v1.0-"):] if version.startswith("v1.0-") else ""
+        if not version_name:
+            raise click.BadParameter(f"expected v1.0-<name>, e.g. v1.0-synth, got {version!r}", param_hint="--version")
     cfg = SynthConfig(scenes=scenes, frames=frames, seed=seed, image_scale=image_scale, val_scenes=val_scenes,
-                      version_name=version_name, workers=workers)
+                      test_scenes=test_scenes, version_name=version_name, workers=workers)
     try:
         cfg.validate()
     except ValueError as exc:
@@ -40,5 +48,7 @@ def command(out: Path, scenes: int, frames: int, seed: int, image_scale: float, 
         dt = time.perf_counter() - t0
         click.echo(f"wrote {summary.n_scenes} scenes, {summary.n_samples} samples, {summary.n_images} images "
                    f"to {out} ({cfg.version}) in {dt:.1f} s")
-    click.echo(f"train scenes: {', '.join(summary.train_scenes)}; val scenes: {', '.join(summary.val_scenes) or '-'}")
+    test = f"; test scenes: {', '.join(summary.test_scenes)}" if summary.test_scenes else ""
+    click.echo(f"train scenes: {', '.join(summary.train_scenes)}; val scenes: {', '.join(summary.val_scenes) or '-'}"
+               f"{test}")
     click.echo(f"preview: {summary.preview}")

@@ -38,6 +38,23 @@ def parse_overrides(pairs: tuple[str, ...]) -> dict:
     return out
 
 
+FLAG_FIELDS = {"device": ("train", "device"), "seed": ("train", "seed"), "workers": ("data", "workers"),
+               "tensorboard": ("train", "tensorboard")}
+"""``langocc train`` options that set a config field (applied after ``--set``): option -> (section, key)."""
+
+
+def _merge_flags(overrides: dict, **flags) -> dict:
+    """``overrides`` with every flag given (not None) set at its :data:`FLAG_FIELDS` key."""
+    for name, value in flags.items():
+        if value is not None:
+            section, key = FLAG_FIELDS[name]
+            node = overrides.setdefault(section, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {section}=...: {section} is a section (--{name} sets {section}.{key})")
+            node[key] = value
+    return overrides
+
+
 @click.command("train")
 @click.option("--cache", "cache_dir", required=True, type=click.Path(file_okay=False),
               help="Feature cache folder (written by `langocc extract-features`).")
@@ -52,7 +69,13 @@ def parse_overrides(pairs: tuple[str, ...]) -> dict:
               help="RUN_DIR already holds a run: delete its checkpoints, metrics and config and start again.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a config field, e.g. --set train.max_steps=200 --set grid.shape=[80,80,8] (repeatable).")
-def command(cache_dir, config, run_dir, reducer_path, resume, overwrite, overrides) -> None:
+@click.option("--device", default=None, help="torch device: auto, cpu, cuda, cuda:1 (train.device; default: the config's).")
+@click.option("--seed", default=None, type=int, help="Seed of weights, sample order and rays (train.seed).")
+@click.option("--workers", default=None, type=int,
+              help="Processes that build the training samples, 0 = in the loop (data.workers).")
+@click.option("--no-tensorboard", is_flag=True, help="Write no TensorBoard event files (train.tensorboard=false).")
+def command(cache_dir, config, run_dir, reducer_path, resume, overwrite, overrides, device, seed, workers,
+            no_tensorboard) -> None:
     """Train LangOcc by volume-rendering the teacher features of the cache (torchrun for several processes)."""
     from langocc.pipeline.train.run import train_from_cache
 
@@ -63,7 +86,8 @@ def command(cache_dir, config, run_dir, reducer_path, resume, overwrite, overrid
         if not (resume and saved.is_file()):
             raise click.UsageError("--config is required (unless --resume finds RUN_DIR/config.yaml)")
         config = str(saved)
-    cfg = load_config(config, parse_overrides(overrides))
+    cfg = load_config(config, _merge_flags(parse_overrides(overrides), device=device, seed=seed, workers=workers,
+                                           tensorboard=False if no_tensorboard else None))
     result = train_from_cache(cfg, Path(cache_dir), Path(run_dir), reducer_path=reducer_path, resume=resume,
                               overwrite=overwrite, progress=True)
     if result.checkpoint is not None:

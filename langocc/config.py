@@ -28,6 +28,11 @@ class GridConfig:
     """[x_min, y_min, z_min, x_max, y_max, z_max] in metres."""
     shape: tuple[int, int, int] = (200, 200, 16)
     """(X, Y, Z) voxels."""
+    lookup: str = "centres"
+    """How a point reads the voxel volumes (rendering, point readout): ``centres`` = trilinear between voxel
+    centres at ``min + (idx + 0.5) voxel_size`` (the Occ3D convention), border values up to the bounds, density 0
+    outside; ``bounds`` = the authors' ``grid_sample(align_corners=True)`` over the bounds, voxel 0 on ``min`` and
+    voxel S - 1 on ``max``, zero padding (:mod:`langocc.rendering.sampling`)."""
 
     @property
     def voxel_size(self) -> tuple[float, float, float]:
@@ -60,6 +65,11 @@ class ModelConfig:
     """(min, max, step) metres of the LSS depth distribution (88 bins in the paper)."""
     lift_channels: int = 32
     """Context channels lifted per depth bin (C of V_f)."""
+    temporal_stereo: bool = False
+    """BEVStereo-style temporal stereo: the depth logits of every input keyframe but the oldest get a refinement
+    from a cost volume over the depth bins against the same camera one keyframe earlier
+    (:mod:`langocc.model.stereo`); needs ``data.num_input_frames >= 2`` (a ConfigError at load otherwise). The
+    network read with one input keyframe keeps the monocular depth."""
     decoder_channels: tuple[int, ...] = (32, 64, 128)
     """3D CNN decoder stage widths."""
     decoder_out: int = 256
@@ -68,12 +78,23 @@ class ModelConfig:
     """Hidden width of the density and language MLP heads."""
     head_layers: int = 3
     """Hidden layers per head."""
+    head_activation: str = "relu"
+    """Activation of the head MLPs' hidden layers: relu (the authors') | softplus."""
+    normalize_voxel_features: bool = False
+    """L2-normalise every voxel's language feature (``psi / |psi|``) before rendering and before the point readout,
+    as the authors' code does (``F.normalize``). Kept factored: the basis of each voxel is divided by ``|psi|``
+    (:class:`langocc.model.VoxelOutputs`)."""
     feature_dim: int = 512
     """L (or L' with a reducer): language feature size; set from the cache / reducer at train time."""
     rgb_head: bool = False
     """Geometry baseline: replace the language head by an RGB head (spherical harmonics)."""
     sh_degree: int = 2
-    """Spherical-harmonics degree of the RGB head."""
+    """Spherical-harmonics degree of the RGB head ((sh_degree + 1)^2 functions per colour; the authors' ``sh_deg =
+    3`` levels is degree 2)."""
+    rgb_render: str = "ray_sigmoid"
+    """RGB head: how a ray's colour is formed (:mod:`langocc.rgb_baseline`): authors (sigmoid on the voxel
+    coefficients, each sample's colour clipped to [0, 1], then accumulated) | ray_sigmoid (the coefficients
+    accumulated along the ray, one sigmoid per ray)."""
     unit_features: bool = False
     """Bound every voxel's language feature to norm <= 1 (= 1 when head_hidden <= L): the head's last hidden
     activations are L2-normalised and its output layer is a bias-free semi-orthogonal matrix. With
@@ -93,14 +114,19 @@ class RenderConfig:
     near: float = 0.05
     """Distance (m) along each ray where sampling starts."""
     far: float = 40.0
-    """Distance (m) along each ray where sampling ends; with ``data.rays_inside_grid`` also the range limit of the
-    LiDAR rays drawn."""
+    """Distance (m) along each ray where sampling ends; with ``data.ray_filter`` grid or range also the range limit
+    of the LiDAR rays drawn."""
     n_samples: int = 100
     """Samples per ray."""
     stratified: bool = True
     """Jitter sample positions during training."""
     importance_samples: int = 0
-    """Extra importance-resampled points per ray (0 = off)."""
+    """Importance-sampled points per ray drawn from the ``n_samples`` coarse ones' weights (0 = off); with
+    ``sampler: uniform`` rendered together with the coarse samples, with ``proposal`` the only ones rendered."""
+    sampler: str = "uniform"
+    """uniform (``n_samples`` stratified samples, plus ``importance_samples`` when set) | proposal (the authors':
+    ``n_samples`` coarse intervals with jittered edges, then ``importance_samples`` intervals from their weights,
+    only those rendered; :func:`langocc.rendering.sampling.plan_samples`)."""
     fast: bool = True
     """Use the fast renderer (False: the dense reference)."""
     density_scale: float = 1.0
@@ -114,13 +140,13 @@ class LossConfig:
     """Feature distillation loss."""
 
     name: str = "cos_guided_mse"
-    """cos_guided_mse | mse | cosine | rgb_mse."""
+    """cos_guided_mse | mse | cosine | rgb_l1 | rgb_mse (the last two with ``model.rgb_head``; rgb_l1 the authors')."""
     weight: float = 1.0
     """Weight of the rendering distillation term (``loss.name``) in the total loss."""
     normalize_pred: bool = True
     """L2-normalise the rendered feature before the loss (the paper). False compares ``sum_i w_i psi_i`` itself
     with the unit teacher feature; with ``model.unit_features`` a ray must then be opaque (``sum_i w_i = 1``) and
-    its weight sit on features of the target's direction to reach zero loss (ignored by rgb_mse)."""
+    its weight sit on features of the target's direction to reach zero loss (ignored by rgb_l1 and rgb_mse)."""
     lidar_carving_weight: float = 0.0
     """Weight of a LiDAR space-carving loss on the density volume (:func:`langocc.losses.carving_bce` against the
     voxels that the window's LiDAR returns mark occupied and their beams mark free, :mod:`langocc.lidar_carving`;
@@ -169,12 +195,15 @@ class DataConfig:
     """Temporal rendering horizon H: keyframes t-H..t+H (clamped at scene ends)."""
     rays_per_sample: int = 8192
     """Rays per training sample, spread at random over all frames in the horizon."""
+    rays_per_sample_reduced: Optional[int] = None
+    """Rays per sample when the model learns reduced features (a reducer L -> L', or a reduced cache); None = the
+    same as ``rays_per_sample`` (the authors: 8192 Full, 14336 Reduced)."""
     ray_source: str = "lidar"
     """lidar (LiDAR-projected pixels, as the paper's code) | grid (camera pixel grid)."""
-    rays_inside_grid: bool = True
-    """lidar rays: draw only among LiDAR points inside the grid bounds (in ego(t0)) and within render.far of the
-    camera, as the authors' code keeps only in-range points (a surface outside the volume can only be matched by density
-    in free space)."""
+    ray_filter: str = "grid"
+    """Which LiDAR rays may be drawn: grid (returns inside the grid bounds in ego(t0) and within render.far of the
+    camera: a surface outside the volume can only be matched by density in free space) | range (the authors':
+    ``render.near <= distance < render.far``) | none (every LiDAR pixel)."""
     shuffle_buffer: int = 16
     """Cross-scene shuffle buffer size in samples."""
     num_input_frames: int = 1
@@ -211,7 +240,8 @@ class TrainConfig:
     weight_decay: float = 1e-2
     """AdamW weight decay."""
     warmup_steps: int = 200
-    """Steps of linear warmup: ``lr(s) = lr (s + 1) / warmup_steps``."""
+    """Steps of linear warmup: ``lr(s) = lr (s + 1) / warmup_steps`` (``cosine_steps``), ``lr (warmup_ratio + (1 -
+    warmup_ratio) s / warmup_steps)`` (``authors``)."""
     min_lr: float = 1e-6
     """Learning rate at the end of the cosine decay."""
     grad_clip: float = 5.0
@@ -220,7 +250,10 @@ class TrainConfig:
     """Keep an exponential moving average of the weights (saved in checkpoints; evaluation uses it unless
     ``--no-ema``)."""
     ema_decay: float = 0.999
-    """EMA decay d (warmed up as ``min(d, (1 + n) / (10 + n))`` over the first n updates)."""
+    """EMA decay d, ramped over the updates as ``ema_ramp`` says."""
+    ema_ramp: str = "warmup"
+    """Decay of the n-th EMA update: warmup (``min(d, (1 + n) / (10 + n))``) | authors (``d (1 - exp(-(10560 + n) /
+    2000))``, the authors' BEVDepth EMA hook started at 10560 updates; :mod:`langocc.pipeline.train.ema`)."""
     amp: bool = True
     """Mixed precision on CUDA (ignored on CPU)."""
     seed: int = 0
@@ -232,8 +265,16 @@ class TrainConfig:
     num_threads: Optional[int] = None
     """torch CPU threads (None = torch default)."""
     hold_steps: int = 0
-    """Steps held at ``lr`` after the warmup before the cosine decay starts (the authors' schedule holds to epoch 7
-    of 18)."""
+    """``cosine_steps``: steps held at ``lr`` after the warmup before the cosine decay starts."""
+    lr_schedule: str = "cosine_steps"
+    """cosine_steps (warmup from ``lr / warmup_steps``, cosine per step to ``min_lr``) | authors (the authors' mmcv
+    schedule: warmup from ``warmup_ratio * lr``, constant through epoch ``hold_epochs``, then cosine per epoch
+    towards ``min_lr``; :mod:`langocc.pipeline.train.schedule`)."""
+    warmup_ratio: float = 1e-3
+    """``authors``: the warmup's first step runs at ``warmup_ratio * lr``."""
+    hold_epochs: int = 7
+    """``authors``: epochs 0..hold_epochs run at ``lr`` (after the warmup); the cosine over the epochs left starts
+    there (the authors' ``start_at = 7`` of 18)."""
     device: str = "auto"
     """auto (CUDA when available, else CPU) | cpu | cuda | cuda:N."""
     keep_checkpoints: int = 3
@@ -245,6 +286,16 @@ class TrainConfig:
     """A LangOcc checkpoint (``checkpoint.pt`` or ``checkpoints/*.pt`` of a run) whose model weights start this
     run (fresh optimiser, schedule and step count; replaces ``density_init``), as the paper starts from a pretrained
     checkpoint. The architecture and feature size must be the same."""
+    sync_bn: bool = False
+    """Under torchrun (several processes): replace every BatchNorm by ``torch.nn.SyncBatchNorm``, so the batch
+    statistics are taken over the samples of all ranks (``batch_size`` x processes) instead of each rank's own;
+    CUDA only (a ConfigError on CPU processes); ignored by a single process."""
+    tensorboard: bool = True
+    """Write TensorBoard event files to ``RUN_DIR/tensorboard/`` (losses, learning rate, throughput and a picture
+    of rendered vs teacher features, :mod:`langocc.pipeline.train.metrics_log`); ``--no-tensorboard`` sets false."""
+    tensorboard_image_every: int = 10
+    """With ``tensorboard``: a rendered-vs-teacher picture at every N-th metrics record (records come every
+    ``log_every`` steps); 0 = no picture."""
 
 
 @dataclass
@@ -348,12 +399,15 @@ def resolve_config_path(name_or_path: str, relative_to: Optional[Path] = None) -
 
 
 def load_config(name_or_path: str, overrides: Optional[dict] = None) -> ExperimentConfig:
-    """Load a preset or YAML file (with ``inherit``), apply nested ``overrides``, and type-check every key."""
+    """Load a preset or YAML file (with ``inherit``), apply nested ``overrides``, type-check every key and
+    range-check every numeric value (:mod:`langocc.config_checks`)."""
     path = resolve_config_path(name_or_path)
     data = _read_yaml(path)
     if overrides:
         data = _merge(data, overrides)
-    return _from_dict(ExperimentConfig, data, where=path.name)
+    from langocc.config_checks import check_ranges  # value ranges of every numeric field
+
+    return check_ranges(_from_dict(ExperimentConfig, data, where=path.name), where=path.name)
 
 
 def config_to_dict(cfg: ExperimentConfig) -> dict:
@@ -399,6 +453,35 @@ def _drop_checkpoint_only_keys(data: dict) -> dict:
     return out
 
 
+RENAMED_CHECKPOINT_KEYS: dict[tuple[str, str], tuple[str, dict]] = {
+    ("data", "rays_inside_grid"): ("ray_filter", {True: "grid", False: "none"}),
+}
+"""Keys of older checkpoints' configs that this schema spells differently: ``(section, old key) -> (new key,
+old value -> new value)``."""
+
+ABSENT_CHECKPOINT_KEYS: dict[tuple[str, str], Any] = {
+    ("model", "head_activation"): "softplus",
+}
+"""Architecture keys that older checkpoints' configs lack, with the value those checkpoints were built with (it
+differs from the schema's default)."""
+
+
+def _rename_checkpoint_keys(data: dict) -> dict:
+    out = dict(data)
+    for (section, key), value in ABSENT_CHECKPOINT_KEYS.items():
+        if isinstance(out.get(section), dict) and key not in out[section]:
+            out[section] = {**out[section], key: value}
+    for (section, key), (new_key, values) in RENAMED_CHECKPOINT_KEYS.items():
+        sec = out.get(section)
+        if isinstance(sec, dict) and key in sec:
+            sec = dict(sec)
+            sec.setdefault(new_key, values[sec.pop(key)])
+            out[section] = sec
+    return out
+
+
 def config_from_dict(data: dict) -> ExperimentConfig:
-    """Inverse of :func:`config_to_dict` (a checkpoint's config; :data:`CHECKPOINT_ONLY_KEYS` are dropped)."""
-    return _from_dict(ExperimentConfig, _drop_checkpoint_only_keys(data), where="checkpoint config")
+    """Inverse of :func:`config_to_dict` (a checkpoint's config; :data:`CHECKPOINT_ONLY_KEYS` are dropped,
+    :data:`RENAMED_CHECKPOINT_KEYS` renamed and :data:`ABSENT_CHECKPOINT_KEYS` filled in)."""
+    return _from_dict(ExperimentConfig, _drop_checkpoint_only_keys(_rename_checkpoint_keys(data)),
+                      where="checkpoint config")

@@ -12,6 +12,8 @@ Rays with zero total rendering weight (``opacity == 0``, e.g. rays that never en
   ``w_r = 2 (1 - cos(pred_r, target_r)) * ray_weight_r`` (stop-gradient), loss ``= mean_r w_r sum_d (pred - target)^2``.
 * ``mse``: ``mean_r ray_weight_r sum_d (pred - target)^2``.
 * ``cosine``: ``mean_r ray_weight_r (1 - cos(pred_r, target_r))``.
+* ``rgb_l1`` (the authors' RGB geometry baseline, colour in [0, 1], no normalisation):
+  ``mean_r ray_weight_r mean_c |pred - target|`` (mmdet's ``L1Loss`` with the ray weights).
 * ``rgb_mse`` (geometry baseline, colour in [0, 1], no normalisation): ``mean_r ray_weight_r mean_c (pred - target)^2``.
 
 :func:`carving_bce` is the optional LiDAR space-carving term on the density volume (``loss.lidar_carving_weight``).
@@ -23,7 +25,8 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
-__all__ = ["cos_guided_mse", "mse", "cosine", "rgb_mse", "LOSSES", "get_loss", "ray_weights_from_opacity", "carving_bce"]
+__all__ = ["cos_guided_mse", "mse", "cosine", "rgb_l1", "rgb_mse", "LOSSES", "RGB_LOSSES", "get_loss",
+           "ray_weights_from_opacity", "carving_bce"]
 
 _EPS = 1e-6
 
@@ -76,12 +79,24 @@ def rgb_mse(pred: torch.Tensor, target: torch.Tensor, ray_weight: torch.Tensor, 
     return (ray_weight * ((pred - target) ** 2).mean(dim=-1)).mean()
 
 
+def rgb_l1(pred: torch.Tensor, target: torch.Tensor, ray_weight: torch.Tensor, normalize_pred: bool = False) -> torch.Tensor:
+    """The authors' photometric baseline: ``mean_r w_r mean_c |rgb_r - target_r|`` (colours, never normalised)."""
+    _check(pred, target, ray_weight)
+    if normalize_pred:
+        raise ValueError("rgb_l1 compares colours; normalize_pred must be False")
+    return (ray_weight * (pred - target).abs().mean(dim=-1)).mean()
+
+
 LOSSES: dict[str, Callable[..., torch.Tensor]] = {
     "cos_guided_mse": cos_guided_mse,
     "mse": mse,
     "cosine": cosine,
+    "rgb_l1": rgb_l1,
     "rgb_mse": rgb_mse,
 }
+
+RGB_LOSSES = ("rgb_l1", "rgb_mse")
+"""The losses that compare rendered colours with pixel colours (``model.rgb_head``)."""
 
 
 def carving_bce(density: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:

@@ -6,10 +6,18 @@ Pure math (shapes: n prompts, L teacher dim, L' reduced dim)::
     t^  = normalize(t' U^T)           reconstruct: (n, L') -> (n, L)
     loss = 10 * mean_i arccos(<t_i, t^_i>)          (the authors scale the paper's mean arccos by 10)
 
-U is initialised N(0, 0.1^2) and trained full-batch with Adam (lr 1e-3, 250 epochs), stopping early on a NaN loss,
-loss < 1e-4 or 30 epochs without improvement (the authors' constants, docs/features.md). :class:`Reducer` wraps a
-fitted U with the teacher id, L, L' and the vocabulary hash it was fitted on; ``Reducer.load(path).reduce(x)``
-reduces features (numpy or torch, last axis L) for the cache writer or the trainer.
+U is initialised N(0, 0.1^2) and trained full-batch with Adam (lr 1e-3, <= 250 epochs). Stopping rules
+(``stop_rule``, :func:`fit_reducer`), both stopping on a NaN loss and on loss < 1e-4:
+
+* ``authors`` (their ``train_clip_reducer.py``): epoch e computes the loss L_e, steps, then counts
+  ``c = c + 1 if |L_e - L_{e-1}| < 1e-4 else 0`` (L_{-1} = 1e4) and stops once c > 30, i.e. after 31 epochs in a
+  row that changed the loss by less than 1e-4; the U returned is the one after that epoch's step. The arccos is
+  not clamped (``clamp_cosine=False``).
+* ``best``: stops once 30 epochs in a row did not lower the best loss by 1e-6; returns the U of the last finite
+  loss, before its step; the cosine is clamped to [-1 + 1e-7, 1 - 1e-7] (finite gradient at |cos| = 1).
+
+:class:`Reducer` wraps a fitted U with the teacher id, L, L' and the vocabulary hash it was fitted on;
+``Reducer.load(path).reduce(x)`` reduces features (numpy or torch, last axis L) for the cache writer or the trainer.
 """
 from __future__ import annotations
 
@@ -18,7 +26,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Union
+from typing import Optional, Union
 
 import numpy as np
 import torch
@@ -46,10 +54,60 @@ def reconstruction_cosine(t: torch.Tensor, U: torch.Tensor) -> torch.Tensor:
     return (F.normalize(t, dim=-1) * reconstruct(reduce(t, U), U)).sum(-1)
 
 
-def reducer_loss(t: torch.Tensor, U: torch.Tensor, scale: float = LOSS_SCALE) -> torch.Tensor:
-    """scale * mean_i arccos(cos(t_i, t^_i)); the cosine is clamped to [-1 + 1e-7, 1 - 1e-7] (finite gradient)."""
-    cos = reconstruction_cosine(t, U).clamp(-1 + _COS_EPS, 1 - _COS_EPS)
+def reducer_loss(t: torch.Tensor, U: torch.Tensor, scale: float = LOSS_SCALE, clamp: bool = True) -> torch.Tensor:
+    """scale * mean_i arccos(cos(t_i, t^_i)); with ``clamp`` the cosine is clamped to [-1 + 1e-7, 1 - 1e-7] (finite
+    gradient), without it (the authors') a cosine rounded above 1 gives NaN."""
+    cos = reconstruction_cosine(t, U)
+    if clamp:
+        cos = cos.clamp(-1 + _COS_EPS, 1 - _COS_EPS)
     return scale * torch.arccos(cos).mean()
+
+
+STOP_RULES = ("authors", "best")
+AUTHORS_PREV_LOSS = 1e4
+"""The authors' initial "previous loss" of the |d loss| < delta counter."""
+
+
+class EarlyStop:
+    """The early-stopping test of ``rule`` (module docstring), fed one epoch's loss at a time: ``update(L_e)``
+    returns ``"min_loss"`` / ``"plateau"`` when the fit stops at this epoch, else None.
+
+    ``authors``: ``c = c + 1 if |L_e - L_{e-1}| < delta else 0`` (L_{-1} = 1e4), stop when c > patience.
+    ``best``: stop when ``patience`` epochs in a row did not lower the best loss by 1e-6. Both stop when
+    L_e < ``min_loss``.
+    """
+
+    def __init__(self, rule: str = "authors", min_loss: float = 1e-4, patience: int = 30, delta: float = 1e-4):
+        if rule not in STOP_RULES:
+            raise ValueError(f"unknown stop rule {rule!r} (known: {', '.join(STOP_RULES)})")
+        self.rule, self.min_loss, self.patience, self.delta = rule, min_loss, patience, delta
+        self.prev, self.count, self.best = AUTHORS_PREV_LOSS, 0, float("inf")
+
+    def update(self, value: float) -> Optional[str]:
+        if self.rule == "authors":
+            self.count = self.count + 1 if abs(value - self.prev) < self.delta else 0
+            self.prev = value
+            if value < self.min_loss:
+                return "min_loss"
+            return "plateau" if self.count > self.patience else None
+        if value < self.min_loss:
+            return "min_loss"
+        if value < self.best - 1e-6:
+            self.best, self.count = value, 0
+            return None
+        self.count += 1
+        return "plateau" if self.count >= self.patience else None
+
+
+def stop_epoch(losses, rule: str = "authors", **kwargs) -> tuple[int, str]:
+    """``(e, reason)``: the 0-based epoch at which :class:`EarlyStop` ends a fit whose epochs have the losses
+    ``losses`` (``reason`` "epochs" and the last epoch when it never does)."""
+    stop = EarlyStop(rule, **kwargs)
+    for e, value in enumerate(losses):
+        reason = stop.update(float(value))
+        if reason is not None:
+            return e, reason
+    return len(losses) - 1, "epochs"
 
 
 @dataclass
@@ -60,12 +118,19 @@ class FitResult:
 
 
 def fit_reducer(t: ArrayLike, dim: int, epochs: int = 250, lr: float = 1e-3, init_std: float = 0.1,
-                seed: int = 0, min_loss: float = 1e-4, patience: int = 30) -> FitResult:
+                seed: int = 0, min_loss: float = 1e-4, patience: int = 30, stop_rule: str = "authors",
+                clamp_cosine: Optional[bool] = None, delta: float = 1e-4) -> FitResult:
     """Fit U (L, dim) on unit-norm text embeddings t (n, L) by full-batch Adam on :func:`reducer_loss`.
 
-    Stops after ``epochs``, when the loss < ``min_loss``, when it has not improved for ``patience`` epochs, or on a
-    NaN loss (then the last finite U is returned). Deterministic for a given seed.
+    Stops after ``epochs``, on a NaN loss, when the loss < ``min_loss``, or by ``stop_rule`` (module docstring):
+    ``authors`` after ``patience + 1`` epochs in a row with ``|L_e - L_{e-1}| < delta``, ``best`` after
+    ``patience`` epochs without a 1e-6 improvement. ``clamp_cosine`` (None: False for ``authors``, True for
+    ``best``) clamps the cosine inside the arccos. On a NaN loss the last finite U is returned. Deterministic for
+    a given seed. ``losses`` holds the loss of every epoch run (before its step).
     """
+    if stop_rule not in STOP_RULES:
+        raise ValueError(f"unknown stop rule {stop_rule!r} (known: {', '.join(STOP_RULES)})")
+    clamp = (stop_rule == "best") if clamp_cosine is None else bool(clamp_cosine)
     t = torch.as_tensor(np.asarray(t) if not isinstance(t, torch.Tensor) else t, dtype=torch.float32)
     if t.ndim != 2:
         raise ValueError(f"text embeddings must be (n, L), got {tuple(t.shape)}")
@@ -75,37 +140,59 @@ def fit_reducer(t: ArrayLike, dim: int, epochs: int = 250, lr: float = 1e-3, ini
     g = torch.Generator().manual_seed(seed)
     U = (torch.randn(t.shape[1], dim, generator=g) * init_std).requires_grad_(True)
     opt = torch.optim.Adam([U], lr=lr)
+    stop = EarlyStop(stop_rule, min_loss=min_loss, patience=patience, delta=delta)
+    if stop_rule == "authors":
+        return _fit_authors(t, U, opt, epochs, stop, clamp)
     losses: list[float] = []
-    best, since_best, reason = float("inf"), 0, "epochs"
+    reason = "epochs"
     last_good = U.detach().clone()
     for _ in range(epochs):
         opt.zero_grad()
-        loss = reducer_loss(t, U)
+        loss = reducer_loss(t, U, clamp=clamp)
         value = float(loss.detach())
         if not np.isfinite(value):
             reason = "nan"
             break
         losses.append(value)
         last_good = U.detach().clone()
-        if value < min_loss:
-            reason = "min_loss"
+        stopped = stop.update(value)
+        if stopped is not None:
+            reason = stopped
             break
-        if value < best - 1e-6:
-            best, since_best = value, 0
-        else:
-            since_best += 1
-            if since_best >= patience:
-                reason = "plateau"
-                break
         loss.backward()
         opt.step()
     else:
         with torch.no_grad():
-            value = float(reducer_loss(t, U))
+            value = float(reducer_loss(t, U, clamp=clamp))
         if np.isfinite(value):
             losses.append(value)
             last_good = U.detach().clone()
     return FitResult(U=last_good, losses=losses, stop_reason=reason)
+
+
+def _fit_authors(t: torch.Tensor, U: torch.Tensor, opt: torch.optim.Optimizer, epochs: int, stop: EarlyStop,
+                 clamp: bool) -> FitResult:
+    """The authors' loop: loss, NaN check, step, then the stop test (module docstring)."""
+    losses: list[float] = []
+    reason = "epochs"
+    last_finite = U.detach().clone()
+    for _ in range(epochs):
+        loss = reducer_loss(t, U, clamp=clamp)
+        value = float(loss.detach())
+        if not np.isfinite(value):
+            reason = "nan"
+            break
+        losses.append(value)
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        if bool(torch.isfinite(U).all()):
+            last_finite = U.detach().clone()
+        stopped = stop.update(value)
+        if stopped is not None:
+            reason = stopped
+            break
+    return FitResult(U=last_finite, losses=losses, stop_reason=reason)
 
 
 @dataclass

@@ -34,11 +34,14 @@ def ground_height_prediction(grid: GridConfig, ground_z: float = 0.0) -> np.ndar
     return pred
 
 
-def chance_ap(query: QueryAP, visible: bool = True) -> float:
-    """Expected AP of a random ranking of the query's scored points: ``n_pos / n`` (nan without a positive)."""
+def chance_ap(query: QueryAP, visible: bool = True, no_positive: str = "zero") -> float:
+    """Expected AP of a random ranking of the query's scored points: ``n_pos / n``; without a positive 0
+    (``no_positive="zero"``, the authors' AP rule, :func:`langocc.metrics.retrieval.average_precision`) or nan."""
     n_pos, n = ((query.n_positive_visible, query.n_visible) if visible
                 else (query.n_positive_in_grid, query.n_in_grid))
-    return float(n_pos) / n if n and n_pos else float("nan")
+    if n and n_pos:
+        return float(n_pos) / n
+    return 0.0 if no_positive == "zero" else float("nan")
 
 
 def chance_aps(per_query: Sequence[QueryAP], visible: bool = True) -> list[float]:

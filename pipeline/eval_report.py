@@ -159,8 +159,8 @@ def _missing_note(result) -> str:
     r = result.retrieval
     if r is None or not r.n_without_positive:
         return ""
-    return (f" {r.n_without_positive} of {r.n_queries} queries have no positive point inside the model's grid and are "
-            f"left out of the means ('-' when none is left).")
+    return (f" {r.n_without_positive} of {r.n_queries} queries have no positive point inside the model's grid: AP 0, "
+            f"counted in the means (the authors' rule).")
 
 
 def render_markdown(result) -> str:

@@ -13,6 +13,7 @@ Shapes: N voxels or points, L feature dim (teacher L or reduced L'), P vocabular
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Optional, Sequence
 
 import numpy as np
@@ -61,19 +62,20 @@ def sample_volume(volume: torch.Tensor, points: torch.Tensor, grid: GridConfig) 
 
     Args:
         volume: [C, X, Y, Z] (or [X, Y, Z]) on any device.
-        points: (N, 3) in the grid frame; points outside the bounds get the border voxel's value.
-        grid: the volume's grid.
+        points: (N, 3) in the grid frame; points outside the bounds get the border voxel's value
+            (``grid.lookup: centres``) or fade to 0 (``bounds``, zero padding).
+        grid: the volume's grid (its ``lookup`` as the model's renderer).
     Returns:
         (N, C) (or (N,)) values; at voxel centres exactly the voxel values.
     """
-    from langocc.rendering.sampling import grid_sample_coords
+    from langocc.rendering.sampling import grid_padding, grid_sample_coords
 
     squeeze = volume.dim() == 3
     vol = volume[None] if squeeze else volume
     assert vol.dim() == 4 and tuple(vol.shape[1:]) == tuple(grid.shape), f"volume {tuple(volume.shape)} vs grid {grid.shape}"
     pts = points.to(device=vol.device, dtype=vol.dtype)
-    g = grid_sample_coords(pts, grid).view(1, 1, 1, -1, 3)
-    out = F.grid_sample(vol[None], g, mode="bilinear", padding_mode="border", align_corners=True)  # [1, C, 1, 1, N]
+    g = grid_sample_coords(pts, dataclasses.replace(grid, lookup="centres")).view(1, 1, 1, -1, 3)  # readout: centres
+    out = F.grid_sample(vol[None], g, mode="bilinear", padding_mode=grid_padding(grid), align_corners=True)  # [1,C,1,1,N]
     out = out.view(vol.shape[0], -1).T
     return out[:, 0] if squeeze else out
 

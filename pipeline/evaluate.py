@@ -492,4 +492,4 @@ def _progress(total: int, enabled: bool, desc: str):
         return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="kf")
+    return tqdm(total=total, desc=desc, unit="kf", disable=None)

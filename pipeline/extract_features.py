@@ -8,8 +8,13 @@ the map is finite, optionally reduce it (``normalize(m U)``), quantise it (int8 
 Three threads overlap the work: a *prefetch* thread reads the MCAP, decodes, resizes, re-encodes the cache JPEG,
 projects rays and runs ``teacher.prepare``; the *main* thread runs ``teacher.forward``; a *writer* thread
 quantises and writes the Arrow shard. Scenes are assigned to workers like ingest does (``--num-shards``,
-``--shard-index``); finished scenes are skipped on a rerun (sidecar + sha256), and the manifest is written once
-every scene of the MCAP dir has its shard.
+``--shard-index``); finished scenes are skipped on a rerun (sidecar + checksum), and the manifest is written once
+every scene of the MCAP dir has its shard whose bytes match its sidecar's checksum.
+
+A run holds its share's lock on the output folder (:func:`~langocc.pipeline.locks.share_lock`): a second run of the
+same share, or of another split of the scenes, is refused with one line; runs of other shares of one split share
+the folder, and its setup (settings, ``SCHEMA.json``, text table) and the manifest are written under a short
+folder lock.
 """
 from __future__ import annotations
 
@@ -29,15 +34,18 @@ import numpy as np
 from langocc.errors import ConfigError, DataError
 from langocc.geometry import scale_intrinsics
 from langocc.pipeline.feature_cache.encoding import quantize_int8
-from langocc.pipeline.feature_cache.io import sha256_file, write_json_atomic
+from langocc.pipeline.feature_cache.io import (
+    checked_record, json_or_none, read_json, with_checksum, write_json_atomic,
+)
 from langocc.pipeline.feature_cache.rays import lidar_rays
 from langocc.pipeline.feature_cache.schema import (
-    CACHE_CONFIG, PROGRESS_DIR, SCHEMA_VERSION, SHARD_DIR, TEXT_FILE,
+    CACHE_CONFIG, PROGRESS_DIR, SCHEMA_FILE, SCHEMA_VERSION, SHARD_DIR, TEXT_FILE, schema_document,
 )
 from langocc.pipeline.feature_cache.writer import (
     ShardWriter, shard_path, sidecar_path, write_manifest, write_text_table,
 )
 from langocc.pipeline.formats.shards import shard_of
+from langocc.pipeline.locks import locked, remove_stale_temp_files, share_lock
 from langocc.pipeline.records import CAMERA_NAMES
 from langocc.pipeline.teachers import Teacher, TeacherView, build_teacher
 from langocc.vocabulary import Vocabulary, load_vocabulary
@@ -46,6 +54,9 @@ log = logging.getLogger(__name__)
 
 REDUCER_FILE = "reducer.pt"
 """Copy of the reducer a reduced cache was written with (free-text queries are reduced with it)."""
+STAGE = "extract-features"
+SETUP_LOCK = ".lock.setup"
+"""Held while a run writes the folder's settings, text table or manifest."""
 
 
 @dataclass
@@ -87,6 +98,10 @@ class ExtractConfig:
             raise ConfigError(f"--shard-index {self.shard_index} must be in 0..{self.num_shards - 1}")
         if min(self.image_size) < 8:
             raise ConfigError(f"--image-size {self.image_size} is too small")
+        if self.batch_size < 1:
+            raise ConfigError(f"--batch-size {self.batch_size}: images per teacher forward must be >= 1")
+        if self.prefetch < 1:
+            raise ConfigError(f"prefetch {self.prefetch}: keyframes decoded ahead must be >= 1")
 
 
 @dataclass
@@ -218,19 +233,32 @@ class FeatureExtraction:
         self.out = Path(cfg.out_dir)
         self.on_images = on_images
         self.cache_config = _cache_config(cfg, self.teacher, self.reducer, self.vocab)
-        self._verified: set = set()
+        self._verified: dict = {}
 
     # -- setup -------------------------------------------------------------------------------------------------
+    def lock(self):
+        """This run's lock on the output folder (held by :meth:`run`; a command may take it earlier)."""
+        return share_lock(self.out, STAGE, self.cfg.num_shards, self.cfg.shard_index)
+
     def _prepare_dir(self) -> None:
         (self.out / SHARD_DIR).mkdir(parents=True, exist_ok=True)
         (self.out / PROGRESS_DIR).mkdir(parents=True, exist_ok=True)
+        with locked(self.out / SETUP_LOCK):
+            self._prepare_files()
+
+    def _prepare_files(self) -> None:
+        schema_path = self.out / SCHEMA_FILE
+        doc = schema_document()
+        if not (schema_path.is_file() and json_or_none(schema_path) == doc):
+            write_json_atomic(schema_path, doc)
         path = self.out / CACHE_CONFIG
         if path.is_file():
-            old = json.loads(path.read_text())
+            old = read_json(path, "cache settings")
             new = json.loads(json.dumps(self.cache_config))
             keep = ("feature_dim", "reducer_id", "image_size", "vocabulary_hash", "schema_version")
             diff = [k for k in keep if old.get(k) != new.get(k)]
-            diff += [f"teacher {k}" for k in ("id", "version") if old["teacher"].get(k) != new["teacher"].get(k)]
+            diff += [f"teacher {k}" for k in ("id", "version")
+                     if dict(old.get("teacher") or {}).get(k) != new["teacher"].get(k)]
             if diff:
                 raise ConfigError(f"{self.out} holds a cache written with other settings ({', '.join(diff)} differ); "
                                   "use a new --out folder")
@@ -239,7 +267,7 @@ class FeatureExtraction:
         if self.reducer is not None and not (self.out / REDUCER_FILE).is_file():
             self.reducer.save(self.out / REDUCER_FILE)  # queries of a reduced cache need U
         text_path = self.out / TEXT_FILE
-        if not (text_path.is_file() and text_path.with_name(TEXT_FILE + ".json").is_file()):
+        if self._text_record() is None:
             emb = self.teacher.encode_text(self.vocab.prompts)
             if self.reducer is not None:
                 emb = self.reducer.reduce(emb)
@@ -248,23 +276,27 @@ class FeatureExtraction:
             rec = write_text_table(text_path, self.vocab.prompts, self.vocab.prompt_class_names,
                                    self.vocab.prompt_occ3d_indices, emb, self.teacher.teacher_id,
                                    self.cache_config["reducer_id"], self.vocab.content_hash())
-            write_json_atomic(text_path.with_name(TEXT_FILE + ".json"), rec)
+            write_json_atomic(text_path.with_name(TEXT_FILE + ".json"), with_checksum(rec))
+
+    def _text_record(self) -> Optional[dict]:
+        """The text table's sidecar when the table matches it, else None (the table is then rewritten)."""
+        path = self.out / TEXT_FILE
+        return checked_record(path, path.with_name(TEXT_FILE + ".json"))
 
     def _done(self, name: str) -> Optional[dict]:
-        """The sidecar of a complete shard (checked by size and sha256, once per run and file state), else None."""
+        """The sidecar of a complete shard (the shard's size and checksum match it; checked once per run and file
+        state), else None."""
         side = sidecar_path(self.out, name)
         shard = shard_path(self.out, name)
         if not (side.is_file() and shard.is_file()):
             return None
-        rec = json.loads(side.read_text())
         st = shard.stat()
-        key = (name, st.st_size, st.st_mtime_ns, rec.get("sha256"))
+        key = (name, st.st_size, st.st_mtime_ns, st.st_ino, side.stat().st_mtime_ns)
         if key in self._verified:
-            return rec
-        if rec.get("bytes") != st.st_size or rec.get("sha256") != sha256_file(shard):
-            log.warning("%s: shard differs from its sidecar; re-extracting", shard)
-            return None
-        self._verified.add(key)
+            return self._verified[key]
+        rec = checked_record(shard, side)
+        if rec is not None:
+            self._verified[key] = rec
         return rec
 
     # -- stages ------------------------------------------------------------------------------------------------
@@ -325,7 +357,7 @@ class FeatureExtraction:
 
     def _consume(self, items, put, report: ExtractReport) -> None:
         """Main thread: teacher forward per keyframe, checks, reduction; hands rows + maps to the writer."""
-        bs = max(1, self.cfg.batch_size)
+        bs = self.cfg.batch_size
         for kind, payload in items:
             if kind != "keyframe":
                 put((kind, payload))
@@ -370,7 +402,7 @@ class FeatureExtraction:
                     writer = None
                     rec.update({"file": f"{SHARD_DIR}/{info.scene_name}.arrow", "scene_name": info.scene_name,
                                 "scene_token": info.scene_token, "split": info.split, "n_keyframes": n_kf})
-                    write_json_atomic(sidecar_path(self.out, info.scene_name), rec)
+                    write_json_atomic(sidecar_path(self.out, info.scene_name), with_checksum(rec))
                     report.written.append(info.scene_name)
         finally:
             if writer is not None:
@@ -384,13 +416,16 @@ class FeatureExtraction:
         return [n for n in mine if n not in done], done
 
     def run(self) -> ExtractReport:
+        with self.lock():
+            return self._run()
+
+    def _run(self) -> ExtractReport:
         t_start = time.perf_counter()
         self._prepare_dir()
         todo, done = self.todo()
         report = ExtractReport(skipped=done)
-        for name in todo:  # leftovers of an interrupted run of this scene
-            for p in (self.out / SHARD_DIR).glob(f"{name}.arrow.tmp-*"):
-                p.unlink(missing_ok=True)
+        for name in todo:  # leftovers of an interrupted run of this scene (a live writer's temp file is kept)
+            remove_stale_temp_files(shard_path(self.out, name))
             sidecar_path(self.out, name).unlink(missing_ok=True)
         if todo:
             producer = _Worker(lambda put: self._produce(todo, put), self.cfg.prefetch, "extract-prefetch")
@@ -440,15 +475,21 @@ class FeatureExtraction:
         return report
 
     def maybe_write_manifest(self) -> Optional[str]:
-        """Write manifest.json if every scene of the MCAP dir has a complete shard; returns its path or None."""
-        records = []
-        for p in self.scene_paths:
-            rec = self._done(scene_name_of(p))
-            if rec is None:
-                return None
-            records.append(rec)
-        text = json.loads((self.out / (TEXT_FILE + ".json")).read_text())
-        return str(write_manifest(self.out, self.cache_config, records, text))
+        """Write manifest.json if every scene of the MCAP dir has a complete shard (its bytes match its sidecar's
+        checksum: a changed or corrupt shard is never sealed); returns its path or None."""
+        with locked(self.out / SETUP_LOCK):
+            records = []
+            for p in self.scene_paths:
+                rec = self._done(scene_name_of(p))
+                if rec is None:
+                    return None
+                records.append(rec)
+            text = self._text_record()
+            if text is None:
+                raise DataError(f"{self.out / TEXT_FILE}: differs from its sidecar (file corrupt or changed); rerun "
+                                "`langocc extract-features` to rewrite it")
+            return str(write_manifest(self.out, self.cache_config, records,
+                                      {k: v for k, v in text.items() if k != "checksum"}))
 
 
 def run_extraction(cfg: ExtractConfig, teacher: Optional[Teacher] = None,

@@ -1,7 +1,7 @@
 """``langocc fit-reducer``: fit the feature-subspace reducer U on a cache's vocabulary text embeddings.
 
 Reads ``text_embeddings.arrow`` of an un-reduced cache (P prompts x L), fits U (L x L') with
-:func:`langocc.reducer.fit_reducer` (Adam lr 1e-3, <= 250 epochs, early stop), and saves ``R.pt`` + ``R.pt.json``
+:func:`langocc.reducer.fit_reducer` (Adam lr 1e-3, <= 250 epochs, early stop by ``--stop-rule``), and saves ``R.pt`` + ``R.pt.json``
 (teacher id, L, L', vocabulary hash, fit record) and a loss-curve PNG ``R.pt.png``.
 """
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from langocc.errors import ConfigError
-from langocc.reducer import Reducer, fit_reducer, reconstruction_cosine
+from langocc.reducer import STOP_RULES, Reducer, fit_reducer, reconstruction_cosine
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +36,9 @@ class FitReducerConfig:
     """Adam learning rate."""
     seed: int = 0
     """Seed of U's N(0, 0.1) initialisation."""
+    stop_rule: str = "authors"
+    """Early stop (:mod:`langocc.reducer`): authors (31 epochs in a row with |d loss| < 1e-4, arccos unclamped) |
+    best (30 epochs without a 1e-6 improvement, cosine clamped)."""
 
 
 @dataclass
@@ -60,13 +63,16 @@ def run_fit_reducer(cfg: FitReducerConfig, plot: bool = True) -> FitReducerRepor
     L = text.embeddings.shape[1]
     if not 1 <= cfg.dim <= L:
         raise ConfigError(f"--dim {cfg.dim} must be in 1..L={L}")
+    if cfg.stop_rule not in STOP_RULES:
+        raise ConfigError(f"--stop-rule must be one of {', '.join(STOP_RULES)}, got {cfg.stop_rule!r}")
     t0 = time.perf_counter()
-    fit = fit_reducer(text.embeddings, cfg.dim, epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed)
+    fit = fit_reducer(text.embeddings, cfg.dim, epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed, stop_rule=cfg.stop_rule)
     seconds = time.perf_counter() - t0
     cos = reconstruction_cosine(torch.from_numpy(text.embeddings), fit.U).numpy()
     reducer = Reducer(U=fit.U.numpy().astype(np.float32), teacher_id=cache.meta.teacher_id,
                       vocabulary_hash=cache.meta.vocabulary_hash,
-                      info={"fit": {"epochs": len(fit.losses), "stop_reason": fit.stop_reason, "lr": cfg.lr,
+                      info={"fit": {"epochs": len(fit.losses), "stop_reason": fit.stop_reason,
+                                    "stop_rule": cfg.stop_rule, "lr": cfg.lr,
                                     "seed": cfg.seed, "final_loss": fit.losses[-1] if fit.losses else None,
                                     "vocab_cosine_mean": float(cos.mean()), "vocab_cosine_min": float(cos.min()),
                                     "n_prompts": int(len(text.prompts)), "seconds": round(seconds, 3),

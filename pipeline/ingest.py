@@ -36,6 +36,7 @@ from langocc.pipeline.ingest_inputs import SceneInputs, canonical, load_instance
 from langocc.pipeline.ingest_manifest import MANIFEST, Finisher, finish_scene, read_manifest, remove_stale_temp_files
 from langocc.pipeline.ingest_scene import SceneAssembly
 from langocc.pipeline.mcap_writer import SceneMcapWriter
+from langocc.pipeline.nuscenes.annotations import AnnotationIndex, boxes_digest
 from langocc.pipeline.nuscenes.scenes import SceneIndex, plan_scene
 from langocc.pipeline.nuscenes.splits import SplitResolver
 from langocc.pipeline.nuscenes.tables import NuScenesTables
@@ -138,6 +139,7 @@ class Ingest:
         self.index = SceneIndex(self.tables)
         self.splits = SplitResolver(cfg.dataroot, cfg.version)
         self.lidarseg = self.tables.lidarseg_by_sample_data()
+        self.annotations = AnnotationIndex(self.tables)
         self.instance_table = load_instance_table(cfg.dataroot)
         if cfg.occ3d_dir is not None and not os.path.isdir(cfg.occ3d_dir):
             raise DataError(f"Occ3D folder {cfg.occ3d_dir} does not exist (expected <scene_name>/<sample_token>/labels.npz)")
@@ -248,6 +250,7 @@ class Ingest:
             "plan": plan_record(inputs.plan),
             "split": inputs.split,
             "instances": inputs.instances,
+            "boxes": boxes_digest(inputs.boxes),
         }
 
     def ingest_scene(self, scene: dict, finisher: Optional[Finisher] = None) -> SceneResult:
@@ -256,7 +259,7 @@ class Ingest:
         final once the finisher reports it)."""
         plan = plan_scene(self.index, scene, sweeps=self.cfg.sweeps)
         inputs = resolve_inputs(plan, self.tables.dataroot, self.lidarseg, self.instance_table, self.cfg.occ3d_dir,
-                                self.splits)
+                                self.splits, self.annotations)
         description = canonical(self._description(inputs))
         fingerprint = hashlib.sha256(description + canonical(inputs.stats)).hexdigest()
         out_name = f"{plan.scene_name}.mcap"

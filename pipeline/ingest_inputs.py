@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional
 
 from langocc.errors import DataError
 from langocc.pipeline.nuscenes import files
+from langocc.pipeline.nuscenes.annotations import AnnotationIndex
 from langocc.pipeline.nuscenes.scenes import ScenePlan, SensorSample
 from langocc.pipeline.nuscenes.splits import SplitResolver
 from langocc.pipeline.records import LIDAR_NAME
@@ -32,6 +33,7 @@ class SceneInputs:
     lidarseg_paths: dict[str, str]  # sample_data token -> lidarseg .bin
     occ_paths: dict[str, str]  # sample token -> labels.npz
     stats: list[tuple[str, int, int]]  # (path relative to its root, size, mtime_ns)
+    boxes: dict[str, list[dict]] = field(default_factory=dict)  # sample token -> its sample_annotation boxes
 
 
 def instance_path(dataroot: str, s: SensorSample) -> str:
@@ -90,10 +92,12 @@ def all_samples(plan: ScenePlan) -> list[SensorSample]:
 
 
 def resolve_inputs(plan: ScenePlan, dataroot: str, lidarseg: dict[str, dict], instance_table: Optional[list[dict]],
-                   occ3d_dir: Optional[str], splits: SplitResolver) -> SceneInputs:
+                   occ3d_dir: Optional[str], splits: SplitResolver,
+                   annotations: Optional[AnnotationIndex] = None) -> SceneInputs:
     """Every input file of a scene, stat'ed (DataError naming the first missing one): the sample files, the
     synthetic instance files (keyframes always, sweeps when present), the keyframes' lidarseg files and, with
-    ``occ3d_dir``, the keyframes' Occ3D labels. ``lidarseg``: sample_data token -> lidarseg row."""
+    ``occ3d_dir``, the keyframes' Occ3D labels. ``lidarseg``: sample_data token -> lidarseg row; ``annotations``:
+    the boxes of each keyframe (none without)."""
     root = dataroot
     synthetic = instance_table is not None
     instance_paths, lidarseg_paths, occ_paths, stats = {}, {}, {}, []
@@ -130,6 +134,7 @@ def resolve_inputs(plan: ScenePlan, dataroot: str, lidarseg: dict[str, dict], in
         lidarseg_paths=lidarseg_paths,
         occ_paths=occ_paths,
         stats=stats,
+        boxes={kf.sample_token: annotations.boxes(kf.sample_token) for kf in plan.keyframes} if annotations is not None else {},
     )
 
 

@@ -7,7 +7,6 @@ per scene, ordered by the scenes' ``order`` in scene.json; shards writing into o
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import os
@@ -16,11 +15,14 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Iterator
 
 from langocc.errors import DataError
+from langocc.pipeline.locks import locked, remove_stale_temp_files
 from langocc.pipeline.mcap_writer import LAYOUT_NAME
 
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
+
+__all__ = ["MANIFEST", "Finisher", "finish_scene", "read_manifest", "remove_stale_temp_files", "update_manifest"]
 
 
 def read_manifest(out_dir: str) -> dict:
@@ -45,21 +47,17 @@ def _manifest_text(schema: str, version: str, scenes: dict) -> str:
 def update_manifest(out_dir: str, scene_name: str, entry: dict, version: str) -> None:
     """Merge one scene's entry into manifest.json under a file lock (shards may share out_dir), atomically."""
     path = os.path.join(out_dir, MANIFEST)
-    with open(os.path.join(out_dir, ".manifest.lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            manifest = read_manifest(out_dir) or {}
-            scenes = dict(manifest.get("scenes", {}))
-            scenes[scene_name] = entry
-            ordered = dict(sorted(scenes.items(), key=lambda kv: (kv[1].get("order", 0), kv[0])))
-            tmp = f"{path}.tmp-{os.getpid()}"
-            with open(tmp, "w") as f:
-                f.write(_manifest_text(LAYOUT_NAME, version, ordered))
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+    with locked(os.path.join(out_dir, ".manifest.lock")):
+        manifest = read_manifest(out_dir) or {}
+        scenes = dict(manifest.get("scenes", {}))
+        scenes[scene_name] = entry
+        ordered = dict(sorted(scenes.items(), key=lambda kv: (kv[1].get("order", 0), kv[0])))
+        tmp = f"{path}.tmp-{os.getpid()}"
+        with open(tmp, "w") as f:
+            f.write(_manifest_text(LAYOUT_NAME, version, ordered))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
 
 
 def finish_scene(tmp_path: str, out_path: str, out_dir: str, entry: dict, version: str) -> None:
@@ -127,26 +125,3 @@ class Finisher:
             for _, fut in self._queue:
                 if fut is not None:
                     fut.result()
-
-
-def remove_stale_temp_files(out_path: str) -> None:
-    """Delete ``<out_path>.tmp-<pid>`` files left by killed runs (pid not alive here; a scene has one writer)."""
-    folder, name = os.path.split(out_path)
-    for entry in os.listdir(folder or "."):
-        if not entry.startswith(name + ".tmp-"):
-            continue
-        pid = entry.rsplit("-", 1)[-1]
-        if pid.isdigit() and not _pid_alive(int(pid)):
-            log.info("removing %s (left by an interrupted run)", entry)
-            with contextlib.suppress(FileNotFoundError):
-                os.remove(os.path.join(folder, entry))
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True

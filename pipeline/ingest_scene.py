@@ -1,6 +1,6 @@
 """Write one scene's MCAP: its metadata, then every message in time order, one keyframe window at a time.
 
-Per window: the packed messages (tf, camera_info, Occ3D grid chunks, /sample) in time order, then the raw ones
+Per window: the packed messages (tf, camera_info, Occ3D grid chunks, boxes, /sample) in time order, then the raw ones
 (camera and instance images, LiDAR points), so packed and raw chunks alternate as the layout's ``chunk_groups``
 ask. Input files are read, checked and decoded ahead of the writer (:mod:`~langocc.pipeline.ingest_prefetch`);
 image and point bytes are passed through.
@@ -47,7 +47,7 @@ class SceneAssembly:
         ego = self.layout["frames"]["ego"]
         world = self.layout["frames"]["world"]
         has_occ = bool(inputs.occ_paths)
-        entry_json = self._write_records(w, inputs, has_occ)
+        entries = self._write_records(w, inputs, has_occ)
         load = functools.partial(self._load, inputs, w, input_hash is not None)
         advise = functools.partial(self._advise, inputs)
         windows = self._write_windows(inputs, has_occ)
@@ -71,12 +71,14 @@ class SceneAssembly:
                 w.write_lidar(t_us, payload)
             elif kind == "occ":
                 w.write_chunk(payload)
+            elif kind == "boxes":
+                w.write_boxes(t_us, inputs.boxes.get(obj.sample_token, []))
             elif kind == "sample":
-                w.write_sample(t_us, entry_json[obj.index].encode())
+                w.write_sample(t_us, entries[obj.index])
 
-    def _write_records(self, w: SceneMcapWriter, inputs: SceneInputs, has_occ: bool) -> list[str]:
+    def _write_records(self, w: SceneMcapWriter, inputs: SceneInputs, has_occ: bool) -> list[dict]:
         """The scene and keyframes metadata records and the instance table attachment; returns each keyframe's
-        /sample entry as JSON (sorted keys)."""
+        /sample entry."""
         plan = inputs.plan
         entries = [self._keyframe_entry(plan, kf, inputs) for kf in plan.keyframes]
         w.add_metadata(
@@ -104,7 +106,7 @@ class SceneAssembly:
             w.add_attachment("instances", json.dumps(inputs.instances, sort_keys=True).encode())
         if has_occ:
             w.register("occupancy")  # its chunks are built on the reader threads
-        return entry_json
+        return entries
 
     def _write_windows(self, inputs: SceneInputs, has_occ: bool) -> Iterator[list[tuple[str, int, object]]]:
         """The scene's messages in file order, one list per keyframe window: the packed ones in time order, then
@@ -224,12 +226,12 @@ def _read_labels(path: str, n: int, dtype, what: str) -> tuple[bytes, np.ndarray
     return data, labels
 
 
-_KIND_ORDER = {"tf": 0, "sensor": 1, "occ": 2, "sample": 3}
+_KIND_ORDER = {"tf": 0, "sensor": 1, "occ": 2, "boxes": 3, "sample": 4}
 
 
 def _events(plan: ScenePlan, has_occ: bool) -> Iterator[tuple[int, int, str, object]]:
     """(window, time, kind, object) of every message: per keyframe window, time-ordered (per timestamp: tf, sensors,
-    occupancy, sample).
+    occupancy, boxes, sample).
 
     Window k holds the times closer to keyframe k's sample time than to its neighbours'. Consumers write a
     window's packed messages before its raw images (the layout's chunk_groups); this generator only orders.
@@ -254,6 +256,7 @@ def _events(plan: ScenePlan, has_occ: bool) -> Iterator[tuple[int, int, str, obj
         t_occ = lidar.timestamp_us if lidar else kf.timestamp_us
         if has_occ:
             events.append((window(t_occ), t_occ, _KIND_ORDER["occ"], kf.index, "occ", kf))
+        events.append((window(kf.timestamp_us), kf.timestamp_us, _KIND_ORDER["boxes"], kf.index, "boxes", kf))
         events.append((window(kf.timestamp_us), kf.timestamp_us, _KIND_ORDER["sample"], kf.index, "sample", kf))
     events.sort(key=lambda e: e[:4])
     for w, t, _, _, kind, obj in events:

@@ -1,4 +1,4 @@
-"""Read the per-scene MCAPs written by ``langocc ingest`` (layouts ``schemas/mcap_topics.v2.json`` and ``.v1``).
+"""Read the per-scene MCAPs written by ``langocc ingest`` (layouts ``schemas/mcap_topics.v3.json``, ``.v2``, ``.v1``).
 
 Every stage after ingest reads scenes only through this module::
 
@@ -14,34 +14,49 @@ Every stage after ingest reads scenes only through this module::
 Poses come from ``/tf`` at each sensor's own timestamp (T_world_ego: world -> base_link, T_ego_sensor:
 base_link -> channel), intrinsics from ``/<camera>/camera_info``. Messages are streamed in log-time order and
 grouped into keyframes by the ``keyframes`` metadata record, so memory holds about one keyframe at a time.
-Each file is read with the layout it names (its ``scene`` metadata ``schema``): v2, which ingest writes, or
-v1 (the same topics; only the order of the /occupancy/gt cells differs).
+Each file is read with the layout it names (its ``scene`` metadata ``schema``): v3, which ingest writes, v2 (no
+boxes, JSON /sample, no CRCs) or v1 (as v2, another order of the /occupancy/gt cells).
+
+Corruption is detected by default: every byte the reader uses is covered by a CRC that is checked
+(:mod:`~langocc.pipeline.mcap_integrity`; v1 / v2 files carry only the attachment CRCs), and any failure to decode
+(a CRC mismatch, an lz4 / zstd error, bad UTF-8, a malformed record) is a :class:`~langocc.errors.DataError`
+naming the file.
 """
 from __future__ import annotations
 
 import json
 import os
+import struct
 from typing import IO, Any, Iterator, Optional
 
 import numpy as np
+import zstandard
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.VoxelGrid_pb2 import VoxelGrid
+from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.reader import SeekingReader
 
 from langocc.errors import DataError, SchemaMismatchError
 from langocc.geometry import make_transform
+from langocc.pipeline.mcap_integrity import check_chunk_headers, read_attachments, read_footer, read_metadata
 from langocc.pipeline.records import CAMERA_NAMES, LIDAR_NAME, CameraView, Keyframe, LidarSweep, Occ3DLabels, SceneInfo
 from langocc.schemas import load_schema
 
-LAYOUT_NAME = "mcap_topics.v2"
+LAYOUT_NAME = "mcap_topics.v3"
 """The layout ingest writes."""
-READABLE_LAYOUTS = ("mcap_topics.v1", "mcap_topics.v2")
+READABLE_LAYOUTS = ("mcap_topics.v1", "mcap_topics.v2", "mcap_topics.v3")
 """Layouts this reader reads (a folder or file written with another one is a SchemaMismatchError)."""
+WITH_CRCS = ("mcap_topics.v3",)
+"""Layouts whose files carry every CRC (a missing one is corruption)."""
+DECODE_ERRORS = (McapError, ValueError, EOFError, RuntimeError, struct.error, KeyError, IndexError, OverflowError,
+                 MemoryError, zstandard.ZstdError, DecodeError)
+"""What decoding a damaged file can raise (ValueError includes CRC mismatches, UnicodeDecodeError and JSON errors;
+RuntimeError: lz4): each becomes a DataError naming the file."""
 MANIFEST = "manifest.json"
 
 _PROTO_CLASSES = {
@@ -111,19 +126,35 @@ class SceneReader:
         except FileNotFoundError:
             raise DataError(f"missing scene MCAP {path}") from None
         try:
-            self._reader = make_reader(self._file)
-            metadata = {m.name: m.metadata for m in self._reader.iter_metadata()}
-            attachments = {a.name: a.data for a in self._reader.iter_attachments()}
-        except (McapError, ValueError, EOFError) as exc:
+            self._open()
+        except BaseException as exc:
             self._file.close()
-            raise DataError(f"unreadable MCAP {path}: {exc}") from None
+            if isinstance(exc, DECODE_ERRORS):
+                raise DataError(f"unreadable MCAP {path}: {type(exc).__name__}: {exc}") from None
+            raise
+
+    def _open(self) -> None:
+        """Check the file's integrity records; read its metadata, attachments and layout."""
+        path, f = self.path, self._file
+        summary_crc = read_footer(f, path)
+        f.seek(0)
+        self._reader = SeekingReader(f, validate_crcs=True)
+        summary = self._reader.get_summary()
+        if summary is None:
+            raise DataError(f"{path} has no summary section: not written by langocc ingest")
+        metadata, unsigned = read_metadata(f, summary, path)
         scene_meta = metadata.get(load_schema(LAYOUT_NAME)["metadata"]["scene"]["name"])
         if scene_meta is None or "keyframes" not in metadata:
-            self._file.close()
             raise DataError(f"{path} has no scene / keyframes metadata: not written by langocc ingest")
         if scene_meta.get("schema") not in READABLE_LAYOUTS:
-            self._file.close()
             raise SchemaMismatchError(f"{path} was written with layout {scene_meta.get('schema')!r}; this reader reads {', '.join(READABLE_LAYOUTS)}")
+        crcs = scene_meta["schema"] in WITH_CRCS
+        if crcs and summary_crc == 0:
+            raise DataError(f"corrupt MCAP {path}: layout {scene_meta['schema']} but no summary CRC")
+        if crcs and unsigned:
+            raise DataError(f"corrupt MCAP {path}: layout {scene_meta['schema']} but metadata record {unsigned[0]!r} has no crc32")
+        check_chunk_headers(f, summary, path, require_crcs=crcs)
+        attachments = read_attachments(f, summary, path)
         self.layout = load_schema(scene_meta["schema"])
         self._topics = self.layout["topics"]
         self._entries: list[dict] = json.loads(metadata[self.layout["metadata"]["keyframes"]["name"]]["json"])
@@ -181,6 +212,12 @@ class SceneReader:
 
     def keyframes(self) -> Iterator[Keyframe]:
         """Yield the scene's keyframes in time order, each with cameras, LiDAR and (when present) Occ3D labels."""
+        try:
+            yield from self._keyframes()
+        except DECODE_ERRORS as exc:
+            raise DataError(f"unreadable MCAP {self.path}: {type(exc).__name__}: {exc}") from None
+
+    def _keyframes(self) -> Iterator[Keyframe]:
         wanted = self._wanted()
         n_needed = [0] * len(self._entries)
         for ks in wanted.values():
@@ -190,23 +227,20 @@ class SceneReader:
         done: dict[int, Keyframe] = {}
         next_k = 0
         topics = sorted({topic for topic, _ in wanted})
-        try:
-            for schema, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
-                ks = wanted.get((channel.topic, message.log_time))
-                if not ks:
-                    continue  # a sweep, or a message no keyframe uses
-                decoded = self._decode(schema, channel, message.data)
-                for k in ks:
-                    buf = buffers[k]
-                    buf[(channel.topic, message.log_time)] = decoded
-                    if len(buf) == n_needed[k]:
-                        done[k] = self._assemble(k, buf)
-                        buffers[k] = None
-                while next_k in done:
-                    yield done.pop(next_k)
-                    next_k += 1
-        except McapError as exc:
-            raise DataError(f"unreadable MCAP {self.path}: {exc}") from None
+        for schema, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
+            ks = wanted.get((channel.topic, message.log_time))
+            if not ks:
+                continue  # a sweep, or a message no keyframe uses
+            decoded = self._decode(schema, channel, message.data)
+            for k in ks:
+                buf = buffers[k]
+                buf[(channel.topic, message.log_time)] = decoded
+                if len(buf) == n_needed[k]:
+                    done[k] = self._assemble(k, buf)
+                    buffers[k] = None
+            while next_k in done:
+                yield done.pop(next_k)
+                next_k += 1
         if next_k != len(self._entries):
             missing = [self._entries[k]["sample_token"] for k in range(next_k, len(self._entries)) if k not in done]
             raise DataError(f"{self.path}: keyframes {missing[:3]} lack messages (file truncated or not from langocc ingest)")

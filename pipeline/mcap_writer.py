@@ -1,19 +1,20 @@
-"""Write one scene's messages into an MCAP file with the Foxglove protobuf schemas (layout: mcap_topics.v2).
+"""Write one scene's messages into an MCAP file with the Foxglove protobuf schemas (layout: mcap_topics.v3).
 
 :class:`SceneMcapWriter` owns the topic names, frame ids, field layouts and message types, all taken from
-``schemas/mcap_topics.v2.json`` (the reader loads the same file, and also reads v1 files). Inputs are nuScenes
+``schemas/mcap_topics.v3.json`` (the reader loads the same file, and also reads v1 and v2 files). Inputs are nuScenes
 values (metres, quaternions w, x, y, z, microseconds); log times are written as nanoseconds. Image and point
 payloads are passed through without copies (:mod:`~langocc.pipeline.mcap_writer_payloads`), the MCAP records are
 built by :class:`~langocc.pipeline.mcap_writer_records.McapFile` (the format's records, written as lists of
 buffers) instead of the ``mcap`` package's writer, which copies every payload three times, and the output stream
 is written and hashed on a worker thread as it is produced (:mod:`~langocc.pipeline.mcap_writer_sink`,
-:attr:`SceneMcapWriter.xxh3_128`).
+:attr:`SceneMcapWriter.xxh3_128`). Every message is protobuf (``/sample``: :mod:`~langocc.pipeline.mcap_sample_message`;
+the boxes: :mod:`~langocc.pipeline.mcap_writer_boxes`), and every CRC of the format is written (the layout's
+``crcs``).
 """
 from __future__ import annotations
 
 import functools
-import json
-from typing import IO, Any, Optional, Sequence, Union
+from typing import IO, Any, Optional, Sequence
 
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -24,10 +25,14 @@ from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from foxglove_schemas_protobuf.VoxelGrid_pb2 import VoxelGrid
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from langocc.pipeline.mcap_integrity import metadata_crc32
+from langocc.pipeline.mcap_sample_message import sample_message
+from langocc.pipeline.mcap_writer_boxes import scene_update_bytes
 from langocc.pipeline.mcap_writer_payloads import (
     EMPTY,
     LAYOUT_NAME,
@@ -49,7 +54,7 @@ __all__ = ["COMPRESSIONS", "LAYOUT_NAME", "LIBRARY", "PackedPoints", "SceneMcapW
 
 COMPRESSIONS = {"none": "", "lz4": "lz4", "zstd": "zstd"}
 """--compression name -> MCAP chunk compression string."""
-LIBRARY = "langocc ingest (mcap_topics.v2)"  # fixed header string: same input -> same bytes
+LIBRARY = "langocc ingest (mcap_topics.v3)"  # fixed header string: same input -> same bytes
 
 
 class SceneMcapWriter:
@@ -58,9 +63,9 @@ class SceneMcapWriter:
     Chunks hold either 'packed' messages (compressed with ``compression``) or 'raw' ones (JPEG / PNG payloads and
     points, never compressed); a chunk is closed whenever the group changes, so callers write each window's packed
     messages, then its raw ones (see the layout's ``chunk_groups``). An Occ3D grid goes in a chunk of its own,
-    which :meth:`occupancy_chunk` builds and compresses on the caller's (reader) thread. Chunk CRCs are not
-    computed: the whole file's XXH3-128 hash (:attr:`xxh3_128`, computed on a worker thread as bytes are written) is
-    recorded in the manifest instead.
+    which :meth:`occupancy_chunk` builds and compresses on the caller's (reader) thread. The format's CRCs are
+    written (chunks, summary, attachments) and each metadata record gets a ``crc32`` key; the whole file's
+    XXH3-128 hash (:attr:`xxh3_128`, computed on a worker thread as bytes are written) goes to the manifest.
     """
 
     def __init__(self, raw: IO[bytes], compression: str = "lz4", chunk_size: int = 1024 * 1024):
@@ -85,28 +90,19 @@ class SceneMcapWriter:
         if topic in self._channel_ids:
             return self._channel_ids[topic]
         spec = self.topics[key]
-        if spec["encoding"] == "protobuf":
-            name = message_class.DESCRIPTOR.full_name
-            assert name == spec["schema"], f"layout says {spec['schema']} for {key}, writer has {name}"
-            if name not in self._schema_ids:
-                fds = _descriptor_set(message_class)
-                self._schema_ids[name] = self._file.register_schema(name=name, encoding="protobuf", data=fds)
-            schema_id = self._schema_ids[name]
-        else:
-            name = spec["schema"]
-            if name not in self._schema_ids:
-                data = json.dumps(self.layout["sample_json_schema"], sort_keys=True).encode()
-                self._schema_ids[name] = self._file.register_schema(name=name, encoding=spec["schema_encoding"], data=data)
-            schema_id = self._schema_ids[name]
+        assert spec["encoding"] == "protobuf", spec
+        name = message_class.DESCRIPTOR.full_name
+        assert name == spec["schema"], f"layout says {spec['schema']} for {key}, writer has {name}"
+        if name not in self._schema_ids:
+            fds = _descriptor_set(message_class)
+            self._schema_ids[name] = self._file.register_schema(name=name, encoding="protobuf", data=fds)
+        schema_id = self._schema_ids[name]
         cid = self._file.register_channel(topic=topic, message_encoding=spec["encoding"], schema_id=schema_id)
         self._channel_ids[topic] = cid
         return cid
 
     def _write(self, key: str, topic: str, t_us: int, message: Any) -> None:
-        if isinstance(message, (bytes, bytearray)):
-            self._write_pieces(key, topic, t_us, None, [bytes(message)])
-        else:
-            self._write_pieces(key, topic, t_us, type(message), [message.SerializeToString()])
+        self._write_pieces(key, topic, t_us, type(message), [message.SerializeToString()])
 
     def _write_pieces(self, key: str, topic: str, t_us: int, message_class: Optional[type], pieces: list[Buffer]) -> None:
         cid = self._channel(topic, key, message_class)
@@ -240,15 +236,22 @@ class SceneMcapWriter:
     def write_chunk(self, built: BuiltChunk) -> None:
         self._file.add_chunk(built)
 
-    def write_sample(self, t_us: int, entry: Union[dict, bytes]) -> None:
-        """The keyframe entry as a JSON message on /sample (``entry``: a dict, or its ``json.dumps(sort_keys=True)``
-        bytes when the caller has them already)."""
-        data = entry if isinstance(entry, bytes) else json.dumps(entry, sort_keys=True).encode()
-        self._write("sample", self.topics["sample"]["topic"], t_us, data)
+    def write_sample(self, t_us: int, entry: dict) -> None:
+        """The keyframe entry (the dict of the ``keyframes`` metadata) as a ``langocc.Sample`` on /sample."""
+        self._write("sample", self.topics["sample"]["topic"], t_us, sample_message(self.layout, entry))
+
+    def write_boxes(self, t_us: int, boxes: list[dict]) -> None:
+        """A keyframe's sample_annotation boxes (:class:`~langocc.pipeline.nuscenes.annotations.AnnotationIndex`)
+        as one SceneUpdate on the annotations topic, replacing the previous keyframe's."""
+        spec = self.topics["annotations"]
+        self._write_pieces("annotations", spec["topic"], t_us, SceneUpdate, [scene_update_bytes(t_us, boxes, spec["frame_id"])])
 
     # ------------------------------------------------------------ records
     def add_metadata(self, key: str, values: dict[str, str]) -> None:
-        self._file.add_metadata(self.layout["metadata"][key]["name"], {k: str(v) for k, v in values.items()})
+        """A metadata record of string values, plus its ``crc32`` key (:func:`metadata_crc32`)."""
+        record = {k: str(v) for k, v in values.items()}
+        record["crc32"] = str(metadata_crc32(record))
+        self._file.add_metadata(self.layout["metadata"][key]["name"], record)
 
     def add_attachment(self, key: str, data: bytes) -> None:
         spec = self.layout["attachments"][key]

@@ -1,10 +1,10 @@
-"""Message payloads of the mcap_topics.v2 layout, serialised as protobuf wire bytes without copying the large ones.
+"""Message payloads of the mcap_topics.v3 layout, serialised as protobuf wire bytes without copying the large ones.
 
 A Foxglove message whose bulk is one bytes field (image data, point data, grid data) is written as the serialised
 fields before that field, the field's tag and length, the payload buffer itself and the fields after it: the
 concatenation is byte-identical to ``SerializeToString`` of the whole message (protobuf writes known fields in
 field-number order; tested). :func:`pack_lidar` and :func:`occupancy_payload` build the point and grid payloads
-of the layout (``schemas/mcap_topics.v2.json``).
+of the layout (``schemas/mcap_topics.v3.json``).
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from langocc.pipeline.mcap_writer_sink import Buffer, nbytes
 from langocc.schemas import load_schema
 
-LAYOUT_NAME = "mcap_topics.v2"
+LAYOUT_NAME = "mcap_topics.v3"
 NUMERIC = {
     "UINT8": (PackedElementField.UINT8, np.uint8),
     "UINT16": (PackedElementField.UINT16, np.uint16),

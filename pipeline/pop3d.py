@@ -2,7 +2,7 @@
 
 Files under the benchmark folder (``DATAROOT/retrieval`` for synthetic worlds, the POP-3D release for nuScenes)::
 
-    retrieval_anns_{all,train,val,test}.csv      header + lines ``token;split;ann_path;pts_path;query``
+    retrieval_anns_{all,train,val,test}.csv      lines ``token;split;ann_path;pts_path;query`` (no header; one accepted)
     annotations/{token}__retrieval.npy           uint8 label per LiDAR point of the keyframe sweep (file order)
     matching_points/{token}__points.npy          int64 indices of the points visible in at least one camera
 
@@ -105,7 +105,7 @@ def read_benchmark(retrieval_dir: Path, split: str = "all") -> list[RetrievalEnt
             if not row or all(not c.strip() for c in row):
                 continue
             if lineno == 1 and [c.strip() for c in row[:5]] == columns:
-                continue  # header line (the schema says there is one; POP-3D's own files may lack it)
+                continue  # a header line: POP-3D's files have none, other writers add one
             if len(row) < 5:
                 raise DataError(f"{path}:{lineno}: expected 5 fields {';'.join(columns)}, got {len(row)}")
             token, sp, ann, pts = (c.strip() for c in row[:4])

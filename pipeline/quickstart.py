@@ -117,10 +117,10 @@ def _flatten(overrides: dict, prefix: str = "") -> list[str]:
     return out
 
 
-def _merge(a: dict, b: dict) -> dict:
+def merge_overrides(a: dict, b: dict) -> dict:
     out = dict(a)
     for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = merge_overrides(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
@@ -138,7 +138,7 @@ def _synth_stage(o: QuickstartOptions, dataroot: Path) -> Stage:
     return Stage("synth", args, dataroot / "splits.json", call)
 
 
-def _ingest_stage(dataroot: Path, mcap: Path) -> Stage:
+def ingest_stage(dataroot: Path, mcap: Path) -> Stage:
     def call(_flag) -> None:
         from tqdm import tqdm
 
@@ -146,7 +146,7 @@ def _ingest_stage(dataroot: Path, mcap: Path) -> Stage:
 
         stage = Ingest(IngestConfig(dataroot=str(dataroot), version="v1.0-synth", out_dir=str(mcap),
                                     occ3d_dir=str(dataroot / "gts")))
-        with tqdm(total=len(stage.selected_scenes()), unit="scene", desc="ingest") as bar:
+        with tqdm(total=len(stage.selected_scenes()), unit="scene", desc="ingest", disable=None) as bar:
             stage.run(on_scene=lambda _result: bar.update(1))
 
     args = ["ingest", "--dataroot", str(dataroot), "--version", "v1.0-synth", "--occ3d", str(dataroot / "gts"),
@@ -166,7 +166,7 @@ def _extract_stage(o: QuickstartOptions, mcap: Path, cache: Path) -> Stage:
 
         cfg = ExtractConfig(mcap_dir=str(mcap), out_dir=str(cache), teacher="oracle",
                             teacher_options={"device": o.device}, image_size=(h, w))
-        with tqdm(unit="img", desc="extract-features") as bar:
+        with tqdm(unit="img", desc="extract-features", disable=None) as bar:
             run_extraction(cfg, on_images=bar.update)
 
     args = ["extract-features", "--mcap", str(mcap), "--out", str(cache), "--teacher", "oracle", "--image-size",
@@ -174,7 +174,7 @@ def _extract_stage(o: QuickstartOptions, mcap: Path, cache: Path) -> Stage:
     return Stage("extract-features", args, cache / "manifest.json", call)
 
 
-def _reducer_stage(o: QuickstartOptions, cache: Path, reducer: Path) -> Stage:
+def reducer_stage(o: QuickstartOptions, cache: Path, reducer: Path) -> Stage:
     def call(_flag) -> None:
         from langocc.pipeline.fit_reducer import FitReducerConfig, run_fit_reducer
 
@@ -184,7 +184,7 @@ def _reducer_stage(o: QuickstartOptions, cache: Path, reducer: Path) -> Stage:
     return Stage("fit-reducer", args, reducer, call)
 
 
-def _train_stage(name: str, config: str, cache: Path, reducer: Optional[Path], dest: Path, overrides: dict) -> Stage:
+def train_stage(name: str, config: str, cache: Path, reducer: Optional[Path], dest: Path, overrides: dict) -> Stage:
     def call(flag) -> None:
         from langocc.config import load_config
         from langocc.pipeline.train.run import train_from_cache
@@ -230,17 +230,17 @@ def plan(opts: QuickstartOptions) -> list[Stage]:
     def steps(n: Optional[int]) -> dict:
         return {} if n is None else {"train": {"max_steps": n}}
 
-    training = [_train_stage("train", o.config, cache, red, run, {})]
+    training = [train_stage("train", o.config, cache, red, run, {})]
     if o.init == "lidar-carving":
         if o.config not in PRETRAIN_CONFIG:
             raise ValueError(f"no LiDAR-assisted pretrain preset for config {o.config!r} "
                              f"(known: {', '.join(PRETRAIN_CONFIG)})")
-        finetune = _merge(steps(o.finetune_steps), {"train": {"init_from": str(pre / "checkpoint.pt"),
+        finetune = merge_overrides(steps(o.finetune_steps), {"train": {"init_from": str(pre / "checkpoint.pt"),
                                                               "lr": o.finetune_lr}})
-        training = [_train_stage("pretrain", PRETRAIN_CONFIG[o.config], cache, red, pre, steps(o.pretrain_steps)),
-                    _train_stage("train", o.config, cache, red, run, finetune)]
-    return [_synth_stage(o, dataroot), _ingest_stage(dataroot, mcap), _extract_stage(o, mcap, cache),
-            _reducer_stage(o, cache, reducer), *training, _evaluate_stage(o, run, cache, mcap, dataroot, ev)]
+        training = [train_stage("pretrain", PRETRAIN_CONFIG[o.config], cache, red, pre, steps(o.pretrain_steps)),
+                    train_stage("train", o.config, cache, red, run, finetune)]
+    return [_synth_stage(o, dataroot), ingest_stage(dataroot, mcap), _extract_stage(o, mcap, cache),
+            reducer_stage(o, cache, reducer), *training, _evaluate_stage(o, run, cache, mcap, dataroot, ev)]
 
 
 def _args_hash(stage: Stage) -> str:
@@ -279,7 +279,7 @@ def training_flag(out: Path, stage: Stage) -> str:
     return "--resume" if same else "--overwrite"
 
 
-def _write_json(path: Path, obj: dict) -> None:
+def write_json(path: Path, obj: dict) -> None:
     """``obj`` as JSON at ``path``, written to a temporary name and renamed."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
@@ -287,12 +287,12 @@ def _write_json(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
-def _write_started(out: Path, stage: Stage) -> None:
-    _write_json(_started_marker(out, stage), {"stage": stage.name, "args_hash": _args_hash(stage)})
+def write_started(out: Path, stage: Stage) -> None:
+    write_json(_started_marker(out, stage), {"stage": stage.name, "args_hash": _args_hash(stage)})
 
 
-def _write_marker(out: Path, stage: Stage, seconds: float) -> None:
-    _write_json(_marker(out, stage), {"stage": stage.name, "args": stage.args, "args_hash": _args_hash(stage),
+def write_marker(out: Path, stage: Stage, seconds: float) -> None:
+    write_json(_marker(out, stage), {"stage": stage.name, "args": stage.args, "args_hash": _args_hash(stage),
                                       "seconds": round(seconds, 1),
                                       "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
 
@@ -321,7 +321,7 @@ def run_quickstart(opts: QuickstartOptions, runner: Callable[[Stage, list[str]],
         if stage.trains:
             # a stage whose inputs were rebuilt in this run starts over; only an interrupted one resumes
             args.append("--overwrite" if report.ran else training_flag(out, stage))
-            _write_started(out, stage)
+            write_started(out, stage)
         echo(f"[{i}/{len(stages)}] {stage.name}: langocc {' '.join(args)}")
         t0 = time.time()
         runner(stage, args)
@@ -330,7 +330,7 @@ def run_quickstart(opts: QuickstartOptions, runner: Callable[[Stage, list[str]],
             from langocc.errors import DataError
 
             raise DataError(f"quickstart stage {stage.name} finished without writing {stage.output}")
-        _write_marker(out, stage, dt)
+        write_marker(out, stage, dt)
         report.ran.append(stage.name)
         report.seconds[stage.name] = round(dt, 1)
         echo(f"[{i}/{len(stages)}] {stage.name}: done in {dt:.0f} s")
@@ -340,5 +340,5 @@ def run_quickstart(opts: QuickstartOptions, runner: Callable[[Stage, list[str]],
                "ran": report.ran, "skipped": report.skipped, "seconds": report.seconds,
                "total_seconds": round(time.time() - t_all, 1), "eval_json": str(report.eval_json),
                "results_md": str(report.results_md)}
-    _write_json(out / "quickstart.json", summary)
+    write_json(out / "quickstart.json", summary)
     return report

@@ -1,5 +1,22 @@
 # CPU preset: the paper's method scaled to train on the quickstart synthetic world on 2 CPU cores (docs/training.md
-# has the measurements behind each change). What it changes from the paper, and why:
+# has the measurements behind each change). What it changes from the paper, and why, below each key.
+#
+# The rows of docs/model.md ("The paper preset and the authors' code"), as this preset takes them:
+#   1 lifting        changed: mono, 1 input keyframe (model.temporal_stereo, data.num_input_frames below)
+#   2 F.normalize    kept (inherited); with unit_features and head_hidden <= L every voxel has |psi| = 1 anyway
+#   3 sampler        kept, scaled: the proposal sampler at 24 -> 48 (the paper's 50 -> 100)
+#   4 ReLU heads     kept (inherited)
+#   5 lr schedule    changed: cosine per step (train.lr_schedule); the quickstart's budgets are 150 steps, about
+#                    2 epochs, so the authors' constant lr to epoch 7 would never decay
+#   6 EMA ramp       kept (inherited), unused: train.ema is off
+#   7 rays           kept, scaled: 4096 Full, 7168 Reduced (the authors' ratio 14336 / 8192)
+#   8 ray filter     kept (inherited): near <= distance < far
+#   9 grid lookup    kept (inherited grid.lookup: bounds): on the quickstart's held-out scenes bounds gives IoU 33.85,
+#                    mIoU 1.26, mAP (v) 11.7 and centres 31.50, 1.45, 11.2 (docs/results.md): neither is better on
+#                    all three, so the authors' choice stays
+#  10 reducer stop   kept (fit-reducer's default)
+#  11 retrieval AP   kept (the metric of every evaluation)
+#  12 RGB baseline   kept (inherited model.rgb_render)
 inherit: paper
 name: cpu
 # grid: 80 x 80 x 16 voxels (1 m in x, y) instead of 200 x 200 x 16: 6x fewer voxels for the 3D decoder and heads
@@ -16,16 +33,23 @@ model:
   decoder_out: 32
   head_hidden: 32
   head_layers: 2
+  temporal_stereo: false        # mono lifting of 1 keyframe: 2 input keyframes cost 1.22x a step and stereo 1.10x
+                                # more (benchmarks/bench_stereo_step.py); the ablation is in docs/results.md
   unit_features: true           # |psi| <= 1 per voxel: with the unnormalised loss below, rays must turn opaque
   position_channels: true       # voxel coordinates into the decoder: the layout carries to voxels few rays reach
-render: {near: 0.05, far: 40.0, n_samples: 48, stratified: true}  # 48 samples per ray instead of 100
+# the authors' sampler at half its counts: 24 coarse intervals, then 48 importance intervals (rendered) instead of 50
+# and 100
+render: {near: 0.05, far: 40.0, n_samples: 24, importance_samples: 48, sampler: proposal, stratified: true}
 # MSE on the unnormalised rendered feature (with unit_features): at this budget the paper's normalised
 # cos-guided loss leaves the density without geometry (docs/training.md has both measured)
 loss: {name: mse, normalize_pred: false}
 data:
   # 4096 rays per sample: rendering is a small part of a step, so more rays cost little; no augmentation here;
   # no sample workers: on 2 cores a worker process takes a core from torch's two threads
-  {horizon: 12, rays_per_sample: 4096, ray_source: lidar, shuffle_buffer: 8,
+  # (the Reduced model: 7168 = 4096 x 14336 / 8192, the authors' ratio); the authors' ray filter (near <= distance
+  # < far); 1 input keyframe (mono, see model.temporal_stereo)
+  {horizon: 12, rays_per_sample: 4096, rays_per_sample_reduced: 7168, ray_source: lidar, ray_filter: range,
+   num_input_frames: 1, shuffle_buffer: 8,
    augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false},
    workers: 0}
 # 6 epochs at batch 1 and lr 5e-3 (short warmup, no EMA): the budget of a CPU run, a larger step for fewer of them
@@ -36,6 +60,7 @@ train:
   weight_decay: 1.0e-2
   warmup_steps: 20
   min_lr: 1.0e-5
+  lr_schedule: cosine_steps     # cosine per step: 6 epochs are fewer than the authors' 7 constant ones
   grad_clip: 5.0
   ema: false
   density_init: 0.03            # start nearly transparent, so rays reach far surfaces early

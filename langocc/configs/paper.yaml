@@ -1,6 +1,8 @@
 # The paper's configuration (LangOcc, 3DV 2025): 256x704 input, ResNet-50, 200x200x16 grid, horizon 12.
 name: paper
-grid: {bounds: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], shape: [200, 200, 16]}
+# grid.lookup bounds: the authors' grid_sample(align_corners=True) over the bounds (voxel 0 on -1.0 m in z, not the
+# Occ3D centre -0.8 m; docs/model.md)
+grid: {bounds: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], shape: [200, 200, 16], lookup: bounds}
 model:
   backbone: resnet50
   pretrained: true
@@ -16,15 +18,25 @@ model:
   decoder_out: 256
   head_hidden: 256
   head_layers: 3
-render: {near: 0.05, far: 40.0, n_samples: 100, stratified: true}
+  head_activation: relu
+  rgb_render: authors            # RGB baseline (model.rgb_head, loss.name rgb_l1): the authors' per-sample colours
+  normalize_voxel_features: true  # F.normalize of every voxel's feature before rendering and the point readout
+  temporal_stereo: true           # BEVStereo-style cost volume against the previous keyframe (data.num_input_frames 2)
+# 50 coarse intervals with jittered edges, then 100 importance intervals from their weights; only the 100 rendered
+render: {near: 0.05, far: 40.0, n_samples: 50, importance_samples: 100, sampler: proposal, stratified: true}
 loss: {name: cos_guided_mse}
 data:
   horizon: 12
-  rays_per_sample: 8192
+  rays_per_sample: 8192            # Full (L = 512)
+  rays_per_sample_reduced: 14336   # Reduced (L' = 128)
   ray_source: lidar
+  ray_filter: range                # LiDAR pixels with render.near <= distance < render.far
+  num_input_frames: 2              # the current and the previous keyframe (BEVStereo's 2 frames)
   # the authors' (BEVDet) augmentation: per camera resize / crop, rotation and flip; per sample a BEV flip
   augment: {ida_resize: [-0.06, 0.11], ida_rotate_deg: 5.4, ida_flip: true, bda_flip: true}
   # samples (rays, teacher targets) built by 4 worker processes per GPU while it steps (docs/training.md,
   # "Sample workers"); the samples do not change
   workers: 4
-train: {epochs: 18, batch_size: 4, lr: 1.0e-4, weight_decay: 1.0e-2, warmup_steps: 200, grad_clip: 5.0, ema: true}
+# the authors' lr schedule (warmup from 1e-3 lr, constant through epoch 7, cosine per epoch) and EMA ramp
+train: {epochs: 18, batch_size: 4, lr: 1.0e-4, weight_decay: 1.0e-2, warmup_steps: 200, grad_clip: 5.0, ema: true,
+        lr_schedule: authors, ema_ramp: authors}

@@ -16,9 +16,11 @@ model:
   decoder_out: 16
   head_hidden: 16
   head_layers: 1
-render: {near: 0.05, far: 30.0, n_samples: 16, stratified: true}
+  temporal_stereo: false
+render: {near: 0.05, far: 30.0, n_samples: 8, importance_samples: 16, sampler: proposal, stratified: true}
 data:
-  {horizon: 1, rays_per_sample: 256, ray_source: lidar, shuffle_buffer: 4,
+  {horizon: 1, rays_per_sample: 256, rays_per_sample_reduced: null, ray_source: lidar, num_input_frames: 1,
+   shuffle_buffer: 4,
    augment: {ida_resize: [0.0, 0.0], ida_rotate_deg: 0.0, ida_flip: false, bda_flip: false}, workers: 0}
 train:
   epochs: 1
@@ -27,6 +29,8 @@ train:
   lr: 1.0e-3
   warmup_steps: 2
   ema: true
+  lr_schedule: cosine_steps
+  ema_ramp: warmup
   checkpoint_every: 2
   log_every: 1
   num_threads: 1

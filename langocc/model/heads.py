@@ -8,17 +8,23 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-__all__ = ["MLP", "DensityHead", "LanguageHead", "SemiOrthogonalLinear", "SHColorHead", "sh_basis", "sh_to_rgb", "sh_n_coeffs"]
+__all__ = ["HEAD_ACTIVATIONS", "MLP", "DensityHead", "LanguageHead", "SemiOrthogonalLinear", "SHColorHead", "sh_basis", "sh_to_rgb", "sh_n_coeffs"]
+
+
+HEAD_ACTIVATIONS = {"relu": nn.ReLU, "softplus": nn.Softplus}
+"""``model.head_activation`` -> the hidden layers' activation module."""
 
 
 class MLP(nn.Module):
-    """``n_hidden`` x (Linear + Softplus) then Linear to ``c_out`` (the authors' heads: 3 x 256)."""
+    """``n_hidden`` x (Linear + activation) then Linear to ``c_out`` (the authors' heads: 3 x 256, ReLU)."""
 
-    def __init__(self, c_in: int, hidden: int, n_hidden: int, c_out: int):
+    def __init__(self, c_in: int, hidden: int, n_hidden: int, c_out: int, activation: str = "relu"):
         super().__init__()
+        if activation not in HEAD_ACTIVATIONS:
+            raise ValueError(f"head activation must be one of {sorted(HEAD_ACTIVATIONS)}, got {activation!r}")
         layers, c = [], c_in
         for _ in range(n_hidden):
-            layers += [nn.Linear(c, hidden), nn.Softplus()]
+            layers += [nn.Linear(c, hidden), HEAD_ACTIVATIONS[activation]()]
             c = hidden
         layers.append(nn.Linear(c, c_out))
         self.net = nn.Sequential(*layers)
@@ -40,8 +46,8 @@ class MLP(nn.Module):
 class DensityHead(MLP):
     """``V_sigma = sigmoid(MLP(x))`` in [0, 1]: [..., C] -> [...]."""
 
-    def __init__(self, c_in: int, hidden: int, n_hidden: int):
-        super().__init__(c_in, hidden, n_hidden, 1)
+    def __init__(self, c_in: int, hidden: int, n_hidden: int, activation: str = "relu"):
+        super().__init__(c_in, hidden, n_hidden, 1, activation)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.net(x)).squeeze(-1)
@@ -82,8 +88,9 @@ class LanguageHead(MLP):
     (the normalised ``z`` is its basis).
     """
 
-    def __init__(self, c_in: int, hidden: int, n_hidden: int, feature_dim: int, bounded: bool = False):
-        super().__init__(c_in, hidden, n_hidden, feature_dim)
+    def __init__(self, c_in: int, hidden: int, n_hidden: int, feature_dim: int, bounded: bool = False,
+                 activation: str = "relu"):
+        super().__init__(c_in, hidden, n_hidden, feature_dim, activation)
         self.bounded = bool(bounded)
         if self.bounded:
             self.net[-1] = SemiOrthogonalLinear(self.net[-1].in_features, feature_dim)
@@ -141,8 +148,8 @@ def sh_to_rgb(sh: torch.Tensor, directions: torch.Tensor, degree: int) -> torch.
 class SHColorHead(MLP):
     """RGB baseline head: 3 (degree+1)^2 SH coefficients per voxel ([..., C] -> [..., 3K])."""
 
-    def __init__(self, c_in: int, hidden: int, n_hidden: int, degree: int):
-        super().__init__(c_in, hidden, n_hidden, 3 * sh_n_coeffs(degree))
+    def __init__(self, c_in: int, hidden: int, n_hidden: int, degree: int, activation: str = "relu"):
+        super().__init__(c_in, hidden, n_hidden, 3 * sh_n_coeffs(degree), activation)
         self.degree = degree
         with torch.no_grad():  # start near grey: small coefficients
             self.net[-1].weight.mul_(0.1)

@@ -4,6 +4,7 @@
     V_f <- [V_f | x, y, z]                   (with model.position_channels: normalised voxel-centre coordinates)
     H   = Decoder3D(V_f)                     (3D CNN)
     V_sigma = sigmoid(Phi_sigma(H)),  V_psi = Phi_psi(H)     (per-voxel MLP heads)
+    V_psi <- V_psi / |V_psi|                 (with model.normalize_voxel_features, per voxel, as the authors)
 
 V_psi is returned factored (:class:`VoxelOutputs`): the head's last hidden activations plus a constant channel and
 its affine output layer; ``outputs.features`` forms the dense volume on demand, the training renderer never does.
@@ -16,6 +17,7 @@ Input images of another size than ``model.image_size`` are resized (bilinear) an
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Optional, Union
 
 import torch
@@ -26,9 +28,10 @@ from langocc.config import ExperimentConfig, GridConfig, ModelConfig
 from langocc.model.decoder3d import Decoder3D
 from langocc.model.heads import DensityHead, LanguageHead, SHColorHead, sh_n_coeffs, sh_to_rgb
 from langocc.model.lifting import LSSEncoder
-from langocc.rendering.sampling import grid_sample_coords, inside_grid
+from langocc.rendering.sampling import grid_padding, grid_sample_coords, inside_grid
 
-__all__ = ["VoxelOutputs", "LangOccNet", "query_density", "query_volume", "resize_inputs", "voxel_positions"]
+__all__ = ["VoxelOutputs", "LangOccNet", "normalize_factored", "query_density", "query_volume", "readout_grid",
+           "resize_inputs", "voxel_positions"]
 
 
 class VoxelOutputs:
@@ -38,7 +41,9 @@ class VoxelOutputs:
     ``VoxelOutputs(density, features)`` holds a dense feature volume. :class:`LangOccNet` returns the feature volume
     *factored* instead: ``basis`` [B, K + 1, X, Y, Z] (channels-last view) = the feature head's last hidden
     activations ``z`` (K channels) and a constant 1, ``projection`` = the head's output layer (``W`` [L, K], ``b``
-    [L]), so ``psi = W z + b = [W | b] basis``. ``features`` is then computed densely on first access (and kept).
+    [L]), so ``psi = W z + b = [W | b] basis``. With ``model.normalize_voxel_features`` every voxel's basis is
+    divided by ``|psi|`` (constant channel included), so ``[W | b] basis = psi / |psi|``
+    (:func:`normalize_factored`). ``features`` is then computed densely on first access (and kept).
     Since ``psi`` is affine in the basis and the rendering weights sum over voxels, rendering commutes with it:
     ``sum_i w_i psi(p_i) = [W | b] sum_i w_i basis(p_i)``; :func:`langocc.rendering.render_outputs` renders the K + 1
     basis channels and applies :meth:`project` per ray, so the dense [L, X, Y, Z] volume and its gradient never
@@ -59,9 +64,12 @@ class VoxelOutputs:
     def features(self) -> torch.Tensor:
         if self._features is None:
             with torch.set_grad_enabled(self._grad_enabled):
-                W = self.projection.weight
-                z = self.basis.permute(0, 2, 3, 4, 1)[..., :-1]  # (B, X, Y, Z, K)
-                self._features = self.projection(z.to(W.dtype)).permute(0, 4, 1, 2, 3)
+                W, b = self.projection.weight, self.projection.bias
+                f = self.basis.permute(0, 2, 3, 4, 1).to(W.dtype)  # (B, X, Y, Z, K + 1)
+                psi = F.linear(f[..., :-1], W)
+                if b is not None:
+                    psi = psi + f[..., -1:] * b
+                self._features = psi.permute(0, 4, 1, 2, 3)
         return self._features
 
     @features.setter
@@ -97,6 +105,16 @@ class VoxelOutputs:
             return all(bool(torch.isfinite(t).all()) for t in (self.basis, *self.projection.parameters()))
 
 
+def normalize_factored(basis: torch.Tensor, projection: nn.Module, eps: float = 1e-12) -> torch.Tensor:
+    """Per-voxel L2 normalisation of factored features: channels-last ``basis`` [..., K + 1] -> ``basis / max(|psi|,
+    eps)`` with ``psi = P basis``, ``P = [W | b]`` [L, K + 1]; ``|psi|^2 = basis^T (P^T P) basis`` (a (K + 1)^2 Gram
+    matrix, so the L-channel volume is never formed). Equals ``F.normalize(psi, dim=-1)`` after projection."""
+    W, b = projection.weight, projection.bias
+    P = torch.cat([W, (b if b is not None else W.new_zeros(W.shape[0]))[:, None]], dim=1).to(basis.dtype)
+    n2 = ((basis @ (P.T @ P)) * basis).sum(dim=-1, keepdim=True)
+    return basis / torch.sqrt(torch.clamp(n2, min=0.0)).clamp_min(eps)
+
+
 def resize_inputs(images: torch.Tensor, K: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """Resize images [B, N, 3, H, W] to ``size`` (H', W') and rescale K [B, N, 3, 3]: ``K' = S K`` with
     ``S: u -> s (u + 0.5) - 0.5`` per axis (so ``f' = s f``, ``c' = s (c + 0.5) - 0.5`` for a pinhole K; an
@@ -118,15 +136,23 @@ def voxel_positions(shape) -> torch.Tensor:
     return torch.stack(torch.meshgrid(*axes, indexing="ij"))[None]
 
 
+def readout_grid(grid: GridConfig) -> GridConfig:
+    """The grid convention of the point readout (:func:`query_volume`): always voxel centres at ``min + (idx + 0.5)
+    voxel_size`` (Occ3D's; the authors' evaluation reads points with ``grid_sample(align_corners=False)``, the same
+    positions), whatever ``grid.lookup`` the renderer uses."""
+    return dataclasses.replace(grid, lookup="centres")
+
+
 def query_volume(outputs: VoxelOutputs, points: torch.Tensor, grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Trilinear density [B, P] and features [B, P, L] at points [B, P, 3] (grid frame).
 
-    Same lookup as the renderer: voxel centres at ``min + (idx + 0.5) voxel_size``, border values between the outer
-    centres and the bounds, density 0 outside the bounds (features there are the border values).
+    Voxel centres at ``min + (idx + 0.5) voxel_size`` (:func:`readout_grid`); density 0 outside the bounds. Between
+    the outer centres and the bounds: the border voxel's value with ``grid.lookup: centres``; with ``bounds`` (the
+    authors' code) zero padding, as their evaluation script reads points.
     """
     dens = query_density(outputs.density, points, grid)
-    g = grid_sample_coords(points.to(outputs.density.dtype), grid)[:, :, None, None, :]  # (B, P, 1, 1, 3)
-    feats = F.grid_sample(outputs.features, g, mode="bilinear", padding_mode="border", align_corners=True)
+    g = grid_sample_coords(points.to(outputs.density.dtype), readout_grid(grid))[:, :, None, None, :]
+    feats = F.grid_sample(outputs.features, g, mode="bilinear", padding_mode=grid_padding(grid), align_corners=True)
     return dens, feats[:, :, :, 0, 0].transpose(1, 2)
 
 
@@ -136,8 +162,8 @@ def query_density(density: torch.Tensor, points: torch.Tensor, grid: GridConfig)
     if points.ndim != 3 or points.shape[-1] != 3 or points.shape[0] != density.shape[0]:
         raise ValueError(f"points must be [B={density.shape[0]}, P, 3], got {tuple(points.shape)}")
     pts = points.to(density.dtype)
-    g = grid_sample_coords(pts, grid)[:, :, None, None, :]  # (B, P, 1, 1, 3)
-    dens = F.grid_sample(density[:, None], g, mode="bilinear", padding_mode="border", align_corners=True)
+    g = grid_sample_coords(pts, readout_grid(grid))[:, :, None, None, :]  # (B, P, 1, 1, 3)
+    dens = F.grid_sample(density[:, None], g, mode="bilinear", padding_mode=grid_padding(grid), align_corners=True)
     return dens[:, 0, :, 0, 0] * inside_grid(pts, grid).to(pts.dtype)
 
 
@@ -159,13 +185,14 @@ class LangOccNet(nn.Module):
                                  model_cfg.decoder_out)
         self.register_buffer("positions", voxel_positions(grid.shape) if n_pos else None, persistent=False)
         c = model_cfg.decoder_out
-        self.density_head = DensityHead(c, model_cfg.head_hidden, model_cfg.head_layers)
+        act = model_cfg.head_activation
+        self.density_head = DensityHead(c, model_cfg.head_hidden, model_cfg.head_layers, act)
         if model_cfg.rgb_head:
-            self.feature_head = SHColorHead(c, model_cfg.head_hidden, model_cfg.head_layers, model_cfg.sh_degree)
+            self.feature_head = SHColorHead(c, model_cfg.head_hidden, model_cfg.head_layers, model_cfg.sh_degree, act)
             self.feature_dim = 3 * sh_n_coeffs(model_cfg.sh_degree)
         else:
             self.feature_head = LanguageHead(c, model_cfg.head_hidden, model_cfg.head_layers, model_cfg.feature_dim,
-                                             bounded=model_cfg.unit_features)
+                                             bounded=model_cfg.unit_features, activation=act)
             self.feature_dim = model_cfg.feature_dim
         self._last: Optional[VoxelOutputs] = None
 
@@ -192,7 +219,10 @@ class LangOccNet(nn.Module):
         hidden = self.decoder(vox).permute(0, 2, 3, 4, 1)  # (B, X, Y, Z, C) channels-last
         density = self.density_head(hidden)  # (B, X, Y, Z)
         z = self.feature_head.hidden(hidden)  # (B, X, Y, Z, K): the feature head up to its output layer
-        basis = torch.cat([z, z.new_ones(z.shape[:-1] + (1,))], dim=-1).permute(0, 4, 1, 2, 3)  # (B, K+1, X, Y, Z)
+        basis = torch.cat([z, z.new_ones(z.shape[:-1] + (1,))], dim=-1)  # (B, X, Y, Z, K + 1)
+        if self.cfg.normalize_voxel_features and not self.cfg.rgb_head:
+            basis = normalize_factored(basis, self.feature_head.projection)
+        basis = basis.permute(0, 4, 1, 2, 3)  # (B, K + 1, X, Y, Z), a channels-last view
         out = VoxelOutputs(density, basis=basis, projection=self.feature_head.projection)  # features: lazy, dense
         # kept for query() only at inference: in training it would hold the volumes (and their graph) of the
         # previous step alive during the next forward

@@ -12,8 +12,13 @@ For every camera n, feature-map cell (i, j) and depth bin k the network predicts
 
 Pooling is a single scatter-add (:func:`pool_frustum_to_voxels`, via the fused ``weighted_voxel_sum`` of the
 renderer) over precomputed flat voxel indices: no Python loop over points and no (points x C) temporary.
+
+With ``model.temporal_stereo`` the depth logits of every input keyframe but the oldest are refined by a cost volume
+against the same cameras one keyframe earlier, ``p = softmax(mono + R(cost))`` (:mod:`langocc.model.stereo`).
 """
 from __future__ import annotations
+
+from typing import Optional
 
 import torch
 import torch.nn as nn
@@ -21,6 +26,7 @@ import torch.nn as nn
 from langocc.config import GridConfig, ModelConfig
 from langocc.model.backbone import build_backbone
 from langocc.model.neck import FPNNeck
+from langocc.model.stereo import TemporalStereo
 from langocc.rendering.fast import weighted_voxel_sum
 
 __all__ = ["depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "LSSEncoder"]
@@ -40,20 +46,22 @@ def frustum_points(K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int
                    depths: torch.Tensor) -> torch.Tensor:
     """Ego-frame points of every (camera, depth bin, feature cell): [B, N, D, h, w, 3].
 
-    K: [B, N, 3, 3] at image size ``image_hw``; T_ego_cam: [B, N, 4, 4]; depths: [D] z-depths (m).
+    K: [B, N, 3, 3] at image size ``image_hw``; T_ego_cam: [B, N, 4, 4]; depths: [D] z-depths (m). float32, also
+    under autocast (its bf16 matmuls would move the paper's points by up to 0.3 m).
     """
     H, W = image_hw
     h, w = feat_hw
     dev = K.device
-    u = (torch.arange(w, device=dev, dtype=torch.float32) + 0.5) * (W / w) - 0.5
-    v = (torch.arange(h, device=dev, dtype=torch.float32) + 0.5) * (H / h) - 0.5
-    vv, uu = torch.meshgrid(v, u, indexing="ij")
-    pix = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1).reshape(-1, 3)  # (h w, 3)
-    K_inv = torch.linalg.inv(K.float())  # (B, N, 3, 3)
-    R = T_ego_cam[..., :3, :3].float()
-    t = T_ego_cam[..., :3, 3].float()
-    rays = torch.einsum("bnij,pj->bnpi", R @ K_inv, pix)  # (B, N, hw, 3), z-depth 1 in camera frame
-    pts = t[:, :, None, None, :] + depths.to(dev)[None, None, :, None, None] * rays[:, :, None, :, :]
+    with torch.autocast(device_type=dev.type, enabled=False):
+        u = (torch.arange(w, device=dev, dtype=torch.float32) + 0.5) * (W / w) - 0.5
+        v = (torch.arange(h, device=dev, dtype=torch.float32) + 0.5) * (H / h) - 0.5
+        vv, uu = torch.meshgrid(v, u, indexing="ij")
+        pix = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1).reshape(-1, 3)  # (h w, 3)
+        K_inv = torch.linalg.inv(K.float())  # (B, N, 3, 3)
+        R = T_ego_cam[..., :3, :3].float()
+        t = T_ego_cam[..., :3, 3].float()
+        rays = torch.einsum("bnij,pj->bnpi", R @ K_inv, pix)  # (B, N, hw, 3), z-depth 1 in camera frame
+        pts = t[:, :, None, None, :] + depths.to(dev).float()[None, None, :, None, None] * rays[:, :, None, :, :]
     return pts.reshape(*K.shape[:2], depths.numel(), h, w, 3)
 
 
@@ -113,19 +121,35 @@ class LSSEncoder(nn.Module):
         c = model.neck_channels
         self.depth_net = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c),
                                        nn.ReLU(inplace=True), nn.Conv2d(c, self.n_depth + model.lift_channels, 1))
+        self.stereo = None
+        if model.temporal_stereo:
+            with torch.random.fork_rng(devices=[]):  # the other layers' initial weights stay those without stereo
+                self.stereo = TemporalStereo(c)
 
     def neck_features(self, images: torch.Tensor) -> torch.Tensor:
         """images [B, N, 3, H, W] in [0, 1] -> neck maps [B N, neck_channels, h, w]."""
         B, N, _, H, W = images.shape
         return self.neck(self.backbone(images.reshape(B * N, 3, H, W)))
 
-    def depth_and_context(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """images [B, N, 3, H, W] -> depth distribution [B, N, D, h, w] and context maps [B, N, C, h, w]."""
-        B, N = images.shape[:2]
-        out = self.depth_net(self.neck_features(images))  # (B N, D + C, h, w)
+    def depth_and_context(self, images: torch.Tensor, K: Optional[torch.Tensor] = None,
+                          T_ego_cam: Optional[torch.Tensor] = None, n_frames: int = 1
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """images [B, N, 3, H, W] -> depth distribution [B, N, D, h, w] and context maps [B, N, C, h, w]; with
+        ``model.temporal_stereo``, ``n_frames`` >= 2 and the cameras (K, T_ego_cam) the stereo-refined depth."""
+        depth_prob, context, _ = self._lift_inputs(images, K, T_ego_cam, n_frames)
+        return depth_prob, context
+
+    def _lift_inputs(self, images, K, T_ego_cam, n_frames):
+        B, N, _, H, W = images.shape
+        neck = self.neck_features(images)
+        out = self.depth_net(neck)  # (B N, D + C, h, w)
         h, w = out.shape[-2:]
-        depth_prob = out[:, : self.n_depth].softmax(dim=1).view(B, N, self.n_depth, h, w)
-        return depth_prob, out[:, self.n_depth:].reshape(B, N, self.out_channels, h, w)
+        logits = out[:, : self.n_depth].reshape(B, N, self.n_depth, h, w)
+        context = out[:, self.n_depth:].reshape(B, N, self.out_channels, h, w)
+        points = None if K is None else frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
+        if self.stereo is not None and n_frames >= 2 and points is not None:
+            logits = self.stereo(logits, neck, points, K, T_ego_cam, (H, W), n_frames)
+        return logits.softmax(dim=2), context, points
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1
                 ) -> torch.Tensor:
@@ -133,9 +157,9 @@ class LSSEncoder(nn.Module):
         [B, N, 4, 4]).
 
         With ``n_frames`` F > 1 the N cameras are F keyframes' (``data.num_input_frames``, posed in ego(t0)): the
-        sum-pooled volume is divided by F, the mean of the F keyframes' volumes, to keep one keyframe's scale."""
-        H, W = images.shape[-2:]
-        depth_prob, context = self.depth_and_context(images)
-        points = frustum_points(K, T_ego_cam, (H, W), tuple(context.shape[-2:]), self.depths)
+        sum-pooled volume is divided by F, the mean of the F keyframes' volumes, to keep one keyframe's scale.
+        With ``model.temporal_stereo`` each keyframe's depth but the oldest's is refined by temporal stereo against
+        the next older one (:class:`~langocc.model.stereo.TemporalStereo`); with F = 1 the depth is monocular."""
+        depth_prob, context, points = self._lift_inputs(images, K, T_ego_cam, n_frames)
         vol = pool_frustum_to_voxels(depth_prob, context, points, self.grid)
         return vol if n_frames == 1 else vol / n_frames

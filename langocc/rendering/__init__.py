@@ -39,7 +39,8 @@ def render_with_config(density, features, origins, directions, grid: GridConfig,
     """Render one volume with the settings of a :class:`RenderConfig` (fast or reference; jitter only in training)."""
     kwargs = dict(near=render.near, far=render.far, n_samples=render.n_samples,
                   stratified=bool(render.stratified and training), generator=generator,
-                  density_scale=render.density_scale, importance_samples=render.importance_samples)
+                  density_scale=render.density_scale, importance_samples=render.importance_samples,
+                  sampler=render.sampler)
     if render.fast:
         return render_rays(density, features, origins, directions, grid, early_stop_eps=render.early_stop_eps, **kwargs)
     return render_rays_reference(density, features, origins, directions, grid, **kwargs)

@@ -27,7 +27,7 @@ import torch
 from langocc.config import GridConfig
 from langocc.rendering.reference import check_render_inputs, common_float, weights_from_density
 from langocc.rendering.result import RenderResult
-from langocc.rendering.sampling import inside_grid, plan_samples, trilinear_corners
+from langocc.rendering.sampling import lookup_support, plan_samples, trilinear_corners
 
 __all__ = ["render_rays", "WeightedVoxelSum", "weighted_voxel_sum"]
 
@@ -129,6 +129,7 @@ def render_rays(
     importance_samples: int = 0,
     early_stop_eps: float = 1e-5,
     return_weights: bool = True,
+    sampler: str = "uniform",
 ) -> RenderResult:
     """Volume-render voxel features along rays (fast path; same arguments and result as
     :func:`~langocc.rendering.reference.render_rays_reference`).
@@ -148,14 +149,14 @@ def render_rays(
     V = density.numel()
     dtype = density.dtype
     t, delta = plan_samples(density, origins, directions, grid, near, far, n_samples, stratified, generator,
-                            importance_samples, density_scale)
+                            importance_samples, density_scale, sampler)
     S = t.shape[1]
     with torch.no_grad():
         points = origins[:, None, :].to(dtype) + t[..., None] * directions[:, None, :].to(dtype)  # (R, S, 3)
-        inside = inside_grid(points, grid)
+        inside = lookup_support(points, grid)
         flat_in = inside.reshape(-1).nonzero().squeeze(1)  # (P_in,) into R*S, ray-major order
         corner_idx, corner_w = trilinear_corners(points.reshape(-1, 3)[flat_in], grid)  # (P_in, 8)
-    # 1-2: density at in-grid samples, dense weights
+    # 1-2: density at the samples the lookup reaches, dense weights
     dens_in = (density.reshape(V)[corner_idx] * corner_w).sum(dim=1)  # (P_in,)
     sigma = torch.zeros(R * S, dtype=dtype, device=density.device)
     sigma = sigma.index_put((flat_in,), density_scale * dens_in).view(R, S)

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from langocc.config import GridConfig
 from langocc.rendering.result import RenderResult
-from langocc.rendering.sampling import grid_sample_coords, inside_grid, plan_samples
+from langocc.rendering.sampling import grid_padding, grid_sample_coords, lookup_support, plan_samples
 
 __all__ = ["render_rays_reference", "weights_from_density", "check_render_inputs", "common_float"]
 
@@ -64,18 +64,19 @@ def render_rays_reference(
     generator: Optional[torch.Generator] = None,
     density_scale: float = 1.0,
     importance_samples: int = 0,
+    sampler: str = "uniform",
 ) -> RenderResult:
     """Volume-render voxel features along rays (dense reference).
 
     ``sigma_i = density_scale * density(r(t_i))`` (the sigmoid density used directly as in the authors' code, scale 1),
-    0 outside the grid bounds; ``psi_i = features(r(t_i))``; both trilinear (see :mod:`.sampling`).
+    0 where the lookup does not reach (:func:`.sampling.lookup_support`); ``psi_i = features(r(t_i))``; both trilinear (see :mod:`.sampling`).
     Rendered feature ``sum_i w_i psi_i``, depth ``sum_i w_i t_i``, opacity ``sum_i w_i``.
 
     Args:
         density: [X, Y, Z] in [0, 1]. features: [C, X, Y, Z]. origins, directions: [R, 3] in the grid frame
-        (directions unit). near, far, n_samples, stratified, generator, importance_samples: see
-        :func:`.sampling.plan_samples` (importance_samples > 0 adds that many samples per ray drawn from the uniform
-        samples' weights; S = n_samples + importance_samples).
+        (directions unit). near, far, n_samples, stratified, generator, importance_samples, sampler:
+        see :func:`.sampling.plan_samples` (S samples per ray: n_samples, n_samples + importance_samples, or
+        importance_samples with the proposal sampler).
     Returns: :class:`RenderResult` (features [R, C], depth [R], opacity [R], weights [R, S], t [R, S]).
     Gradients flow to ``density`` and ``features`` (not to the rays).
     """
@@ -83,15 +84,16 @@ def render_rays_reference(
     density, features = common_float(density, features)
     R = origins.shape[0]
     t, delta = plan_samples(density, origins, directions, grid, near, far, n_samples, stratified, generator,
-                            importance_samples, density_scale)
+                            importance_samples, density_scale, sampler)
     S = t.shape[1]
     points = origins[:, None, :].to(t.dtype) + t[..., None] * directions[:, None, :].to(t.dtype)  # (R, S, 3)
-    inside = inside_grid(points, grid)  # (R, S)
+    inside = lookup_support(points, grid)  # (R, S)
     g = grid_sample_coords(points, grid)[None, :, :, None, :]  # (1, R, S, 1, 3)
-    dens = F.grid_sample(density[None, None], g, mode="bilinear", padding_mode="border", align_corners=True)
+    pad = grid_padding(grid)
+    dens = F.grid_sample(density[None, None], g, mode="bilinear", padding_mode=pad, align_corners=True)
     sigma = density_scale * dens[0, 0, :, :, 0] * inside.to(t.dtype)  # (R, S)
     weights, _ = weights_from_density(sigma, delta)
-    psi = F.grid_sample(features[None], g, mode="bilinear", padding_mode="border", align_corners=True)
+    psi = F.grid_sample(features[None], g, mode="bilinear", padding_mode=pad, align_corners=True)
     psi = psi[0, :, :, :, 0]  # (C, R, S)
     rendered = torch.einsum("rs,crs->rc", weights, psi)
     return RenderResult(

@@ -35,10 +35,13 @@ def bilinear_cells(uv: np.ndarray, image_hw: tuple[int, int], map_hw: tuple[int,
 
     Returns ``(i0, i1, j0, j1, wy, wx)``: rows i0/i1, columns j0/j1 (int arrays of shape (K,)) and the weights
     of i1 / j1 (float32 (K,)); feature = (1-wy)(1-wx) m[i0,j0] + (1-wy) wx m[i0,j1] + wy (1-wx) m[i1,j0] + wy wx m[i1,j1].
+    A NaN / inf pixel coordinate is a ValueError.
     """
     H, W = image_hw
     h, w = map_hw
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if not np.isfinite(uv).all():
+        raise ValueError(f"pixel coordinates hold NaN / inf (row {int(np.argmin(np.isfinite(uv).all(1)))})")
     x = np.clip((uv[:, 0] + 0.5) * w / W - 0.5, 0, w - 1)
     y = np.clip((uv[:, 1] + 0.5) * h / H - 0.5, 0, h - 1)
     j0 = np.floor(x).astype(np.int64)

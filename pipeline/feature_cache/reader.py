@@ -1,7 +1,6 @@
 """Reading the feature cache (the API of docs/design.md, "Feature cache reader API")."""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -16,7 +15,8 @@ from langocc.pipeline.feature_cache.encoding import dequantize_int8, sample_int8
 from langocc.pipeline.feature_cache.schema import (
     MANIFEST, SCHEMA_NAME, SCHEMA_VERSION, check_shard_schema,
 )
-from langocc.pipeline.feature_cache.io import sha256_file
+from langocc.pipeline.feature_cache.io import check_file, checksum_ok, read_json
+from langocc.pipeline.feature_cache.writer import FLOAT_COLUMNS
 
 
 @dataclass(frozen=True)
@@ -148,8 +148,17 @@ def _fixed(col: pa.Array, shape: tuple[int, ...]) -> np.ndarray:
     return col.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape((len(col),) + shape)
 
 
-def keyframes_from_table(table: pa.Table, feature_dim: int) -> list[CachedKeyframe]:
-    """Group the rows of a shard table (ordered) into keyframes of decoded cameras."""
+def _check_finite(source: str, py: dict, name: str, rows) -> None:
+    """DataError naming the shard, sample and camera of the first row of ``rows`` (arrays) holding a NaN / inf."""
+    for r, a in enumerate(rows):
+        if not np.isfinite(a).all():
+            raise DataError(f"{source}: sample {py['sample_token'][r]} {py['camera'][r]}: non-finite {name} in the "
+                            "cache; re-extract it")
+
+
+def keyframes_from_table(table: pa.Table, feature_dim: int, source: str = "shard") -> list[CachedKeyframe]:
+    """Group the rows of a shard table (ordered) into keyframes of decoded cameras. A non-finite float (ray,
+    pose, intrinsics, scale) or a feature map of the wrong size is a DataError naming ``source`` and the camera."""
     t = table.combine_chunks()
     c = {name: t.column(name).chunk(0) if t.column(name).num_chunks else t.column(name) for name in t.column_names}
     n = t.num_rows
@@ -164,13 +173,23 @@ def keyframes_from_table(table: pa.Table, feature_dim: int) -> list[CachedKeyfra
     depth = _lists(c["ray_depth"], np.float32)
     pidx = _lists(c["ray_point_index"], np.int32)
     scales = _lists(c["feat_scales"], np.float32)
+    arrays = {"K": K, "T_world_ego": T_we, "T_ego_cam": T_ec, "T_world_ego_lidar": T_wl, "ray_uv": uv,
+              "ray_depth": depth, "feat_scales": scales}
+    assert set(arrays) == set(FLOAT_COLUMNS)
+    for name, rows in arrays.items():
+        flat = c[name].flatten() if pa.types.is_fixed_size_list(c[name].type) else c[name].values
+        if flat.null_count or not np.isfinite(flat.to_numpy(zero_copy_only=False)).all():
+            _check_finite(source, py, name, rows)
     keyframes: list[CachedKeyframe] = []
     for r in range(n):
         h, w = int(ints["feat_h"][r]), int(ints["feat_w"][r])
         codes = np.frombuffer(py["feat_codes"][r], np.int8)
         if codes.size != h * w * feature_dim:
-            raise DataError(f"camera {py['sample_data_token'][r]}: feature codes of {codes.size} bytes, expected "
-                            f"{h}x{w}x{feature_dim}")
+            raise DataError(f"{source}: camera {py['sample_data_token'][r]}: feature codes of {codes.size} bytes, "
+                            f"expected {h}x{w}x{feature_dim}")
+        if scales[r].size != h * w:
+            raise DataError(f"{source}: camera {py['sample_data_token'][r]}: {scales[r].size} feature scales, "
+                            f"expected {h}x{w}")
         cam = CachedCamera(
             name=py["camera"][r], cam_index=int(ints["cam_index"][r]), sample_data_token=py["sample_data_token"][r],
             timestamp_us=int(ints["cam_timestamp_us"][r]), K=K[r], T_world_ego=T_we[r], T_ego_cam=T_ec[r],
@@ -188,8 +207,11 @@ def keyframes_from_table(table: pa.Table, feature_dim: int) -> list[CachedKeyfra
     return keyframes
 
 
-def read_shard(path: Path) -> tuple[pa.Table, dict[str, str]]:
-    """(table, langocc metadata) of one shard; SchemaMismatchError / DataError on a foreign or broken file."""
+def read_shard(path: Path, record: Optional[dict] = None) -> tuple[pa.Table, dict[str, str]]:
+    """(table, langocc metadata) of one shard; SchemaMismatchError / DataError on a foreign or broken file. With
+    ``record`` (the shard's manifest entry) its bytes are checked first (:func:`~.io.check_file`)."""
+    if record is not None:
+        check_file(path, record)
     try:
         with pa.memory_map(str(path)) as source:
             reader = pa.ipc.open_file(source)
@@ -203,32 +225,43 @@ def read_shard(path: Path) -> tuple[pa.Table, dict[str, str]]:
 class FeatureCache:
     """A complete feature cache directory (manifest.json + shards/ + text_embeddings.arrow).
 
-    ``FeatureCache(cache_dir)`` validates the manifest and schema version; ``verify=True`` also checks every
-    file's sha256 (reads all bytes).
+    ``FeatureCache(cache_dir)`` validates the manifest (its own checksum) and schema version. Every file is
+    checked against the manifest's checksum (xxh3_128, one pass over its bytes, ~0.1-0.2 ms per MB) before any of
+    it is parsed, when this reader first opens it and whenever its stat (inode, size, mtime, ctime) differs from
+    the checked one: a changed or corrupt file is a DataError naming it. ``verify=True`` checks every file at
+    once; ``checksums=False`` skips the checks (benchmarks only).
     """
 
-    def __init__(self, cache_dir: Union[str, Path], verify: bool = False):
+    def __init__(self, cache_dir: Union[str, Path], verify: bool = False, checksums: bool = True):
         self.cache_dir = Path(cache_dir)
+        self.checksums = checksums
+        self._checked: dict[str, tuple] = {}  # file -> stat of the file state that matched the manifest
         path = self.cache_dir / MANIFEST
         if not path.is_file():
             raise DataError(f"{path}: missing; the cache is incomplete (rerun `langocc extract-features` to finish)")
-        try:
-            m = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise DataError(f"{path}: unreadable manifest ({exc})") from exc
+        m = read_json(path, "manifest")
+        if checksums and not checksum_ok(m):
+            raise DataError(f"{path}: checksum differs from its content (file corrupt or edited); re-extract the "
+                            "cache or rerun `langocc extract-features` to rewrite it")
         if m.get("schema") != SCHEMA_NAME:
             raise SchemaMismatchError(f"{path}: not a feature-cache manifest (schema {m.get('schema')!r})")
         if m.get("schema_version") != SCHEMA_VERSION:
             raise SchemaMismatchError(f"{path}: feature-cache schema version {m.get('schema_version')}, this reader "
                                       f"reads version {SCHEMA_VERSION}; re-extract the cache")
         self.manifest = m
-        t = m["teacher"]
-        self.meta = CacheMeta(
-            teacher_id=t["id"], teacher_version=t["version"], feature_dim=int(m["feature_dim"]),
-            reducer_id=m.get("reducer_id") or None, image_size=tuple(m["image_size"]),
-            schema_version=int(m["schema_version"]), n_rows=int(m["n_rows"]), teacher_dim=int(t["feature_dim"]),
-            teacher_config=dict(t["config"]), feature_encoding=m["feature_encoding"],
-            vocabulary_hash=m.get("vocabulary_hash", ""))
+        try:
+            t = m["teacher"]
+            self.meta = CacheMeta(
+                teacher_id=t["id"], teacher_version=t["version"], feature_dim=int(m["feature_dim"]),
+                reducer_id=m.get("reducer_id") or None, image_size=tuple(m["image_size"]),
+                schema_version=int(m["schema_version"]), n_rows=int(m["n_rows"]), teacher_dim=int(t["feature_dim"]),
+                teacher_config=dict(t["config"]), feature_encoding=m["feature_encoding"],
+                vocabulary_hash=m.get("vocabulary_hash", ""))
+            self._records = {s["file"]: s for s in m["shards"]}  # file -> its manifest entry (checksums)
+            self._records[m["text_embeddings"]["file"]] = m["text_embeddings"]
+            self.scenes()  # every shard entry has the fields of a SceneEntry
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"{path}: malformed manifest ({type(exc).__name__}: {exc})") from None
         for s in m["shards"]:
             if not (self.cache_dir / s["file"]).is_file():
                 raise DataError(f"{self.cache_dir / s['file']}: shard listed in the manifest is missing")
@@ -236,12 +269,29 @@ class FeatureCache:
             self.verify()
 
     def verify(self) -> None:
-        """Check the sha256 of every shard and of the text table against the manifest (DataError on mismatch)."""
-        files = [(s["file"], s["sha256"]) for s in self.manifest["shards"]]
-        files.append((self.manifest["text_embeddings"]["file"], self.manifest["text_embeddings"]["sha256"]))
-        for rel, sha in files:
-            if sha256_file(self.cache_dir / rel) != sha:
-                raise DataError(f"{self.cache_dir / rel}: checksum differs from manifest.json (file changed)")
+        """Check every shard and the text table against the manifest's checksums (DataError naming the file)."""
+        for rec in [*self.manifest["shards"], self.manifest["text_embeddings"]]:
+            check_file(self.cache_dir / rec["file"], rec)
+
+    def check_shard(self, scene: Union[str, SceneEntry]) -> Path:
+        """Path of a scene's shard, after checking its bytes against the manifest (unless ``checksums=False``)."""
+        entry = scene if isinstance(scene, SceneEntry) else self._entry(scene)
+        path = self.cache_dir / entry.shard
+        if self.checksums:
+            self._check(path, entry.shard, self._records[entry.shard])
+        return path
+
+    def _check(self, path: Path, rel: str, record: dict) -> None:
+        """check_file once per file state (its stat) for this reader."""
+        try:
+            st = path.stat()
+        except OSError as exc:
+            raise DataError(f"{path}: unreadable ({exc.strerror or exc})") from None
+        # stat before the bytes are hashed: a change made while they are read shows at the next open
+        state = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        if self._checked.get(rel) != state:
+            check_file(path, record)
+            self._checked[rel] = state
 
     # -- listing --------------------------------------------------------------------------------------------------
     def scenes(self) -> list[SceneEntry]:
@@ -251,6 +301,8 @@ class FeatureCache:
     def text_embeddings(self) -> TextEmbeddings:
         rel = self.manifest["text_embeddings"]["file"]
         path = self.cache_dir / rel
+        if self.checksums:
+            self._check(path, rel, self._records[rel])
         try:
             with pa.memory_map(str(path)) as src:
                 table = pa.ipc.open_file(src).read_all()
@@ -272,13 +324,13 @@ class FeatureCache:
     def load_scene(self, scene: Union[str, SceneEntry]) -> CachedScene:
         """One scene, all keyframes and cameras (arrays decoded lazily per camera)."""
         entry = scene if isinstance(scene, SceneEntry) else self._entry(scene)
-        path = self.cache_dir / entry.shard
+        path = self.check_shard(entry)
         table, meta = read_shard(path)
         if meta["langocc.teacher_id"] != self.meta.teacher_id or int(meta["langocc.feature_dim"]) != \
                 self.meta.feature_dim or (meta["langocc.reducer_id"] or None) != self.meta.reducer_id:
             raise DataError(f"{path}: shard of teacher {meta['langocc.teacher_id']} L={meta['langocc.feature_dim']} "
                             f"does not match the manifest ({self.meta.teacher_id}, L={self.meta.feature_dim})")
-        keyframes = keyframes_from_table(table, self.meta.feature_dim)
+        keyframes = keyframes_from_table(table, self.meta.feature_dim, str(path))
         if len(keyframes) != entry.n_keyframes:
             raise DataError(f"{path}: {len(keyframes)} keyframes, manifest says {entry.n_keyframes}")
         return CachedScene(entry.scene_name, entry.scene_token, entry.split, keyframes)

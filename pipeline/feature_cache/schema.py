@@ -16,6 +16,8 @@ PROGRESS_DIR = "progress"
 MANIFEST = "manifest.json"
 CACHE_CONFIG = "cache_config.json"
 TEXT_FILE = "text_embeddings.arrow"
+SCHEMA_FILE = "SCHEMA.json"
+"""The versioned schema document, copied into every cache folder (what a reader without langocc decodes with)."""
 FEATURE_ENCODING = "int8_map"
 IPC_OPTIONS = pa.ipc.IpcWriteOptions(compression="zstd")
 
@@ -44,6 +46,20 @@ def _spec() -> dict:
     return spec
 
 
+def schema_document() -> dict:
+    """``schemas/feature_cache.v<N>.json`` as a dict (columns, units, the int8 dequantisation formula)."""
+    return _spec()
+
+
+FIELD_METADATA_KEYS = ("doc", "unit", "shape", "decode", "formula")
+"""Keys of a column's schema entry stored as that Arrow field's metadata."""
+
+
+def _field(col: dict, **params: int) -> pa.Field:
+    meta = {k.encode(): str(col[k]).encode() for k in FIELD_METADATA_KEYS if k in col}
+    return pa.field(col["name"], arrow_type(col["type"], **params), nullable=False, metadata=meta or None)
+
+
 def shard_metadata(teacher_id: str, feature_dim: int, reducer_id: str | None) -> dict[bytes, bytes]:
     """Schema metadata stored in every shard (lets a reader reject shards of another version)."""
     return {
@@ -57,16 +73,15 @@ def shard_metadata(teacher_id: str, feature_dim: int, reducer_id: str | None) ->
 
 
 def row_schema(metadata: dict[bytes, bytes] | None = None) -> pa.Schema:
-    """Arrow schema of a shard row (column order = the JSON file's)."""
-    fields = [pa.field(c["name"], arrow_type(c["type"]), nullable=False) for c in _spec()["columns"]]
-    return pa.schema(fields, metadata=metadata)
+    """Arrow schema of a shard row (column order = the JSON file's); each field carries its doc, unit and shape
+    (and the decoding formula) as field metadata."""
+    return pa.schema([_field(c) for c in _spec()["columns"]], metadata=metadata)
 
 
 def text_schema(feature_dim: int, metadata: dict[bytes, bytes] | None = None) -> pa.Schema:
     """Arrow schema of the text-embedding table."""
     cols = _spec()["text_embeddings"]["columns"]
-    return pa.schema([pa.field(c["name"], arrow_type(c["type"], feature_dim=feature_dim), nullable=False)
-                      for c in cols], metadata=metadata)
+    return pa.schema([_field(c, feature_dim=feature_dim) for c in cols], metadata=metadata)
 
 
 def check_shard_schema(schema: pa.Schema, path) -> dict[str, str]:

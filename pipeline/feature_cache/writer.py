@@ -1,8 +1,9 @@
 """Writing the feature cache: one Arrow IPC (zstd) shard per scene, the text table, sidecars and the manifest.
 
 Every file is written to ``<name>.tmp-<pid>`` and ``os.replace``d into place. A scene's shard is complete once its
-sidecar ``progress/<scene>.json`` (rows, bytes, sha256) exists; the manifest is written last, only when every scene
-of the MCAP dir has a complete shard.
+sidecar ``progress/<scene>.json`` (rows, bytes, sha256, xxh3_128) exists; the manifest is written last, only when
+every scene of the MCAP dir has a complete shard. Sidecars and the manifest carry a checksum of their own content
+(:func:`~langocc.pipeline.feature_cache.io.json_checksum`).
 """
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from typing import Optional, Sequence
 import numpy as np
 import pyarrow as pa
 
-from langocc.pipeline.feature_cache.io import sha256_file, tmp_name, write_json_atomic
+from langocc.errors import DataError
+from langocc.pipeline.feature_cache.io import file_checksums, tmp_name, with_checksum, write_json_atomic
 from langocc.pipeline.feature_cache.schema import (
     FEATURE_ENCODING, IPC_OPTIONS, MANIFEST, PROGRESS_DIR, SCHEMA_NAME, SCHEMA_VERSION, SHARD_DIR, row_schema,
     shard_metadata, text_schema,
@@ -36,19 +38,25 @@ class ShardWriter:
         self._closed = False
 
     def write_keyframe(self, rows: Sequence[dict]) -> None:
-        """Append the camera rows of one keyframe (dicts keyed by column name, see :func:`rows_to_batch`)."""
+        """Append the camera rows of one keyframe (dicts keyed by column name, see :func:`rows_to_batch`); a
+        non-finite float (ray, pose, intrinsics, scale) is a DataError naming the shard and camera."""
+        for r in rows:
+            for name in FLOAT_COLUMNS:
+                if not np.isfinite(np.asarray(r[name], np.float64)).all():
+                    raise DataError(f"{self.path}: sample {r['sample_token']} {r['camera']}: non-finite {name}; "
+                                    "nothing written for this scene")
         self._writer.write_batch(rows_to_batch(rows, self.schema))
         self.rows += len(rows)
 
     def close(self) -> dict:
-        """Finish, fsync, move into place; returns {file, rows, bytes, sha256}."""
+        """Finish, fsync, move into place; returns {rows, bytes, sha256, xxh3_128}."""
         self._writer.close()
         self._sink.flush()
         os.fsync(self._sink.fileno())
         self._sink.close()
         os.replace(self.tmp, self.path)
         self._closed = True
-        return {"rows": self.rows, "bytes": self.path.stat().st_size, "sha256": sha256_file(self.path)}
+        return {"rows": self.rows, **file_checksums(self.path)}
 
     def abort(self) -> None:
         if not self._closed:
@@ -66,6 +74,10 @@ class ShardWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
             self.abort()
+
+
+FLOAT_COLUMNS = ("K", "T_world_ego", "T_ego_cam", "T_world_ego_lidar", "ray_uv", "ray_depth", "feat_scales")
+"""Float columns of a shard row; every value is finite."""
 
 
 def rows_to_batch(rows: Sequence[dict], schema: pa.Schema) -> pa.RecordBatch:
@@ -91,7 +103,8 @@ def rows_to_batch(rows: Sequence[dict], schema: pa.Schema) -> pa.RecordBatch:
 
 def write_text_table(path: Path, prompts: Sequence[str], class_names: Sequence[str], occ3d: Sequence[int],
                      embeddings: np.ndarray, teacher_id: str, reducer_id: Optional[str], vocabulary_hash: str) -> dict:
-    """Write the vocabulary text embeddings (P, L) as an Arrow IPC file; returns {file, rows, sha256}."""
+    """Write the vocabulary text embeddings (P, L) as an Arrow IPC file; returns {file, rows, bytes, sha256,
+    xxh3_128}."""
     P, L = embeddings.shape
     meta = {b"langocc.schema": SCHEMA_NAME.encode() + b".text", b"langocc.schema_version": str(SCHEMA_VERSION).encode(),
             b"langocc.teacher_id": teacher_id.encode(), b"langocc.feature_dim": str(L).encode(),
@@ -106,7 +119,7 @@ def write_text_table(path: Path, prompts: Sequence[str], class_names: Sequence[s
     with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, schema, options=IPC_OPTIONS) as w:
         w.write_table(table)
     os.replace(tmp, path)
-    return {"file": path.name, "rows": P, "sha256": sha256_file(path)}
+    return {"file": path.name, "rows": P, **file_checksums(path)}
 
 
 def write_manifest(cache_dir: Path, cache_config: dict, scene_records: Sequence[dict], text_record: dict) -> Path:
@@ -123,13 +136,13 @@ def write_manifest(cache_dir: Path, cache_config: dict, scene_records: Sequence[
         "vocabulary_hash": cache_config["vocabulary_hash"],
         "extraction": cache_config["extraction"],
         "text_embeddings": text_record,
-        "shards": [dict(s) for s in scene_records],
+        "shards": [{k: v for k, v in s.items() if k != "checksum"} for s in scene_records],
         "n_rows": int(sum(s["rows"] for s in scene_records)),
         "n_keyframes": int(sum(s["n_keyframes"] for s in scene_records)),
         "bytes": int(sum(s["bytes"] for s in scene_records)),
     }
     path = Path(cache_dir) / MANIFEST
-    write_json_atomic(path, manifest)
+    write_json_atomic(path, with_checksum(manifest))
     return path
 
 

@@ -60,6 +60,23 @@ _LINKS = (
 )
 
 
+REQUIRED_FIELDS = {
+    "scene": ("name", "log_token", "first_sample_token", "last_sample_token"),
+    "sample": ("scene_token", "timestamp", "prev", "next"),
+    "sample_data": ("sample_token", "ego_pose_token", "calibrated_sensor_token", "filename", "timestamp",
+                    "is_key_frame", "prev", "next"),
+    "calibrated_sensor": ("sensor_token", "translation", "rotation"),
+    "sensor": ("channel", "modality"),
+    "ego_pose": ("translation", "rotation", "timestamp"),
+    "log": (),
+    "lidarseg": ("sample_data_token", "filename"),
+}
+"""Fields (besides ``token``) that ingest reads from every row of a table; a row without one is a DataError."""
+
+STRING_FIELDS = ("name", "filename", "channel", "modality")
+"""Required fields that must hold a non-empty string."""
+
+
 def available_versions(dataroot: str) -> list[str]:
     """Version folders (``v1.0-*``) present in a dataroot, sorted."""
     if not os.path.isdir(dataroot):
@@ -130,12 +147,18 @@ class NuScenesTables:
 
     # --------------------------------------------------------------- validation
     def validate(self) -> None:
-        """Check the links ingest follows and that every pose is finite.
+        """Check the fields and links ingest follows and that every pose is finite.
 
-        Raises DataError for: a token field pointing at no row (empty prev/next allowed), a non-finite or
+        Raises DataError for: a row without a field of :data:`REQUIRED_FIELDS` (or an empty / non-string
+        :data:`STRING_FIELDS` value), a token field pointing at no row (empty prev/next allowed), a non-finite or
         zero-norm rotation / non-finite translation in ego_pose or calibrated_sensor, a non-finite camera
         intrinsic, or a non-integer timestamp.
         """
+        for table, fields in REQUIRED_FIELDS.items():
+            if table in OPTIONAL_TABLES and not os.path.isfile(self.table_path(table)):
+                continue
+            for row in self.rows(table):
+                _check_fields(row, fields, self.table_path(table))
         for table, field, target, may_be_empty in _LINKS:
             if table in OPTIONAL_TABLES and not os.path.isfile(self.table_path(table)):
                 continue
@@ -182,6 +205,14 @@ def _load_table(path: str) -> list[dict]:
     if not isinstance(rows, list) or not all(isinstance(r, dict) and "token" in r for r in rows):
         raise DataError(f"malformed table {path}: expected a JSON list of rows with a 'token' field")
     return rows
+
+
+def _check_fields(row: dict, fields: Iterable[str], path: str) -> None:
+    for name in fields:
+        if name not in row:
+            raise DataError(f"{path}: row {row['token']} has no field {name!r}")
+        if name in STRING_FIELDS and not (isinstance(row[name], str) and row[name]):
+            raise DataError(f"{path}: row {row['token']} field {name!r} must be a non-empty string, got {row[name]!r}")
 
 
 def _finite(values: Iterable[Any]) -> bool:

@@ -22,7 +22,9 @@ class SynthConfig:
     """Camera images are round(1600 s) x round(900 s) pixels; intrinsics scaled to match."""
     val_scenes: float = -1
     """Validation scenes: a count (>= 1), a fraction (0 < f < 1), or -1 for round(scenes / 3) (at least 1 when
-    scenes >= 2). Validation scenes are the last ones."""
+    scenes >= 2). Validation scenes come after the training scenes."""
+    test_scenes: int = 0
+    """Test scenes: the last ``test_scenes`` scenes, after the validation scenes (0 = none)."""
     version_name: str = "synth"
     """Tables go to v1.0-<version_name>/."""
     workers: int = 2
@@ -42,10 +44,12 @@ class SynthConfig:
         if self.workers < 1:
             raise ValueError(f"--workers must be >= 1 (got {self.workers})")
         if not self.version_name.replace("-", "").replace("_", "").isalnum():
-            raise ValueError(f"--version-name must be alphanumeric (got {self.version_name!r})")
-        n = self.n_val_scenes()
-        if n >= self.scenes and self.scenes > 1:
-            raise ValueError(f"--val-scenes leaves no training scene ({n} of {self.scenes})")
+            raise ValueError(f"--version must be v1.0-<letters, digits, - or _>, got {self.version!r}")
+        if self.test_scenes < 0:
+            raise ValueError(f"--test-scenes must be >= 0 (got {self.test_scenes})")
+        n = self.n_val_scenes() + self.test_scenes
+        if n >= self.scenes and (self.scenes > 1 or self.test_scenes):
+            raise ValueError(f"--val-scenes and --test-scenes leave no training scene ({n} of {self.scenes})")
 
     def n_val_scenes(self) -> int:
         v = self.val_scenes
@@ -56,6 +60,11 @@ class SynthConfig:
         if v != int(v):
             raise ValueError(f"--val-scenes must be a count or a fraction in (0, 1) (got {v})")
         return int(v)
+
+    def scene_splits(self) -> list[str]:
+        """Split of each scene in order: the training scenes, then the validation, then the test scenes."""
+        n_val, n_test = self.n_val_scenes(), self.test_scenes
+        return ["train"] * (self.scenes - n_val - n_test) + ["val"] * n_val + ["test"] * n_test
 
     @property
     def version(self) -> str:
@@ -70,4 +79,6 @@ class SynthConfig:
         """Settings that determine the bytes of the output (workers does not)."""
         d = asdict(self)
         d.pop("workers")
+        if not d["test_scenes"]:
+            d.pop("test_scenes")  # left out at 0: a world without test scenes has a train / val identity
         return d

@@ -54,7 +54,7 @@ def scene_names(config: SynthConfig, i: int) -> dict[str, str]:
     """Deterministic names and tokens of scene ``i``."""
     seed = config.seed
     return {"scene_token": make_token("scene", seed, i), "log_token": make_token("log", seed, i),
-            "map_token": make_token("map", seed, i), "scene_name": f"scene-{i + 1:04d}",
+            "map_token": make_token("map", seed, i), "scene_name": f"synth-{i + 1:04d}",
             "logfile": f"synth-s{seed}-scene{i + 1:04d}"}
 
 

@@ -13,7 +13,7 @@ import os
 import queue
 import shutil
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from langocc.errors import DataError
@@ -40,6 +40,7 @@ class SynthSummary:
     preview: Path
     train_scenes: list[str]
     val_scenes: list[str]
+    test_scenes: list[str] = field(default_factory=list)
 
 
 def _run_job(job: SceneJob, progress_queue) -> SceneResult:
@@ -54,7 +55,7 @@ def _run_job(job: SceneJob, progress_queue) -> SceneResult:
 
 def _summary(cfg: SynthConfig, out: Path, already: bool, splits: dict) -> SynthSummary:
     return SynthSummary(out, cfg.version, already, cfg.scenes, cfg.scenes * cfg.frames, cfg.scenes * cfg.frames * 6,
-                        out / "synthetic/preview.png", splits["train"], splits["val"])
+                        out / "synthetic/preview.png", splits["train"], splits["val"], splits.get("test", []))
 
 
 def check_existing(cfg: SynthConfig, out: Path) -> SynthSummary | None:
@@ -89,8 +90,7 @@ def generate_dataroot(cfg: SynthConfig, out: Path, progress: bool = False) -> Sy
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        n_val = cfg.n_val_scenes()
-        split_of = ["train" if i < cfg.scenes - n_val else "val" for i in range(cfg.scenes)]
+        split_of = cfg.scene_splits()
         jobs = [SceneJob(cfg, i, split_of[i], str(tmp), write_preview=(i == 0)) for i in range(cfg.scenes)]
         results = _run_jobs(cfg, jobs, progress)
         results.sort(key=lambda r: r.scene_index)
@@ -102,8 +102,13 @@ def generate_dataroot(cfg: SynthConfig, out: Path, progress: bool = False) -> Sy
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     names = [scene_names(cfg, i)["scene_name"] for i in range(cfg.scenes)]
-    return _summary(cfg, out, False, {"train": [n for n, s in zip(names, split_of) if s == "train"],
-                                      "val": [n for n, s in zip(names, split_of) if s == "val"]})
+    return _summary(cfg, out, False, _splits(names, split_of))
+
+
+def _splits(names: list[str], split_of: list[str]) -> dict[str, list[str]]:
+    """split -> scene names: train and val always, test when the world has test scenes."""
+    return {s: [n for n, of in zip(names, split_of) if of == s] for s in ("train", "val", "test")
+            if s != "test" or s in split_of}
 
 
 def _run_jobs(cfg: SynthConfig, jobs: list[SceneJob], progress: bool) -> list[SceneResult]:
@@ -111,7 +116,7 @@ def _run_jobs(cfg: SynthConfig, jobs: list[SceneJob], progress: bool) -> list[Sc
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.scenes * cfg.frames, unit="frame", desc="synth", dynamic_ncols=True)
+        bar = tqdm(total=cfg.scenes * cfg.frames, unit="frame", desc="synth", dynamic_ncols=True, disable=None)
     try:
         n_workers = min(cfg.workers, len(jobs), os.cpu_count() or 1)
         if n_workers <= 1:
@@ -149,11 +154,11 @@ def _write_dataset_files(cfg: SynthConfig, root: Path, results: list[SceneResult
     write_json(root / "synthetic/instances.json",
                {"schema": "synthetic_instances.v2", "dataroot_version": cfg.version, "instances": instances}, indent=1)
     names = [r.tables["scene"][0]["name"] for r in results]
-    splits = {"train": [n for n, s in zip(names, split_of) if s == "train"],
-              "val": [n for n, s in zip(names, split_of) if s == "val"]}
+    splits = _splits(names, split_of)
     write_json(root / "splits.json", splits)
     write_json(root / "annotations.json", {
         "train_split": splits["train"], "val_split": splits["val"],
+        **({"test_split": splits["test"]} if "test" in splits else {}),
         "scene_infos": {n: r.occ3d_info for n, r in zip(names, results)}}, indent=1)
     write_benchmark(root, assign_splits([row for r in results for row in r.retrieval]))
     counts = [sum(r.class_voxel_counts[c] for r in results) for c in range(18)]

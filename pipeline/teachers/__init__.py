@@ -20,6 +20,10 @@ def _oracle(**options: Any) -> Teacher:
 
 
 def _maskclip(**options: Any) -> Teacher:
+    import importlib.util
+
+    if importlib.util.find_spec("open_clip") is None:
+        raise ConfigError("the maskclip teacher needs open_clip, an optional dependency: pip install 'langocc[maskclip]'")
     from langocc.pipeline.teachers.maskclip import MaskCLIPConfig, MaskCLIPTeacher
 
     return MaskCLIPTeacher(_config(MaskCLIPConfig, options))

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from langocc.augmentation import augment_inputs, draw_bda, flip_pose, flip_vectors, flip_volume
-from langocc.errors import DataError
+from langocc.errors import ConfigError, DataError
 from langocc.lidar_carving import carve_free_until_occupied, carve_occupancy
 from langocc.pipeline.formats.model_input import model_inputs
 from langocc.rendering.rays import camera_to_reference, rays_from_pixels
@@ -157,18 +157,22 @@ def window_lidar(frames: Sequence, center) -> list[list[Optional[CameraLidar]]]:
 
 
 def lidar_rays_kept(lidar: Optional[CameraLidar], keep_inside: Optional[Sequence[float]],
-                     max_distance: Optional[float]) -> np.ndarray:
+                     max_distance: Optional[float], min_distance: Optional[float] = None,
+                     max_inclusive: bool = True) -> np.ndarray:
     """Rows of a camera's ``ray_uv`` (as :class:`CameraLidar`) with a finite LiDAR distance whose return lies
-    inside ``keep_inside`` = (x0, y0, z0, x1, y1, z1) in ego(t0) and within ``max_distance`` of the camera
-    (every row when both are None; none without LiDAR pixels)."""
+    inside ``keep_inside`` = (x0, y0, z0, x1, y1, z1) in ego(t0) and with ``min_distance <= distance <=
+    max_distance`` (``< max_distance`` when not ``max_inclusive``) from the camera (every row when all are None;
+    none without LiDAR pixels)."""
     if lidar is None:
         return np.zeros(0, dtype=np.int64)
     n = len(lidar.distance)
-    if keep_inside is None and max_distance is None:
+    if keep_inside is None and max_distance is None and min_distance is None:
         return np.arange(n)
     keep = np.isfinite(lidar.distance)
     if max_distance is not None:
-        keep &= lidar.distance <= max_distance
+        keep &= (lidar.distance <= max_distance) if max_inclusive else (lidar.distance < max_distance)
+    if min_distance is not None:
+        keep &= lidar.distance >= min_distance
     if keep_inside is not None:
         b = np.asarray(keep_inside, dtype=np.float64)
         p = lidar.points
@@ -187,13 +191,14 @@ def draw_rays(
     keep_inside: Optional[Sequence[float]] = None,
     max_distance: Optional[float] = None,
     lidar: Optional[list] = None,
+    min_distance: Optional[float] = None,
+    max_inclusive: bool = True,
 ) -> dict[str, np.ndarray]:
     """Draw ``n_rays`` rays over the temporal window ``frames`` (2H+1 keyframes, clamped), in ego(``center``).
 
-    ``keep_inside`` = (x0, y0, z0, x1, y1, z1) and ``max_distance`` (LiDAR rays only): draw only among the LiDAR
-    points that lie inside these bounds in ego(``center``) and within ``max_distance`` of the camera, as the
-    authors' code keeps only in-range points: a ray whose surface lies outside the volume (or beyond the renderer's far
-    plane) can only be matched by density put in front of it, in free space.
+    ``keep_inside`` = (x0, y0, z0, x1, y1, z1), ``min_distance`` / ``max_distance`` (LiDAR rays only): draw only
+    among the LiDAR points that lie inside these bounds in ego(``center``) and within that distance range of the
+    camera (:func:`lidar_rays_kept`; :func:`ray_limits` gives them from ``data.ray_filter``).
 
     ``target``: ``features`` (teacher features, L) or ``rgb`` (the pixel's colour in [0, 1], for the RGB-rendering
     geometry baseline). Returns a dict of origins (R, 3), directions (R, 3), targets (R, L or 3), ray_offset (R,),
@@ -212,12 +217,14 @@ def draw_rays(
     slots = [(s, c) for s in range(len(frames)) for c in range(len(frames[s].cameras))]
     if source == "lidar":
         lidar = window_lidar(frames, center) if lidar is None else lidar
-        kept = [lidar_rays_kept(lidar[s][c], keep_inside, max_distance) for s, c in slots]
+        kept = [lidar_rays_kept(lidar[s][c], keep_inside, max_distance, min_distance, max_inclusive)
+                for s, c in slots]
         sizes = np.array([len(k) for k in kept], dtype=np.int64)
         flat = _split_counts(sizes, n_rays, rng)
         if flat.size == 0:
             raise DataError(f"sample {center.sample_token}: no LiDAR-projected rays in any camera of frames "
                             f"t-{horizon}..t+{horizon}" + (" inside the grid" if keep_inside is not None else "")
+                            + ("" if max_distance is None else f" within {max_distance} m")
                             + " (use data.ray_source=grid?)")
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         slot_of = np.searchsorted(starts, flat, side="right") - 1
@@ -313,6 +320,8 @@ def build_sample(
     target: str = "features",
     keep_inside: Optional[Sequence[float]] = None,
     max_distance: Optional[float] = None,
+    min_distance: Optional[float] = None,
+    max_inclusive: bool = True,
     carving: Optional[dict] = None,
     augment=None,
     augment_rng: Optional[np.random.Generator] = None,
@@ -336,7 +345,7 @@ def build_sample(
     images, K, T = model_inputs(center, image_size, previous)
     lidar = window_lidar(frames, center) if source == "lidar" or carving is not None else None  # once per sample
     rays = draw_rays(frames, center, horizon, n_rays, source, rng, target=target, keep_inside=keep_inside,
-                     max_distance=max_distance, lidar=lidar)
+                     max_distance=max_distance, lidar=lidar, min_distance=min_distance, max_inclusive=max_inclusive)
     targets = rays["targets"]
     if reduce is not None and target == "features":
         targets = np.asarray(reduce(targets.astype(np.float32))).astype(np.float16)
@@ -362,11 +371,21 @@ def build_sample(
                        ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy)
 
 
+RAY_FILTERS = ("grid", "range", "none")
+
+
 def ray_limits(cfg) -> dict:
-    """``keep_inside`` / ``max_distance`` for :func:`draw_rays` from an experiment config: the grid bounds and
-    the renderer's far plane when ``data.rays_inside_grid``, else no limits."""
-    if not cfg.data.rays_inside_grid:
+    """The ray filter keyword arguments of :func:`draw_rays` from ``data.ray_filter``: ``grid`` = returns inside
+    the grid bounds and at most ``render.far`` from the camera; ``range`` (the authors') = ``render.near <=
+    distance < render.far``; ``none`` = no limits."""
+    mode = cfg.data.ray_filter
+    if mode not in RAY_FILTERS:
+        raise ConfigError(f"data.ray_filter must be one of {', '.join(RAY_FILTERS)}, got {mode!r}")
+    if mode == "none":
         return {"keep_inside": None, "max_distance": None}
+    if mode == "range":
+        return {"keep_inside": None, "min_distance": float(cfg.render.near), "max_distance": float(cfg.render.far),
+                "max_inclusive": False}
     return {"keep_inside": tuple(cfg.grid.bounds), "max_distance": float(cfg.render.far)}
 
 

@@ -5,7 +5,13 @@ from __future__ import annotations
 from langocc.augmentation import check_bda_grid
 from langocc.config import ExperimentConfig
 from langocc.errors import ConfigError
-from langocc.pipeline.train.batch import RAY_SOURCES
+from langocc.model.heads import HEAD_ACTIVATIONS
+from langocc.pipeline.train.batch import RAY_FILTERS, RAY_SOURCES
+from langocc.rendering.sampling import LOOKUPS, SAMPLERS
+from langocc.rgb_baseline import RGB_RENDERS
+
+from .ema import EMA_RAMPS
+from .schedule import LR_SCHEDULES
 
 __all__ = ["check_train_config", "input_window"]
 
@@ -15,6 +21,21 @@ def check_train_config(cfg: ExperimentConfig) -> None:
     dc, lc, tc = cfg.data, cfg.loss, cfg.train
     if dc.ray_source not in RAY_SOURCES:
         raise ConfigError(f"data.ray_source must be lidar or grid, got {dc.ray_source!r}")
+    for key, value, allowed in (("data.ray_filter", dc.ray_filter, RAY_FILTERS),
+                                ("render.sampler", cfg.render.sampler, SAMPLERS),
+                                ("grid.lookup", cfg.grid.lookup, LOOKUPS),
+                                ("model.head_activation", cfg.model.head_activation, HEAD_ACTIVATIONS),
+                                ("train.lr_schedule", tc.lr_schedule, LR_SCHEDULES),
+                                ("train.ema_ramp", tc.ema_ramp, EMA_RAMPS),
+                                ("model.rgb_render", cfg.model.rgb_render, RGB_RENDERS)):
+        if value not in allowed:
+            raise ConfigError(f"{key} must be one of {', '.join(allowed)}, got {value!r}")
+    if cfg.render.sampler == "proposal" and (cfg.render.n_samples < 2 or cfg.render.importance_samples < 2):
+        raise ConfigError(f"render.sampler=proposal needs render.n_samples >= 2 (coarse) and "
+                          f"render.importance_samples >= 2 (rendered), got {cfg.render.n_samples} and "
+                          f"{cfg.render.importance_samples}")
+    if dc.rays_per_sample_reduced is not None and dc.rays_per_sample_reduced < 1:
+        raise ConfigError(f"data.rays_per_sample_reduced must be >= 1 (or null), got {dc.rays_per_sample_reduced}")
     if lc.lidar_carving_weight < 0 or lc.carving_rays < 1:
         raise ConfigError(f"loss.lidar_carving_weight={lc.lidar_carving_weight} must be >= 0 and "
                           f"loss.carving_rays={lc.carving_rays} >= 1")

@@ -2,7 +2,8 @@
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) every process joins one process group (gloo on CPU, nccl on CUDA); a single
 process runs without one. ``train.device``: ``auto`` (CUDA when available, else CPU) | ``cpu`` | ``cuda`` |
-``cuda:N`` (``cuda`` is the process's ``LOCAL_RANK`` GPU).
+``cuda:N`` (``cuda`` is the process's ``LOCAL_RANK`` GPU). The logged metrics are means over the ranks
+(:func:`mean_over_ranks`); ``train.sync_bn`` takes batch-norm statistics over all ranks (:func:`sync_batch_norm`).
 """
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ import torch.distributed as dist
 
 from langocc.errors import ConfigError
 
-__all__ = ["DistInfo", "init_distributed", "resolve_device", "device_kind", "all_ranks_agree"]
+__all__ = ["DistInfo", "init_distributed", "resolve_device", "device_kind", "all_ranks_agree", "mean_over_ranks",
+           "check_scenes_for_ranks", "sync_batch_norm"]
 
 
 @dataclass
@@ -68,3 +70,36 @@ def all_ranks_agree(flag: bool, info: DistInfo) -> bool:
     if info.enabled:
         dist.all_reduce(ok, op=dist.ReduceOp.MIN)
     return bool(ok.item() > 0)
+
+
+def mean_over_ranks(values: dict[str, float], info: DistInfo) -> dict[str, float]:
+    """``values`` averaged over the ranks, ``sum_r v_r / world_size`` for each key (one float64 SUM all-reduce);
+    ``values`` itself for one process. Every rank calls it at the same step with the same keys."""
+    if not info.enabled or not values:
+        return dict(values)
+    keys = sorted(values)
+    t = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64)
+    if dist.get_backend() == "nccl":
+        t = t.cuda()
+    dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return dict(zip(keys, (t / info.world_size).tolist()))
+
+
+def check_scenes_for_ranks(n_scenes: int, info: DistInfo, split: str) -> None:
+    """ConfigError when there are fewer training scenes than processes: each rank streams whole scenes
+    (round-robin, :func:`.stream.plan_epoch`), so a rank without one would have no sample to train on."""
+    if n_scenes < info.world_size:
+        raise ConfigError(f"{n_scenes} training scene(s) of split {split!r} for {info.world_size} processes: every "
+                          f"process streams whole scenes, so start at most {n_scenes} (torchrun --nproc_per_node)")
+
+
+def sync_batch_norm(model: torch.nn.Module, info: DistInfo, device: torch.device, enabled: bool) -> torch.nn.Module:
+    """``model`` with every BatchNorm converted to ``torch.nn.SyncBatchNorm`` (statistics over all ranks) when
+    ``enabled`` (``train.sync_bn``) and the run has several processes; ``model`` unchanged otherwise. The
+    parameters and buffers stay the same tensors. SyncBatchNorm runs on GPUs only: on CPU a ConfigError."""
+    if not (enabled and info.enabled):
+        return model
+    if device.type != "cuda":
+        raise ConfigError("train.sync_bn: SyncBatchNorm runs on CUDA devices only; set train.sync_bn=false for "
+                          "CPU processes")
+    return torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)

@@ -17,7 +17,7 @@ from typing import Callable, Optional, Sequence
 import torch
 
 from langocc.config import LossConfig
-from langocc.losses import carving_bce, get_loss, ray_weights_from_opacity
+from langocc.losses import RGB_LOSSES, carving_bce, get_loss, ray_weights_from_opacity
 from langocc.rendering import RenderResult
 
 __all__ = ["feature_loss", "render_target", "rendering_distillation", "lidar_carving"]
@@ -25,14 +25,15 @@ __all__ = ["feature_loss", "render_target", "rendering_distillation", "lidar_car
 
 def feature_loss(loss: LossConfig) -> Callable[..., torch.Tensor]:
     """``D(pred [R, C], target [R, C], ray_weight [R]) -> scalar``: ``loss.name`` with ``loss.normalize_pred``
-    (rgb_mse compares colours and is never normalised)."""
+    (rgb_l1 / rgb_mse compare colours and are never normalised)."""
     fn = get_loss(loss.name)
-    return fn if loss.name == "rgb_mse" else functools.partial(fn, normalize_pred=loss.normalize_pred)
+    return fn if loss.name in RGB_LOSSES else functools.partial(fn, normalize_pred=loss.normalize_pred)
 
 
 def render_target(loss: LossConfig) -> str:
-    """What the rays' targets are: ``rgb`` (pixel colours) for ``rgb_mse``, else ``features`` (teacher features)."""
-    return "rgb" if loss.name == "rgb_mse" else "features"
+    """What the rays' targets are: ``rgb`` (pixel colours) for rgb_l1 / rgb_mse, else ``features`` (teacher
+    features)."""
+    return "rgb" if loss.name in RGB_LOSSES else "features"
 
 
 def rendering_distillation(results: Sequence[RenderResult], targets: torch.Tensor, loss_fn: Callable,

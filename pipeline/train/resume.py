@@ -10,7 +10,8 @@ from langocc.errors import ConfigError
 __all__ = ["RESUMABLE_CHANGES", "changed_keys", "check_resumable"]
 
 RESUMABLE_CHANGES = ("train.max_steps", "train.epochs", "train.checkpoint_every", "train.log_every",
-                     "train.keep_checkpoints", "train.num_threads", "train.device", "data.workers", "data.prefetch")
+                     "train.keep_checkpoints", "train.num_threads", "train.device", "data.workers", "data.prefetch",
+                     "train.tensorboard", "train.tensorboard_image_every")
 """Config keys that may differ between a checkpoint and the ``--resume`` invocation (bookkeeping / stopping, and how
 samples are built, which does not change them)."""
 

@@ -25,6 +25,7 @@ import yaml
 
 from langocc.config import ExperimentConfig, config_to_dict
 from langocc.errors import ConfigError, DataError
+from langocc.losses import RGB_LOSSES
 from langocc.pipeline.feature_cache import FeatureCache
 
 from .source import CacheSource
@@ -43,7 +44,8 @@ def write_config(cfg: ExperimentConfig, path: Path) -> None:
 
 
 def fit_config_to_cache(cfg: ExperimentConfig, cache: FeatureCache, reducer=None) -> tuple[ExperimentConfig, dict]:
-    """The config with ``model.feature_dim`` set from the cache / reducer, and the extra checkpoint state."""
+    """The config with ``model.feature_dim`` set from the cache / reducer (and ``data.rays_per_sample`` from
+    ``data.rays_per_sample_reduced`` when the features are reduced), and the extra checkpoint state."""
     meta = cache.meta
     if reducer is not None:
         if meta.reducer_id is not None:
@@ -54,14 +56,20 @@ def fit_config_to_cache(cfg: ExperimentConfig, cache: FeatureCache, reducer=None
         else:
             reducer.check_input(meta.teacher_id, meta.feature_dim, what=f"cache {cache.cache_dir} features")
     dim = reducer.dim if reducer is not None else meta.feature_dim
-    if cfg.loss.name == "rgb_mse" and not cfg.model.rgb_head:
-        raise ConfigError("loss.name=rgb_mse needs model.rgb_head: true")
-    if cfg.model.rgb_head and cfg.loss.name != "rgb_mse":
-        raise ConfigError("model.rgb_head: true renders colours; use loss.name=rgb_mse")
+    if cfg.loss.name in RGB_LOSSES and not cfg.model.rgb_head:
+        raise ConfigError(f"loss.name={cfg.loss.name} needs model.rgb_head: true")
+    if cfg.model.rgb_head and cfg.loss.name not in RGB_LOSSES:
+        raise ConfigError("model.rgb_head: true renders colours; use loss.name=rgb_l1 (the authors') or rgb_mse")
     if cfg.model.feature_dim != dim:
         log.info("model.feature_dim %d -> %d (from the %s)", cfg.model.feature_dim, dim,
                  "reducer" if reducer is not None else "cache")
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, feature_dim=int(dim)))
+    reduced = reducer is not None or meta.reducer_id is not None
+    if reduced and cfg.data.rays_per_sample_reduced is not None:
+        log.info("data.rays_per_sample %d -> %d (data.rays_per_sample_reduced: the model learns reduced features)",
+                 cfg.data.rays_per_sample, cfg.data.rays_per_sample_reduced)
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data,
+                                                                rays_per_sample=cfg.data.rays_per_sample_reduced))
     extra = {
         "cache": {"teacher_id": meta.teacher_id, "teacher_version": meta.teacher_version,
                   "feature_dim": meta.feature_dim, "teacher_dim": meta.teacher_dim, "reducer_id": meta.reducer_id,

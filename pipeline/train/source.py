@@ -6,7 +6,6 @@ trainer's memory at the temporal window: the keyframes behind the window are gar
 """
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Iterator
 
 import pyarrow as pa
@@ -38,7 +37,7 @@ class CacheSource:
     def iter_keyframes(self, scene_name: str) -> Iterator[CachedKeyframe]:
         """Keyframes of one scene in time order; each camera row is decoded when its record batch is reached."""
         entry = self.entries[scene_name]
-        path = Path(self.cache.cache_dir) / entry.shard
+        path = self.cache.check_shard(entry)  # its bytes against the manifest's checksum, before any parsing
         meta = self.cache.meta
         n = 0
         pending = None
@@ -54,7 +53,7 @@ class CacheSource:
                 for i in range(reader.num_record_batches):
                     batch = reader.get_batch(i)
                     self.n_rows_read += batch.num_rows
-                    for kf in keyframes_from_table(pa.Table.from_batches([batch]), meta.feature_dim):
+                    for kf in keyframes_from_table(pa.Table.from_batches([batch]), meta.feature_dim, str(path)):
                         if pending is not None and kf.sample_token == pending.sample_token:
                             pending.cameras.extend(kf.cameras)  # a keyframe split over two record batches
                             continue

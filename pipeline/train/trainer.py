@@ -40,17 +40,19 @@ from langocc.errors import ConfigError, LangOccError
 from langocc.pipeline.formats.checkpoint import atomic_link, latest_checkpoint, load_checkpoint, save_checkpoint
 from langocc.pipeline.formats.model_input import frames_kwargs
 from langocc.rendering import render_outputs
+from langocc.rgb_baseline import ray_colours
 
 from .batch import Batch, TrainSample, build_sample, carving_options, collate, ray_limits
 from .checks import check_train_config, input_window
-from .distributed import all_ranks_agree, device_kind, init_distributed, resolve_device
+from .distributed import (all_ranks_agree, check_scenes_for_ranks, device_kind, init_distributed, mean_over_ranks,
+                          resolve_device, sync_batch_norm)
 from .ema import EMA
 from .initial_weights import init_density_bias, load_init_weights
-from .metrics_log import MetricsLog, plot_loss_curves
+from .metrics_log import MetricsLog, RenderPreview, plot_loss_curves
 from .objective import feature_loss, lidar_carving, render_target, rendering_distillation
 from .prefetch import planned_samples
 from .resume import check_resumable
-from .schedule import make_scheduler
+from .schedule import scheduler_from_config
 from .stream import EpochPlan, SampleKey, SceneLength, derive_seed, plan_epoch
 
 log = logging.getLogger(__name__)
@@ -124,6 +126,7 @@ class Trainer:
         self.scenes = source.lengths()
         if not self.scenes:
             raise ConfigError(f"no scenes of split {cfg.data.split!r} to train on")
+        check_scenes_for_ranks(len(self.scenes), self.dist, cfg.data.split)
 
         torch.manual_seed(derive_seed(tc.seed, "init"))  # identical initial weights on every rank
         if model_factory is None:
@@ -135,18 +138,22 @@ class Trainer:
             init_density_bias(self.model, tc.density_init)
         if tc.init_from and not resume:
             load_init_weights(self.model, Path(tc.init_from), self.extra_state.get("model_feature_space"))
-        self.ema = EMA(self.model, tc.ema_decay) if tc.ema else None
+        self.model = sync_batch_norm(self.model, self.dist, self.device, tc.sync_bn)
+        self.ema = EMA(self.model, tc.ema_decay, tc.ema_ramp) if tc.ema else None
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.total_steps = self._total_steps()
-        self.scheduler = make_scheduler(self.optimizer, lr=tc.lr, min_lr=tc.min_lr, warmup_steps=tc.warmup_steps,
-                                        total_steps=self.total_steps, hold_steps=tc.hold_steps)
+        self.scheduler = scheduler_from_config(self.optimizer, tc, self.total_steps,
+                                               lambda: [self.epoch_plan(e).n_steps for e in range(tc.epochs)])
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(derive_seed(tc.seed, self.dist.rank, "render"))
         torch.manual_seed(derive_seed(tc.seed, self.dist.rank, "global"))
         self.step = 0
         self.epoch = 0
         self.step_in_epoch = 0
-        self.metrics = MetricsLog(self.run_dir, self.dist.is_main)
+        self.metrics = MetricsLog(self.run_dir, self.dist.is_main, tc.tensorboard, tc.tensorboard_image_every)
+        self.preview = RenderPreview(cfg, source, self.epoch_plan(0).scene_order[0], reduce) if (
+            self.dist.is_main and tc.tensorboard) else None
+        """The rendered-vs-teacher picture of the TensorBoard log (rank 0: a keyframe of its own first scene)."""
         self.last_good: Optional[Path] = None
         if resume:
             self._resume()
@@ -257,10 +264,9 @@ class Trainer:
         # reference (the head at every voxel, render_rays_reference)
         results = render_outputs(out, list(batch.origins), list(batch.directions), cfg.grid, cfg.render,
                                  training=training, generator=self.generator)
-        to_rgb = None
-        if cfg.model.rgb_head:  # geometry baseline: rendered SH coefficients -> colour along the ray
-            to_rgb = lambda sh, b: self.model.features_to_rgb(sh, batch.directions[b])  # noqa: E731
-        loss = cfg.loss.weight * rendering_distillation(results, batch.targets, self.loss_fn, to_rgb)
+        if cfg.model.rgb_head:  # geometry baseline: the rays' colours (model.rgb_render, langocc.rgb_baseline)
+            results = ray_colours(out, results, list(batch.origins), list(batch.directions), cfg.model, cfg.grid)
+        loss = cfg.loss.weight * rendering_distillation(results, batch.targets, self.loss_fn)
         stats = {"opacity": float(torch.stack([rr.opacity.detach().mean() for rr in results]).mean()),
                  "density_mean": float(density.detach().mean())}
         if cfg.loss.lidar_carving_weight > 0 and batch.occupancy_target is not None:
@@ -295,9 +301,16 @@ class Trainer:
         """Log the step just taken (every ``log_every`` steps, the first and the last) and update the bar."""
         rate = n_rays * self.dist.world_size / max(step_s, 1e-9)
         if self.step % self.cfg.train.log_every == 0 or self.step == 1 or self.step == self.total_steps:
-            self.metrics.log({"step": self.step, "epoch": self.epoch, "loss": loss,
+            mean = mean_over_ranks({"loss": loss, **stats}, self.dist)  # loss and stats: means over the ranks
+            samples_rate = self.cfg.train.batch_size * self.dist.world_size / max(step_s, 1e-9)
+            self.metrics.log({"step": self.step, "epoch": self.epoch, "loss": mean["loss"],
                               "lr": self.optimizer.param_groups[0]["lr"], "grad_norm": grad_norm,
-                              "rays_per_s": rate, "step_s": step_s, "time_s": time_s, **stats})
+                              "rays_per_s": rate, "samples_per_s": samples_rate, "step_s": step_s, "time_s": time_s,
+                              **{k: mean[k] for k in stats}},
+                             picture=None if self.preview is None else lambda: self.preview(self.model, self.device))
+            if bar is not None and bar.disable:  # no terminal: one log line per record instead of a bar
+                log.info("step %d/%d loss %.4f lr %.3g %.1f samples/s", self.step, self.total_steps, mean["loss"],
+                         self.optimizer.param_groups[0]["lr"], samples_rate)
         if bar is not None:
             bar.update(1)
             bar.set_postfix({"loss": f"{loss:.4f}", "rays_s": f"{rate:,.0f}"})
@@ -336,7 +349,8 @@ class Trainer:
         if self.progress and self.dist.is_main:
             from tqdm import tqdm
 
-            bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True)
+            bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True,
+                       disable=None)
         t_start = time.time()
         stopped_by = "steps" if tc.max_steps is not None else "epochs"
         last_loss = float("nan")

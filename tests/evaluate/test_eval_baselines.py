@@ -85,3 +85,8 @@ def test_modalities_follow_the_config_and_its_init_chain(tmp_path):
     assert grid_rays.code("train") == "C" and not grid_rays.train_uses_lidar
     missing = run_modalities({"data": {}, "loss": {}, "train": {"init_from": str(tmp_path / "gone.pt")}})
     assert missing.init_chain[0].startswith("(missing)")
+
+
+def test_chance_ap_without_a_positive_follows_the_ap_rule():
+    q = query_ap(np.zeros(8), np.zeros(8), np.ones(8, bool), None)
+    assert chance_ap(q) == 0.0 and np.isnan(chance_ap(q, no_positive="nan"))

@@ -88,10 +88,11 @@ def test_evaluate_command_writes_metrics_tables_and_pictures(run_dir, tiny_cache
     assert ret["n_queries"] >= 1 and all(q["n_points"] > 0 for q in ret["per_query"])
     scenes = {s.scene_name for s in FeatureCache(tiny_cache_dir).scenes() if s.split == "val"}
     assert all(q["scene"] in scenes for q in ret["per_query"] + base["per_query"])  # what --resample scenes draws
-    # queries with positives inside the (small) tiny grid get an AP; the others are counted, not averaged
+    # queries without a positive inside the (small) tiny grid: AP 0, counted in the mean (the authors' rule)
     scored = [q for q in ret["per_query"] if q["n_positive_in_grid"] > 0]
     assert ret["n_without_positive"] == ret["n_queries"] - len(scored)
-    assert (ret["map"] is not None) == bool(scored)
+    assert all(q["ap"] == 0.0 for q in ret["per_query"] if q["n_positive_in_grid"] == 0)
+    assert ret["map"] is not None
     assert base["map"] is None  # the teacher only scores points a camera sees (the paper's '-')
     for key in ("bev_00", "feature_pca", "tau_sweep"):
         assert Path(d["files"][key]).stat().st_size > 1000, key

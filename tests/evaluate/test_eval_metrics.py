@@ -145,8 +145,33 @@ def test_average_precision_matches_sklearn():
         labels = rng.random(500) < 0.1
         scores = rng.random(500) + 0.5 * labels
         assert average_precision(labels, scores) == pytest.approx(average_precision_score(labels, scores))
-    assert np.isnan(average_precision(np.zeros(5, bool), np.arange(5.0)))
     assert average_precision(np.array([0, 1, 1]), np.array([0.1, 0.9, 0.8])) == 1.0
+
+
+def test_a_query_without_positive_scores_zero_and_counts_or_with_nan_is_left_out():
+    """The authors' rule (tools/eval_open_vocab.py: sklearn's AP of an all-negative query, 0, averaged with the
+    others) is the default; ``no_positive="nan"`` leaves such a query out of the mean."""
+    negatives, scores = np.zeros(5, bool), np.arange(5.0)
+    with pytest.warns(UserWarning, match="No positive class"):
+        assert average_precision_score(negatives, scores) == 0.0  # what the authors' call returns
+    assert average_precision(negatives, scores) == 0.0 and average_precision(np.zeros(0), np.zeros(0)) == 0.0
+    assert np.isnan(average_precision(negatives, scores, no_positive="nan"))
+    hit = (np.array([1, 0, 0, 0, 0]), np.array([0.9, 0.1, 0.2, 0.3, 0.4]))  # AP 1
+    grid = np.ones(5, bool)
+    authors = retrieval_scores([query_ap(*hit, grid, None), query_ap(negatives, scores, grid, None)])
+    assert authors.map == pytest.approx(0.5) and authors.n_without_positive == 1
+    left_out = retrieval_scores([query_ap(*hit, grid, None, no_positive="nan"),
+                                 query_ap(negatives, scores, grid, None, no_positive="nan")])
+    assert left_out.map == pytest.approx(1.0) and left_out.n_without_positive == 1
+    with pytest.raises(ValueError, match="no_positive"):
+        average_precision(negatives, scores, no_positive="skip")
+
+
+def test_in_grid_test_is_strict_by_default():
+    bounds = [-40, -40, -1, 40, 40, 5.4]
+    pts = np.array([[-40.0, 0, 0], [0, 0, -1.0], [0, 0, 0], [40.0, 0, 0], [0, 0, 5.4], [-39.99, 0, -0.99]])
+    assert points_in_grid(pts, bounds).tolist() == [False, False, True, False, False, True]  # lo < p < hi
+    assert points_in_grid(pts, bounds, strict=False).tolist() == [True, True, True, False, False, True]
 
 
 def test_query_ap_restricts_to_grid_and_visible_points():
@@ -162,8 +187,10 @@ def test_query_ap_restricts_to_grid_and_visible_points():
     assert (q.n_in_grid, q.n_visible, q.n_positive_in_grid, q.n_positive_visible) == (4, 2, 2, 1)
     r = retrieval_scores([q, query_ap(np.zeros(5), scores, in_grid, visible)])
     assert r.n_queries == 2 and r.n_without_positive == 1
-    assert r.map == pytest.approx(q.ap)
-    assert r.to_dict()["per_query"][1]["ap"] is None
+    assert r.map == pytest.approx(q.ap / 2)  # the query without a positive: AP 0, counted
+    assert r.to_dict()["per_query"][1]["ap"] == 0.0
+    r = retrieval_scores([q, query_ap(np.zeros(5), scores, in_grid, visible, no_positive="nan")])
+    assert r.map == pytest.approx(q.ap) and r.to_dict()["per_query"][1]["ap"] is None
 
 
 def test_score_mapping_and_mean():

@@ -35,7 +35,7 @@ def test_in_grid_mode_bins_by_in_grid_positives_and_uses_their_ap():
 
 def test_an_empty_bin_is_nan_and_no_edges_is_one_bin():
     assert math.isnan(map_by_size(QUERIES, (2, 10))[1][1])
-    assert map_by_size(QUERIES, ()) == [(">= 1", pytest.approx(mean_average_precision([q.ap_visible for q in QUERIES])), 6)]
+    assert map_by_size(QUERIES, ()) == [("all", pytest.approx(mean_average_precision([q.ap_visible for q in QUERIES])), 6)]
     for bad in ((1000, 200), (200, 200), (1,)):
         with pytest.raises(ValueError, match="increasing integers"):
             map_by_size(QUERIES, bad)

@@ -58,7 +58,9 @@ def test_fit_is_deterministic_and_stops_early():
     t = rng.normal(size=(20, 16)).astype(np.float32)
     a, b = fit_reducer(t, 16, epochs=50), fit_reducer(t, 16, epochs=50)
     assert torch.equal(a.U, b.U)
-    assert fit_reducer(t, 16, epochs=5000, lr=0.05).stop_reason in ("min_loss", "plateau")
+    assert fit_reducer(t, 16, epochs=5000, lr=0.05, stop_rule="best").stop_reason in ("min_loss", "plateau")
+    # the authors' rule needs 31 epochs in a row within 1e-4: Adam at lr 0.05 keeps the loss moving by more
+    assert fit_reducer(t, 16, epochs=400, lr=0.05).stop_reason == "epochs"
 
 
 def test_reduced_cache_and_queries(fitted, tiny_mcap_dir, tiny_cache_dir, oracle_teacher, tmp_path):

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import hashlib
 
-import json
 import shutil
 from pathlib import Path
 
@@ -11,12 +10,13 @@ import numpy as np
 import pyarrow as pa
 import pytest
 from click.testing import CliRunner
-from fixtures.cache import TINY_CACHE_IMAGE_SIZE, TINY_ORACLE_OPTIONS
+from fixtures.cache import TINY_CACHE_IMAGE_SIZE, TINY_ORACLE_OPTIONS, relist_file, splitting_num_shards
 
 from langocc.cli.main import cli
 from langocc.errors import ConfigError, DataError, SchemaMismatchError
 from langocc.pipeline.extract_features import ExtractConfig, run_extraction
 from langocc.pipeline.feature_cache import FeatureCache
+from langocc.pipeline.formats.shards import shard_of
 from langocc.pipeline.teachers.oracle import OracleTeacher
 from langocc.reducer import Reducer
 
@@ -96,11 +96,15 @@ def test_interrupted_run_resumes_to_identical_shards(tiny_mcap_dir, tiny_cache_d
 
 def test_shards_split_across_workers(tiny_mcap_dir, tiny_cache_dir, oracle_teacher, tmp_path):
     out = tmp_path / "cache"
-    first = run_extraction(_cfg(tiny_mcap_dir, out, num_shards=2, shard_index=0), teacher=oracle_teacher)
-    second = run_extraction(_cfg(tiny_mcap_dir, out, num_shards=2, shard_index=1), teacher=oracle_teacher)
-    assert sorted(first.written + second.written) == sorted(e.scene_name for e in FeatureCache(tiny_cache_dir).scenes())
-    assert (first.manifest is None) != (second.manifest is None) or not first.written
-    assert second.manifest and _shard_digests(out) == _reference_digests(tiny_mcap_dir, tmp_path)
+    names = [e.scene_name for e in FeatureCache(tiny_cache_dir).scenes()]
+    n = splitting_num_shards(names)
+    first = run_extraction(_cfg(tiny_mcap_dir, out, num_shards=n, shard_index=shard_of(names[0], n)),
+                           teacher=oracle_teacher)
+    second = run_extraction(_cfg(tiny_mcap_dir, out, num_shards=n, shard_index=shard_of(names[1], n)),
+                            teacher=oracle_teacher)
+    assert (first.written, second.written) == ([names[0]], [names[1]])
+    assert first.manifest is None and second.manifest  # written by the run that completes the last scene
+    assert _shard_digests(out) == _reference_digests(tiny_mcap_dir, tmp_path)
 
 
 def test_nan_features_write_nothing(tiny_mcap_dir, oracle_teacher, tmp_path):
@@ -122,13 +126,15 @@ def test_other_schema_version_is_refused(tiny_cache_dir, tmp_path):
     with pa.OSFile(str(shard), "wb") as sink, pa.ipc.new_file(sink, table.schema.with_metadata(meta)) as w:
         w.write_table(table)
     cache = FeatureCache(out)
+    with pytest.raises(DataError, match=f"{shard}: .*manifest.json says"):  # not the file the manifest lists
+        cache.load_scene(cache.scenes()[0])
+    with pytest.raises(DataError, match="manifest.json says"):
+        FeatureCache(out, verify=True)
+    relist_file(out, f"shards/{shard.name}")  # a cache written so
+    cache = FeatureCache(out, verify=True)
     with pytest.raises(SchemaMismatchError, match="schema version 2"):
         cache.load_scene(cache.scenes()[0])
-    with pytest.raises(DataError, match="checksum"):
-        FeatureCache(out, verify=True)
-    manifest = json.loads((out / "manifest.json").read_text())
-    manifest["schema_version"] = 2
-    (out / "manifest.json").write_text(json.dumps(manifest))
+    relist_file(out, f"shards/{shard.name}", schema_version=2)
     with pytest.raises(SchemaMismatchError):
         FeatureCache(out)
 

@@ -92,8 +92,7 @@ def test_every_message_decodes_with_its_embedded_schema(ingested):
     with open(os.path.join(out, "scene-0000.mcap"), "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for schema, channel, message in reader.iter_messages():
-            if channel.message_encoding == "json":
-                assert json.loads(message.data)["scene_name"] == "scene-0000"
+            assert channel.message_encoding == "protobuf", channel.topic
             topics.add((channel.topic, schema.name))
         for schema, channel, message, decoded in reader.iter_decoded_messages(topics=["/CAM_FRONT/image", "/occupancy/gt", "/LIDAR_TOP"]):
             assert decoded.frame_id in ("CAM_FRONT", "base_link", "LIDAR_TOP")

@@ -29,12 +29,16 @@ def _step(net, cfg, fast, images, K, T, origins, dirs, target):
     return res, loss, {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
 
 
-@pytest.mark.parametrize("rgb", [False, True])
-def test_factored_fast_step_matches_dense_reference(rgb):
+@pytest.mark.parametrize("rgb,authors", [(False, False), (True, False), (False, True)])
+def test_factored_fast_step_matches_dense_reference(rgb, authors):
+    """``authors``: the paper preset's per-voxel normalised features, proposal sampler and corner-aligned lookup."""
     cfg = load_config("tiny")
     cfg.model.feature_dim = 12
     cfg.model.rgb_head = rgb
-    cfg.render.n_samples = 24
+    cfg.model.normalize_voxel_features = authors
+    cfg.grid.lookup = "bounds" if authors else "centres"
+    cfg.render.sampler = "proposal" if authors else "uniform"
+    cfg.render.n_samples, cfg.render.importance_samples = (12, 24) if authors else (24, 0)
     torch.manual_seed(0)
     net = LangOccNet(cfg)
     with torch.no_grad():  # a mostly transparent volume, so rays travel and many samples carry features
@@ -45,7 +49,7 @@ def test_factored_fast_step_matches_dense_reference(rgb):
 
     ref, loss_ref, g_ref = _step(net, cfg, False, images, K, T, origins, dirs, target)
     fast, loss_fast, g_fast = _step(net, cfg, True, images, K, T, origins, dirs, target)
-    assert ref.n_feature_samples == R * cfg.render.n_samples and fast.n_feature_samples < ref.n_feature_samples
+    assert ref.n_feature_samples == R * 24 and fast.n_feature_samples < ref.n_feature_samples
     assert fast.features.shape == ref.features.shape == (R, L)
     for a, b in [(ref.features, fast.features), (ref.depth, fast.depth), (ref.opacity, fast.opacity),
                  (loss_ref, loss_fast)]:
@@ -55,6 +59,9 @@ def test_factored_fast_step_matches_dense_reference(rgb):
         a, b = g_ref[name], g_fast[name]
         assert torch.allclose(a, b, atol=1e-4, rtol=1e-4), (name, (a - b).abs().max().item())
     assert g_fast["feature_head.net.2.weight"].abs().sum() > 0
+    if authors:
+        dense = net(images, K, T).features
+        assert torch.allclose(dense.norm(dim=1), torch.ones(()), atol=1e-5)  # F.normalize per voxel
 
 
 def test_voxel_outputs_factored_features_and_projection():

@@ -185,3 +185,30 @@ def test_position_channels_reach_the_decoder_and_let_the_output_depend_on_positi
             d = net(torch.zeros(1, 1, 3, 64, 176), K, T).density[0, 18:30, 18:30, 4]
         spread[on] = float(d.max() - d.min())
     assert spread[False] < 1e-6 and spread[True] > 1e-5
+
+
+def test_head_activation_is_relu_by_default_softplus_selectable_and_old_checkpoints_keep_softplus():
+    from langocc.config import config_from_dict, config_to_dict, load_config
+    from langocc.model.heads import MLP
+
+    assert isinstance(MLP(4, 8, 2, 3).net[1], torch.nn.ReLU)
+    assert isinstance(MLP(4, 8, 2, 3, activation="softplus").net[1], torch.nn.Softplus)
+    with pytest.raises(ValueError, match="head activation"):
+        MLP(4, 8, 2, 3, activation="gelu")
+    data = config_to_dict(load_config("tiny"))
+    assert data["model"]["head_activation"] == "relu"
+    data["model"].pop("head_activation")  # a checkpoint written before the field existed was built with Softplus
+    assert config_from_dict(data).model.head_activation == "softplus"
+
+
+def test_normalize_factored_equals_f_normalize_of_the_dense_features():
+    from langocc.model.langocc_net import normalize_factored
+
+    g = torch.Generator().manual_seed(0)
+    proj = torch.nn.Linear(6, 10)
+    z = torch.randn(2, 3, 4, 5, 6, generator=g)
+    basis = torch.cat([z, torch.ones(2, 3, 4, 5, 1)], dim=-1)
+    nb = normalize_factored(basis, proj)
+    psi = proj(z)
+    got = torch.nn.functional.linear(nb[..., :-1], proj.weight) + nb[..., -1:] * proj.bias
+    assert torch.allclose(got, torch.nn.functional.normalize(psi, dim=-1), atol=1e-5)

@@ -18,6 +18,7 @@ def _setup(hidden, L):
     cfg.model.feature_dim = L
     cfg.model.head_hidden = hidden
     cfg.model.unit_features = True
+    cfg.model.normalize_voxel_features = False  # the bound itself, without the authors' per-voxel normalisation
     cfg.render.n_samples = 24
     torch.manual_seed(0)
     net = LangOccNet(cfg)

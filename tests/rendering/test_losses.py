@@ -67,7 +67,7 @@ def test_rgb_mse_and_registry():
     rgb = torch.tensor([[0.2, 0.4, 0.6], [1.0, 1.0, 1.0]])
     tgt = torch.tensor([[0.2, 0.4, 0.9], [1.0, 1.0, 1.0]])
     assert rgb_mse(rgb, tgt, torch.ones(2)).item() == pytest.approx(0.09 / 3 / 2, rel=1e-5)
-    assert set(LOSSES) == {"cos_guided_mse", "mse", "cosine", "rgb_mse"}
+    assert set(LOSSES) == {"cos_guided_mse", "mse", "cosine", "rgb_l1", "rgb_mse"}
     assert get_loss("mse") is mse
     with pytest.raises(ValueError, match="unknown loss 'cos'"):
         get_loss("cos")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from click.testing import CliRunner
 
 from fixtures.world import TINY_WORLD
 from langocc.cli.main import cli
+from langocc.pipeline.pop3d import read_benchmark
 from langocc.pipeline.synth import SynthConfig, generate_dataroot
 from langocc.pipeline.synth.constants import OCC3D_CLASSES
 
@@ -109,16 +111,16 @@ def test_instance_table(tiny_world):
 def test_retrieval_benchmark(tiny_world):
     root = tiny_world.root / "retrieval"
     lines = (root / "retrieval_anns_all.csv").read_text().splitlines()
-    assert lines[0] == "token;split;ann_path;pts_path;query"
-    rows = [ln.split(";") for ln in lines[1:]]
-    assert len(rows) >= 2
+    rows = [ln.split(";") for ln in lines]
+    assert len(rows) >= 2 and all(len(r) == 5 for r in rows)
+    assert rows[0][0] in {s["token"] for s in tiny_world.t["sample"]}, "no header line: POP-3D reads line 1 as a sample"
     splits = {r[1] for r in rows}
     assert "train" in splits and splits <= {"train", "val", "test"}
     total = 0
     for name in ("train", "val", "test"):
         sub = (root / f"retrieval_anns_{name}.csv").read_text().splitlines()
-        assert sub[0] == lines[0]
-        total += len(sub) - 1
+        assert {ln.split(";")[1] for ln in sub} <= {name}
+        total += len(sub)
     assert total == len(rows)
     for token, split, ann, pts, query in rows:
         lidar = tiny_world.sample_data(token)["LIDAR_TOP"]
@@ -130,6 +132,18 @@ def test_retrieval_benchmark(tiny_world):
         assert labels[match].sum() >= 30, "the query's object is visible"
         want = np.array([tiny_world.instances[int(i)]["description"] == query for i in inst])
         np.testing.assert_array_equal(labels.astype(bool), want)
+
+
+def test_retrieval_benchmark_read_with_and_without_header(tiny_world, tmp_path):
+    """The reader takes the POP-3D files as written (no header) and the same lines after a header line."""
+    plain = read_benchmark(tiny_world.root / "retrieval", "all")
+    copy = tmp_path / "retrieval"
+    shutil.copytree(tiny_world.root / "retrieval", copy)
+    csv = copy / "retrieval_anns_all.csv"
+    csv.write_text("token;split;ann_path;pts_path;query\n" + csv.read_text())
+    headed = read_benchmark(copy, "all")
+    assert [(e.token, e.split, e.query) for e in headed] == [(e.token, e.split, e.query) for e in plain]
+    assert len(plain) == len(csv.read_text().splitlines()) - 1
 
 
 def test_cli_rerun_and_errors(tmp_path):

@@ -168,6 +168,25 @@ def test_splits_and_occ3d_annotations(tiny_world):
             assert (tiny_world.root / info["gt_path"]).is_file()
 
 
+def test_scene_names_are_not_nuscenes_names(tiny_world, tiny_dataroot):
+    """No synthetic scene name is in an official nuScenes split list (devkit / mmdet3d split helpers would label it
+    by the real scene's split); the splits ingest assigns are those of splits.json."""
+    from langocc.pipeline.nuscenes.splits import SplitResolver, official_splits
+    from langocc.pipeline.synth import SynthConfig
+    from langocc.pipeline.synth.config import MAX_SCENES
+    from langocc.pipeline.synth.scene_render import scene_names
+
+    official = {name for names in official_splits().values() for name in names}
+    assert "scene-0002" in official and len(official) >= 1000
+    every = [scene_names(SynthConfig(), i)["scene_name"] for i in range(MAX_SCENES)]
+    assert len(set(every)) == MAX_SCENES and not set(every) & official
+    names = [s["name"] for s in tiny_world.t["scene"]]
+    assert names == every[:len(names)]
+    splits = json.loads((tiny_world.root / "splits.json").read_text())
+    resolver = SplitResolver(str(tiny_dataroot), "v1.0-synth")
+    assert {n: resolver.split_of(n) for n in names} == {n: s for s, ns in splits.items() for n in ns}
+
+
 def test_tables_pass_the_ingest_validator(tiny_dataroot):
     """The ingest stage's own nuScenes table loader accepts the world (links, poses, timestamps)."""
     from langocc.pipeline.nuscenes.tables import NuScenesTables

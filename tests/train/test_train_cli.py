@@ -88,12 +88,14 @@ def test_reducer_mismatch_and_on_the_fly_reduction(tiny_cache_dir, tmp_path):
     U = np.linalg.qr(np.random.default_rng(0).normal(size=(meta.feature_dim, 16)))[0].astype(np.float32)
     good = Reducer(U=U, teacher_id=meta.teacher_id, vocabulary_hash="x").save(tmp_path / "good.pt")
     bad_L = Reducer(U=U[:-1], teacher_id=meta.teacher_id, vocabulary_hash="x").save(tmp_path / "badL.pt")
-    cfg = load_config("tiny", {"train": {"max_steps": 1, "num_threads": 1}, "data": {"rays_per_sample": 32}})
+    cfg = load_config("tiny", {"train": {"max_steps": 1, "num_threads": 1},
+                               "data": {"rays_per_sample": 32, "rays_per_sample_reduced": 48}})
     with pytest.raises(ConfigError, match="L="):
         train_from_cache(cfg, Path(tiny_cache_dir), tmp_path / "r1", reducer_path=bad_L)
     res = train_from_cache(cfg, Path(tiny_cache_dir), tmp_path / "r2", reducer_path=good)
     state = load_checkpoint(res.checkpoint)
     assert state["config"]["model"]["feature_dim"] == 16
+    assert state["config"]["data"]["rays_per_sample"] == 48  # the Reduced model's ray count (authors: 14336)
     assert state["reducer"]["reducer_id"] == Reducer.load(good).reducer_id
     assert torch.equal(state["reducer"]["U"], torch.from_numpy(U))
 

@@ -113,6 +113,6 @@ def test_trainer_losses_are_the_same_with_workers_and_after_a_resume_with_other_
 
 
 def test_bad_workers_or_prefetch_is_a_config_error(tmp_path):
-    for bad in ({"workers": -1}, {"workers": 1, "prefetch": 0}):
-        with pytest.raises(ConfigError, match="data.workers"):
+    for bad, key in (({"workers": -1}, "data.workers"), ({"workers": 1, "prefetch": 0}, "data.prefetch")):
+        with pytest.raises(ConfigError, match=key):
             Trainer(_cfg(**bad), _source(), tmp_path / "bad")

@@ -6,9 +6,9 @@ import torch
 from fake_cache import tiny_train_config
 from fake_cache import two_scene_source as _source
 
-from langocc.config import load_config
+from langocc.config import config_from_dict, config_to_dict, load_config
 from langocc.errors import ConfigError
-from langocc.pipeline.train.batch import carving_options, ray_limits
+from langocc.pipeline.train.batch import carving_options, lidar_rays_kept, ray_limits
 from langocc.pipeline.train.checks import check_train_config
 from langocc.pipeline.train.distributed import resolve_device
 from langocc.pipeline.train.ema import EMA
@@ -16,11 +16,39 @@ from langocc.pipeline.train.stream import SceneLength, plan_epoch
 from langocc.pipeline.train.trainer import Trainer
 
 
-def test_rays_inside_grid_limits_the_lidar_rays_to_the_grid_and_the_far_plane():
-    cfg = load_config("tiny")
+def test_ray_filter_grid_range_and_none():
+    cfg = load_config("tiny", {"data": {"ray_filter": "grid"}})
     assert ray_limits(cfg) == {"keep_inside": tuple(cfg.grid.bounds), "max_distance": cfg.render.far}
-    cfg.data.rays_inside_grid = False
+    cfg.data.ray_filter = "range"  # the authors': near <= distance < far, anywhere
+    assert ray_limits(cfg) == {"keep_inside": None, "min_distance": cfg.render.near, "max_distance": cfg.render.far,
+                               "max_inclusive": False}
+    cfg.data.ray_filter = "none"
     assert ray_limits(cfg) == {"keep_inside": None, "max_distance": None}
+    cfg.data.ray_filter = "inside"
+    with pytest.raises(ConfigError, match="data.ray_filter"):
+        ray_limits(cfg)
+
+
+def test_range_filter_keeps_near_to_just_below_far_anywhere():
+    from langocc.pipeline.train.batch import CameraLidar
+
+    dist = np.array([0.04, 0.05, 10.0, 39.999, 40.0, np.nan])
+    d = np.tile([[0.0, 0.0, 1.0]], (6, 1))
+    pts = d * np.nan_to_num(dist)[:, None] + [100.0, 0.0, 0.0]  # far outside any grid: the range filter ignores it
+    cam = CameraLidar(np.zeros((6, 3)), d, dist, pts)
+    cfg = load_config("tiny", {"data": {"ray_filter": "range"}, "render": {"near": 0.05, "far": 40.0}})
+    assert lidar_rays_kept(cam, **ray_limits(cfg)).tolist() == [1, 2, 3]
+    cfg.data.ray_filter = "grid"
+    assert lidar_rays_kept(cam, **ray_limits(cfg)).tolist() == []
+
+
+def test_a_checkpoint_config_with_rays_inside_grid_maps_to_ray_filter():
+    data = config_to_dict(load_config("tiny"))
+    data["data"].pop("ray_filter")
+    data["data"]["rays_inside_grid"] = False
+    assert config_from_dict(data).data.ray_filter == "none"
+    data["data"]["rays_inside_grid"] = True
+    assert config_from_dict(data).data.ray_filter == "grid"
 
 
 def test_carving_options_carry_the_beams_and_the_pixel_stride():
@@ -108,7 +136,12 @@ def test_device_names():
     ("train", "max_steps", 0, "train.max_steps must be >= 1"),
 ])
 def test_out_of_range_settings_are_one_line_errors_naming_the_key(section, key, value, match):
-    cfg = load_config("tiny", {section: {key: value}})
+    # load_config rejects the numeric ones already (langocc/config_checks.py); the trainer checks configs built in
+    # Python too
+    import dataclasses
+
+    base = load_config("tiny")
+    cfg = dataclasses.replace(base, **{section: dataclasses.replace(getattr(base, section), **{key: value})})
     with pytest.raises(ConfigError, match=match):
         check_train_config(cfg)
     check_train_config(load_config("tiny"))

@@ -179,5 +179,5 @@ def test_num_input_frames_feeds_the_previous_keyframes_cameras_to_the_encoder(tm
     run = t.fit()
     assert run.steps == 4 and t.horizon == 1
     assert seen == [(12, {"n_frames": 2})] * 4  # 6 cameras of t and 6 of t-1
-    with pytest.raises(ConfigError, match="num_input_frames must be >= 1"):
+    with pytest.raises(ConfigError, match="num_input_frames.*must be >= 1"):
         Trainer(tiny_train_config(data={"num_input_frames": 0}), _source(), tmp_path / "bad")

@@ -1,0 +1,171 @@
+"""One full training step with temporal stereo off and on: time and peak memory side by side, from one run, as
+ratios to the monocular one-keyframe step.
+
+Variants: ``mono-1`` (``data.num_input_frames: 1``, monocular LSS), ``mono-2`` (2 input keyframes, their lifted
+volumes averaged, no stereo) and ``stereo-2`` (2 input keyframes, ``model.temporal_stereo: true``: the current
+keyframe's depth refined by the cost volume against the previous one, :mod:`langocc.model.stereo`). Everything
+else is the config's (default: the cpu preset). The step is the trainer's: ``zero_grad``, ``LangOccNet`` forward
+from the 6F camera images (``n_frames=F``), volume rendering of the sample's rays
+(:func:`langocc.rendering.render_outputs`), the config's loss, backward, gradient clipping and an AdamW step.
+
+Inputs as ``bench_train_step.py``: the nuScenes camera rig, images of uniform noise, rays over the horizon with the
+ego driving 2.5 m per keyframe along x (the previous keyframe's cameras are the rig 2.5 m behind, posed in
+ego(t0)), random unit targets; the same for every variant. Time: all variants in one subprocess, steps interleaved
+after one warm-up step each, median wall and process CPU time. Peak memory: each variant in its own subprocess
+with ``MALLOC_MMAP_THRESHOLD_=65536``, the resident high-water mark of the measured step (after a warm-up step)
+minus the resident set before it; ``--device cuda``: ``torch.cuda.max_memory_allocated`` above the memory
+allocated before the step.
+
+Usage: python benchmarks/bench_stereo_step.py [--config cpu] [--rays N] [--repeats 5] [--threads 1]
+                                              [--device cpu] [--json out]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+from bench_render import (camera_rig, load_step_data, make_rays, peak_extra_memory, run_child,  # beside this script
+                          time_steps)
+
+from langocc.config import load_config
+from langocc.losses import get_loss, ray_weights_from_opacity
+from langocc.model import LangOccNet
+from langocc.pipeline.formats.model_input import frames_kwargs
+from langocc.rendering import render_outputs
+
+VARIANTS = {"mono-1": (False, 1), "mono-2": (False, 2), "stereo-2": (True, 2)}
+"""name -> (model.temporal_stereo, data.num_input_frames); the first is the baseline of the ratios."""
+EGO_STEP = 2.5
+"""Metres the ego drives along x per keyframe (as ``bench_render.make_rays``)."""
+
+
+def _config(args, variant: str):
+    stereo, frames = VARIANTS[variant]
+    over = {"model": {"temporal_stereo": stereo}, "data": {"num_input_frames": frames}}
+    if args.feature_dim:
+        over["model"]["feature_dim"] = args.feature_dim
+    return load_config(args.config, over)
+
+
+def _make_step(variant, data, args):
+    """A step closure for one variant (its own model and AdamW), returns the loss; and the model."""
+    cfg = _config(args, variant)
+    frames = cfg.data.num_input_frames
+    torch.manual_seed(0)
+    net = LangOccNet(cfg)
+    if cfg.train.density_init is not None:
+        from langocc.pipeline.train.initial_weights import init_density_bias
+
+        init_density_bias(net, cfg.train.density_init)
+    net = net.to(args.device).train()
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    loss_fn = get_loss(cfg.loss.name)
+    n = data["images"].shape[1] // 2 * frames  # the current keyframe's cameras, then the previous one's
+    images, K, T = data["images"][:, :n], data["K"][:, :n], data["T_ego_cam"][:, :n]
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        out = net(images, K, T, **frames_kwargs(frames))
+        res = render_outputs(out, [data["origins"]], [data["directions"]], cfg.grid, cfg.render, training=True,
+                             generator=torch.Generator(device=args.device).manual_seed(1))[0]
+        loss = loss_fn(res.features, data["target"], ray_weights_from_opacity(res.opacity)) * cfg.loss.weight
+        loss.backward()
+        if cfg.train.grad_clip:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.train.grad_clip)
+        opt.step()
+        return loss
+
+    return step, net
+
+
+def child(args):
+    torch.set_num_threads(args.threads)
+    data = load_step_data(args.data, args.device)
+    if args.child == "time":
+        steps = {v: _make_step(v, data, args)[0] for v in VARIANTS}
+        print("RESULT " + json.dumps(time_steps(steps, args.repeats, args.device)))
+        return
+    step, net = _make_step(args.child, data, args)
+    step()  # warm-up (creates AdamW's state)
+    loss, peak = peak_extra_memory(step, args.device)
+    n_params = sum(p.numel() for p in net.parameters())
+    stereo = net.encoder.stereo
+    n_stereo = sum(p.numel() for p in stereo.parameters()) if stereo is not None else 0
+    print("RESULT " + json.dumps({"peak_bytes": peak, "loss": loss.item(), "params": n_params,
+                                  "stereo_params": n_stereo}))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--rays", type=int, default=None, help="rays per step (default: rays_per_sample x batch_size)")
+    ap.add_argument("--feature-dim", type=int, default=None, help="L (default: model.feature_dim)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--data", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        return child(args)
+
+    cfg = _config(args, "mono-1")
+    if cfg.model.rgb_head or cfg.loss.name == "rgb_mse":
+        sys.exit("this benchmark runs the language-feature step (model.rgb_head: false)")
+    L = cfg.model.feature_dim
+    n_rays = args.rays or cfg.data.rays_per_sample * cfg.train.batch_size
+    H, W = cfg.model.image_size
+    Ks, Ts = camera_rig((H, W))
+    K = torch.tensor(Ks, dtype=torch.float32)
+    T = torch.tensor(Ts, dtype=torch.float32)
+    T_prev = T.clone()
+    T_prev[:, 0, 3] -= EGO_STEP  # keyframe t-1: the rig 2.5 m behind, in ego(t0)
+    origins, dirs = make_rays(cfg, n_rays)
+    g = torch.Generator().manual_seed(2)
+    data = {"images": torch.rand(1, 2 * len(Ks), 3, H, W, generator=g), "K": torch.cat([K, K])[None],
+            "T_ego_cam": torch.cat([T, T_prev])[None], "origins": origins, "directions": dirs,
+            "target": torch.nn.functional.normalize(torch.randn(n_rays, L, generator=g), dim=-1)}
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = str(Path(tmp) / "step.pt")
+        torch.save(data, path)
+        env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", OMP_NUM_THREADS=str(args.threads))
+        common = ["--data", path, "--config", args.config, "--repeats", str(args.repeats), "--threads",
+                  str(args.threads), "--device", args.device]
+        if args.feature_dim:
+            common += ["--feature-dim", str(args.feature_dim)]
+        for v in VARIANTS:
+            results[v] = run_child([sys.executable, __file__, "--child", v, *common], env, v)
+        timing = run_child([sys.executable, __file__, "--child", "time", *common], env, "time")
+    for v in VARIANTS:
+        results[v].update(timing[v])
+    base = results["mono-1"]
+    X, Y, Z = cfg.grid.shape
+    print(f"config={args.config} grid={X}x{Y}x{Z} L={L} rays={n_rays} image={H}x{W}x{len(Ks)} "
+          f"feature_stride={cfg.model.feature_stride} depth_bins={cfg.model.depth_bins} device={args.device} "
+          f"threads={args.threads} repeats={args.repeats} torch={torch.__version__} load={os.getloadavg()[0]:.2f}")
+    print(f"{'variant':<9} {'frames':>6} {'stereo':>6} {'params [M]':>10} {'stereo [k]':>10} {'step [s]':>9} "
+          f"{'CPU [s]':>8} {'peak extra [MiB]':>17} {'step ratio':>10} {'CPU ratio':>9} {'memory ratio':>12}")
+    for v, r in results.items():
+        stereo, frames = VARIANTS[v]
+        r["step_ratio"] = r["step_s"] / base["step_s"]
+        r["cpu_ratio"] = r["cpu_s"] / base["cpu_s"]
+        r["memory_ratio"] = r["peak_bytes"] / base["peak_bytes"]
+        print(f"{v:<9} {frames:>6} {'on' if stereo else 'off':>6} {r['params'] / 1e6:>10.2f} "
+              f"{r['stereo_params'] / 1e3:>10.1f} {r['step_s']:>9.3f} {r['cpu_s']:>8.3f} "
+              f"{r['peak_bytes'] / 2**20:>17.1f} {r['step_ratio']:>10.2f} {r['cpu_ratio']:>9.2f} "
+              f"{r['memory_ratio']:>12.2f}")
+    print("ratios are to mono-1 (step time, process CPU time, peak extra memory of the step)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "results": results, "load": os.getloadavg()},
+                                              indent=2))
+
+
+if __name__ == "__main__":
+    main()
