@@ -28,8 +28,8 @@ import tempfile
 from pathlib import Path
 
 import torch
-from bench_render import (camera_rig, load_step_data, make_rays, peak_extra_memory, render_loss,  # beside this script
-                          run_child, time_steps)
+from bench_render import (camera_rig, load_step_data, make_rays, optimizer_step, peak_extra_memory,  # beside this
+                          render_loss, run_child, time_steps)
 
 from langocc.config import load_config
 from langocc.losses import get_loss
@@ -59,18 +59,8 @@ def _make_step(backbone, data, args):
 
         init_density_bias(net, cfg.train.density_init)
     net = net.to(args.device).train()
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     loss_fn = get_loss(cfg.loss.name)
-
-    def step():
-        opt.zero_grad(set_to_none=True)
-        _, loss = render_loss(net, cfg, data, loss_fn, args.device)
-        loss.backward()
-        if cfg.train.grad_clip:
-            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.train.grad_clip)
-        opt.step()
-        return loss
-
+    step = optimizer_step(net, cfg, lambda: render_loss(net, cfg, data, loss_fn, args.device)[1])
     return step, net
 
 

@@ -219,16 +219,35 @@ def time_steps(steps: dict, repeats: int, device: str) -> dict:
             for k, t in times.items()}
 
 
-def render_loss(net, cfg, data: dict, loss_fn, device: str):
-    """One forward of ``net`` on ``data``'s cameras, rendered at its rays (fixed jitter) and scored against its
-    targets: ``(RenderResult, loss)``."""
+def render_loss(net, cfg, data: dict, loss_fn, device: str, frames: int = 1):
+    """One forward of ``net`` on ``data``'s cameras (``frames`` keyframes of them), rendered at its rays (fixed
+    jitter) and scored against its targets: ``(RenderResult, loss)``."""
     from langocc.losses import ray_weights_from_opacity
+    from langocc.pipeline.formats.model_input import frames_kwargs
     from langocc.rendering import render_outputs
 
-    out = net(data["images"], data["K"], data["T_ego_cam"])
+    out = net(data["images"], data["K"], data["T_ego_cam"], **frames_kwargs(frames))
     res = render_outputs(out, [data["origins"]], [data["directions"]], cfg.grid, cfg.render, training=True,
                          generator=torch.Generator(device=device).manual_seed(1))[0]
     return res, loss_fn(res.features, data["target"], ray_weights_from_opacity(res.opacity)) * cfg.loss.weight
+
+
+def optimizer_step(net, cfg, loss_of):
+    """A training step as the trainer takes it: AdamW (``train.lr``, ``train.weight_decay``) on ``net``; each call
+    zeroes the gradients, computes ``loss_of()``, back-propagates, clips to ``train.grad_clip`` and steps. Returns
+    the step function (it returns the loss)."""
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        loss = loss_of()
+        loss.backward()
+        if cfg.train.grad_clip:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.train.grad_clip)
+        opt.step()
+        return loss
+
+    return step
 
 
 def run_child(cmd: list, env: dict, which: str) -> dict:

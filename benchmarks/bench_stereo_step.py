@@ -29,14 +29,12 @@ import tempfile
 from pathlib import Path
 
 import torch
-from bench_render import (camera_rig, load_step_data, make_rays, peak_extra_memory, run_child,  # beside this script
-                          time_steps)
+from bench_render import (camera_rig, load_step_data, make_rays, optimizer_step, peak_extra_memory,  # beside this
+                          render_loss, run_child, time_steps)
 
 from langocc.config import load_config
-from langocc.losses import get_loss, ray_weights_from_opacity
+from langocc.losses import get_loss
 from langocc.model import LangOccNet
-from langocc.pipeline.formats.model_input import frames_kwargs
-from langocc.rendering import render_outputs
 
 VARIANTS = {"mono-1": (False, 1), "mono-2": (False, 2), "stereo-2": (True, 2)}
 """name -> (model.temporal_stereo, data.num_input_frames); the first is the baseline of the ratios."""
@@ -63,23 +61,10 @@ def _make_step(variant, data, args):
 
         init_density_bias(net, cfg.train.density_init)
     net = net.to(args.device).train()
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     loss_fn = get_loss(cfg.loss.name)
     n = data["images"].shape[1] // 2 * frames  # the current keyframe's cameras, then the previous one's
-    images, K, T = data["images"][:, :n], data["K"][:, :n], data["T_ego_cam"][:, :n]
-
-    def step():
-        opt.zero_grad(set_to_none=True)
-        out = net(images, K, T, **frames_kwargs(frames))
-        res = render_outputs(out, [data["origins"]], [data["directions"]], cfg.grid, cfg.render, training=True,
-                             generator=torch.Generator(device=args.device).manual_seed(1))[0]
-        loss = loss_fn(res.features, data["target"], ray_weights_from_opacity(res.opacity)) * cfg.loss.weight
-        loss.backward()
-        if cfg.train.grad_clip:
-            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.train.grad_clip)
-        opt.step()
-        return loss
-
+    cams = {**data, "images": data["images"][:, :n], "K": data["K"][:, :n], "T_ego_cam": data["T_ego_cam"][:, :n]}
+    step = optimizer_step(net, cfg, lambda: render_loss(net, cfg, cams, loss_fn, args.device, frames)[1])
     return step, net
 
 
