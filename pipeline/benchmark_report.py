@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import warnings
 from pathlib import Path
@@ -30,20 +29,12 @@ from langocc.metrics import intervals
 from langocc.metrics.occupancy import OCC3D_CLASS_NAMES, geometric_iou, mean_iou, per_class_iou
 from langocc.metrics.retrieval import QueryAP
 from langocc.pipeline.eval_baselines import chance_aps
-from langocc.pipeline.eval_report import interval, markdown_table, occupancy_header, pct, signed_interval
+from langocc.pipeline.eval_report import (interval, markdown_table, occupancy_header, pct, signed_interval,
+                                         write_text_atomic)
 
 SELECTION_RULE = ("highest val mIoU at the variant's tau (its sweep's best val geometric IoU), ties (equal to "
                   "0.01 points) broken by the higher val geometric IoU, then by the variant order")
 CAR = OCC3D_CLASS_NAMES.index("car")
-
-
-def _write_text(path: Path, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
 
 
 def read_eval(path) -> dict:
@@ -111,7 +102,7 @@ def write_selection(path: Path, table: list[tuple[str, str, str]], refuse_change
             raise DataError(f"{path} chose {old.get('chosen')} at tau {old.get('tau')} and the test scenes were "
                             f"evaluated with it; the val figures choose {sel['chosen']} at tau {sel['tau']}: "
                             "a selection after reading test is refused (start a new --out)")
-    _write_text(path, json.dumps(sel, indent=1) + "\n")
+    write_text_atomic(path, json.dumps(sel, indent=1) + "\n")
     return sel
 
 
@@ -331,4 +322,4 @@ def write_results(path: Path, selection: dict, evals: list[tuple[str, dict, str]
                   options: Optional[dict] = None) -> Path:
     """``results_markdown`` of the eval.json files ``evals`` ((row, run key, path) each), written to ``path``."""
     docs = [(row, key, read_eval(p)) for row, key, p in evals]
-    return _write_text(path, results_markdown(selection, docs, command, options))
+    return write_text_atomic(path, results_markdown(selection, docs, command, options))

@@ -20,7 +20,8 @@ SHORT_NAMES = {
 }
 
 
-def _atomic_write_text(path: Path, text: str) -> Path:
+def write_text_atomic(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` under a temporary name in its folder, then rename it into place."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
@@ -31,7 +32,7 @@ def _atomic_write_text(path: Path, text: str) -> Path:
 
 def write_json(data: dict, path: Path) -> Path:
     """JSON with nan / inf written as null."""
-    return _atomic_write_text(path, json.dumps(_clean(data), indent=2) + "\n")
+    return write_text_atomic(path, json.dumps(_clean(data), indent=2) + "\n")
 
 
 def _clean(x):
@@ -214,4 +215,4 @@ def render_markdown(result) -> str:
 
 
 def write_markdown(result, path: Path) -> Path:
-    return _atomic_write_text(path, render_markdown(result))
+    return write_text_atomic(path, render_markdown(result))
