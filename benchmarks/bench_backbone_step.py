@@ -24,12 +24,11 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import torch
-from bench_render import (camera_rig, load_step_data, make_rays, optimizer_step, peak_extra_memory,  # beside this
-                          render_loss, run_child, time_steps)
+from bench_render import (add_step_args, camera_rig, load_step_data, make_rays, measure_variants,  # beside this
+                          optimizer_step, peak_extra_memory, render_loss, time_steps, training_net)
 
 from langocc.config import load_config
 from langocc.losses import get_loss
@@ -52,13 +51,7 @@ def _config(args, backbone: str):
 def _make_step(backbone, data, args):
     """A step closure for one backbone (its own model and AdamW), returns the loss; and the model."""
     cfg = _config(args, backbone)
-    torch.manual_seed(0)
-    net = LangOccNet(cfg)
-    if cfg.train.density_init is not None:
-        from langocc.pipeline.train.initial_weights import init_density_bias
-
-        init_density_bias(net, cfg.train.density_init)
-    net = net.to(args.device).train()
+    net = training_net(cfg, args.device)
     loss_fn = get_loss(cfg.loss.name)
     step = optimizer_step(net, cfg, lambda: render_loss(net, cfg, data, loss_fn, args.device)[1])
     return step, net
@@ -83,17 +76,9 @@ def child(args):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="cpu")
     ap.add_argument("--backbones", nargs="+", default=list(DEFAULT_BACKBONES), choices=list(BACKBONES),
                     help="the first is the baseline of the ratios")
-    ap.add_argument("--rays", type=int, default=None, help="rays per step (default: rays_per_sample x batch_size)")
-    ap.add_argument("--feature-dim", type=int, default=None, help="L (default: model.feature_dim)")
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", default=None, help="also write the results here")
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--child", help=argparse.SUPPRESS)
-    ap.add_argument("--data", help=argparse.SUPPRESS)
+    add_step_args(ap)
     args = ap.parse_args()
     if args.child:
         return child(args)
@@ -111,21 +96,7 @@ def main():
             "K": torch.tensor(Ks, dtype=torch.float32)[None], "T_ego_cam": torch.tensor(Ts, dtype=torch.float32)[None],
             "origins": origins, "directions": dirs,
             "target": torch.nn.functional.normalize(torch.randn(n_rays, L, generator=g), dim=-1)}
-    results = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        path = str(Path(tmp) / "step.pt")
-        torch.save(data, path)
-        env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", OMP_NUM_THREADS=str(args.threads))
-        common = ["--data", path, "--config", args.config, "--repeats", str(args.repeats), "--threads",
-                  str(args.threads), "--device", args.device, "--backbones", *args.backbones]
-        if args.feature_dim:
-            common += ["--feature-dim", str(args.feature_dim)]
-        for b in args.backbones:
-            results[b] = run_child([sys.executable, __file__, "--child", b, *common], env, b)
-        timing = run_child([sys.executable, __file__, "--child", "time", *common], env, "time")
-    for b in args.backbones:
-        results[b].update(timing[b])
-    base = results[args.backbones[0]]
+    results = measure_variants(__file__, data, args.backbones, args, ("--backbones", *args.backbones))
     X, Y, Z = cfg.grid.shape
     print(f"config={args.config} grid={X}x{Y}x{Z} L={L} rays={n_rays} samples/ray={cfg.render.n_samples} "
           f"image={H}x{W}x{len(Ks)} feature_stride={cfg.model.feature_stride} fast={cfg.render.fast} "
@@ -134,9 +105,6 @@ def main():
     print(f"{'backbone':<19} {'init':<9} {'params [M]':>10} {'backbone [M]':>12} {'step [s]':>9} {'CPU [s]':>8} "
           f"{'peak extra [MiB]':>17} {'step ratio':>10} {'CPU ratio':>9} {'memory ratio':>12}")
     for b, r in results.items():
-        r["step_ratio"] = r["step_s"] / base["step_s"]
-        r["cpu_ratio"] = r["cpu_s"] / base["cpu_s"]
-        r["memory_ratio"] = r["peak_bytes"] / base["peak_bytes"]
         print(f"{b:<19} {'ImageNet' if r['pretrained'] else 'random':<9} {r['params'] / 1e6:>10.2f} "
               f"{r['backbone_params'] / 1e6:>12.2f} {r['step_s']:>9.3f} {r['cpu_s']:>8.3f} "
               f"{r['peak_bytes'] / 2**20:>17.1f} {r['step_ratio']:>10.2f} {r['cpu_ratio']:>9.2f} "

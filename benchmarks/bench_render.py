@@ -250,6 +250,59 @@ def optimizer_step(net, cfg, loss_of):
     return step
 
 
+def training_net(cfg, device: str):
+    """``LangOccNet(cfg)`` as a training run builds it: seed 0, the density bias of ``train.density_init``, on
+    ``device``, in train mode."""
+    from langocc.model import LangOccNet
+    from langocc.pipeline.train.initial_weights import init_density_bias
+
+    torch.manual_seed(0)
+    net = LangOccNet(cfg)
+    if cfg.train.density_init is not None:
+        init_density_bias(net, cfg.train.density_init)
+    return net.to(device).train()
+
+
+def add_step_args(ap: argparse.ArgumentParser) -> None:
+    """The options every step benchmark takes (config, rays, L, repeats, threads, JSON, device, child plumbing)."""
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--rays", type=int, default=None, help="rays per step (default: rays_per_sample x batch_size)")
+    ap.add_argument("--feature-dim", type=int, default=None, help="L (default: model.feature_dim)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--data", help=argparse.SUPPRESS)
+
+
+def measure_variants(script: str, data: dict, names: list, args, extra: tuple = ()) -> dict:
+    """Run ``script``'s children on ``data`` (saved to a temporary file): one memory child per name (``--child
+    NAME``), then one child that times all of them interleaved (``--child time``). Returns ``{name: {child JSON,
+    timing, step_ratio, cpu_ratio, memory_ratio}}``, the ratios to the first name."""
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = str(Path(tmp) / "step.pt")
+        torch.save(data, path)
+        env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", OMP_NUM_THREADS=str(args.threads))
+        common = ["--data", path, "--config", args.config, "--repeats", str(args.repeats), "--threads",
+                  str(args.threads), "--device", args.device, *extra]
+        if args.feature_dim:
+            common += ["--feature-dim", str(args.feature_dim)]
+        for name in names:
+            results[name] = run_child([sys.executable, script, "--child", name, *common], env, name)
+        timing = run_child([sys.executable, script, "--child", "time", *common], env, "time")
+    base = None
+    for name in names:
+        r = results[name]
+        r.update(timing[name])
+        base = base or r
+        r["step_ratio"] = r["step_s"] / base["step_s"]
+        r["cpu_ratio"] = r["cpu_s"] / base["cpu_s"]
+        r["memory_ratio"] = r["peak_bytes"] / base["peak_bytes"]
+    return results
+
+
 def run_child(cmd: list, env: dict, which: str) -> dict:
     """Run one measurement subprocess and return the JSON of its ``RESULT`` line (exit with its stderr if none)."""
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)

@@ -25,16 +25,14 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import torch
-from bench_render import (camera_rig, load_step_data, make_rays, optimizer_step, peak_extra_memory,  # beside this
-                          render_loss, run_child, time_steps)
+from bench_render import (add_step_args, camera_rig, load_step_data, make_rays, measure_variants,  # beside this
+                          optimizer_step, peak_extra_memory, render_loss, time_steps, training_net)
 
 from langocc.config import load_config
 from langocc.losses import get_loss
-from langocc.model import LangOccNet
 
 VARIANTS = {"mono-1": (False, 1), "mono-2": (False, 2), "stereo-2": (True, 2)}
 """name -> (model.temporal_stereo, data.num_input_frames); the first is the baseline of the ratios."""
@@ -54,13 +52,7 @@ def _make_step(variant, data, args):
     """A step closure for one variant (its own model and AdamW), returns the loss; and the model."""
     cfg = _config(args, variant)
     frames = cfg.data.num_input_frames
-    torch.manual_seed(0)
-    net = LangOccNet(cfg)
-    if cfg.train.density_init is not None:
-        from langocc.pipeline.train.initial_weights import init_density_bias
-
-        init_density_bias(net, cfg.train.density_init)
-    net = net.to(args.device).train()
+    net = training_net(cfg, args.device)
     loss_fn = get_loss(cfg.loss.name)
     n = data["images"].shape[1] // 2 * frames  # the current keyframe's cameras, then the previous one's
     cams = {**data, "images": data["images"][:, :n], "K": data["K"][:, :n], "T_ego_cam": data["T_ego_cam"][:, :n]}
@@ -87,15 +79,7 @@ def child(args):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="cpu")
-    ap.add_argument("--rays", type=int, default=None, help="rays per step (default: rays_per_sample x batch_size)")
-    ap.add_argument("--feature-dim", type=int, default=None, help="L (default: model.feature_dim)")
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", default=None, help="also write the results here")
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--child", help=argparse.SUPPRESS)
-    ap.add_argument("--data", help=argparse.SUPPRESS)
+    add_step_args(ap)
     args = ap.parse_args()
     if args.child:
         return child(args)
@@ -116,21 +100,7 @@ def main():
     data = {"images": torch.rand(1, 2 * len(Ks), 3, H, W, generator=g), "K": torch.cat([K, K])[None],
             "T_ego_cam": torch.cat([T, T_prev])[None], "origins": origins, "directions": dirs,
             "target": torch.nn.functional.normalize(torch.randn(n_rays, L, generator=g), dim=-1)}
-    results = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        path = str(Path(tmp) / "step.pt")
-        torch.save(data, path)
-        env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", OMP_NUM_THREADS=str(args.threads))
-        common = ["--data", path, "--config", args.config, "--repeats", str(args.repeats), "--threads",
-                  str(args.threads), "--device", args.device]
-        if args.feature_dim:
-            common += ["--feature-dim", str(args.feature_dim)]
-        for v in VARIANTS:
-            results[v] = run_child([sys.executable, __file__, "--child", v, *common], env, v)
-        timing = run_child([sys.executable, __file__, "--child", "time", *common], env, "time")
-    for v in VARIANTS:
-        results[v].update(timing[v])
-    base = results["mono-1"]
+    results = measure_variants(__file__, data, list(VARIANTS), args, ())
     X, Y, Z = cfg.grid.shape
     print(f"config={args.config} grid={X}x{Y}x{Z} L={L} rays={n_rays} image={H}x{W}x{len(Ks)} "
           f"feature_stride={cfg.model.feature_stride} depth_bins={cfg.model.depth_bins} device={args.device} "
@@ -139,9 +109,6 @@ def main():
           f"{'CPU [s]':>8} {'peak extra [MiB]':>17} {'step ratio':>10} {'CPU ratio':>9} {'memory ratio':>12}")
     for v, r in results.items():
         stereo, frames = VARIANTS[v]
-        r["step_ratio"] = r["step_s"] / base["step_s"]
-        r["cpu_ratio"] = r["cpu_s"] / base["cpu_s"]
-        r["memory_ratio"] = r["peak_bytes"] / base["peak_bytes"]
         print(f"{v:<9} {frames:>6} {'on' if stereo else 'off':>6} {r['params'] / 1e6:>10.2f} "
               f"{r['stereo_params'] / 1e3:>10.1f} {r['step_s']:>9.3f} {r['cpu_s']:>8.3f} "
               f"{r['peak_bytes'] / 2**20:>17.1f} {r['step_ratio']:>10.2f} {r['cpu_ratio']:>9.2f} "

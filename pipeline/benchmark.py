@@ -33,6 +33,7 @@ from langocc.pipeline.quickstart import (
     FINETUNE_LR,
     PRETRAIN_CONFIG,
     Stage,
+    StageReport,
     ingest_stage,
     merge_overrides,
     reducer_stage,
@@ -156,11 +157,7 @@ class BenchStage(Stage):
 
 
 @dataclass
-class BenchmarkReport:
-    out: Path
-    ran: list[str] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-    seconds: dict[str, float] = field(default_factory=dict)
+class BenchmarkReport(StageReport):
     selection: Optional[Path] = None
     results_md: Optional[Path] = None
 

@@ -99,11 +99,17 @@ class Stage:
 
 
 @dataclass
-class QuickstartReport:
+class StageReport:
+    """What a staged run did: the stages it ran and skipped (completed earlier) and seconds per stage run."""
+
     out: Path
     ran: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class QuickstartReport(StageReport):
     eval_json: Optional[Path] = None
     results_md: Optional[Path] = None
 

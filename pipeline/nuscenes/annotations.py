@@ -10,7 +10,6 @@ token.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import struct
 from collections import defaultdict
@@ -18,7 +17,7 @@ from collections import defaultdict
 import numpy as np
 
 from langocc.errors import DataError
-from langocc.pipeline.nuscenes.tables import NuScenesTables
+from langocc.pipeline.nuscenes.tables import NuScenesTables, load_table
 
 BOX_FIELDS = ("token", "sample_token", "instance_token", "translation", "size", "rotation")
 """The sample_annotation fields a box is made of."""
@@ -40,7 +39,7 @@ class AnnotationIndex:
         self._tokens: dict[str, list[tuple[str, str, str]]] = defaultdict(list)
         self._rows_of: dict[str, list[int]] = defaultdict(list)
         values, order = [], []
-        for row in _rows(path):
+        for row in load_table(path, require_token=False):
             missing = [f for f in BOX_FIELDS if f not in row]
             if missing:
                 raise DataError(f"{path}: row {row.get('token')} has no field {missing[0]!r}")
@@ -88,20 +87,6 @@ def boxes_digest(boxes: dict[str, list[dict]]) -> str:
             h.update(f'{b["token"]}\0{b["instance_token"]}\0{b["category"]}\0'.encode())
             h.update(_DOUBLES.pack(*b["translation"], *b["size"], *b["rotation"]))
     return h.hexdigest()
-
-
-def _rows(path: str) -> list[dict]:
-    """The rows of a table file, read here (not kept by :class:`NuScenesTables`)."""
-    try:
-        with open(path, "rb") as f:
-            rows = json.load(f)
-    except FileNotFoundError:
-        raise DataError(f"missing table {path}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(f"malformed table {path}: {exc}") from None
-    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
-        raise DataError(f"malformed table {path}: expected a JSON list of rows")
-    return rows
 
 
 def _numbers(row: dict, path: str) -> list[float]:

@@ -123,7 +123,7 @@ class NuScenesTables:
             if name in OPTIONAL_TABLES and not os.path.isfile(path):
                 self._rows[name] = []
             else:
-                self._rows[name] = _load_table(path)
+                self._rows[name] = load_table(path)
         return self._rows[name]
 
     def index(self, name: str) -> dict[str, dict]:
@@ -194,7 +194,9 @@ class NuScenesTables:
         return {row["sample_data_token"]: row for row in self.rows("lidarseg")}
 
 
-def _load_table(path: str) -> list[dict]:
+def load_table(path: str, require_token: bool = True) -> list[dict]:
+    """The rows of a nuScenes table file (a JSON list of objects; each with a ``token`` unless ``require_token`` is
+    false); a missing or malformed file is a one-line :class:`DataError` naming it."""
     try:
         with open(path, "rb") as f:
             rows = json.load(f)
@@ -202,8 +204,10 @@ def _load_table(path: str) -> list[dict]:
         raise DataError(f"missing table {path}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"malformed table {path}: {exc}") from None
-    if not isinstance(rows, list) or not all(isinstance(r, dict) and "token" in r for r in rows):
-        raise DataError(f"malformed table {path}: expected a JSON list of rows with a 'token' field")
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and (not require_token or "token" in r)
+                                             for r in rows):
+        what = " with a 'token' field" if require_token else ""
+        raise DataError(f"malformed table {path}: expected a JSON list of rows{what}")
     return rows
 
 

@@ -6,6 +6,9 @@ from dataclasses import asdict, dataclass
 IDS_PER_SCENE = 500
 """Global instance id = scene_index * IDS_PER_SCENE + local id (1..IDS_PER_SCENE-1); ids are uint16."""
 MAX_SCENES = 65535 // IDS_PER_SCENE
+MAX_SEED = 2_000_000
+"""Scene start times are ``1533151603547590 + seed * 7919000000 + i * 60000000`` us (scene_render.py); MCAP log
+times are uint64 nanoseconds, which hold them up to a seed of about 2.13 million."""
 
 
 @dataclass(frozen=True)
@@ -39,8 +42,9 @@ class SynthConfig:
             raise ValueError(f"--frames must be in 1..240 (got {self.frames})")
         if not 0.02 <= self.image_scale <= 1.0:
             raise ValueError(f"--image-scale must be in [0.02, 1] (got {self.image_scale})")
-        if self.seed < 0:
-            raise ValueError(f"--seed must be >= 0 (got {self.seed})")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"--seed must be in 0..{MAX_SEED} (got {self.seed}): larger seeds put the world's "
+                             "timestamps beyond MCAP's uint64 nanoseconds")
         if self.workers < 1:
             raise ValueError(f"--workers must be >= 1 (got {self.workers})")
         if not self.version_name.replace("-", "").replace("_", "").isalnum():

@@ -182,3 +182,15 @@ def test_config_rejects_bad_values():
                {"val_scenes": 2.5}, {"version_name": "a b"}, {"workers": 0}):
         with pytest.raises(ValueError):
             SynthConfig(**{"scenes": 6, **kw}).validate()
+
+
+def test_largest_seed_fits_mcap_log_times():
+    """The last scene's last sensor time at MAX_SEED stays inside MCAP's uint64 nanoseconds; one more is refused."""
+    from langocc.pipeline.synth.config import MAX_SCENES, MAX_SEED
+    from langocc.pipeline.synth.scene_render import BASE_TIMESTAMP_US
+
+    last_us = BASE_TIMESTAMP_US + MAX_SEED * 7_919_000_000 + MAX_SCENES * 60_000_000 + 1_000_000 + 240 * 500_000
+    assert last_us * 1000 < 2**64
+    SynthConfig(scenes=6, seed=MAX_SEED).validate()
+    with pytest.raises(ValueError, match="MCAP"):
+        SynthConfig(scenes=6, seed=MAX_SEED + 1).validate()
