@@ -75,27 +75,26 @@ class Variant:
     finetune_lr: float = FINETUNE_LR
 
 
-def variants(config: str = "cpu") -> dict[str, Variant]:
-    """The pre-registered variants V1..V8 (docs/benchmark.md); V8 flips ``grid.lookup`` of ``config``."""
-    from langocc.config import load_config
-
-    other = "centres" if load_config(config).grid.lookup == "bounds" else "bounds"
-    lite0 = IMAGENET_LITE0
+def variants() -> dict[str, Variant]:
+    """The pre-registered variants V1..V8 (docs/benchmark.md). Each pins what it was registered with, so a preset's
+    default does not change a variant: V1-V7 the authors' grid lookup (``bounds``), V8 the voxel-centre one."""
+    authors = {"grid": {"lookup": "bounds"}}
+    lite0 = merge_overrides(IMAGENET_LITE0, authors)
     out = [
-        Variant("V1", "ResNet-18 random init, LiDAR-carving pretrain (the quickstart recipe)",
-                {"model": {"backbone": "resnet18", "pretrained": False}}),
+        Variant("V1", "ResNet-18 random init, LiDAR-carving pretrain",
+                merge_overrides({"model": {"backbone": "resnet18", "pretrained": False}}, authors)),
         Variant("V2", "EfficientNet-Lite0 ImageNet, LiDAR-carving pretrain", lite0),
         Variant("V3", "V2 with fine-tune lr 1e-4", lite0, finetune_lr=1e-4),
         Variant("V4", "EfficientNet-Lite0 ImageNet, no LiDAR in training (grid rays, no pretrain)",
                 merge_overrides(lite0, {"data": {"ray_source": "grid"}}), pretrain=False),
         Variant("V5", "EfficientNet-Lite2 ImageNet, LiDAR-carving pretrain",
-                {"model": {"backbone": "efficientnet_lite2", "pretrained": True}}),
+                merge_overrides({"model": {"backbone": "efficientnet_lite2", "pretrained": True}}, authors)),
         Variant("V6", "V2 with temporal stereo (2 input keyframes)",
                 merge_overrides(lite0, {"data": {"num_input_frames": 2}, "model": {"temporal_stereo": True}})),
         Variant("V7", "V2 with the paper's loss (cos-guided MSE, normalised prediction)",
                 merge_overrides(lite0, {"loss": {"name": "cos_guided_mse", "normalize_pred": True},
                                "model": {"unit_features": False}})),
-        Variant("V8", f"V2 with grid.lookup {other}", merge_overrides(lite0, {"grid": {"lookup": other}})),
+        Variant("V8", "V2 with grid.lookup centres", merge_overrides(lite0, {"grid": {"lookup": "centres"}})),
     ]
     return {v.name: v for v in out}
 
@@ -315,7 +314,7 @@ def plan_val(opts: BenchmarkOptions) -> list[BenchStage]:
     and the select stage."""
     o = opts.resolved()
     p = Paths(o.out)
-    known = variants(o.config)
+    known = variants()
     unknown = [v for v in o.variants if v not in known]
     if unknown:
         raise ValueError(f"unknown variant {unknown[0]!r} (known: {', '.join(known)})")
@@ -386,7 +385,7 @@ def plan_test(opts: BenchmarkOptions, selection: Optional[dict] = None) -> list[
     o = opts.resolved()
     p = Paths(o.out)
     sel = read_selection(o.out) if selection is None else selection
-    known = variants(o.config)
+    known = variants()
     if sel["chosen"] not in known:
         raise DataError(f"{p.selection}: chosen variant {sel['chosen']!r} is not one of {', '.join(known)}")
     val_names = {s.name for s in plan_val(o)}

@@ -62,7 +62,8 @@ def test_the_full_plan_runs_the_pre_registered_variants_on_val_then_the_chosen_r
     paper = cfg("train-V7-default-reduced-s0")
     assert paper["loss"]["name"] == "cos_guided_mse" and paper["loss"]["normalize_pred"] is True
     assert paper["model"]["unit_features"] is False
-    assert cfg("train-V8-default-reduced-s0")["grid"]["lookup"] == "centres"  # the cpu preset uses bounds
+    assert cfg("train-V8-default-reduced-s0")["grid"]["lookup"] == "centres"
+    assert {cfg(f"train-V{i}-default-reduced-s0")["grid"]["lookup"] for i in range(1, 8)} == {"bounds"}
     # V4: one rendering-only stage from ImageNet weights, and nothing of LiDAR in its training
     assert "pretrain-V4-default-reduced-s0" not in by
     v4 = cfg("train-V4-default-reduced-s0")
