@@ -27,8 +27,8 @@ import sys
 from pathlib import Path
 
 import torch
-from bench_render import (add_step_args, camera_rig, load_step_data, make_rays, measure_variants,  # beside this
-                          optimizer_step, peak_extra_memory, render_loss, time_steps, training_net)
+from bench_render import (add_step_args, camera_rig, make_rays, measure_child, measure_variants,  # beside this
+                          optimizer_step, render_loss, training_net)
 
 from langocc.config import load_config
 from langocc.losses import get_loss
@@ -58,15 +58,10 @@ def _make_step(backbone, data, args):
 
 
 def child(args):
-    torch.set_num_threads(args.threads)
-    data = load_step_data(args.data, args.device)
-    if args.child == "time":
-        steps = {b: _make_step(b, data, args)[0] for b in args.backbones}
-        print("RESULT " + json.dumps(time_steps(steps, args.repeats, args.device)))
+    measured = measure_child(args, list(args.backbones), _make_step)
+    if measured is None:
         return
-    step, net = _make_step(args.child, data, args)
-    step()  # warm-up (creates AdamW's state)
-    loss, peak = peak_extra_memory(step, args.device)
+    loss, peak, net = measured
     n_params = sum(p.numel() for p in net.parameters())
     n_backbone = sum(p.numel() for p in net.encoder.backbone.parameters())
     print("RESULT " + json.dumps({"peak_bytes": peak, "loss": loss.item(), "params": n_params,

@@ -303,6 +303,22 @@ def measure_variants(script: str, data: dict, names: list, args, extra: tuple = 
     return results
 
 
+def measure_child(args, names, make_step):
+    """The child side of :func:`measure_variants`: ``--child time`` prints the interleaved timing of every name's
+    step and returns None; ``--child NAME`` warms NAME's step up (AdamW's state) and returns ``(loss, peak extra
+    bytes, net)`` of one more step. ``make_step(name, data, args)`` returns ``(step, net)``."""
+    torch.set_num_threads(args.threads)
+    data = load_step_data(args.data, args.device)
+    if args.child == "time":
+        steps = {n: make_step(n, data, args)[0] for n in names}
+        print("RESULT " + json.dumps(time_steps(steps, args.repeats, args.device)))
+        return None
+    step, net = make_step(args.child, data, args)
+    step()
+    loss, peak = peak_extra_memory(step, args.device)
+    return loss, peak, net
+
+
 def run_child(cmd: list, env: dict, which: str) -> dict:
     """Run one measurement subprocess and return the JSON of its ``RESULT`` line (exit with its stderr if none)."""
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)

@@ -28,8 +28,8 @@ import sys
 from pathlib import Path
 
 import torch
-from bench_render import (add_step_args, camera_rig, load_step_data, make_rays, measure_variants,  # beside this
-                          optimizer_step, peak_extra_memory, render_loss, time_steps, training_net)
+from bench_render import (add_step_args, camera_rig, make_rays, measure_child, measure_variants,  # beside this
+                          optimizer_step, render_loss, training_net)
 
 from langocc.config import load_config
 from langocc.losses import get_loss
@@ -61,15 +61,10 @@ def _make_step(variant, data, args):
 
 
 def child(args):
-    torch.set_num_threads(args.threads)
-    data = load_step_data(args.data, args.device)
-    if args.child == "time":
-        steps = {v: _make_step(v, data, args)[0] for v in VARIANTS}
-        print("RESULT " + json.dumps(time_steps(steps, args.repeats, args.device)))
+    measured = measure_child(args, list(VARIANTS), _make_step)
+    if measured is None:
         return
-    step, net = _make_step(args.child, data, args)
-    step()  # warm-up (creates AdamW's state)
-    loss, peak = peak_extra_memory(step, args.device)
+    loss, peak, net = measured
     n_params = sum(p.numel() for p in net.parameters())
     stereo = net.encoder.stereo
     n_stereo = sum(p.numel() for p in stereo.parameters()) if stereo is not None else 0
