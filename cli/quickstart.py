@@ -21,10 +21,12 @@ from langocc.pipeline.quickstart import QuickstartOptions, run_quickstart
 @click.option("--reducer-dim", default=128, show_default=True, type=int, help="L' of the reducer.")
 @click.option("--device", default="cpu", show_default=True, help="Device of the teacher and evaluation (cpu, cuda).")
 @click.option("--seed", default=0, show_default=True, type=int, help="World seed.")
-def command(out, tiny, init, full, reducer_dim, device, seed) -> None:
+@click.option("--tau", default=0.3, show_default=True, type=float,
+              help="Density threshold of the evaluation (the benchmark's val choice for the cpu preset's recipe).")
+def command(out, tiny, init, full, reducer_dim, device, seed, tau) -> None:
     """Run the whole pipeline on the synthetic world and print the results table."""
     opts = QuickstartOptions(out=out, tiny=tiny, init=init, reduced=not full,
-                             reducer_dim=reducer_dim, device=device, seed=seed)
+                             reducer_dim=reducer_dim, device=device, seed=seed, tau=tau)
     report = run_quickstart(opts, echo=click.echo)
     click.echo("")
     click.echo(report.results_md.read_text())

@@ -68,6 +68,9 @@ class QuickstartOptions:
     """Train in the reduced space (the paper's Reduced model); False trains the Full model."""
     eval_every: int = 2
     """Evaluate every N-th validation keyframe (plus every keyframe of the retrieval benchmark)."""
+    tau: float = 0.3
+    """Density threshold of the evaluation: the one the pre-registered benchmark's val selection chose for the
+    ``cpu`` preset's recipe (V8, docs/results.md), not read off the quickstart's own held-out scenes."""
     device: str = "cpu"
     workers: int = 2
 
@@ -76,7 +79,8 @@ class QuickstartOptions:
             return self
         return QuickstartOptions(out=self.out, tiny=True, scenes=2, frames=4, seed=self.seed, image_scale=0.1,
                                  config="tiny", reducer_dim=min(self.reducer_dim, 32), reduced=self.reduced,
-                                 eval_every=1, device=self.device, workers=self.workers, init=self.init,
+                                 eval_every=1, tau=self.tau, device=self.device, workers=self.workers,
+                                 init=self.init,
                                  pretrain_steps=None, finetune_steps=None, finetune_lr=self.finetune_lr)
 
 
@@ -214,12 +218,12 @@ def _evaluate_stage(o: QuickstartOptions, run: Path, cache: Path, mcap: Path, da
         from langocc.pipeline.evaluate import EvaluateOptions, evaluate
 
         evaluate(EvaluateOptions(checkpoint=run / "checkpoint.pt", cache_dir=cache, mcap_dir=mcap, out_dir=ev,
-                                 retrieval_dir=dataroot / "retrieval", split="val", device=o.device,
+                                 retrieval_dir=dataroot / "retrieval", split="val", tau=o.tau, device=o.device,
                                  every=o.eval_every), progress=True)
 
     args = ["evaluate", "--checkpoint", str(run / "checkpoint.pt"), "--cache", str(cache), "--mcap", str(mcap),
-            "--retrieval", str(dataroot / "retrieval"), "--split", "val", "--device", o.device, "--every",
-            str(o.eval_every), "--out", str(ev)]
+            "--retrieval", str(dataroot / "retrieval"), "--split", "val", "--tau", f"{o.tau:g}", "--device",
+            o.device, "--every", str(o.eval_every), "--out", str(ev)]
     return Stage("evaluate", args, ev / "eval.json", call)
 
 

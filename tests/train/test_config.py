@@ -17,7 +17,7 @@ def test_presets_load_and_round_trip(name):
 
 def test_the_cpu_preset_changes_the_papers_sizes_and_keeps_its_method():
     paper, cpu = load_config("paper"), load_config("cpu")
-    assert cpu.grid.shape == (80, 80, 16) and cpu.model.backbone == "resnet18" and cpu.train.batch_size == 1
+    assert cpu.grid.shape == (80, 80, 16) and cpu.model.backbone == "efficientnet_lite0" and cpu.train.batch_size == 1
     assert cpu.data.horizon == paper.data.horizon == 12 and cpu.data.ray_source == paper.data.ray_source == "lidar"
     assert cpu.train.max_steps is None and cpu.train.epochs == 6
 
