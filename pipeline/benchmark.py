@@ -186,8 +186,9 @@ class Paths:
     def cache(self, teacher: str) -> Path:
         return self.out / f"cache-{teacher}"
 
-    def reducer(self, teacher: str) -> Path:
-        return self.out / f"reducer-{teacher}.pt"
+    def reducer(self, teacher: str, dim: Optional[int] = None) -> Path:
+        """The teacher's reducer; ``dim``: one of another L' than the benchmark's (the L' ablation)."""
+        return self.out / (f"reducer-{teacher}.pt" if dim is None else f"reducer-{teacher}-d{dim}.pt")
 
     def run(self, key: RunKey, stage: str) -> Path:
         return self.out / "runs" / key.tag / stage
@@ -245,31 +246,38 @@ def _extract_stage(o: BenchmarkOptions, p: Paths, teacher: str) -> BenchStage:
     return BenchStage(f"extract-{teacher}", args, cache / "manifest.json", call, deps=("ingest",))
 
 
-def _as_bench(stage: Stage, name: str, deps: tuple) -> BenchStage:
+def as_bench(stage: Stage, name: str, deps: tuple) -> BenchStage:
     return BenchStage(name, stage.args, stage.output, stage.call, trains=stage.trains, settings=stage.settings,
                       deps=deps)
 
 
+def reducer_name(teacher: str, dim: Optional[int] = None) -> str:
+    """The name of the stage that fits the teacher's reducer (of L' ``dim`` when given)."""
+    return f"fit-reducer-{teacher}" + ("" if dim is None else f"-d{dim}")
+
+
 def data_stages(o: BenchmarkOptions, p: Paths) -> list[BenchStage]:
-    stages = [_synth_stage(o, p), _as_bench(ingest_stage(p.dataroot, p.mcap), "ingest", ("synth",))]
+    stages = [_synth_stage(o, p), as_bench(ingest_stage(p.dataroot, p.mcap), "ingest", ("synth",))]
     for t in TEACHERS:
         stages.append(_extract_stage(o, p, t))
     for t in TEACHERS:
-        stages.append(_as_bench(reducer_stage(o, p.cache(t), p.reducer(t)), f"fit-reducer-{t}", (f"extract-{t}",)))
+        stages.append(as_bench(reducer_stage(o, p.cache(t), p.reducer(t)), reducer_name(t), (f"extract-{t}",)))
     return stages
 
 
 # -------------------------------------------------------------------------------------------- training stages
-def training_stages(o: BenchmarkOptions, p: Paths, v: Variant, key: RunKey) -> list[BenchStage]:
+def training_stages(o: BenchmarkOptions, p: Paths, v: Variant, key: RunKey,
+                    reducer_dim: Optional[int] = None) -> list[BenchStage]:
     """The pretrain and train stages of one model (or the one rendering-only stage of a variant without a
-    pretrain)."""
+    pretrain). ``reducer_dim``: a Reduced model on the reducer of that L' (:func:`reducer_name`) instead of the
+    benchmark's."""
     cache = p.cache(key.teacher)
-    reducer = p.reducer(key.teacher) if key.model == "reduced" else None
-    data_deps = (f"extract-{key.teacher}",) + ((f"fit-reducer-{key.teacher}",) if reducer else ())
+    reducer = p.reducer(key.teacher, reducer_dim) if key.model == "reduced" else None
+    data_deps = (f"extract-{key.teacher}",) + ((reducer_name(key.teacher, reducer_dim),) if reducer else ())
     seed = {"train": {"seed": key.seed}}
     if not v.pretrain:
         over = merge_overrides(merge_overrides(v.overrides, seed), {"train": {"max_steps": o.pretrain_steps + o.finetune_steps}})
-        return [_as_bench(train_stage("train", o.config, cache, reducer, p.run(key, "run"), over),
+        return [as_bench(train_stage("train", o.config, cache, reducer, p.run(key, "run"), over),
                           f"train-{key.tag}", data_deps)]
     if o.config not in PRETRAIN_CONFIG:
         raise ValueError(f"no LiDAR-assisted pretrain preset for config {o.config!r} (known: {', '.join(PRETRAIN_CONFIG)})")
@@ -278,13 +286,13 @@ def training_stages(o: BenchmarkOptions, p: Paths, v: Variant, key: RunKey) -> l
     fine = merge_overrides(merge_overrides(v.overrides, seed), {"train": {"max_steps": o.finetune_steps,
                                                         "init_from": str(pre_dir / "checkpoint.pt"),
                                                         "lr": v.finetune_lr}})
-    return [_as_bench(train_stage("pretrain", PRETRAIN_CONFIG[o.config], cache, reducer, pre_dir, pre),
+    return [as_bench(train_stage("pretrain", PRETRAIN_CONFIG[o.config], cache, reducer, pre_dir, pre),
                       f"pretrain-{key.tag}", data_deps),
-            _as_bench(train_stage("train", o.config, cache, reducer, p.run(key, "run"), fine),
+            as_bench(train_stage("train", o.config, cache, reducer, p.run(key, "run"), fine),
                       f"train-{key.tag}", data_deps + (f"pretrain-{key.tag}",))]
 
 
-def _evaluate_stage(o: BenchmarkOptions, p: Paths, key: RunKey, split: str, tau: float, name: str,
+def evaluate_stage(o: BenchmarkOptions, p: Paths, key: RunKey, split: str, tau: float, name: str,
                     out: Path, label: str) -> BenchStage:
     ckpt, cache = p.checkpoint(key), p.cache(key.teacher)
 
@@ -304,7 +312,7 @@ def _evaluate_stage(o: BenchmarkOptions, p: Paths, key: RunKey, split: str, tau:
     return BenchStage(name, args, out / "eval.json", call, deps=(f"train-{key.tag}",))
 
 
-def _label(key: RunKey) -> str:
+def run_label(key: RunKey) -> str:
     return f"{key.variant} ({key.model.capitalize()}, {key.teacher} teacher, seed {key.seed})"
 
 
@@ -323,7 +331,7 @@ def plan_val(opts: BenchmarkOptions) -> list[BenchStage]:
     for name in o.variants:
         key = RunKey(name, seed=o.seeds[0])
         stages += training_stages(o, p, known[name], key)
-        ev = _evaluate_stage(o, p, key, "val", 0.1, f"evaluate-val-{name}", p.val_eval(name), _label(key))
+        ev = evaluate_stage(o, p, key, "val", 0.1, f"evaluate-val-{name}", p.val_eval(name), run_label(key))
         stages.append(ev)
         evals.append(ev.name)
     stages.append(_select_stage(o, p, known, tuple(evals)))
@@ -395,7 +403,7 @@ def plan_test(opts: BenchmarkOptions, selection: Optional[dict] = None) -> list[
         for s in training_stages(o, p, known[key.variant], key):
             if s.name not in val_names and s.name not in {x.name for x in stages}:
                 stages.append(s)
-        ev = _evaluate_stage(o, p, key, "test", tau, f"evaluate-test-{key.tag}", p.test_eval(key), _label(key))
+        ev = evaluate_stage(o, p, key, "test", tau, f"evaluate-test-{key.tag}", p.test_eval(key), run_label(key))
         stages.append(ev)
         evals.append((row, key, str(ev.output)))
     stages.append(_report_stage(o, p, evals))
@@ -408,7 +416,7 @@ def _report_stage(o: BenchmarkOptions, p: Paths, evals: list) -> BenchStage:
         from langocc.pipeline.benchmark_report import write_results
 
         write_results(p.results, read_selection(o.out), [(row, asdict(k), e) for row, k, e in evals],
-                      command=command_line(o), options=_options_dict(o))
+                      command=command_line(o), options=options_dict(o))
 
     args = ["benchmark-report", "--out", str(p.results)] + [f"{k.tag}={e}" for _, k, e in evals]
     return BenchStage("report", args, p.results, call, deps=tuple(f"evaluate-test-{k.tag}" for _, k, _ in evals)
@@ -420,13 +428,13 @@ def command_line(o: BenchmarkOptions) -> str:
     return f"langocc benchmark --out {o.out}{flag}"
 
 
-def _options_dict(o: BenchmarkOptions) -> dict:
+def options_dict(o: BenchmarkOptions) -> dict:
     return {k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
             for k, v in asdict(o).items()}
 
 
 # ----------------------------------------------------------------------------------------------------- runner
-def _run_stages(out: Path, stages: list[BenchStage], report: BenchmarkReport, reran: set,
+def run_stages(out: Path, stages: list[BenchStage], report: BenchmarkReport, reran: set,
                 runner: Callable[[Stage, list[str]], None], echo: Callable[[str], None], offset: int,
                 total: int) -> None:
     for i, stage in enumerate(stages, start=offset + 1):
@@ -475,13 +483,13 @@ def run_benchmark(opts: BenchmarkOptions, stage: str = "all",
     first = plan_val(o)
     reran: set = set()
     n_test = len(plan_test(o, read_selection(out))) if p.selection.is_file() and stage != "val" else 0
-    _run_stages(out, first, report, reran, runner, echo, 0, len(first) + n_test)
+    run_stages(out, first, report, reran, runner, echo, 0, len(first) + n_test)
     if stage != "val":
         second = plan_test(o)  # planned from the selection just written
-        _run_stages(out, second, report, reran, runner, echo, len(first), len(first) + len(second))
+        run_stages(out, second, report, reran, runner, echo, len(first), len(first) + len(second))
         report.results_md = p.results
     write_json(out / "benchmark.json", {
-        "command": command_line(o), "stage": stage, "options": _options_dict(o), "ran": report.ran,
+        "command": command_line(o), "stage": stage, "options": options_dict(o), "ran": report.ran,
         "skipped": report.skipped, "seconds": report.seconds, "total_seconds": round(time.time() - t_all, 1),
         "selection": str(p.selection), "results_md": str(report.results_md) if report.results_md else None})
     return report

@@ -180,12 +180,15 @@ class _Context:
     cfg: object
     state: dict
     cache: object
-    space: TextSpace
+    space: Optional[TextSpace]
     name: str
-    prompt_model: torch.Tensor
-    prompt_label: np.ndarray
+    prompt_model: Optional[torch.Tensor]
+    prompt_label: Optional[np.ndarray]
     centres: np.ndarray
     ground: np.ndarray
+    geometry_only: bool = False
+    """An RGB-rendering model (``model.rgb_head``): no language features, so only the geometry is scored (every
+    voxel at or above tau counts as occupied; mIoU and retrieval are not defined)."""
     query_cache: dict = field(default_factory=dict)
     baseline_query_cache: dict = field(default_factory=dict)
     files: dict = field(default_factory=dict)
@@ -213,14 +216,18 @@ def _load_context(opts: EvaluateOptions) -> _Context:
         cfg.data.num_input_frames = int(opts.input_frames)
     model_dim = int(model.feature_dim)
     cache = FeatureCache(opts.cache_dir)
+    common = dict(opts=opts, model=model, cfg=cfg, state=state, cache=cache,
+                  centres=voxel_centres(OCC3D_GRID).reshape(-1, 3), ground=ground_height_prediction(OCC3D_GRID).ravel())
+    if cfg.model.rgb_head:
+        log.info("%s renders colours (model.rgb_head): geometry only, no mIoU or retrieval", opts.checkpoint)
+        return _Context(**common, space=None, name=opts.method_name or "RGB rendering (geometry only)",
+                        prompt_model=None, prompt_label=None, geometry_only=True)
     space = TextSpace(cache, state, model_dim, opts.reducer)
     vocab = cache.text_embeddings()
     plabel = np.asarray(vocab.occ3d_indices) if vocab.occ3d_indices else prompt_labels(vocab.class_names)
     prompt_model = torch.from_numpy(space.to_model(vocab.embeddings)).to(opts.device)
-    return _Context(opts=opts, model=model, cfg=cfg, state=state, cache=cache, space=space,
-                    name=opts.method_name or method_name(space, model_dim), prompt_model=prompt_model,
-                    prompt_label=plabel, centres=voxel_centres(OCC3D_GRID).reshape(-1, 3),
-                    ground=ground_height_prediction(OCC3D_GRID).ravel())
+    return _Context(**common, space=space, name=opts.method_name or method_name(space, model_dim),
+                    prompt_model=prompt_model, prompt_label=plabel)
 
 
 def _retrieval_entries(opts: EvaluateOptions) -> dict:
@@ -253,8 +260,12 @@ def _score_occupancy(ctx: _Context, sc: _Scores, outputs, gkf, scene_name: str) 
         raise DataError(f"Occ3D labels of {gkf.sample_token} have shape {gt.shape}, expected {OCC3D_GRID.shape}")
     mask = np.asarray(gkf.occ.mask_camera).astype(bool)
     idx = np.flatnonzero(mask.ravel())  # only voxels inside mask_camera are scored or drawn
-    sem, den = classify_points(ctx.model, outputs, ctx.centres[idx], ctx.prompt_model, ctx.prompt_label,
-                               ctx.opts.device)
+    if ctx.geometry_only:
+        den = query_points(ctx.model, outputs, ctx.centres[idx], ctx.opts.device)[0].float().cpu().numpy()
+        sem = np.zeros(idx.size, np.uint8)  # occupied = class 0: the geometric IoU reads occupied vs free only
+    else:
+        sem, den = classify_points(ctx.model, outputs, ctx.centres[idx], ctx.prompt_model, ctx.prompt_label,
+                                   ctx.opts.device)
     gt_m = gt.ravel()[idx]
     for t in sc.taus:
         sc.acc[t].add(np.where(den < t, FREE_CLASS, sem), gt_m)
@@ -319,7 +330,7 @@ def _score_scene(ctx: _Context, sc: _Scores, entry, mcap_path: str, entries_by_t
             if opts.max_samples is not None and sc.n_done >= opts.max_samples:
                 break
             ckf, *previous = input_keyframes(cscene.keyframes, i_kf, ctx.cfg.data.num_input_frames)
-            entries = entries_by_token.get(gkf.sample_token, []) + (
+            entries = [] if ctx.geometry_only else entries_by_token.get(gkf.sample_token, []) + (
                 entries_by_token.get(gkf.lidar.sample_data_token, []) if gkf.lidar is not None else [])
             if not entries and (not opts.occupancy or (opts.every > 1 and gkf.index % opts.every != 0)):
                 bar.update(1)
@@ -361,7 +372,8 @@ def evaluate(opts: EvaluateOptions, progress: bool = False) -> EvaluationResult:
     if sc.n_occ == 0 and opts.occupancy:
         log.warning("no keyframe has Occ3D labels (ingest with --occ3d): occupancy metrics skipped")
     n_entries = sum(len(v) for v in entries_by_token.values())
-    if opts.retrieval_dir is not None and len(sc.per_query) < n_entries and opts.max_samples is None:
+    if (opts.retrieval_dir is not None and len(sc.per_query) < n_entries and opts.max_samples is None
+            and not ctx.geometry_only):
         log.warning("%d of %d retrieval entries matched no evaluated keyframe", n_entries - len(sc.per_query),
                     n_entries)
     result = _summarise(ctx, sc, time.time() - t_start)
@@ -374,6 +386,10 @@ def _summarise(ctx: _Context, sc: _Scores, seconds: float) -> EvaluationResult:
     occupancy = sc.acc[sc.tau].scores() if sc.n_occ else None
     sweep = [{"tau": t, "geometric_iou": _f(sc.acc[t].scores().geometric_iou), "miou": _f(sc.acc[t].scores().miou)}
              for t in sc.taus] if sc.n_occ else []
+    if ctx.geometry_only and occupancy is not None:  # no classes: only the geometry is a figure
+        occupancy.miou = float("nan")
+        occupancy.per_class_iou = {k: float("nan") for k in occupancy.per_class_iou}
+        sweep = [{**s, "miou": None} for s in sweep]
     retrieval = retrieval_scores(sc.per_query) if sc.per_query else None
     baseline = retrieval_scores(sc.per_query_base) if sc.per_query_base else None
     if baseline is not None:
@@ -387,7 +403,8 @@ def _summarise(ctx: _Context, sc: _Scores, seconds: float) -> EvaluationResult:
         "teacher_id": ctx.cache.meta.teacher_id,
         "cache_feature_dim": ctx.cache.meta.feature_dim,
         "model_feature_dim": int(ctx.model.feature_dim),
-        "reduced": ctx.space.reduced,
+        "reduced": None if ctx.space is None else ctx.space.reduced,
+        "geometry_only": ctx.geometry_only,
         "split": opts.split,
         "n_keyframes": sc.n_done,
         "n_scenes": len({k["scene"] for k in sc.per_keyframe} | {q.scene for q in sc.per_query}),
@@ -400,9 +417,12 @@ def _summarise(ctx: _Context, sc: _Scores, seconds: float) -> EvaluationResult:
         "input_frames": int(cfg.data.num_input_frames),
         "seconds": round(seconds, 1),
     }
+    iv = figure_intervals(sc.per_keyframe, sc.per_query, sc.per_query_base)
+    if ctx.geometry_only and "occupancy" in iv:
+        iv["occupancy"] = {k: v for k, v in iv["occupancy"].items() if not k.startswith("miou")}
     return EvaluationResult(ctx.name, occupancy, sc.tau, sweep, retrieval, baseline, meta, ctx.files,
                             ground_height=sc.ground_acc.scores() if sc.n_occ else None, chance=chance,
-                            intervals=figure_intervals(sc.per_keyframe, sc.per_query, sc.per_query_base),
+                            intervals=iv,
                             modalities=run_modalities(config_to_dict(cfg)), per_keyframe=sc.per_keyframe)
 
 

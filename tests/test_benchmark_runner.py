@@ -11,6 +11,7 @@ from langocc.errors import DataError
 from langocc.pipeline.benchmark import (
     BenchmarkOptions,
     Paths,
+    RunKey,
     plan_test,
     plan_val,
     read_selection,
@@ -207,7 +208,7 @@ class FakeStages:
         if stage.name == self.interrupt:
             self.interrupt = ""
             raise RuntimeError("interrupted")
-        if stage.name in ("select", "report"):
+        if stage.name in ("select", "report", "ablations-report"):
             stage.call(None)
             return
         stage.output.parent.mkdir(parents=True, exist_ok=True)
@@ -278,3 +279,67 @@ def test_the_tiny_benchmark_runs_every_stage_and_resumes(tmp_path):
     res2 = CliRunner().invoke(cli, ["benchmark", "--out", str(out), "--tiny"])
     assert res2.exit_code == 0, res2.output
     assert json.loads((out / "benchmark.json").read_text())["ran"] == []
+
+
+# --------------------------------------------------------------------------------------------------- ablations
+def test_the_ablations_are_planned_on_the_chosen_recipe_and_reuse_its_runs(tmp_path):
+    from langocc.pipeline.benchmark_ablations import ablations, plan_ablations
+
+    o = BenchmarkOptions(out=tmp_path)
+    sel = _selection("V8", ["V8"])
+    rows = {(a.group, a.value): a for a in ablations(o, "V8")}
+    assert [v for g, v in rows if g == "horizon"] == ["0", "4", "8", "12"]
+    assert [v for g, v in rows if g == "L'"] == ["16", "32", "64", "128", "full"]
+    for same in (("loss", "mse"), ("horizon", "12"), ("L'", "128"), ("rendering", "features")):
+        assert rows[same].key == RunKey("V8")  # the chosen recipe's val run, not a second training
+    assert rows[("L'", "full")].key == RunKey("V8", model="full")  # the test stage's seed-0 Full model
+    stages = plan_ablations(o, sel)
+    by = _by_name(stages)
+    test_names = {s.name for s in plan_test(o, sel)}
+    assert {"pretrain-V8-default-full-s0", "train-V8-default-full-s0"} <= test_names
+    assert by["train-V8-default-full-s0"].args == _by_name(plan_test(o, sel))["train-V8-default-full-s0"].args
+    assert "evaluate-val-V8" in by and not any(n.startswith("evaluate-test") for n in by)
+    assert [n for n in by if n.startswith("fit-reducer")] == [f"fit-reducer-default-d{d}" for d in (16, 32, 64)]
+    assert by["fit-reducer-default-d16"].args[by["fit-reducer-default-d16"].args.index("--dim") + 1] == "16"
+    l16 = by["train-V8-L-16-default-reduced-s0"].args
+    assert l16[l16.index("--reducer") + 1].endswith("reducer-default-d16.pt")
+    assert by["train-V8-horizon-4-default-reduced-s0"].settings["data"]["horizon"] == 4
+    assert by["pretrain-V8-horizon-4-default-reduced-s0"].settings["data"]["horizon"] == 4  # both stages
+    cos = by["train-V8-loss-cosine-default-reduced-s0"].settings
+    assert cos["loss"]["name"] == "cosine" and cos["loss"]["normalize_pred"] and not cos["model"]["unit_features"]
+    assert cos["grid"]["lookup"] == "centres"  # on V8
+    rgb = by["train-V8-rendering-rgb-default-reduced-s0"].settings
+    assert rgb["model"]["rgb_head"] and rgb["loss"]["name"] == "rgb_l1"
+    assert "pretrain-V8-rendering-rgb-no-lidar-default-reduced-s0" not in by
+    nl = by["train-V8-rendering-rgb-no-lidar-default-reduced-s0"].settings
+    assert nl["data"]["ray_source"] == "grid" and nl["train"]["max_steps"] == 300
+    evals = [n for n in by if n.startswith("evaluate-")]
+    assert len(evals) == 13 and all(by[n].args[by[n].args.index("--split") + 1] == "val" for n in evals)
+    assert stages[-1].name == "ablations-report"
+
+
+def test_the_ablations_are_refused_without_a_selection(tmp_path):
+    from langocc.pipeline.benchmark_ablations import run_ablations
+
+    with pytest.raises(DataError, match="selection.json is missing"):
+        run_ablations(BenchmarkOptions(out=tmp_path, tiny=True), runner=_no_call, echo=lambda _: None)
+
+
+def test_the_ablations_run_after_the_selection_and_write_their_tables(tmp_path):
+    from langocc.pipeline.benchmark_ablations import run_ablations
+
+    o = BenchmarkOptions(out=tmp_path, tiny=True)
+    run_benchmark(o, stage="val", runner=FakeStages(), echo=lambda _: None)
+    fake = FakeStages()
+    report = run_ablations(o, runner=fake, echo=lambda _: None)
+    names = fake.names()
+    assert not any(n.startswith(("pretrain-V1-", "train-V1-", "evaluate-val-")) for n in names)  # reused, not rerun
+    assert names[-1] == "ablations-report"
+    md = report.results_md.read_text()
+    assert "### Temporal horizon (keyframes)" in md and "| 51.59 | 10.71 | 22.7 |" in md
+    rows = json.loads((tmp_path / "ablations.json").read_text())["rows"]
+    assert {r["group"] for r in rows} == {"loss", "horizon", "L'", "rendering"}
+    assert (tmp_path / "ablations.png").stat().st_size > 0
+    fake = FakeStages()
+    run_ablations(o, runner=fake, echo=lambda _: None)
+    assert fake.calls == []  # complete: nothing reruns

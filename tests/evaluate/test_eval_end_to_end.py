@@ -101,6 +101,30 @@ def test_evaluate_command_writes_metrics_tables_and_pictures(run_dir, tiny_cache
     assert str(out / "eval.json") in res.output
 
 
+def test_an_rgb_rendering_model_is_scored_on_geometry_only(tiny_cache_dir, tiny_mcap_dir, tiny_dataroot, tmp_path):
+    """The paper's RGB baseline has no language features: evaluate scores its geometric IoU (occupied = density
+    at or above tau), and gives no mIoU, per-class IoU or retrieval instead of failing on the text space."""
+    from langocc.cli.main import cli
+    from langocc.config import load_config
+    from langocc.pipeline.train.run import train_from_cache
+
+    over = {"train": {"max_steps": 2, "checkpoint_every": 2, "log_every": 1, "num_threads": 1},
+            "model": {"rgb_head": True}, "loss": {"name": "rgb_l1"}}
+    train_from_cache(load_config("tiny", over), Path(tiny_cache_dir), tmp_path / "run")
+    out = tmp_path / "eval"
+    res = CliRunner().invoke(cli, [
+        "evaluate", "--checkpoint", str(tmp_path / "run" / "checkpoint.pt"), "--cache", str(tiny_cache_dir),
+        "--mcap", str(tiny_mcap_dir), "--retrieval", str(Path(tiny_dataroot) / "retrieval"), "--split", "val",
+        "--taus", "0.05,0.5", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    d = json.loads((out / "eval.json").read_text())
+    assert 0.0 <= d["occupancy"]["geometric_iou"] <= 1.0 and d["occupancy"]["miou"] is None
+    assert all(v is None for v in d["occupancy"]["per_class_iou"].values())
+    assert all(s["miou"] is None and s["geometric_iou"] is not None for s in d["tau_sweep"])
+    assert d["retrieval"] is None and d["meta"]["geometry_only"] is True
+    assert d["baseline_ground_height"]["miou"] is not None  # the baselines stay as they are
+
+
 def test_query_command_writes_pngs_and_a_foxglove_mcap(run_dir, tiny_cache_dir, tmp_path):
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
