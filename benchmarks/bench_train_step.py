@@ -51,6 +51,8 @@ def _config(args, fast: bool):
     cfg = load_config(args.config)
     if args.feature_dim:
         cfg.model.feature_dim = args.feature_dim
+    if args.backbone:  # the same step with another image encoder (ImageNet weights only where they install)
+        cfg.model.backbone, cfg.model.pretrained = args.backbone, args.backbone.startswith("efficientnet")
     cfg.render.fast = fast
     return cfg
 
@@ -114,6 +116,7 @@ def main():
     ap.add_argument("--config", default="cpu")
     ap.add_argument("--rays", type=int, default=None, help="rays per step (default: rays_per_sample x batch_size)")
     ap.add_argument("--feature-dim", type=int, default=None, help="L (default: model.feature_dim)")
+    ap.add_argument("--backbone", default=None, help="model.backbone (default: the config's)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None, help="also write the results here")
@@ -155,6 +158,8 @@ def main():
                    "--repeats", str(args.repeats), "--threads", str(args.threads), "--device", args.device]
             if args.feature_dim:
                 cmd += ["--feature-dim", str(args.feature_dim)]
+            if args.backbone:
+                cmd += ["--backbone", args.backbone]
             results[which] = run_child(cmd, env, which)
         timing = results.pop("time")
         for which in PATHS:

@@ -27,6 +27,16 @@ def ablation_rows(table: list[tuple[str, str, str, str]]) -> list[dict]:
     return out
 
 
+def baselines(path) -> dict:
+    """The val baselines of one evaluation (the same scenes and points for every row): ground-height IoU and mIoU,
+    the teacher projection's and chance's mAP (v)."""
+    doc = read_eval(path)
+    gh = doc.get("baseline_ground_height") or {}
+    return {"ground_height_iou": gh.get("geometric_iou"), "ground_height_miou": gh.get("miou"),
+            "teacher_projection_map_visible": (doc.get("baseline_teacher_projection") or {}).get("map_visible"),
+            "chance_map_visible": (doc.get("baseline_chance") or {}).get("map_visible")}
+
+
 def _paper(paper: dict, group: str, value: str) -> list[str]:
     got = paper.get(group, {}).get(value)
     if got is None:
@@ -34,13 +44,17 @@ def _paper(paper: dict, group: str, value: str) -> list[str]:
     return ["-" if x is None else f"{x:.2f}" if i < 2 else f"{x:.1f}" for i, x in enumerate(got)]
 
 
-def ablations_markdown(rows: list[dict], paper: dict) -> str:
-    """One table per group: ours on val beside the paper's figure."""
+def ablations_markdown(rows: list[dict], paper: dict, base: dict) -> str:
+    """One table per group: ours on val beside the paper's figure, under the val baselines."""
     header = ["value", "run", "train / test", "tau", "IoU", "mIoU", "mAP", "mAP (v)", "paper IoU", "paper mIoU",
               "paper mAP (v)"]
     parts = ["## Ablations on the chosen recipe (val, seed 0, default teacher)\n",
              "IoU and mIoU at each row's own best val tau; the paper's figures are Occ3D-nuScenes / POP-3D "
-             "(Full unless the row is an L'; its full L is 512).\n"]
+             "(Full unless the row is an L'; its full L is 512).\n",
+             f"Val baselines: ground height IoU {pct(base['ground_height_iou'], 2)}, mIoU "
+             f"{pct(base['ground_height_miou'], 2)} (uses nothing); teacher projected onto LiDAR mAP (v) "
+             f"{pct(base['teacher_projection_map_visible'])} (camera + LiDAR at test time); chance mAP (v) "
+             f"{pct(base['chance_map_visible'])}.\n"]
     for group in dict.fromkeys(r["group"] for r in rows):
         body = [[r["value"], f"`{r['run']}`", r["train_test"], f"{r['tau']:g}", pct(r["geometric_iou"], 2),
                  pct(r["miou"], 2), pct(r["map"]), pct(r["map_visible"]), *_paper(paper, group, r["value"])]
@@ -49,8 +63,8 @@ def ablations_markdown(rows: list[dict], paper: dict) -> str:
     return "\n".join(parts)
 
 
-def save_ablations_png(rows: list[dict], path: Path) -> Path:
-    """One panel per group: IoU, mIoU and mAP (v) of each value (bars, %)."""
+def save_ablations_png(rows: list[dict], path: Path, base: Optional[dict] = None) -> Path:
+    """One panel per group: IoU, mIoU and mAP (v) of each value (bars, %), the ground-height IoU dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -66,12 +80,15 @@ def save_ablations_png(rows: list[dict], path: Path) -> Path:
         for i, (key, label) in enumerate(metrics):
             vals = [np.nan if r[key] is None else 100 * r[key] for r in sub]
             ax.bar(x + (i - 1) * 0.27, vals, 0.27, label=label)
+        if base and base.get("ground_height_iou") is not None:
+            ax.axhline(100 * base["ground_height_iou"], color="0.3", ls="--", lw=1, label="ground height IoU")
         ax.set_xticks(x, [r["value"].replace("-no-lidar", "\nno LiDAR") for r in sub], fontsize=8)
         ax.set_title(GROUP_TITLES.get(group, group), fontsize=10)
         ax.set_ylabel("% (val)")
         ax.grid(axis="y", alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp, dpi=110)
@@ -84,8 +101,9 @@ def write_ablations(md: Path, js: Path, png: Optional[Path], table: list[tuple[s
                     paper: dict) -> list[dict]:
     """``ablations.md`` (the tables), ``ablations.json`` (the rows) and ``ablations.png``."""
     rows = ablation_rows(table)
-    write_text_atomic(Path(js), json.dumps({"rows": rows, "paper": paper}, indent=1) + "\n")
+    base = baselines(table[0][3])
+    write_text_atomic(Path(js), json.dumps({"rows": rows, "baselines": base, "paper": paper}, indent=1) + "\n")
     if png is not None:
-        save_ablations_png(rows, png)
-    write_text_atomic(Path(md), ablations_markdown(rows, paper))
+        save_ablations_png(rows, png, base)
+    write_text_atomic(Path(md), ablations_markdown(rows, paper, base))
     return rows

@@ -337,6 +337,7 @@ def test_the_ablations_run_after_the_selection_and_write_their_tables(tmp_path):
     assert names[-1] == "ablations-report"
     md = report.results_md.read_text()
     assert "### Temporal horizon (keyframes)" in md and "| 51.59 | 10.71 | 22.7 |" in md
+    assert "Val baselines: ground height IoU" in md
     rows = json.loads((tmp_path / "ablations.json").read_text())["rows"]
     assert {r["group"] for r in rows} == {"loss", "horizon", "L'", "rendering"}
     assert (tmp_path / "ablations.png").stat().st_size > 0
