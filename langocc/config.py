@@ -66,10 +66,15 @@ class ModelConfig:
     lift_channels: int = 32
     """Context channels lifted per depth bin (C of V_f)."""
     temporal_stereo: bool = False
-    """BEVStereo-style temporal stereo: the depth logits of every input keyframe but the oldest get a refinement
-    from a cost volume over the depth bins against the same camera one keyframe earlier
-    (:mod:`langocc.model.stereo`); needs ``data.num_input_frames >= 2`` (a ConfigError at load otherwise). The
-    network read with one input keyframe keeps the monocular depth."""
+    """BEVStereo-style temporal stereo: the depth of every input keyframe but the oldest is informed by a cost volume
+    over the depth bins against the same camera one keyframe earlier (``stereo_cost`` says which); needs
+    ``data.num_input_frames >= 2`` (a ConfigError at load otherwise). The network read with one input keyframe
+    runs without a cost."""
+    stereo_cost: str = "correlation"
+    """With ``temporal_stereo``: correlation (a group-wise correlation of 1x1-projected neck features at the lifting
+    stride, differentiable, added to the monocular logits by a small 3D CNN; :mod:`langocc.model.stereo`) | authors
+    (BEVStereo's: the sum of absolute differences of the backbone's stride-4 maps, softmax over the bins without
+    gradient, strided down and concatenated into the depth net; :mod:`langocc.model.stereo_authors`)."""
     decoder_channels: tuple[int, ...] = (32, 64, 128)
     """3D CNN decoder stage widths."""
     decoder_out: int = 256

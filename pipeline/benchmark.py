@@ -90,7 +90,8 @@ def variants() -> dict[str, Variant]:
         Variant("V5", "EfficientNet-Lite2 ImageNet, LiDAR-carving pretrain",
                 merge_overrides({"model": {"backbone": "efficientnet_lite2", "pretrained": True}}, authors)),
         Variant("V6", "V2 with temporal stereo (2 input keyframes)",
-                merge_overrides(lite0, {"data": {"num_input_frames": 2}, "model": {"temporal_stereo": True}})),
+                merge_overrides(lite0, {"data": {"num_input_frames": 2},
+                                       "model": {"temporal_stereo": True, "stereo_cost": "correlation"}})),
         Variant("V7", "V2 with the paper's loss (cos-guided MSE, normalised prediction)",
                 merge_overrides(lite0, {"loss": {"name": "cos_guided_mse", "normalize_pred": True},
                                "model": {"unit_features": False}})),
@@ -138,7 +139,7 @@ class BenchmarkOptions:
                                     variants=("V1", "V4"), reducer_dim=16, eval_every=1)
         if self.small:
             return BenchmarkOptions(**common, small=True, train_scenes=4, val_scenes=2, test_scenes=2, frames=8,
-                                    pretrain_steps=25, finetune_steps=25, seeds=(0, 1), variants=("V1", "V2", "V4"),
+                                    pretrain_steps=15, finetune_steps=15, seeds=(0, 1), variants=("V1", "V2", "V4"),
                                     eval_every=4)
         return self
 

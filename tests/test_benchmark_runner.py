@@ -60,6 +60,7 @@ def test_the_full_plan_runs_the_pre_registered_variants_on_val_then_the_chosen_r
     assert cfg("train-V5-default-reduced-s0")["model"]["backbone"] == "efficientnet_lite2"
     stereo = cfg("pretrain-V6-default-reduced-s0")
     assert stereo["data"]["num_input_frames"] == 2 and stereo["model"]["temporal_stereo"] is True
+    assert stereo["model"]["stereo_cost"] == "correlation"  # the form V6 was registered and measured with
     paper = cfg("train-V7-default-reduced-s0")
     assert paper["loss"]["name"] == "cos_guided_mse" and paper["loss"]["normalize_pred"] is True
     assert paper["model"]["unit_features"] is False
@@ -102,7 +103,7 @@ def test_the_small_plan_is_the_same_pipeline_at_a_smaller_size(tmp_path):
     by = _by_name(stages)
     synth = by["synth"].args
     assert synth[synth.index("--scenes") + 1] == "8" and synth[synth.index("--test-scenes") + 1] == "2"
-    assert by["train-V2-default-reduced-s0"].settings["train"]["max_steps"] == 25
+    assert by["train-V2-default-reduced-s0"].settings["train"]["max_steps"] == 15
     test = plan_test(o, _selection("V4", ["V1", "V2", "V4"]))
     evals = [s.name for s in test if s.name.startswith("evaluate-test-")]
     assert len(evals) == 2 * 2 * 2 + 1  # seeds 0 and 1; the no-LiDAR row is the chosen recipe itself

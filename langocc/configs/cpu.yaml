@@ -35,7 +35,7 @@ model:
   decoder_out: 32
   head_hidden: 32
   head_layers: 2
-  temporal_stereo: false        # mono lifting of 1 keyframe: 2 input keyframes cost 1.22x a step and stereo 1.10x
+  temporal_stereo: false        # mono lifting of 1 keyframe: 2 input keyframes cost 1.28x a step and stereo 1.12x
                                 # more (benchmarks/bench_stereo_step.py); the ablation is in docs/results.md
   unit_features: true           # |psi| <= 1 per voxel: with the unnormalised loss below, rays must turn opaque
   position_channels: true       # voxel coordinates into the decoder: the layout carries to voxels few rays reach

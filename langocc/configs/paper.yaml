@@ -22,6 +22,7 @@ model:
   rgb_render: authors            # RGB baseline (model.rgb_head, loss.name rgb_l1): the authors' per-sample colours
   normalize_voxel_features: true  # F.normalize of every voxel's feature before rendering and the point readout
   temporal_stereo: true           # BEVStereo-style cost volume against the previous keyframe (data.num_input_frames 2)
+  stereo_cost: authors            # BEVStereo's: SAD of the stride-4 backbone maps, softmax, into the depth net
 # 50 coarse intervals with jittered edges, then 100 importance intervals from their weights; only the 100 rendered
 render: {near: 0.05, far: 40.0, n_samples: 50, importance_samples: 100, sampler: proposal, stratified: true}
 loss: {name: cos_guided_mse}

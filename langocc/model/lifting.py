@@ -13,8 +13,10 @@ For every camera n, feature-map cell (i, j) and depth bin k the network predicts
 Pooling is a single scatter-add (:func:`pool_frustum_to_voxels`, via the fused ``weighted_voxel_sum`` of the
 renderer) over precomputed flat voxel indices: no Python loop over points and no (points x C) temporary.
 
-With ``model.temporal_stereo`` the depth logits of every input keyframe but the oldest are refined by a cost volume
-against the same cameras one keyframe earlier, ``p = softmax(mono + R(cost))`` (:mod:`langocc.model.stereo`).
+With ``model.temporal_stereo`` the depth of every input keyframe but the oldest is informed by a cost volume against
+the same cameras one keyframe earlier: ``model.stereo_cost`` correlation refines the logits, ``p = softmax(mono +
+R(cost))`` (:mod:`langocc.model.stereo`); authors computes BEVStereo's cost on the backbone's stride-4 maps and
+feeds it to the depth net (:mod:`langocc.model.stereo_authors`).
 """
 from __future__ import annotations
 
@@ -27,9 +29,13 @@ from langocc.config import GridConfig, ModelConfig
 from langocc.model.backbone import build_backbone
 from langocc.model.neck import FPNNeck
 from langocc.model.stereo import TemporalStereo
+from langocc.model.stereo_authors import STEREO_STRIDE, BEVStereoDepth
 from langocc.rendering.fast import weighted_voxel_sum
 
-__all__ = ["depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "LSSEncoder"]
+STEREO_COSTS = ("correlation", "authors")
+"""``model.stereo_cost``: the group-wise correlation refining the logits | BEVStereo's cost into the depth net."""
+
+__all__ = ["STEREO_COSTS", "depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "LSSEncoder"]
 
 
 def depth_bin_centres(depth_bins: tuple[float, float, float]) -> torch.Tensor:
@@ -119,12 +125,23 @@ class LSSEncoder(nn.Module):
         self.n_depth = int(self.depths.numel())
         self.out_channels = model.lift_channels
         c = model.neck_channels
-        self.depth_net = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c),
-                                       nn.ReLU(inplace=True), nn.Conv2d(c, self.n_depth + model.lift_channels, 1))
+        if model.stereo_cost not in STEREO_COSTS:
+            raise ValueError(f"model.stereo_cost must be one of {', '.join(STEREO_COSTS)}, got {model.stereo_cost!r}")
+        self.authors_stereo = bool(model.temporal_stereo and model.stereo_cost == "authors")
+        conv = nn.Conv2d(c, c, 3, padding=1, bias=False)  # created first: the initial weights of the mono net
+        head = nn.Conv2d(c, self.n_depth + model.lift_channels, 1)
+        if self.authors_stereo:  # the stereo branch gives the depth logits: keep the 1x1 conv's context rows only
+            with torch.random.fork_rng(devices=[]), torch.no_grad():
+                context_head = nn.Conv2d(c, model.lift_channels, 1)
+                context_head.weight.copy_(head.weight[self.n_depth:])
+                context_head.bias.copy_(head.bias[self.n_depth:])
+            head = context_head
+        self.depth_net = nn.Sequential(conv, nn.BatchNorm2d(c), nn.ReLU(inplace=True), head)
         self.stereo = None
         if model.temporal_stereo:
             with torch.random.fork_rng(devices=[]):  # the other layers' initial weights stay those without stereo
-                self.stereo = TemporalStereo(c)
+                self.stereo = (BEVStereoDepth(c, self.n_depth, model.feature_stride) if self.authors_stereo
+                               else TemporalStereo(c))
 
     def neck_features(self, images: torch.Tensor) -> torch.Tensor:
         """images [B, N, 3, H, W] in [0, 1] -> neck maps [B N, neck_channels, h, w]."""
@@ -140,6 +157,8 @@ class LSSEncoder(nn.Module):
         return depth_prob, context
 
     def _lift_inputs(self, images, K, T_ego_cam, n_frames):
+        if self.authors_stereo:
+            return self._lift_inputs_authors_stereo(images, K, T_ego_cam, n_frames)
         B, N, _, H, W = images.shape
         neck = self.neck_features(images)
         out = self.depth_net(neck)  # (B N, D + C, h, w)
@@ -149,6 +168,26 @@ class LSSEncoder(nn.Module):
         points = None if K is None else frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
         if self.stereo is not None and n_frames >= 2 and points is not None:
             logits = self.stereo(logits, neck, points, K, T_ego_cam, (H, W), n_frames)
+        return logits.softmax(dim=2), context, points
+
+    def _lift_inputs_authors_stereo(self, images, K, T_ego_cam, n_frames):
+        """:meth:`_lift_inputs` with ``model.stereo_cost: authors``: the depth logits of
+        :class:`~langocc.model.stereo_authors.BEVStereoDepth` from the depth net's hidden features and the
+        backbone's stride-4 maps."""
+        B, N, _, H, W = images.shape
+        levels = self.backbone(images.reshape(B * N, 3, H, W))
+        hidden = self.depth_net[:3](self.neck(levels))  # (B N, c, h, w): 3x3 conv-BN-ReLU
+        h, w = hidden.shape[-2:]
+        context = self.depth_net[3](hidden).reshape(B, N, self.out_channels, h, w)
+        stereo = levels[self.backbone.strides.index(STEREO_STRIDE)]
+        points = stereo_points = None
+        if K is not None:
+            points = frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
+            if n_frames >= 2:
+                M = N // n_frames
+                stereo_points = frustum_points(K[:, : N - M], T_ego_cam[:, : N - M], (H, W),
+                                               tuple(stereo.shape[-2:]), self.depths)
+        logits = self.stereo(hidden, stereo, stereo_points, K, T_ego_cam, (H, W), n_frames, B)
         return logits.softmax(dim=2), context, points
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1

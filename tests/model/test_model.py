@@ -156,11 +156,22 @@ def test_feature_stride_sets_the_context_map_size_and_only_its_levels_have_weigh
 
 @pytest.mark.slow
 def test_paper_config_forward_shapes():
+    """The paper preset on 2 keyframes of 2 cameras at 256 x 704 (the previous one 2 m behind): the authors'
+    temporal stereo, and the same network read with the current keyframe alone."""
+    from langocc.model.stereo_authors import BEVStereoDepth
+
     net = LangOccNet(load_config("paper")).eval()
+    assert isinstance(net.encoder.stereo, BEVStereoDepth)
     K, T = _cams(1, 2, 256, 704)
+    T_prev = T.clone()
+    T_prev[..., 0, 3] -= 2.0
+    images = torch.rand(1, 4, 3, 256, 704)
     with torch.no_grad():
-        out = net(torch.rand(1, 2, 3, 256, 704), K, T)
-    assert out.density.shape == (1, 200, 200, 16) and out.features.shape == (1, 512, 200, 200, 16)
+        out = net(images, torch.cat([K, K], 1), torch.cat([T, T_prev], 1), n_frames=2)
+        alone = net(images[:, :2], K, T)
+    for o in (out, alone):
+        assert o.density.shape == (1, 200, 200, 16) and o.features.shape == (1, 512, 200, 200, 16)
+        assert torch.isfinite(o.density).all()
 
 
 def test_position_channels_reach_the_decoder_and_let_the_output_depend_on_position():

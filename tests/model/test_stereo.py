@@ -1,6 +1,5 @@
-"""model.temporal_stereo: the cost volume over the depth bins against the previous keyframe (langocc.model.stereo)."""
-import math
-
+"""model.temporal_stereo with ``model.stereo_cost: correlation``: the cost volume over the depth bins against the
+previous keyframe (langocc.model.stereo)."""
 import pytest
 import torch
 
@@ -10,40 +9,9 @@ from langocc.model import LangOccNet
 from langocc.model.lifting import depth_bin_centres, frustum_points
 from langocc.model.stereo import cost_volume, project_to_camera
 
+from fixtures.stereo import DEPTHS, H, K, W, h, w, plane_texture as _plane_texture, pose as _pose
+
 torch.set_num_threads(2)
-
-H, W, STRIDE = 128, 224, 8  # the cpu preset's input and lifting stride: 16 x 28 cells
-h, w = H // STRIDE, W // STRIDE
-DEPTHS = depth_bin_centres((1.0, 41.0, 1.0))  # the cpu preset's 40 bins
-K = torch.tensor([[180.0, 0.0, W / 2 - 0.5], [0.0, 180.0, H / 2 - 0.5], [0.0, 0.0, 1.0]])
-CAM_TO_EGO = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # camera z = ego x (forward)
-
-
-def _pose(x: float, y: float, yaw_deg: float = 0.0) -> torch.Tensor:
-    """T_ego_cam of a forward-looking camera at (x, y, 1.6) m, turned by ``yaw_deg`` about the ego z axis."""
-    a = math.radians(yaw_deg)
-    Rz = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
-    T = torch.eye(4)
-    T[:3, :3], T[:3, 3] = Rz @ CAM_TO_EGO, torch.tensor([x, y, 1.6])
-    return T
-
-
-def _plane_texture(T_ego_cam: torch.Tensor, plane_x: float, channels: int = 32, seed: int = 0) -> torch.Tensor:
-    """Stereo features [C, h, w] of a camera looking at the textured plane ego x = ``plane_x``: each cell's ray
-    (through its centre, the lifting's pixel convention) meets the plane at (y, z), where the texture is C random
-    plane waves ``cos(k_c . (y, z) + phi_c)`` (wavelengths 0.9 - 1.8 m, random directions; deterministic)."""
-    g = torch.Generator().manual_seed(seed)
-    u = (torch.arange(w) + 0.5) * STRIDE - 0.5
-    v = (torch.arange(h) + 0.5) * STRIDE - 0.5
-    vv, uu = torch.meshgrid(v, u, indexing="ij")
-    rays = torch.stack([uu, vv, torch.ones_like(uu)], -1) @ torch.linalg.inv(K).T @ T_ego_cam[:3, :3].T  # (h, w, 3)
-    s = (plane_x - T_ego_cam[0, 3]) / rays[..., 0]
-    hit = T_ego_cam[:3, 3] + s[..., None] * rays
-    wavelength = 0.9 + 0.9 * torch.rand(channels, generator=g)
-    angle = 2 * math.pi * torch.rand(channels, generator=g)
-    k = (2 * math.pi / wavelength)[:, None] * torch.stack([torch.cos(angle), torch.sin(angle)], -1)  # (C, 2)
-    phase = 2 * math.pi * torch.rand(channels, generator=g)
-    return torch.cos(torch.einsum("cj,hwj->chw", k, hit[..., 1:]) + phase[:, None, None])
 
 
 def _plane_cost(T_now, T_prev, depth):
@@ -109,7 +77,8 @@ def test_a_point_whose_projection_leaves_the_previous_image_or_lies_behind_it_is
 
 
 def _stereo_tiny(**data):
-    cfg = load_config("tiny", {"model": {"temporal_stereo": True}, "data": {"num_input_frames": 2, **data}})
+    cfg = load_config("tiny", {"model": {"temporal_stereo": True, "stereo_cost": "correlation"},
+                               "data": {"num_input_frames": 2, **data}})
     cfg.model.feature_dim = 16
     torch.manual_seed(0)
     return cfg, LangOccNet(cfg)

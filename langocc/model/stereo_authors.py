@@ -1,0 +1,114 @@
+"""Temporal stereo as BEVStereo4D computes it (BEVDet's ``LSSViewTransformerBEVStereo`` and its stereo depth net):
+``model.stereo_cost: authors``, the ``paper`` preset's.
+
+**Stereo features** are the backbone's stride-4 maps F [C4, H/4, W/4] (ResNet-50: the output of layer1, 256
+channels), no projection. The frustum point x_k of stride-4 cell (i, j) at depth bin k (ego(t0),
+:func:`langocc.model.lifting.frustum_points` at stride 4) is projected into the same camera one input keyframe
+earlier (:func:`langocc.model.stereo.project_to_camera`: valid when in front of it and inside its image) and the
+previous keyframe's maps F' are sampled there bilinearly, 0 where not valid. **The cost** is the sum of absolute
+differences over all C4 channels, with a bias b for the points the previous camera does not see, and its softmax
+over the bins, computed without gradient:
+
+    e_k(i, j) = sum_c |F_c(i, j) - F'_c(x_k)|  +  b [x_k not valid],      b = ``INVALID_BIAS`` = 5
+
+    q_k(i, j) = exp(-e_k) / sum_k' exp(-e_k')                              ([B, N, D, H/4, W/4])
+
+(the channels go through ``F.grid_sample`` ``GROUP`` = 4 at a time, to bound the memory, as BEVDet does).
+
+**Fusion into the depth net.** q is strided down to the lifting stride s by log2(s / 4) stages of
+``Conv2d(D, D, 3, stride 2, padding 1) - BatchNorm2d(D)`` (Q), concatenated to the depth net's hidden features h
+(its 3x3 conv-BN-ReLU over the neck maps), and the depth logits are
+
+    logits = Conv1x1_{c -> D}(B3(B2(B1([h | Q(q)]))))
+
+with B1..B3 torchvision ``BasicBlock`` s (B1 from c + D to c channels with a 1x1 convolution as its shortcut). The
+keyframe without a previous one in the input (the oldest; every keyframe when the network is read with one input
+keyframe) gets q = 0, as BEVDet gives a frame without a stereo reference a zero cost volume. The context channels
+stay the depth net's own (its 1x1 conv over h).
+
+Differences from BEVDet's layers, all kept on purpose or out of reach here: no camera-aware SE / MLP on the
+intrinsics and no ASPP or deformable convolution in the depth branch; the previous keyframe's own depth gets a
+zero cost (BEVDet matches it against an extra keyframe t-2, without gradient); cells and samples use the lifting's
+pixel-centre convention (``align_corners=False``; BEVDet spreads the stride-4 cells corner to corner,
+``align_corners=True``) and a point is invalid by its projection (BEVDet: its first channel sampled as exactly 0).
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torchvision.models.resnet import BasicBlock
+
+from langocc.model.stereo import project_to_camera, sample_features
+
+__all__ = ["INVALID_BIAS", "GROUP", "STEREO_STRIDE", "sad_cost_probabilities", "BEVStereoDepth"]
+
+INVALID_BIAS = 5.0
+"""b: added to the cost of a bin whose point the previous camera does not see (BEVDet's ``bias=5.``)."""
+GROUP = 4
+"""Channels sampled per ``F.grid_sample`` call while the cost is summed (memory only; the sum is over all)."""
+STEREO_STRIDE = 4
+"""Stride of the stereo features and of the cost volume (the backbone's first level)."""
+
+
+@torch.no_grad()
+def sad_cost_probabilities(current: torch.Tensor, previous: torch.Tensor, points: torch.Tensor,
+                           K_prev: torch.Tensor, T_prev: torch.Tensor, image_hw: tuple[int, int],
+                           bias: float = INVALID_BIAS, group: int = GROUP) -> torch.Tensor:
+    """``q_k = softmax_k(-(sum_c |f_c - s_{k,c}| + b [not valid]))`` [B, N, D, h, w], float32, no gradient.
+
+    current, previous: stereo features [B, N, C, h, w] of the current cameras and of the same cameras one keyframe
+    earlier (K_prev [B, N, 3, 3] at ``image_hw``, T_prev [B, N, 4, 4] camera -> ego(t0)); points: the current
+    cameras' frustum points [B, N, D, h, w, 3] at the features' cells (module docstring)."""
+    grid, valid = project_to_camera(points, K_prev, T_prev, image_hw)
+    B, N, C, h, w = current.shape
+    cost = torch.zeros(B, N, points.shape[2], h, w, dtype=torch.float32, device=current.device)
+    for c0 in range(0, C, group):
+        s = sample_features(previous[:, :, c0 : c0 + group], grid, valid)  # (B, N, g, D, h, w), 0 where not valid
+        cost += (current[:, :, c0 : c0 + group, None].float() - s.float()).abs().sum(dim=2)
+    cost += bias * (~valid).float()
+    return (-cost).softmax(dim=2)
+
+
+class BEVStereoDepth(nn.Module):
+    """The stereo depth branch (module docstring): Q, the three BasicBlocks and the 1x1 logit conv."""
+
+    def __init__(self, hidden_channels: int, n_depth: int, feature_stride: int):
+        super().__init__()
+        stages = int(round(math.log2(feature_stride / STEREO_STRIDE))) if feature_stride >= STEREO_STRIDE else -1
+        if stages < 0 or STEREO_STRIDE * 2 ** stages != feature_stride:
+            raise ValueError(f"model.stereo_cost authors needs a lifting stride of 4 x 2^n (4, 8, 16, 32), got "
+                             f"{feature_stride}")
+        D, c = n_depth, hidden_channels
+        layers: list[nn.Module] = []
+        for _ in range(stages):
+            layers += [nn.Conv2d(D, D, 3, stride=2, padding=1), nn.BatchNorm2d(D)]
+        self.cost_net = nn.Sequential(*layers)
+        self.depth_conv = nn.Sequential(BasicBlock(c + D, c, downsample=nn.Conv2d(c + D, c, 1)), BasicBlock(c, c),
+                                        BasicBlock(c, c), nn.Conv2d(c, D, 1))
+        self.n_depth = D
+
+    def forward(self, hidden: torch.Tensor, stereo: torch.Tensor, points: Optional[torch.Tensor],
+                K: Optional[torch.Tensor], T_ego_cam: Optional[torch.Tensor], image_hw: tuple[int, int],
+                n_frames: int, batch: int) -> torch.Tensor:
+        """Depth logits [B, N, D, h, w] from the depth net's hidden features [B N, c, h, w] and the stride-4
+        stereo features [B N, C4, h4, w4] of ``n_frames`` keyframes (the N / F cameras of keyframe t first, then
+        t-1's, ...; camera n of keyframe f is matched with camera n of keyframe f + 1). ``points``: the frustum
+        points [B, N - N / F, D, h4, w4, 3] of all cameras but the oldest keyframe's, at the stride-4 cells (None,
+        or ``n_frames`` 1: a zero cost volume everywhere)."""
+        BN, _, h, w = hidden.shape
+        B, N, D = batch, BN // batch, self.n_depth
+        h4, w4 = stereo.shape[-2:]
+        q = torch.zeros(B, N, D, h4, w4, dtype=torch.float32, device=hidden.device)
+        if n_frames >= 2 and points is not None:
+            M = N // n_frames  # cameras per keyframe
+            f = stereo.view(B, N, -1, h4, w4)
+            q[:, : N - M] = sad_cost_probabilities(f[:, : N - M], f[:, M:], points, K[:, M:], T_ego_cam[:, M:],
+                                                   image_hw)
+        cost = self.cost_net(q.flatten(0, 1).to(hidden.dtype))
+        if cost.shape[-2:] != (h, w):  # an input size that is no multiple of the backbone's strides
+            cost = F.interpolate(cost, size=(h, w), mode="bilinear", align_corners=False)
+        return self.depth_conv(torch.cat([hidden, cost], dim=1)).view(B, N, D, h, w)
