@@ -35,7 +35,8 @@ from langocc.rendering.fast import weighted_voxel_sum
 STEREO_COSTS = ("correlation", "authors")
 """``model.stereo_cost``: the group-wise correlation refining the logits | BEVStereo's cost into the depth net."""
 
-__all__ = ["STEREO_COSTS", "depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels", "LSSEncoder"]
+__all__ = ["STEREO_COSTS", "depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels",
+           "LSSEncoder"]
 
 
 def depth_bin_centres(depth_bins: tuple[float, float, float]) -> torch.Tensor:
@@ -114,7 +115,8 @@ class LSSEncoder(nn.Module):
     """Image backbone + FPN neck + LSS depth/context head + voxel pooling (BEVDet/BEVStereo-style).
 
     Images go in in [0, 1] (the backbone applies its own normalisation); the per-camera head after the neck is
-    ``3x3 conv-BN-ReLU -> 1x1 conv`` with D depth logits and C = ``model.lift_channels`` context channels."""
+    ``3x3 conv-BN-ReLU -> 1x1 conv`` with D depth logits and C = ``model.lift_channels`` context channels (with
+    ``model.stereo_cost: authors`` the 1x1 conv gives the context only and the stereo branch the logits)."""
 
     def __init__(self, model: ModelConfig, grid: GridConfig):
         super().__init__()
