@@ -9,7 +9,8 @@ from langocc.model import LangOccNet
 from langocc.model.lifting import depth_bin_centres, frustum_points
 from langocc.model.stereo import cost_volume, project_to_camera
 
-from fixtures.stereo import DEPTHS, H, K, W, h, w, plane_texture as _plane_texture, pose as _pose
+from fixtures.stereo import (DEPTHS, H, K, W, h, w, moving_rig, plane_texture as _plane_texture, pose as _pose,
+                             stereo_tiny)
 
 torch.set_num_threads(2)
 
@@ -77,31 +78,13 @@ def test_a_point_whose_projection_leaves_the_previous_image_or_lies_behind_it_is
 
 
 def _stereo_tiny(**data):
-    cfg = load_config("tiny", {"model": {"temporal_stereo": True, "stereo_cost": "correlation"},
-                               "data": {"num_input_frames": 2, **data}})
-    cfg.model.feature_dim = 16
-    torch.manual_seed(0)
-    return cfg, LangOccNet(cfg)
-
-
-def _rig(n_frames: int, step: float = 2.0):
-    """Six outward cameras (ring at (1, 0, 1.6) m) at the tiny preset's 64 x 112 input, for keyframes t, t-1, ...
-    with the ego ``step`` m further back along x per keyframe: K [1, 6F, 3, 3], T_ego_cam [1, 6F, 4, 4]."""
-    from fixtures.model import ring_cameras
-
-    K6, T6 = ring_cameras(6, 64, 112)
-    Ts = []
-    for f in range(n_frames):
-        T = T6.clone()
-        T[..., 0, 3] -= step * f
-        Ts.append(T)
-    return K6.repeat(1, n_frames, 1, 1), torch.cat(Ts, dim=1)
+    return stereo_tiny("correlation", **data)
 
 
 def test_stereo_at_the_tiny_preset_runs_forward_and_backward_and_trains_the_stereo_layers():
     cfg, net = _stereo_tiny()
     assert net.encoder.stereo is not None
-    K2, T2 = _rig(2)
+    K2, T2 = moving_rig(2)
     images = torch.rand(1, 12, 3, 64, 112, generator=torch.Generator().manual_seed(2))
     out = net.train()(images, K2, T2, n_frames=2)
     (out.density.mean() + out.basis.square().mean()).backward()
@@ -134,7 +117,7 @@ def test_a_keyframe_given_as_its_own_previous_one_gives_the_monocular_depth():
     (and with one input keyframe, which reads the stereo network monocularly)."""
     cfg, net = _stereo_tiny()
     net.eval()
-    K1, T1 = _rig(1)
+    K1, T1 = moving_rig(1)
     images = torch.rand(1, 6, 3, 64, 112, generator=torch.Generator().manual_seed(3))
     twice = (images.repeat(1, 2, 1, 1, 1), K1.repeat(1, 2, 1, 1), T1.repeat(1, 2, 1, 1))
     enc = net.encoder
@@ -166,7 +149,7 @@ def test_a_keyframe_given_as_its_own_previous_one_gives_the_monocular_depth():
 def test_with_motion_the_stereo_depth_differs_from_the_monocular_one_only_for_the_current_keyframe():
     cfg, net = _stereo_tiny()
     net.eval()
-    K2, T2 = _rig(2)
+    K2, T2 = moving_rig(2)
     images = torch.rand(1, 12, 3, 64, 112, generator=torch.Generator().manual_seed(4))
     from langocc.model.langocc_net import resize_inputs
 

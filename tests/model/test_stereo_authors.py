@@ -4,7 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fixtures.stereo import DEPTHS, H, K, W, h, w, plane_texture, pose
+from fixtures.stereo import DEPTHS, H, K, W, h, w, moving_rig, plane_texture, pose, stereo_tiny
 from langocc.config import load_config
 from langocc.model import LangOccNet
 from langocc.model.lifting import depth_bin_centres, frustum_points
@@ -82,21 +82,8 @@ def test_zero_motion_gives_a_flat_cost_where_every_bin_is_seen():
     assert torch.allclose(q, torch.full_like(q, 1.0 / len(DEPTHS)), atol=1e-6)
 
 
-def _authors_tiny(seed: int = 0, stereo: bool = True):
-    over = {"model": {"temporal_stereo": stereo, "stereo_cost": "authors"}, "data": {"num_input_frames": 2}}
-    cfg = load_config("tiny", over)
-    cfg.model.feature_dim = 16
-    torch.manual_seed(seed)
-    return cfg, LangOccNet(cfg)
-
-
-def _rig():
-    from fixtures.model import ring_cameras
-
-    K6, T6 = ring_cameras(6, 64, 112)
-    T_prev = T6.clone()
-    T_prev[..., 0, 3] -= 2.0
-    return K6.repeat(1, 2, 1, 1), torch.cat([T6, T_prev], dim=1)
+def _authors_tiny(stereo: bool = True):
+    return stereo_tiny("authors", stereo=stereo)
 
 
 def test_the_paper_preset_uses_the_authors_stereo_and_the_tiny_net_trains_every_stereo_layer():
@@ -105,7 +92,7 @@ def test_the_paper_preset_uses_the_authors_stereo_and_the_tiny_net_trains_every_
     enc = net.encoder
     assert isinstance(enc.stereo, BEVStereoDepth) and len(enc.stereo.cost_net) == 4  # stride 16: two stages
     assert enc.depth_net[3].out_channels == cfg.model.lift_channels  # the 1x1 conv gives the context only
-    K2, T2 = _rig()
+    K2, T2 = moving_rig(2)
     images = torch.rand(1, 12, 3, 64, 112, generator=torch.Generator().manual_seed(3))
     out = net.train()(images, K2, T2, n_frames=2)
     (out.density.mean() + out.basis.square().mean()).backward()
@@ -120,7 +107,7 @@ def test_the_paper_preset_uses_the_authors_stereo_and_the_tiny_net_trains_every_
 def test_the_depth_of_the_current_keyframe_depends_on_the_previous_images_and_the_oldest_does_not():
     cfg, net = _authors_tiny()
     net.eval()
-    K2, T2 = _rig()
+    K2, T2 = moving_rig(2)
     g = torch.Generator().manual_seed(4)
     images = torch.rand(1, 12, 3, 64, 112, generator=g)
     other = images.clone()
