@@ -27,7 +27,7 @@ pipeline module is imported only when the command runs, so ``langocc --help`` do
 @click.option("--no-occupancy", is_flag=True,
               help="Retrieval only: score the keyframes of the benchmark's entries, not the Occ3D labels "
                    "(needs --retrieval; --every no longer matters).")
-@click.option("--no-baseline", is_flag=True, help="Skip the teacher-projection (MaskCLIP row) retrieval baseline.")
+@click.option("--no-baseline", is_flag=True, help="Skip the teacher-projection (MaskCLIP row) baselines: retrieval and LiDAR-voxel occupancy.")
 @click.option("--no-ema", is_flag=True, help="Use the raw weights even if the checkpoint has EMA weights.")
 @click.option("--reducer", default=None, type=click.Path(dir_okay=False, exists=True),
               help="Reducer of a reduced cache (default: the copy in the cache folder).")

@@ -110,6 +110,10 @@ class ModelConfig:
     decoder (CoordConv-style positional input, as voxel/BEV query embeddings give other occupancy networks), so
     the decoder can carry what rays taught it about the layout (e.g. the ground height) to voxels few rays reach.
     Not in the paper."""
+    lift_norm: bool = False
+    """Batch-normalise the lifted volume V_f per channel before the positions are appended and the 3D decoder
+    sees it. The sum-pooled ``p_k c`` values are small (about 1 / depth bins of the context), far below the
+    coordinates' [-1, 1]; the norm puts both on one scale. Not in the paper (it has no position channels)."""
 
 
 @dataclass
@@ -158,6 +162,14 @@ class LossConfig:
     no labels); 0 = off. Not the paper's method: a stand-in for the depth-supervised initialisation it starts from
     (a BEVStereo checkpoint). Train a model with it, then fine-tune from that run with ``train.init_from`` and the
     weight at 0 (the quickstart's LiDAR-assisted pretrain)."""
+    depth_supervision_weight: float = 0.0
+    """Weight of BEVDepth's LiDAR depth loss on the LSS depth distribution of the current keyframe's cameras
+    (:func:`langocc.losses.depth_distribution_bce` against :func:`langocc.depth_supervision.depth_bin_targets`;
+    BEVDepth / BEVStereo train with 3.0); 0 = off. Not the paper's method: with ``lidar_carving_weight`` it makes the
+    label-free stand-in for the depth-supervised BEVDet4D-Stereo checkpoint the paper starts from."""
+    carving_balance: bool = False
+    """Weigh the carving labels' occupied and free voxels equally (:func:`langocc.losses.carving_bce` with
+    ``balance``) instead of averaging over all labelled voxels, where free space outnumbers the returns' voxels."""
     carving_rays: int = 16384
     """Beams per sample that carve free space for ``lidar_carving_weight`` (every return marks its voxel)."""
     carving_pixel_stride: int = 0

@@ -71,6 +71,7 @@ RANGES: dict[str, Range] = {
     "render.early_stop_eps": Range(lo=0, hi=1, hi_open=True),
     "loss.weight": NON_NEGATIVE,
     "loss.lidar_carving_weight": NON_NEGATIVE,
+    "loss.depth_supervision_weight": NON_NEGATIVE,
     "loss.carving_rays": AT_LEAST_1,
     "loss.carving_pixel_stride": NON_NEGATIVE,
     "data.augment.ida_resize": Range(lo=-1, lo_open=True),

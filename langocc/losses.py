@@ -16,7 +16,9 @@ Rays with zero total rendering weight (``opacity == 0``, e.g. rays that never en
   ``mean_r ray_weight_r mean_c |pred - target|`` (mmdet's ``L1Loss`` with the ray weights).
 * ``rgb_mse`` (geometry baseline, colour in [0, 1], no normalisation): ``mean_r ray_weight_r mean_c (pred - target)^2``.
 
-:func:`carving_bce` is the optional LiDAR space-carving term on the density volume (``loss.lidar_carving_weight``).
+:func:`carving_bce` is the optional LiDAR space-carving term on the density volume (``loss.lidar_carving_weight``),
+:func:`depth_distribution_bce` the optional LiDAR depth term on the LSS depth distribution
+(``loss.depth_supervision_weight``).
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 __all__ = ["cos_guided_mse", "mse", "cosine", "rgb_l1", "rgb_mse", "LOSSES", "RGB_LOSSES", "get_loss",
-           "ray_weights_from_opacity", "carving_bce"]
+           "ray_weights_from_opacity", "carving_bce", "depth_distribution_bce"]
 
 _EPS = 1e-6
 
@@ -99,15 +101,43 @@ RGB_LOSSES = ("rgb_l1", "rgb_mse")
 """The losses that compare rendered colours with pixel colours (``model.rgb_head``)."""
 
 
-def carving_bce(density: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+def carving_bce(density: torch.Tensor, labels: torch.Tensor, balance: bool = False) -> torch.Tensor:
     """``mean_{v: y_v >= 0} -[y_v log p_v + (1 - y_v) log(1 - p_v)]``: binary cross-entropy of the density volume
     ``p`` [..., X, Y, Z] in [0, 1] (clamped to [1e-6, 1 - 1e-6]) against carving labels ``y`` of the same shape
-    (1 occupied, 0 free, -1 unknown: no loss, :mod:`langocc.lidar_carving`); 0 when nothing is labelled."""
+    (1 occupied, 0 free, -1 unknown: no loss, :mod:`langocc.lidar_carving`); 0 when nothing is labelled.
+
+    ``balance``: ``1/2 mean_{y_v = 1} -log p_v + 1/2 mean_{y_v = 0} -log(1 - p_v)``, the occupied and the free
+    voxels weighted equally whatever their counts (a class missing from the labels drops out, its half with it).
+    The beams carve far more free voxels than their returns mark occupied, so the plain mean is dominated by free
+    space."""
     known = labels >= 0
     if not bool(known.any()):
         return density.sum() * 0.0
     p = density[known].clamp(1e-6, 1 - 1e-6)
-    return torch.nn.functional.binary_cross_entropy(p, labels[known].to(p.dtype))
+    y = labels[known].to(p.dtype)
+    if not balance:
+        return torch.nn.functional.binary_cross_entropy(p, y)
+    occ = y > 0.5
+    terms = [-torch.log(p[occ]).mean()] if bool(occ.any()) else []
+    terms += [-torch.log1p(-p[~occ]).mean()] if bool((~occ).any()) else []
+    return torch.stack(terms).mean()
+
+
+def depth_distribution_bce(depth_prob: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """BEVDepth's depth loss: ``sum_{c: k_c >= 0} sum_d BCE(p_{c,d}, [d = k_c]) / max(1, #{c: k_c >= 0})``.
+
+    ``depth_prob`` [..., D, h, w]: the LSS depth distribution (softmax over D, clamped to [1e-6, 1 - 1e-6]);
+    ``target`` [..., h, w]: each cell's LiDAR depth bin, -1 where no return fell
+    (:func:`langocc.depth_supervision.depth_bin_targets`). The per-cell BCE is summed over the bins and averaged
+    over the cells that have a target; 0 (with a graph) when none has."""
+    p = depth_prob.movedim(-3, -1).reshape(-1, depth_prob.shape[-3])  # (cells, D)
+    k = target.reshape(-1).long()
+    valid = k >= 0
+    if not bool(valid.any()):
+        return depth_prob.sum() * 0.0
+    p = p[valid].float().clamp(1e-6, 1 - 1e-6)
+    onehot = torch.nn.functional.one_hot(k[valid], p.shape[1]).to(p.dtype)
+    return torch.nn.functional.binary_cross_entropy(p, onehot, reduction="sum") / valid.sum()
 
 
 def get_loss(name: str) -> Callable[..., torch.Tensor]:

@@ -4,7 +4,9 @@
   voxel layer that holds the ego's ground plane ``z = 0`` (the ego frame's origin is on the ground), labelled
   driveable surface; every other voxel is free. A model that finds only the road scores about this.
 * **teacher projected onto LiDAR** (uses camera + LiDAR at test time): the 2D teacher's features sampled at each
-  LiDAR point's pixels (the paper's MaskCLIP row); scored in :mod:`langocc.pipeline.evaluate`.
+  LiDAR point's pixels (the paper's MaskCLIP row); scored in :mod:`langocc.pipeline.evaluate` for retrieval, and
+  for occupancy through :func:`teacher_lidar_occupancy`: the keyframe's sweep voxelised, each voxel that holds a
+  seen point labelled by its points' summed teacher feature, every other voxel free.
 * **chance** (retrieval): a scorer that ranks points at random has expected AP equal to the query's positive rate,
   ``E[AP] = n_pos / n``; chance mAP is its mean over the queries.
 """
@@ -16,7 +18,7 @@ import numpy as np
 
 from langocc.config import GridConfig
 from langocc.metrics.occupancy import FREE_CLASS, OCC3D_CLASS_NAMES
-from langocc.metrics.retrieval import QueryAP
+from langocc.metrics.retrieval import QueryAP, points_in_grid
 
 GROUND_CLASS = OCC3D_CLASS_NAMES.index("driveable_surface")
 """The class the ground-height baseline predicts for its occupied voxels."""
@@ -32,6 +34,40 @@ def ground_height_prediction(grid: GridConfig, ground_z: float = 0.0) -> np.ndar
     pred = np.full(tuple(grid.shape), FREE_CLASS, dtype=np.uint8)
     pred[:, :, layer] = GROUND_CLASS
     return pred
+
+
+def teacher_lidar_occupancy(points: np.ndarray, features: np.ndarray, seen: np.ndarray, grid: GridConfig,
+                            text_embeddings: np.ndarray, prompt_label: np.ndarray) -> np.ndarray:
+    """``(X, Y, Z)`` uint8 labels of the teacher projected onto one LiDAR sweep, voxelised.
+
+    A voxel v is occupied iff it holds a point p that a camera sees; its label is
+    ``occ3d(argmax_q <sum_{p in v} f_p, t_q>)``, the prompt q closest to the voxel's mean teacher feature (the sum
+    and the mean have the same argmax); every other voxel is free (``FREE_CLASS``). Point p is in voxel
+    ``floor((p - min) / voxel_size)`` for ``min <= p < max``.
+
+    Args:
+        points: (N, 3) in the grid (ego) frame.
+        features: (N, L) the teacher's features at the points' pixels
+            (:func:`langocc.pipeline.eval_scoring.project_teacher_onto_points`), L2-normalised.
+        seen: (N,) bool, the points some camera sees.
+        grid: the label grid.
+        text_embeddings: (P, L) the vocabulary's prompts in the features' space.
+        prompt_label: (P,) Occ3D label 0..16 of each prompt.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    keep = np.asarray(seen, dtype=bool) & points_in_grid(points, grid.bounds, strict=False)
+    lo, size, shape = np.asarray(grid.bounds[:3]), np.asarray(grid.voxel_size), tuple(grid.shape)
+    ijk = np.minimum(np.floor((points[keep] - lo) / size).astype(np.int64), np.asarray(shape) - 1)
+    flat = np.ravel_multi_index(ijk.T, shape)
+    voxels, inverse = np.unique(flat, return_inverse=True)
+    summed = np.zeros((voxels.size, features.shape[1]), dtype=np.float64)
+    np.add.at(summed, inverse, np.asarray(features, dtype=np.float64)[keep])
+    t = np.asarray(text_embeddings, dtype=np.float64)
+    t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+    out = np.full(int(np.prod(shape)), FREE_CLASS, dtype=np.uint8)
+    if voxels.size:
+        out[voxels] = np.asarray(prompt_label)[(summed @ t.T).argmax(axis=1)]
+    return out.reshape(shape)
 
 
 def chance_ap(query: QueryAP, visible: bool = True, no_positive: str = "zero") -> float:

@@ -104,6 +104,9 @@ def retrieval_rows(result) -> list[list[str]]:
     return rows
 
 
+TEACHER_OCCUPANCY_ROW = "Teacher projected onto the LiDAR sweep, voxelised"
+
+
 def occupancy_rows(result) -> list[list[str]]:
     iv = (result.intervals or {}).get("occupancy", {})
     row = occupancy_row(result.method, result.occupancy, modes(result))
@@ -114,6 +117,18 @@ def occupancy_rows(result) -> list[list[str]]:
         g = occupancy_row("Ground height (one layer at z = 0)", result.ground_height, "- / -")
         g[2] += interval(iv.get("ground_height_geometric_iou"), 2)
         rows.append(g)
+    if getattr(result, "teacher_occupancy", None) is not None:
+        t = occupancy_row(TEACHER_OCCUPANCY_ROW, result.teacher_occupancy, "- / C+L")
+        t[2] += interval(iv.get("teacher_projection_geometric_iou"), 2)
+        t[3] += interval(iv.get("teacher_projection_miou"), 2)
+        rows.append(t)
+    if getattr(result, "gt_geometry", None) is not None:
+        m = result.modalities
+        mode = "-" if m is None else f"{m.code('train')} / {m.code('test')} + GT occupancy"
+        d = occupancy_row(f"{result.method} at the ground-truth geometry (diagnostic)", result.gt_geometry, mode)
+        d[2] = "-"  # 100 by construction
+        d[3] += interval(iv.get("gt_geometry_miou"), 2)
+        rows.append(d)
     return rows
 
 
@@ -146,6 +161,10 @@ def _difference_lines(result) -> list[str]:
         lines.append("- ours - ground height: geometric IoU "
                      f"{_difference(o.geometric_iou, g.geometric_iou, occ['geometric_iou_minus_ground_height'])} points, "
                      f"mIoU {_difference(o.miou, g.miou, occ.get('miou_minus_ground_height'), 2)} points")
+    t = getattr(result, "teacher_occupancy", None)
+    if occ.get("miou_minus_teacher_projection") and result.occupancy and t is not None:
+        lines.append("- ours - teacher projected onto the LiDAR sweep: mIoU "
+                     f"{_difference(result.occupancy.miou, t.miou, occ['miou_minus_teacher_projection'], 2)} points")
     r = result.retrieval
     if ret.get("map_visible_minus_baseline") and r and result.baseline:
         lines.append("- ours - teacher projection: mAP (v) "
@@ -186,6 +205,23 @@ def render_markdown(result) -> str:
             markdown_table(occupancy_header(), occupancy_rows(result)),
             "",
         ]
+        notes = []
+        if getattr(result, "teacher_occupancy", None) is not None:
+            notes.append("The teacher row labels each voxel that holds a point of the keyframe's LiDAR sweep seen by "
+                         "a camera with the prompt closest to its points' teacher features, and leaves every other "
+                         "voxel free: its IoU is the sweep's coverage, its per-class IoU what the teacher and the "
+                         "vocabulary can tell apart.")
+        if getattr(result, "gt_geometry", None) is not None:
+            notes.append("The diagnostic row takes the occupied voxels from the ground truth and the labels from "
+                         "the model (no method: it reads the labels' geometry), so its mIoU is what the model's "
+                         "semantics alone give.")
+        if notes:
+            parts += [" ".join(notes), ""]
+        recall = {c: v for c, v in (result.occupancy.occupied_recall or {}).items() if v is not None and v == v}
+        if recall and not (result.meta or {}).get("geometry_only"):
+            parts += [f"Occupied recall of {result.method} at tau = {result.tau:g} (the share of each class's voxels it "
+                      "predicts occupied, whatever the label; a class lost to the geometry has a low one): "
+                      + ", ".join(f"{SHORT_NAMES.get(c, c)} {pct(v, 0)}" for c, v in recall.items()) + ".", ""]
         if result.sweep:
             best = max(result.sweep, key=lambda s: -1 if s["geometric_iou"] is None else s["geometric_iou"])
             parts += [

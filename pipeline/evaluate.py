@@ -7,8 +7,11 @@ For every keyframe of the chosen split of the feature cache:
 2. **occupancy**: the model is queried (trilinear) at the Occ3D voxel centres; each voxel takes the Occ3D class of
    its most similar vocabulary prompt (background / sky -> 0 'others'), and 17 'free' where density < tau; the
    confusion matrix against the MCAP's Occ3D labels (mask_camera) is summed over the split for tau and for every
-   tau of the sweep (:mod:`langocc.metrics.occupancy`). The ground-height baseline
-   (:mod:`langocc.pipeline.eval_baselines`) is scored on the same voxels;
+   tau of the sweep (:mod:`langocc.metrics.occupancy`). The ground-height baseline and the teacher projected
+   onto the keyframe's LiDAR sweep (:mod:`langocc.pipeline.eval_baselines`) are scored on the same voxels, and
+   so is the diagnostic "ours at the ground-truth geometry": the model's labels at the voxels the labels call
+   occupied, free elsewhere (it reads the labels' geometry, so it is no method: it says how much of the mIoU is
+   lost to the semantics alone);
 3. **retrieval** (when a POP-3D folder is given and the keyframe is in it): the LiDAR sweep (MCAP) is moved into
    ego(t0), the voxel features are sampled at the points and ``score = (cos(f, t_query) + 1) / 2``; AP per query
    over in-grid points and over visible in-grid points (:mod:`langocc.metrics.retrieval`). The teacher-projection
@@ -46,7 +49,7 @@ from langocc.metrics.retrieval import (
     retrieval_scores,
     similarity_to_score,
 )
-from langocc.pipeline.eval_baselines import chance_aps, ground_height_prediction
+from langocc.pipeline.eval_baselines import chance_aps, ground_height_prediction, teacher_lidar_occupancy
 from langocc.pipeline.eval_inference import (
     classify_points,
     load_for_inference,
@@ -102,7 +105,8 @@ class EvaluateOptions:
     pca_picture: bool = True
     """Rendered-vs-teacher feature PCA picture of the first keyframe."""
     baseline: bool = True
-    """Also score the teacher-projection (MaskCLIP-row) baseline on the retrieval benchmark."""
+    """Also score the teacher-projection (MaskCLIP-row) baseline: on the retrieval benchmark, and on the Occ3D
+    labels (the teacher projected onto each keyframe's LiDAR sweep, voxelised)."""
     use_ema: bool = True
     reducer: Optional[Path] = None
     """The reducer file of a reduced cache (free-text queries are embedded through it)."""
@@ -127,6 +131,12 @@ class EvaluationResult:
     files: dict[str, str] = field(default_factory=dict)
     ground_height: Optional[OccupancyScores] = None
     """The ground-height geometry baseline on the same voxels (:mod:`langocc.pipeline.eval_baselines`)."""
+    teacher_occupancy: Optional[OccupancyScores] = None
+    """The teacher projected onto each keyframe's LiDAR sweep, voxelised, on the same voxels
+    (:func:`~langocc.pipeline.eval_baselines.teacher_lidar_occupancy`; camera + LiDAR at test time)."""
+    gt_geometry: Optional[OccupancyScores] = None
+    """Diagnostic: the model's labels at the voxels the ground truth calls occupied (its geometric IoU is 1 by
+    construction; its mIoU is what the semantics alone would give)."""
     chance: dict = field(default_factory=dict)
     """Chance retrieval: ``map`` and ``map_visible`` of a random ranking of the same points."""
     intervals: dict = field(default_factory=dict)
@@ -145,6 +155,9 @@ class EvaluationResult:
             "retrieval": self.retrieval.to_dict() if self.retrieval else None,
             "baseline_teacher_projection": self.baseline.to_dict() if self.baseline else None,
             "baseline_ground_height": self.ground_height.to_dict() if self.ground_height else None,
+            "baseline_teacher_projection_occupancy": (self.teacher_occupancy.to_dict() if self.teacher_occupancy
+                                                      else None),
+            "diagnostic_gt_geometry": self.gt_geometry.to_dict() if self.gt_geometry else None,
             "baseline_chance": self.chance or None,
             "intervals": self.intervals,
             "occupancy_per_keyframe": self.per_keyframe,
@@ -161,6 +174,10 @@ class _Scores:
     tau: float
     acc: dict = field(default_factory=dict)
     ground_acc: OccupancyAccumulator = field(default_factory=OccupancyAccumulator)
+    teacher_acc: OccupancyAccumulator = field(default_factory=OccupancyAccumulator)
+    gt_geometry_acc: OccupancyAccumulator = field(default_factory=OccupancyAccumulator)
+    n_teacher_occ: int = 0
+    """Keyframes whose teacher-projection occupancy was scored (all of them, or the row is left out)."""
     per_keyframe: list[dict] = field(default_factory=list)
     per_query: list[QueryAP] = field(default_factory=list)
     per_query_base: list[QueryAP] = field(default_factory=list)
@@ -184,6 +201,8 @@ class _Context:
     name: str
     prompt_model: Optional[torch.Tensor]
     prompt_label: Optional[np.ndarray]
+    prompt_cache: Optional[np.ndarray]
+    """The vocabulary's prompts in the cache's (the teacher maps') space, for the teacher baseline."""
     centres: np.ndarray
     ground: np.ndarray
     geometry_only: bool = False
@@ -221,13 +240,14 @@ def _load_context(opts: EvaluateOptions) -> _Context:
     if cfg.model.rgb_head:
         log.info("%s renders colours (model.rgb_head): geometry only, no mIoU or retrieval", opts.checkpoint)
         return _Context(**common, space=None, name=opts.method_name or "RGB rendering (geometry only)",
-                        prompt_model=None, prompt_label=None, geometry_only=True)
+                        prompt_model=None, prompt_label=None, prompt_cache=None, geometry_only=True)
     space = TextSpace(cache, state, model_dim, opts.reducer)
     vocab = cache.text_embeddings()
     plabel = np.asarray(vocab.occ3d_indices) if vocab.occ3d_indices else prompt_labels(vocab.class_names)
     prompt_model = torch.from_numpy(space.to_model(vocab.embeddings)).to(opts.device)
     return _Context(**common, space=space, name=opts.method_name or method_name(space, model_dim),
-                    prompt_model=prompt_model, prompt_label=plabel)
+                    prompt_model=prompt_model, prompt_label=plabel,
+                    prompt_cache=np.asarray(vocab.embeddings, dtype=np.float32))
 
 
 def _retrieval_entries(opts: EvaluateOptions) -> dict:
@@ -253,8 +273,25 @@ def _mcap_index(mcap_dir: Path) -> dict[str, str]:
     return out
 
 
-def _score_occupancy(ctx: _Context, sc: _Scores, outputs, gkf, scene_name: str) -> None:
-    """Occ3D confusion of ours (every tau) and of the ground-height baseline on one keyframe's mask_camera."""
+@dataclass
+class _Sweep:
+    """One keyframe's LiDAR sweep in ego(t0) and the teacher's features projected onto it."""
+
+    points: np.ndarray
+    features: np.ndarray
+    seen: np.ndarray
+
+
+def _teacher_sweep(gkf, ckf) -> _Sweep:
+    pts_ego = transform_points(gkf.lidar.T_ego_lidar, np.asarray(gkf.lidar.points)[:, :3])
+    features, seen = project_teacher_onto_points(pts_ego, ckf.T_world_ego_lidar, ckf.cameras)
+    return _Sweep(pts_ego, features, seen)
+
+
+def _score_occupancy(ctx: _Context, sc: _Scores, outputs, gkf, scene_name: str,
+                     sweep: Optional[_Sweep] = None) -> None:
+    """Occ3D confusion on one keyframe's mask_camera: ours (every tau), the ground-height baseline, ours at the
+    ground-truth geometry and, given the keyframe's ``sweep``, the teacher projected onto it."""
     gt = np.asarray(gkf.occ.semantics)
     if gt.shape != tuple(OCC3D_GRID.shape):
         raise DataError(f"Occ3D labels of {gkf.sample_token} have shape {gt.shape}, expected {OCC3D_GRID.shape}")
@@ -271,9 +308,20 @@ def _score_occupancy(ctx: _Context, sc: _Scores, outputs, gkf, scene_name: str) 
         sc.acc[t].add(np.where(den < t, FREE_CLASS, sem), gt_m)
     ground_m = ctx.ground[idx]
     sc.ground_acc.add(ground_m, gt_m)
-    sc.per_keyframe.append({"scene": scene_name, "sample_token": gkf.sample_token,
-                            "confusion": confusion_matrix(np.where(den < sc.tau, FREE_CLASS, sem), gt_m).tolist(),
-                            "ground_height_confusion": confusion_matrix(ground_m, gt_m).tolist()})
+    record = {"scene": scene_name, "sample_token": gkf.sample_token,
+              "confusion": confusion_matrix(np.where(den < sc.tau, FREE_CLASS, sem), gt_m).tolist(),
+              "ground_height_confusion": confusion_matrix(ground_m, gt_m).tolist()}
+    if not ctx.geometry_only:
+        at_gt = np.where(gt_m == FREE_CLASS, FREE_CLASS, sem)
+        sc.gt_geometry_acc.add(at_gt, gt_m)
+        record["gt_geometry_confusion"] = confusion_matrix(at_gt, gt_m).tolist()
+        if sweep is not None:
+            teacher = teacher_lidar_occupancy(sweep.points, sweep.features, sweep.seen, OCC3D_GRID, ctx.prompt_cache,
+                                              ctx.prompt_label).ravel()[idx]
+            sc.teacher_acc.add(teacher, gt_m)
+            record["teacher_projection_confusion"] = confusion_matrix(teacher, gt_m).tolist()
+            sc.n_teacher_occ += 1
+    sc.per_keyframe.append(record)
     if sc.n_occ < ctx.opts.n_bev_pictures:
         from langocc.pipeline.viz import save_semantic_bev
 
@@ -286,17 +334,18 @@ def _score_occupancy(ctx: _Context, sc: _Scores, outputs, gkf, scene_name: str) 
     sc.n_occ += 1
 
 
-def _score_retrieval(ctx: _Context, sc: _Scores, outputs, gkf, ckf, entries: list, scene_name: str) -> None:
-    """AP of every POP-3D entry of one keyframe, ours and the teacher projection, on the same points."""
+def _score_retrieval(ctx: _Context, sc: _Scores, outputs, gkf, entries: list, scene_name: str,
+                     sweep: Optional[_Sweep]) -> None:
+    """AP of every POP-3D entry of one keyframe, ours and (given the keyframe's ``sweep``) the teacher
+    projection, on the same points."""
     if gkf.lidar is None:
         raise DataError(f"keyframe {gkf.sample_token} is in the retrieval benchmark but has no LiDAR in its MCAP")
-    pts_ego = transform_points(gkf.lidar.T_ego_lidar, np.asarray(gkf.lidar.points)[:, :3])
+    pts_ego = (sweep.points if sweep is not None
+               else transform_points(gkf.lidar.T_ego_lidar, np.asarray(gkf.lidar.points)[:, :3]))
     n_pts = pts_ego.shape[0]
     in_grid = points_in_grid(pts_ego, ctx.cfg.grid.bounds)
     _, pf = query_points(ctx.model, outputs, pts_ego, ctx.opts.device)
-    base_f = seen = None
-    if ctx.opts.baseline:
-        base_f, seen = project_teacher_onto_points(pts_ego, ckf.T_world_ego_lidar, ckf.cameras)
+    base_f, seen = (sweep.features, sweep.seen) if sweep is not None else (None, None)
     for e in entries:
         labels, vis = e.labels(n_pts), e.visible_indices(n_pts)
         if e.query not in ctx.query_cache:
@@ -304,7 +353,7 @@ def _score_retrieval(ctx: _Context, sc: _Scores, outputs, gkf, ckf, entries: lis
         cos = text_similarity(pf, torch.from_numpy(ctx.query_cache[e.query])[None])[:, 0].cpu().numpy()
         sc.per_query.append(query_ap(labels, similarity_to_score(cos), in_grid, vis, e.token, e.query, e.split,
                                      scene_name))
-        if ctx.opts.baseline:
+        if sweep is not None:
             if e.query not in ctx.baseline_query_cache:
                 ctx.baseline_query_cache[e.query] = ctx.space.cache_text([e.query])[0]
             # same points as ours (in grid, visible); the rare visible point that no cached camera image covers
@@ -336,13 +385,16 @@ def _score_scene(ctx: _Context, sc: _Scores, entry, mcap_path: str, entries_by_t
                 bar.update(1)
                 continue
             outputs = predict_keyframe(ctx.model, ctx.cfg, ckf, opts.device, previous)
-            if opts.occupancy and gkf.occ is not None:
-                _score_occupancy(ctx, sc, outputs, gkf, entry.scene_name)
+            score_occ = opts.occupancy and gkf.occ is not None
+            sweep = (_teacher_sweep(gkf, ckf) if opts.baseline and not ctx.geometry_only and gkf.lidar is not None
+                     and (entries or score_occ) else None)
+            if score_occ:
+                _score_occupancy(ctx, sc, outputs, gkf, entry.scene_name, sweep)
             if opts.pca_picture and sc.n_done == 0 and not ctx.cfg.model.rgb_head:
                 path = Path(opts.out_dir) / "pictures" / f"feature_pca_{gkf.sample_token}.png"
                 ctx.files["feature_pca"] = str(save_render_pca(outputs, ctx.cfg, ckf, path, opts.device, ctx.name))
             if entries:
-                _score_retrieval(ctx, sc, outputs, gkf, ckf, entries, entry.scene_name)
+                _score_retrieval(ctx, sc, outputs, gkf, entries, entry.scene_name, sweep)
             sc.n_done += 1
             bar.update(1)
 
@@ -420,8 +472,13 @@ def _summarise(ctx: _Context, sc: _Scores, seconds: float) -> EvaluationResult:
     iv = figure_intervals(sc.per_keyframe, sc.per_query, sc.per_query_base)
     if ctx.geometry_only and "occupancy" in iv:
         iv["occupancy"] = {k: v for k, v in iv["occupancy"].items() if not k.startswith("miou")}
+    teacher_all = sc.n_occ and sc.n_teacher_occ == sc.n_occ  # a keyframe without LiDAR leaves the row out
     return EvaluationResult(ctx.name, occupancy, sc.tau, sweep, retrieval, baseline, meta, ctx.files,
-                            ground_height=sc.ground_acc.scores() if sc.n_occ else None, chance=chance,
+                            ground_height=sc.ground_acc.scores() if sc.n_occ else None,
+                            teacher_occupancy=sc.teacher_acc.scores() if teacher_all else None,
+                            gt_geometry=(sc.gt_geometry_acc.scores() if sc.n_occ and not ctx.geometry_only
+                                         else None),
+                            chance=chance,
                             intervals=iv,
                             modalities=run_modalities(config_to_dict(cfg)), per_keyframe=sc.per_keyframe)
 
@@ -460,6 +517,14 @@ def figure_intervals(per_keyframe: list[dict], per_query: list[QueryAP], per_que
             "geometric_iou_minus_ground_height": intervals.paired_difference(iou, g_iou, n, level=level),
             "miou_minus_ground_height": intervals.paired_difference(miou, g_miou, n, level=level),
         }
+        for key, name in (("teacher_projection_confusion", "teacher_projection"), ("gt_geometry_confusion",
+                                                                                  "gt_geometry")):
+            if all(key in k for k in per_keyframe):
+                other = _cluster_sums(np.asarray([k[key] for k in per_keyframe]), unit_of, n)
+                o_iou, o_miou = (intervals.confusion_statistic(other, m) for m in ("geometric_iou", "miou"))
+                out["occupancy"][f"{name}_geometric_iou"] = intervals.bootstrap(o_iou, n, level=level)
+                out["occupancy"][f"{name}_miou"] = intervals.bootstrap(o_miou, n, level=level)
+                out["occupancy"][f"miou_minus_{name}"] = intervals.paired_difference(miou, o_miou, n, level=level)
     if per_query:
         unit, unit_of, n = _units([q.scene for q in per_query], "query")
         ours_v = intervals.pooled_mean_statistic([q.ap_visible for q in per_query], unit_of)

@@ -1,11 +1,12 @@
 """What a trained model used, read from its run's actual configuration: at training time and at test time.
 
 Training always uses the cameras (the model's input) and the 2D teacher's feature maps (the rendering targets;
-camera RGB for the ``rgb_head`` baseline). LiDAR enters training in two ways, each recorded:
+camera RGB for the ``rgb_head`` baseline). LiDAR enters training in three ways, each recorded:
 
 * ``data.ray_source: lidar``: the rendered rays are the pixels that LiDAR points project to (as the authors'
   code draws them); the LiDAR depth itself is not a loss;
-* ``loss.lidar_carving_weight > 0``: a space-carving loss on the density from the LiDAR beams.
+* ``loss.lidar_carving_weight > 0``: a space-carving loss on the density from the LiDAR beams;
+* ``loss.depth_supervision_weight > 0``: BEVDepth's depth loss on the depth distribution from the LiDAR returns.
 
 A run started from another checkpoint (``train.init_from``) inherits what that checkpoint's training used, so
 the chain of ``init_from`` checkpoints is followed. At test time the model sees the cameras of
@@ -23,6 +24,7 @@ TEACHER = "2D teacher features"
 RGB = "camera RGB targets"
 LIDAR_RAYS = "LiDAR (which pixels are rendered)"
 LIDAR_CARVING = "LiDAR (space-carving loss)"
+LIDAR_DEPTH = "LiDAR (depth loss)"
 
 
 @dataclass
@@ -55,6 +57,8 @@ def _of_config(cfg: dict) -> list[str]:
         out.append(LIDAR_RAYS)
     if float(loss.get("lidar_carving_weight") or 0.0) > 0:
         out.append(LIDAR_CARVING)
+    if float(loss.get("depth_supervision_weight") or 0.0) > 0:
+        out.append(LIDAR_DEPTH)
     return out
 
 

@@ -13,6 +13,7 @@ from langocc.metrics.occupancy import (
     geometric_iou,
     geometric_iou_from_density,
     mean_iou,
+    occupied_recall,
     per_class_iou,
     scores_from_confusion,
 )
@@ -39,6 +40,7 @@ __all__ = [
     "geometric_iou",
     "geometric_iou_from_density",
     "mean_iou",
+    "occupied_recall",
     "per_class_iou",
     "scores_from_confusion",
     "QueryAP",

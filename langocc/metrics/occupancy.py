@@ -9,6 +9,7 @@ set first; the metrics are computed once from the summed matrix (Occ3D's ``Metri
 * mIoU: ``nanmean(IoU_0 .. IoU_16)`` (the free class 17 is excluded, 'others' is included).
 * geometric IoU: occupied = classes 0..16, free = 17;
   ``IoU_geo = TP / (TP + FP + FN)`` with ``TP = sum M[:17, :17]``, ``FN = sum M[:17, 17]``, ``FP = sum M[17, :17]``.
+* occupied recall (a diagnostic, not an Occ3D metric): per class c, ``1 - M[c, 17] / sum_j M[c, j]``.
 """
 from __future__ import annotations
 
@@ -110,6 +111,16 @@ def mean_iou(conf: np.ndarray, n_semantic: int = N_SEMANTIC_CLASSES) -> float:
     return float(np.nanmean(ious))
 
 
+def occupied_recall(conf: np.ndarray, free_class: int = FREE_CLASS) -> np.ndarray:
+    """Per GT class c (0..16), the fraction of its voxels predicted occupied with any label:
+    ``1 - M[c, free] / sum_j M[c, j]`` (nan for a class absent from the GT). It separates a class lost to the
+    geometry (predicted free) from one lost to the semantics (occupied, another label)."""
+    conf = np.asarray(conf, dtype=np.float64)
+    rows = conf.sum(axis=1)[:free_class]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(rows > 0, 1.0 - conf[:free_class, free_class] / rows, np.nan)
+
+
 def geometric_iou(conf: np.ndarray, free_class: int = FREE_CLASS) -> float:
     """Occupied-vs-free IoU ``TP / (TP + FP + FN)`` from a confusion matrix (occupied = every class but free).
 
@@ -157,6 +168,8 @@ class OccupancyScores:
     """Voxels scored (inside mask_camera)."""
     confusion: list[list[int]] = field(repr=False, default_factory=list)
     """The 18 x 18 confusion matrix (rows = GT, columns = prediction)."""
+    occupied_recall: dict[str, float] = field(default_factory=dict)
+    """Per class name (0..16): the fraction of its GT voxels predicted occupied (:func:`occupied_recall`)."""
 
     def to_dict(self) -> dict:
         """JSON-ready dict; nan becomes None."""
@@ -169,6 +182,7 @@ class OccupancyScores:
             "per_class_iou": {k: f(v) for k, v in self.per_class_iou.items()},
             "n_voxels": int(self.n_voxels),
             "confusion": self.confusion,
+            "occupied_recall": {k: f(v) for k, v in self.occupied_recall.items()},
         }
 
 
@@ -178,12 +192,14 @@ def scores_from_confusion(conf: np.ndarray) -> OccupancyScores:
     if conf.shape != (N_CLASSES, N_CLASSES):
         raise ValueError(f"expected a {N_CLASSES}x{N_CLASSES} confusion matrix, got {conf.shape}")
     ious = per_class_iou(conf)
+    recall = occupied_recall(conf)
     return OccupancyScores(
         per_class_iou={OCC3D_CLASS_NAMES[c]: float(ious[c]) for c in range(N_SEMANTIC_CLASSES)},
         miou=mean_iou(conf),
         geometric_iou=geometric_iou(conf),
         n_voxels=int(conf.sum()),
         confusion=conf.astype(np.int64).tolist(),
+        occupied_recall={OCC3D_CLASS_NAMES[c]: float(recall[c]) for c in range(N_SEMANTIC_CLASSES)},
     )
 
 

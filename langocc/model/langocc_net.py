@@ -1,6 +1,7 @@
 """LangOccNet: images -> voxel density V_sigma [B, X, Y, Z] in [0, 1] and features V_psi [B, L, X, Y, Z].
 
     V_f = LSS(I, K, T_ego_cam)               (depth distribution x context, pooled into the 3D grid)
+    V_f <- BN(V_f)                           (with model.lift_norm: per-channel batch norm)
     V_f <- [V_f | x, y, z]                   (with model.position_channels: normalised voxel-centre coordinates)
     H   = Decoder3D(V_f)                     (3D CNN)
     V_sigma = sigmoid(Phi_sigma(H)),  V_psi = Phi_psi(H)     (per-voxel MLP heads)
@@ -55,6 +56,8 @@ class VoxelOutputs:
         if features is None and (basis is None or projection is None):
             raise ValueError("VoxelOutputs needs features, or basis and projection")
         self.density = density
+        self.depth_prob: Optional[torch.Tensor] = None
+        """[B, N, D, h, w] the encoder's depth distribution of every input camera (set by LangOccNet.forward)."""
         self._features = features
         self.basis = None if features is not None else basis
         self.projection = None if features is not None else projection
@@ -181,6 +184,7 @@ class LangOccNet(nn.Module):
         self.cfg, self.grid = model_cfg, grid
         self.encoder = LSSEncoder(model_cfg, grid)
         n_pos = 3 if model_cfg.position_channels else 0
+        self.lift_norm = nn.BatchNorm3d(self.encoder.out_channels) if model_cfg.lift_norm else None
         self.decoder = Decoder3D(self.encoder.out_channels + n_pos, tuple(model_cfg.decoder_channels),
                                  model_cfg.decoder_out)
         self.register_buffer("positions", voxel_positions(grid.shape) if n_pos else None, persistent=False)
@@ -213,7 +217,9 @@ class LangOccNet(nn.Module):
         if n_frames < 1 or N % n_frames:
             raise ValueError(f"n_frames={n_frames} must divide the {N} cameras (keyframes x cameras per keyframe)")
         images, K = resize_inputs(images.float(), K.float(), tuple(self.cfg.image_size))
-        vox = self.encoder(images, K, T_ego_cam.float(), n_frames=n_frames)  # (B, C, X, Y, Z)
+        vox, depth_prob = self.encoder(images, K, T_ego_cam.float(), n_frames=n_frames, return_depth=True)
+        if self.lift_norm is not None:
+            vox = self.lift_norm(vox)
         if self.positions is not None:
             vox = torch.cat([vox, self.positions.to(vox.dtype).expand(vox.shape[0], -1, -1, -1, -1)], dim=1)
         hidden = self.decoder(vox).permute(0, 2, 3, 4, 1)  # (B, X, Y, Z, C) channels-last
@@ -224,6 +230,7 @@ class LangOccNet(nn.Module):
             basis = normalize_factored(basis, self.feature_head.projection)
         basis = basis.permute(0, 4, 1, 2, 3)  # (B, K + 1, X, Y, Z), a channels-last view
         out = VoxelOutputs(density, basis=basis, projection=self.feature_head.projection)  # features: lazy, dense
+        out.depth_prob = depth_prob
         # kept for query() only at inference: in training it would hold the volumes (and their graph) of the
         # previous step alive during the next forward
         self._last = None if torch.is_grad_enabled() else out

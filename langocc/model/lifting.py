@@ -192,10 +192,10 @@ class LSSEncoder(nn.Module):
         logits = self.stereo(hidden, stereo, stereo_points, K, T_ego_cam, (H, W), n_frames, B)
         return logits.softmax(dim=2), context, points
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1
-                ) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1,
+                return_depth: bool = False):
         """The lifted volume [B, C, X, Y, Z] of images [B, N, 3, H, W] (K [B, N, 3, 3] at (H, W), T_ego_cam
-        [B, N, 4, 4]).
+        [B, N, 4, 4]); with ``return_depth`` also the depth distribution [B, N, D, h, w] it was lifted with.
 
         With ``n_frames`` F > 1 the N cameras are F keyframes' (``data.num_input_frames``, posed in ego(t0)): the
         sum-pooled volume is divided by F, the mean of the F keyframes' volumes, to keep one keyframe's scale.
@@ -203,4 +203,5 @@ class LSSEncoder(nn.Module):
         the next older one (:class:`~langocc.model.stereo.TemporalStereo`); with F = 1 the depth is monocular."""
         depth_prob, context, points = self._lift_inputs(images, K, T_ego_cam, n_frames)
         vol = pool_frustum_to_voxels(depth_prob, context, points, self.grid)
-        return vol if n_frames == 1 else vol / n_frames
+        vol = vol if n_frames == 1 else vol / n_frames
+        return (vol, depth_prob) if return_depth else vol

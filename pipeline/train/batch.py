@@ -20,7 +20,9 @@ Two ray sources (``DataConfig.ray_source``):
 
 With ``carving`` (``loss.lidar_carving_weight`` > 0) a sample also holds ``occupancy_target``: the model grid
 labelled free / occupied / unknown by carving along the beams of every LiDAR-projected pixel of the window
-(:func:`lidar_carving_target`); no labels, only where the LiDAR returns lie.
+(:func:`lidar_carving_target`); no labels, only where the LiDAR returns lie. With ``depth``
+(``loss.depth_supervision_weight`` > 0) it holds ``depth_target``: the LiDAR depth bin of every depth-map cell of
+the centre keyframe's cameras (:func:`langocc.depth_supervision.depth_bin_targets`, BEVDepth's targets).
 
 The model input itself (:func:`langocc.pipeline.formats.model_input.model_inputs`) is the format evaluation and
 queries share.
@@ -34,6 +36,7 @@ import numpy as np
 import torch
 
 from langocc.augmentation import augment_inputs, draw_bda, flip_pose, flip_vectors, flip_volume
+from langocc.depth_supervision import depth_bin_targets
 from langocc.errors import ConfigError, DataError
 from langocc.lidar_carving import carve_free_until_occupied, carve_occupancy
 from langocc.pipeline.formats.model_input import model_inputs
@@ -66,6 +69,7 @@ class TrainSample:
     ray_offset: np.ndarray  # (R,) int16 frame offset in -H..H each ray was drawn from (before clamping)
     ray_distance: np.ndarray  # (R,) float32 LiDAR distance along the ray (NaN for grid rays)
     occupancy_target: Optional[np.ndarray] = None  # (X, Y, Z) int8 -1 unknown / 0 free / 1 occupied (carving)
+    depth_target: Optional[np.ndarray] = None  # (N_t, h, w) int16 LiDAR depth bin of the centre's cameras, -1 none
 
     @property
     def n_rays(self) -> int:
@@ -85,12 +89,13 @@ class Batch:
     sample_tokens: list[str]
     keys: list[SampleKey]
     occupancy_target: Optional[torch.Tensor] = None  # (B, X, Y, Z) int8 carving labels (-1 unknown)
+    depth_target: Optional[torch.Tensor] = None  # (B, N_t, h, w) int16 depth bins of the centre's cameras (-1 none)
 
     def to(self, device: torch.device) -> "Batch":
         move = lambda t: None if t is None else t.to(device, non_blocking=True)  # noqa: E731
         return Batch(move(self.images), move(self.K), move(self.T_ego_cam), move(self.origins),
                      move(self.directions), move(self.targets), self.sample_tokens, self.keys,
-                     move(self.occupancy_target))
+                     move(self.occupancy_target), move(self.depth_target))
 
     @property
     def n_rays(self) -> int:
@@ -326,6 +331,7 @@ def build_sample(
     augment=None,
     augment_rng: Optional[np.random.Generator] = None,
     previous: Sequence = (),
+    depth: Optional[dict] = None,
 ) -> TrainSample:
     """A :class:`TrainSample` for the centre keyframe of ``frames`` (a temporal window of length 2H+1).
 
@@ -335,7 +341,9 @@ def build_sample(
 
     ``reduce`` maps (R, L) teacher features to (R, L') (the reducer, applied on the fly when the cache is full-L);
     ``target="rgb"`` supervises pixel colours instead (RGB-rendering baseline); ``carving`` = the keyword arguments
-    of :func:`lidar_carving_target` but ``rng`` adds the sample's ``occupancy_target``.
+    of :func:`lidar_carving_target` but ``rng`` adds the sample's ``occupancy_target``; ``depth`` = the keyword
+    arguments of :func:`langocc.depth_supervision.depth_bin_targets` but the cameras (:func:`depth_options`) adds
+    ``depth_target``: the centre's LiDAR returns in its own cameras, at the input size after IDA.
 
     ``augment`` (a :class:`langocc.config.AugmentConfig`, drawn from ``augment_rng``, a stream of its own so that the
     rays do not change with it): IDA warps the input images and K; BDA mirrors the camera poses, the
@@ -343,7 +351,8 @@ def build_sample(
     """
     center = frames[horizon]
     images, K, T = model_inputs(center, image_size, previous)
-    lidar = window_lidar(frames, center) if source == "lidar" or carving is not None else None  # once per sample
+    lidar = (window_lidar(frames, center) if source == "lidar" or carving is not None or depth is not None
+             else None)  # once per sample
     rays = draw_rays(frames, center, horizon, n_rays, source, rng, target=target, keep_inside=keep_inside,
                      max_distance=max_distance, lidar=lidar, min_distance=min_distance, max_inclusive=max_inclusive)
     targets = rays["targets"]
@@ -352,11 +361,13 @@ def build_sample(
     if not np.isfinite(targets.astype(np.float32)).all():
         raise DataError(f"sample {center.sample_token}: non-finite teacher features in the cache")
     occupancy = None if carving is None else lidar_carving_target(frames, center, rng=rng, lidar=lidar, **carving)
+    T_before_bda = T
     origins, directions = rays["origins"], rays["directions"]
+    n_now = len(center.cameras)
     if augment is not None and augment.enabled:
         # the centre's cameras and the BDA draw first, so they do not depend on F; the previous keyframes' cameras
         # after them
-        n = len(center.cameras)
+        n = n_now
         now_images, now_K = _apply_ida(images[:n], K[:n], augment, augment_rng)
         flip = draw_bda(augment_rng, augment.bda_flip)
         if len(images) > n:
@@ -366,9 +377,14 @@ def build_sample(
         if not flip.identity:
             T, origins, directions = flip_pose(T, flip), flip_vectors(origins, flip), flip_vectors(directions, flip)
             occupancy = None if occupancy is None else flip_volume(occupancy, flip)
+    depth_target = None
+    if depth is not None:  # camera coordinates are the same with or without BDA: project before it
+        returns = [np.zeros((0, 3)) if c is None else c.points[np.isfinite(c.distance)] for c in lidar[horizon]]
+        depth_target = depth_bin_targets(returns, K[:n_now], T_before_bda[:n_now], image_size, **depth)
     return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
                        origins=origins, directions=directions, targets=targets,
-                       ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy)
+                       ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy,
+                       depth_target=depth_target)
 
 
 RAY_FILTERS = ("grid", "range", "none")
@@ -399,6 +415,14 @@ def carving_options(cfg) -> dict:
             "max_range": 0.5 * float(np.linalg.norm(np.subtract(g.bounds[3:], g.bounds[:3]))) + 5.0}
 
 
+def depth_options(cfg) -> dict:
+    """The keyword arguments of :func:`langocc.depth_supervision.depth_bin_targets` but the cameras and the image
+    size from an experiment config: the depth map of ``model.feature_stride`` (``ceil(H / s) x ceil(W / s)``, the
+    backbone's padded size) and ``model.depth_bins``."""
+    (H, W), s = cfg.model.image_size, int(cfg.model.feature_stride)
+    return {"feat_hw": (-(-int(H) // s), -(-int(W) // s)), "depth_bins": tuple(cfg.model.depth_bins)}
+
+
 def collate(samples: Sequence[TrainSample]) -> Batch:
     """Stack samples into a :class:`Batch` (images to float [0, 1] channels-first)."""
     if not samples:
@@ -409,4 +433,5 @@ def collate(samples: Sequence[TrainSample]) -> Batch:
     return Batch(images=images.contiguous(), K=stack("K"), T_ego_cam=stack("T_ego0_cam"), origins=stack("origins"),
                  directions=stack("directions"), targets=stack("targets"),
                  sample_tokens=[s.sample_token for s in samples], keys=[s.key for s in samples],
-                 occupancy_target=None if samples[0].occupancy_target is None else stack("occupancy_target", torch.int8))
+                 occupancy_target=None if samples[0].occupancy_target is None else stack("occupancy_target", torch.int8),
+                 depth_target=None if samples[0].depth_target is None else stack("depth_target", torch.int16))

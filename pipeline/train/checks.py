@@ -39,6 +39,8 @@ def check_train_config(cfg: ExperimentConfig) -> None:
     if lc.lidar_carving_weight < 0 or lc.carving_rays < 1:
         raise ConfigError(f"loss.lidar_carving_weight={lc.lidar_carving_weight} must be >= 0 and "
                           f"loss.carving_rays={lc.carving_rays} >= 1")
+    if lc.depth_supervision_weight < 0:
+        raise ConfigError(f"loss.depth_supervision_weight={lc.depth_supervision_weight} must be >= 0")
     if dc.num_input_frames < 1:
         raise ConfigError(f"data.num_input_frames must be >= 1 (1 = the current keyframe only), got "
                           f"{dc.num_input_frames}")

@@ -42,14 +42,14 @@ from langocc.pipeline.formats.model_input import frames_kwargs
 from langocc.rendering import render_outputs
 from langocc.rgb_baseline import ray_colours
 
-from .batch import Batch, TrainSample, build_sample, carving_options, collate, ray_limits
+from .batch import Batch, TrainSample, build_sample, carving_options, collate, depth_options, ray_limits
 from .checks import check_train_config, input_window
 from .distributed import (all_ranks_agree, check_scenes_for_ranks, device_kind, init_distributed, mean_over_ranks,
                           resolve_device, sync_batch_norm)
 from .ema import EMA
 from .initial_weights import init_density_bias, load_init_weights
 from .metrics_log import MetricsLog, RenderPreview, plot_loss_curves
-from .objective import feature_loss, lidar_carving, render_target, rendering_distillation
+from .objective import feature_loss, lidar_carving, lidar_depth, render_target, rendering_distillation
 from .prefetch import planned_samples
 from .resume import check_resumable
 from .schedule import scheduler_from_config
@@ -194,6 +194,7 @@ class Trainer:
         sample's keyframe t (W = :attr:`horizon`); rays, carving and augmentation are seeded by the sample's key."""
         dc, tc, cfg = self.cfg.data, self.cfg.train, self.cfg
         carving = carving_options(cfg) if cfg.loss.lidar_carving_weight > 0 else None
+        depth = depth_options(cfg) if cfg.loss.depth_supervision_weight > 0 else None
         window = self.horizon
 
         def build(key: SampleKey, frames: list) -> TrainSample:
@@ -202,7 +203,8 @@ class Trainer:
             frames = frames[window - dc.horizon:window + dc.horizon + 1]
             return build_sample(key, frames, horizon=dc.horizon, previous=previous, n_rays=dc.rays_per_sample,
                                 source=dc.ray_source, image_size=tuple(cfg.model.image_size), rng=rng,
-                                reduce=self.reduce, target=self.target, carving=carving, **ray_limits(cfg),
+                                reduce=self.reduce, target=self.target, carving=carving, depth=depth,
+                                **ray_limits(cfg),
                                 augment=dc.augment, augment_rng=np.random.default_rng(
                                     derive_seed(tc.seed, epoch, key.scene_name, key.index, "augment")))
 
@@ -270,9 +272,14 @@ class Trainer:
         stats = {"opacity": float(torch.stack([rr.opacity.detach().mean() for rr in results]).mean()),
                  "density_mean": float(density.detach().mean())}
         if cfg.loss.lidar_carving_weight > 0 and batch.occupancy_target is not None:
-            carve = lidar_carving(density, batch.occupancy_target)
+            carve = lidar_carving(density, batch.occupancy_target, balance=cfg.loss.carving_balance)
             loss = loss + cfg.loss.lidar_carving_weight * carve
             stats["carving_loss"] = float(carve.detach())
+        if cfg.loss.depth_supervision_weight > 0 and batch.depth_target is not None:
+            n_now = batch.depth_target.shape[1]  # the centre keyframe's cameras come first
+            depth_loss = lidar_depth(out.depth_prob[:, :n_now], batch.depth_target)
+            loss = loss + cfg.loss.depth_supervision_weight * depth_loss
+            stats["depth_loss"] = float(depth_loss.detach())
         # the fast renderer drops samples with non-finite transmittance, so a NaN volume can give a finite loss:
         # check the network outputs too
         stats["finite"] = bool(torch.isfinite(loss.detach())) and out.is_finite()

@@ -1,4 +1,5 @@
-"""The trivial baselines (ground height, chance), the bootstrap intervals and the recorded modalities."""
+"""The trivial baselines (ground height, teacher on LiDAR voxels, chance), the bootstrap intervals and the recorded
+modalities."""
 import numpy as np
 import pytest
 
@@ -6,7 +7,7 @@ from langocc.config import GridConfig
 from langocc.metrics import FREE_CLASS, intervals
 from langocc.metrics.occupancy import confusion_matrix, geometric_iou
 from langocc.metrics.retrieval import query_ap
-from langocc.pipeline.eval_baselines import GROUND_CLASS, chance_ap, ground_height_prediction
+from langocc.pipeline.eval_baselines import GROUND_CLASS, chance_ap, ground_height_prediction, teacher_lidar_occupancy
 from langocc.pipeline.evaluate import figure_intervals
 from langocc.pipeline.run_modalities import LIDAR_CARVING, LIDAR_RAYS, run_modalities
 
@@ -19,6 +20,29 @@ def test_ground_height_fills_the_layer_that_holds_z0():
     assert (np.delete(pred, 2, axis=2) == FREE_CLASS).all()
     with pytest.raises(ValueError):
         ground_height_prediction(grid, ground_z=9.0)
+
+
+def test_teacher_lidar_occupancy_labels_the_voxels_that_hold_seen_points():
+    grid = GridConfig(bounds=(0.0, 0.0, 0.0, 4.0, 4.0, 2.0), shape=(4, 4, 2))
+    text = np.eye(3)  # prompt q has the feature e_q
+    label = np.array([4, 11, 15])  # car, driveable surface, manmade
+    points = np.array([[0.5, 0.5, 0.5],   # voxel (0, 0, 0): two points, features e_0 and 0.9 e_0 + 0.44 e_2
+                       [0.2, 0.9, 0.1],
+                       [3.9, 3.9, 1.9],   # voxel (3, 3, 1): e_1
+                       [1.5, 1.5, 1.5],   # voxel (1, 1, 1): unseen, stays free
+                       [4.0, 1.0, 1.0],   # on the upper x bound: outside the grid
+                       [-0.1, 1.0, 1.0]])  # below the lower x bound: outside
+    f = np.array([[1, 0, 0], [0.9, 0, 0.44], [0, 1, 0], [0, 0, 1], [0, 0, 1], [0, 0, 1]], dtype=np.float64)
+    f /= np.linalg.norm(f, axis=1, keepdims=True)
+    seen = np.array([True, True, True, False, True, True])
+    pred = teacher_lidar_occupancy(points, f, seen, grid, text, label)
+    assert pred.shape == (4, 4, 2) and pred.dtype == np.uint8
+    assert pred[0, 0, 0] == 4 and pred[3, 3, 1] == 11
+    assert (pred == FREE_CLASS).sum() == 32 - 2  # the unseen point and the two outside leave their voxels free
+    # the voxel's label follows the sum of its points' features: a third point tips (0, 0, 0) to manmade
+    more = teacher_lidar_occupancy(np.vstack([points, [[0.6, 0.6, 0.6]] * 3]), np.vstack([f, [[0, 0, 1.0]] * 3]),
+                                   np.concatenate([seen, [True] * 3]), grid, text, label)
+    assert more[0, 0, 0] == 15
 
 
 def test_chance_ap_is_the_positive_rate():
@@ -70,6 +94,13 @@ def test_figure_intervals_use_scenes_when_there_are_enough():
     iv = figure_intervals(many, [], [])["occupancy"]
     assert iv["unit"] == "scene" and iv["n_units"] == 6
     assert iv["geometric_iou_minus_ground_height"] == (0.0, 0.0)
+    assert "teacher_projection_miou" not in iv  # only when every keyframe has that confusion
+    worse = confusion_matrix(np.array([17, 17, 11]), np.array([4, 17, 17])).tolist()
+    both = [{**k, "teacher_projection_confusion": worse, "gt_geometry_confusion": conf} for k in many]
+    iv = figure_intervals(both, [], [])["occupancy"]
+    assert iv["teacher_projection_geometric_iou"] == (0.0, 0.0)  # no voxel right: IoU 0 on every resample
+    assert iv["miou_minus_teacher_projection"][0] > 0  # ours finds the car, the teacher row does not
+    assert iv["miou_minus_gt_geometry"] == (0.0, 0.0)
 
 
 def test_modalities_follow_the_config_and_its_init_chain(tmp_path):

@@ -98,6 +98,15 @@ def test_evaluate_command_writes_metrics_tables_and_pictures(run_dir, tiny_cache
         assert Path(d["files"][key]).stat().st_size > 1000, key
     md = (out / "results.md").read_text()
     assert "| Method | Train / test | IoU | mIoU | others |" in md and "mAP (v)" in md
+    # the teacher on each keyframe's LiDAR voxels and ours at the ground-truth geometry, on the same voxels
+    teacher, at_gt = d["baseline_teacher_projection_occupancy"], d["diagnostic_gt_geometry"]
+    assert 0.0 < teacher["geometric_iou"] < 1.0 and teacher["miou"] is not None
+    assert at_gt["geometric_iou"] == 1.0 and at_gt["miou"] is not None
+    conf, gt_conf = np.asarray(occ["confusion"]), np.asarray(at_gt["confusion"])
+    assert (gt_conf.sum(axis=1) == conf.sum(axis=1)).all()  # the same voxels: rows are the ground truth
+    assert (gt_conf[:17, 17] == 0).all() and (gt_conf[17, :17] == 0).all()  # the labels' geometry
+    assert all("teacher_projection_confusion" in k for k in d["occupancy_per_keyframe"])
+    assert "Teacher projected onto the LiDAR sweep, voxelised | - / C+L" in md and "(diagnostic)" in md
     assert str(out / "eval.json") in res.output
 
 

@@ -13,6 +13,7 @@ from langocc.metrics import (
     geometric_iou_from_density,
     mean_average_precision,
     mean_iou,
+    occupied_recall,
     per_class_iou,
     points_in_grid,
     query_ap,
@@ -55,6 +56,17 @@ def test_per_class_iou_hand_computed_with_nan_classes():
     assert mean_iou(conf) == pytest.approx(expected_miou)
     # geometric: occupied = 0..16. TP = 3+1+2+2 = 8, FN = gt occ predicted free = 0, FP = free predicted occ = 2
     assert geometric_iou(conf) == pytest.approx(8 / 10)
+
+
+def test_occupied_recall_counts_any_occupied_label_and_is_nan_for_absent_classes():
+    gt = np.array([4, 4, 4, 4, 11, 11, 17])
+    pred = np.array([4, 11, 17, 17, 11, 11, 4])  # car: one right, one mislabelled, two free
+    conf = confusion_matrix(pred, gt)
+    rec = occupied_recall(conf)
+    assert rec.shape == (17,) and rec[4] == pytest.approx(0.5) and rec[11] == 1.0
+    assert np.isnan(rec[0]) and np.isnan(rec[16])
+    s = scores_from_confusion(conf)
+    assert s.occupied_recall["car"] == pytest.approx(0.5) and s.to_dict()["occupied_recall"]["others"] is None
 
 
 def test_free_class_is_not_in_miou_but_others_is():

@@ -191,11 +191,31 @@ def test_position_channels_reach_the_decoder_and_let_the_output_depend_on_positi
         assert first.shape[1] == net.encoder.out_channels + (3 if on else 0)
         assert "positions" not in net.state_dict()  # a buffer computed from the grid, not a weight
         # a constant lifted volume: without positions a z level is constant in x, y away from the padded borders
-        net.encoder.forward = lambda images, K, T, n_frames=1, c=net.encoder.out_channels: torch.ones(1, c, 48, 48, 8)
+        net.encoder.forward = lambda images, K, T, n_frames=1, return_depth=False, c=net.encoder.out_channels: (
+            torch.ones(1, c, 48, 48, 8), None)
         with torch.no_grad():
             d = net(torch.zeros(1, 1, 3, 64, 176), K, T).density[0, 18:30, 18:30, 4]
         spread[on] = float(d.max() - d.min())
     assert spread[False] < 1e-6 and spread[True] > 1e-5
+
+
+def test_lift_norm_puts_the_lifted_volume_on_the_scale_of_the_positions():
+    grid = GridConfig(bounds=(-24.0, -24.0, -1.0, 24.0, 24.0, 2.2), shape=(48, 48, 8))
+    K, T = _cams(1, 1, 64, 176)
+    seen = {}
+    for on in (False, True):
+        torch.manual_seed(0)
+        net = LangOccNet(_cpu_like(position_channels=True, lift_norm=on, decoder_channels=(8, 16)), grid).train()
+        assert (net.lift_norm is not None) == on
+        first = next(p for p in net.decoder.parameters() if p.ndim == 5)
+        assert first.shape[1] == net.encoder.out_channels + 3  # the norm keeps the channels
+        captured = {}
+        net.decoder.register_forward_pre_hook(lambda m, args: captured.setdefault("x", args[0].detach()))
+        net(torch.rand(1, 1, 3, 64, 176), K, T)
+        lifted, pos = captured["x"][0, :-3], captured["x"][0, -3:]
+        seen[on] = float(lifted.std() / pos.std())
+    assert seen[False] < 0.3  # sum-pooled p_k c: far below the coordinates' scale
+    assert 1.0 < seen[True] < 2.5  # unit variance per channel in training mode against the coordinates' 0.58
 
 
 def test_head_activation_is_relu_by_default_softplus_selectable_and_old_checkpoints_keep_softplus():

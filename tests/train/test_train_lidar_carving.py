@@ -64,6 +64,20 @@ def test_carving_bce_hand_values_and_unknown_voxels():
     assert none.item() == 0.0 and none.requires_grad
 
 
+def test_balanced_carving_bce_weighs_occupied_and_free_halves_equally():
+    d = torch.tensor([0.9, 0.2, 0.4, 0.1, 0.5])
+    y = torch.tensor([1, 0, 0, 0, -1], dtype=torch.int8)
+    free = (-np.log(0.8) - np.log(0.6) - np.log(0.9)) / 3
+    assert carving_bce(d, y, balance=True).item() == pytest.approx((-np.log(0.9) + free) / 2, rel=1e-6)
+    assert carving_bce(d, y).item() == pytest.approx((-np.log(0.9) + 3 * free) / 4, rel=1e-6)
+    # one occupied voxel among many free ones keeps half the loss: its gradient does not shrink with their count
+    many = torch.cat([torch.tensor([0.5]), torch.full((999,), 0.1)]).requires_grad_(True)
+    carving_bce(many, torch.cat([torch.ones(1), torch.zeros(999)]).to(torch.int8), balance=True).backward()
+    assert many.grad[0].item() == pytest.approx(-0.5 / 0.5, rel=1e-5)
+    # labels with one class only: the mean over that class
+    assert carving_bce(d[1:4], y[1:4], balance=True).item() == pytest.approx(free, rel=1e-6)
+
+
 def _first_hit_reference(labels, o, u, grid, step, max_range):
     """Ray by ray in plain numpy: every in-grid sample s_k = k step before the first occupied one becomes free."""
     out = labels.copy()

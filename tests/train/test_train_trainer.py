@@ -144,6 +144,30 @@ def test_lidar_carving_adds_its_weighted_term(tmp_path):
         Trainer(cfg, _source(), tmp_path / "no_rays")
 
 
+def test_depth_supervision_adds_its_weighted_term_on_the_centre_cameras(tmp_path):
+    from langocc.pipeline.train.batch import collate
+    from langocc.pipeline.train.stream import temporal_windows
+
+    cfg = _cfg()
+    cfg.loss.depth_supervision_weight = 3.0
+    t = Trainer(cfg, _source(), tmp_path / "depth")
+    key = t.epoch_plan(0).samples[0]
+    window = dict(temporal_windows(t.source.iter_keyframes(key.scene_name), t.horizon))[key.index]
+    sample = t.sample_builder(0)(key, window)
+    (H, W), s = cfg.model.image_size, cfg.model.feature_stride
+    assert sample.depth_target.shape == (len(window[t.horizon].cameras), -(-H // s), -(-W // s))
+    assert (sample.depth_target >= 0).any()  # the tiny world's LiDAR reaches the cameras' depth maps
+    batch = collate([sample])
+    with_depth, stats = t.loss_of(batch, training=False)
+    t.cfg.loss.depth_supervision_weight = 0.0
+    without, _ = t.loss_of(batch, training=False)
+    assert stats["depth_loss"] > 0
+    assert with_depth.item() == pytest.approx(without.item() + 3.0 * stats["depth_loss"], rel=1e-4)
+    cfg.loss.depth_supervision_weight = -1.0
+    with pytest.raises(ConfigError, match="depth_supervision_weight=-1.0 must be >= 0"):
+        Trainer(cfg, _source(), tmp_path / "neg")
+
+
 def test_objective_terms_compose_to_the_loss_of_a_step(tmp_path):
     """loss_of = loss.weight x the rendering distillation (+ the carving term): loss.weight scales the loss."""
     from langocc.pipeline.train.batch import collate
@@ -178,6 +202,6 @@ def test_num_input_frames_feeds_the_previous_keyframes_cameras_to_the_encoder(tm
     t.model.encoder.forward = recording
     run = t.fit()
     assert run.steps == 4 and t.horizon == 1
-    assert seen == [(12, {"n_frames": 2})] * 4  # 6 cameras of t and 6 of t-1
+    assert seen == [(12, {"n_frames": 2, "return_depth": True})] * 4  # 6 cameras of t and 6 of t-1
     with pytest.raises(ConfigError, match="num_input_frames.*must be >= 1"):
         Trainer(tiny_train_config(data={"num_input_frames": 0}), _source(), tmp_path / "bad")
