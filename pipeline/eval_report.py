@@ -117,12 +117,12 @@ def occupancy_rows(result) -> list[list[str]]:
         g = occupancy_row("Ground height (one layer at z = 0)", result.ground_height, "- / -")
         g[2] += interval(iv.get("ground_height_geometric_iou"), 2)
         rows.append(g)
-    if getattr(result, "teacher_occupancy", None) is not None:
+    if result.teacher_occupancy is not None:
         t = occupancy_row(TEACHER_OCCUPANCY_ROW, result.teacher_occupancy, "- / C+L")
         t[2] += interval(iv.get("teacher_projection_geometric_iou"), 2)
         t[3] += interval(iv.get("teacher_projection_miou"), 2)
         rows.append(t)
-    if getattr(result, "gt_geometry", None) is not None:
+    if result.gt_geometry is not None:
         m = result.modalities
         mode = "-" if m is None else f"{m.code('train')} / {m.code('test')} + GT occupancy"
         d = occupancy_row(f"{result.method} at the ground-truth geometry (diagnostic)", result.gt_geometry, mode)
@@ -161,7 +161,7 @@ def _difference_lines(result) -> list[str]:
         lines.append("- ours - ground height: geometric IoU "
                      f"{_difference(o.geometric_iou, g.geometric_iou, occ['geometric_iou_minus_ground_height'])} points, "
                      f"mIoU {_difference(o.miou, g.miou, occ.get('miou_minus_ground_height'), 2)} points")
-    t = getattr(result, "teacher_occupancy", None)
+    t = result.teacher_occupancy
     if occ.get("miou_minus_teacher_projection") and result.occupancy and t is not None:
         lines.append("- ours - teacher projected onto the LiDAR sweep: mIoU "
                      f"{_difference(result.occupancy.miou, t.miou, occ['miou_minus_teacher_projection'], 2)} points")
@@ -206,12 +206,12 @@ def render_markdown(result) -> str:
             "",
         ]
         notes = []
-        if getattr(result, "teacher_occupancy", None) is not None:
+        if result.teacher_occupancy is not None:
             notes.append("The teacher row labels each voxel that holds a point of the keyframe's LiDAR sweep seen by "
                          "a camera with the prompt closest to its points' teacher features, and leaves every other "
                          "voxel free: its IoU is the sweep's coverage, its per-class IoU what the teacher and the "
                          "vocabulary can tell apart.")
-        if getattr(result, "gt_geometry", None) is not None:
+        if result.gt_geometry is not None:
             notes.append("The diagnostic row takes the occupied voxels from the ground truth and the labels from "
                          "the model (no method: it reads the labels' geometry), so its mIoU is what the model's "
                          "semantics alone give.")
