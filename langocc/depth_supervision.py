@@ -19,7 +19,8 @@ from typing import Sequence
 
 import numpy as np
 
-from langocc.geometry import invert_transform
+from langocc.geometry import invert_transform, project_points, transform_points
+from langocc.model.lifting import depth_bin_centres
 
 __all__ = ["NO_DEPTH", "depth_bin_targets"]
 
@@ -42,20 +43,16 @@ def depth_bin_targets(points: Sequence[np.ndarray], K: np.ndarray, T_ego_cam: np
         depth_bins: ``model.depth_bins`` (d_min, d_max, step): centres ``d_min + k step``, k < D.
     """
     (H, W), (h, w) = image_hw, feat_hw
-    d_min, d_max, step = depth_bins
-    n_bins = int(round((d_max - d_min) / step))
+    d_min, _, step = depth_bins
+    n_bins = int(depth_bin_centres(depth_bins).numel())
     out = np.full((len(points), h, w), NO_DEPTH, dtype=np.int16)
     for n, p in enumerate(points):
         p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
         if not len(p):
             continue
-        T_cam = invert_transform(np.asarray(T_ego_cam[n], dtype=np.float64))
-        q = p @ T_cam[:3, :3].T + T_cam[:3, 3]
-        z = q[:, 2]
+        uv, z = project_points(K[n], transform_points(invert_transform(np.asarray(T_ego_cam[n], np.float64)), p))
         front = z > 1e-6
-        q, z = q[front], z[front]
-        uvw = q @ np.asarray(K[n], dtype=np.float64).T
-        u, v = uvw[:, 0] / z, uvw[:, 1] / z
+        (u, v), z = uv[front].T, z[front]
         inside = (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
         u, v, z = u[inside], v[inside], z[inside]
         row = np.minimum(np.floor((v + 0.5) * h / H).astype(np.int64), h - 1)

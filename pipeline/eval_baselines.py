@@ -18,7 +18,7 @@ import numpy as np
 
 from langocc.config import GridConfig
 from langocc.metrics.occupancy import FREE_CLASS, OCC3D_CLASS_NAMES
-from langocc.metrics.retrieval import QueryAP, points_in_grid
+from langocc.metrics.retrieval import QueryAP
 
 GROUND_CLASS = OCC3D_CLASS_NAMES.index("driveable_surface")
 """The class the ground-height baseline predicts for its occupied voxels."""
@@ -43,7 +43,8 @@ def teacher_lidar_occupancy(points: np.ndarray, features: np.ndarray, seen: np.n
     A voxel v is occupied iff it holds a point p that a camera sees; its label is
     ``occ3d(argmax_q <sum_{p in v} f_p, t_q>)``, the prompt q closest to the voxel's mean teacher feature (the sum
     and the mean have the same argmax); every other voxel is free (``FREE_CLASS``). Point p is in voxel
-    ``floor((p - min) / voxel_size)`` for ``min <= p < max``.
+    ``floor((p - min) / voxel_size)`` when that index is inside the grid
+    (:func:`langocc.model.lifting.frustum_voxel_index`, as the carving labels).
 
     Args:
         points: (N, 3) in the grid (ego) frame.
@@ -54,12 +55,14 @@ def teacher_lidar_occupancy(points: np.ndarray, features: np.ndarray, seen: np.n
         text_embeddings: (P, L) the vocabulary's prompts in the features' space.
         prompt_label: (P,) Occ3D label 0..16 of each prompt.
     """
-    points = np.asarray(points, dtype=np.float64)
-    keep = np.asarray(seen, dtype=bool) & points_in_grid(points, grid.bounds, strict=False)
-    lo, size, shape = np.asarray(grid.bounds[:3]), np.asarray(grid.voxel_size), tuple(grid.shape)
-    ijk = np.minimum(np.floor((points[keep] - lo) / size).astype(np.int64), np.asarray(shape) - 1)
-    flat = np.ravel_multi_index(ijk.T, shape)
-    voxels, inverse = np.unique(flat, return_inverse=True)
+    import torch
+
+    from langocc.model.lifting import frustum_voxel_index
+
+    flat, inside = (t.numpy() for t in frustum_voxel_index(torch.from_numpy(np.asarray(points, np.float64)), grid))
+    keep = np.asarray(seen, dtype=bool) & inside
+    shape = tuple(grid.shape)
+    voxels, inverse = np.unique(flat[keep], return_inverse=True)
     summed = np.zeros((voxels.size, features.shape[1]), dtype=np.float64)
     np.add.at(summed, inverse, np.asarray(features, dtype=np.float64)[keep])
     t = np.asarray(text_embeddings, dtype=np.float64)
