@@ -5,8 +5,10 @@ Variants: ``mono-1`` (``data.num_input_frames: 1``, monocular LSS), ``mono-2`` (
 volumes averaged, no stereo), ``stereo-2`` (2 input keyframes, ``model.temporal_stereo: true`` with
 ``model.stereo_cost: correlation``: the current keyframe's depth refined by the group-wise correlation against the
 previous one, :mod:`langocc.model.stereo`) and ``authors-2`` (the same with ``stereo_cost: authors``: BEVStereo's
-SAD cost of the stride-4 backbone maps into the depth net, :mod:`langocc.model.stereo_authors`). Everything else is
-the config's (default: the cpu preset). The step is the trainer's: ``zero_grad``, ``LangOccNet`` forward
+SAD cost of the stride-4 backbone maps into the depth net, :mod:`langocc.model.stereo_authors`); ``camera-1`` and
+``camera-authors-2`` are ``mono-1`` and ``authors-2`` with ``model.depth_net: camera_aware`` (BEVDepth's camera-aware
+depth net with its ASPP, the ``paper`` preset's, :mod:`langocc.model.depth_net`). Everything else is the config's
+(default: the cpu preset). The step is the trainer's: ``zero_grad``, ``LangOccNet`` forward
 from the 6F camera images (``n_frames=F``), volume rendering of the sample's rays
 (:func:`langocc.rendering.render_outputs`), the config's loss, backward, gradient clipping and an AdamW step.
 
@@ -36,17 +38,20 @@ from bench_render import (add_step_args, camera_rig, make_rays, measure_child, m
 from langocc.config import load_config
 from langocc.losses import get_loss
 
-VARIANTS = {"mono-1": (False, 1, "correlation"), "mono-2": (False, 2, "correlation"),
-            "stereo-2": (True, 2, "correlation"), "authors-2": (True, 2, "authors")}
-"""name -> (model.temporal_stereo, data.num_input_frames, model.stereo_cost); the first is the baseline of the
-ratios."""
+VARIANTS = {"mono-1": (False, 1, "correlation", "plain"), "mono-2": (False, 2, "correlation", "plain"),
+            "stereo-2": (True, 2, "correlation", "plain"), "authors-2": (True, 2, "authors", "plain"),
+            "camera-1": (False, 1, "correlation", "camera_aware"),
+            "camera-authors-2": (True, 2, "authors", "camera_aware")}
+"""name -> (model.temporal_stereo, data.num_input_frames, model.stereo_cost, model.depth_net); the first is the
+baseline of the ratios."""
 EGO_STEP = 2.5
 """Metres the ego drives along x per keyframe (as ``bench_render.make_rays``)."""
 
 
 def _config(args, variant: str):
-    stereo, frames, cost = VARIANTS[variant]
-    over = {"model": {"temporal_stereo": stereo, "stereo_cost": cost}, "data": {"num_input_frames": frames}}
+    stereo, frames, cost, depth_net = VARIANTS[variant]
+    over = {"model": {"temporal_stereo": stereo, "stereo_cost": cost, "depth_net": depth_net},
+            "data": {"num_input_frames": frames}}
     if args.feature_dim:
         over["model"]["feature_dim"] = args.feature_dim
     return load_config(args.config, over)
@@ -104,11 +109,12 @@ def main():
     print(f"config={args.config} grid={X}x{Y}x{Z} L={L} rays={n_rays} image={H}x{W}x{len(Ks)} "
           f"feature_stride={cfg.model.feature_stride} depth_bins={cfg.model.depth_bins} device={args.device} "
           f"threads={args.threads} repeats={args.repeats} torch={torch.__version__} load={os.getloadavg()[0]:.2f}")
-    print(f"{'variant':<9} {'frames':>6} {'stereo':>11} {'params [M]':>10} {'stereo [k]':>10} {'step [s]':>9} "
-          f"{'CPU [s]':>8} {'peak extra [MiB]':>17} {'step ratio':>10} {'CPU ratio':>9} {'memory ratio':>12}")
+    print(f"{'variant':<16} {'frames':>6} {'stereo':>11} {'depth net':>12} {'params [M]':>10} {'stereo [k]':>10} "
+          f"{'step [s]':>9} {'CPU [s]':>8} {'peak extra [MiB]':>17} {'step ratio':>10} {'CPU ratio':>9} "
+          f"{'memory ratio':>12}")
     for v, r in results.items():
-        stereo, frames, cost = VARIANTS[v]
-        print(f"{v:<9} {frames:>6} {cost if stereo else 'off':>11} {r['params'] / 1e6:>10.2f} "
+        stereo, frames, cost, depth_net = VARIANTS[v]
+        print(f"{v:<16} {frames:>6} {cost if stereo else 'off':>11} {depth_net:>12} {r['params'] / 1e6:>10.2f} "
               f"{r['stereo_params'] / 1e3:>10.1f} {r['step_s']:>9.3f} {r['cpu_s']:>8.3f} "
               f"{r['peak_bytes'] / 2**20:>17.1f} {r['step_ratio']:>10.2f} {r['cpu_ratio']:>9.2f} "
               f"{r['memory_ratio']:>12.2f}")

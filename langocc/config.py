@@ -75,6 +75,17 @@ class ModelConfig:
     stride, differentiable, added to the monocular logits by a small 3D CNN; :mod:`langocc.model.stereo`) | authors
     (BEVStereo's: the sum of absolute differences of the backbone's stride-4 maps, softmax over the bins without
     gradient, strided down and concatenated into the depth net; :mod:`langocc.model.stereo_authors`)."""
+    depth_net: str = "plain"
+    """The per-camera depth / context net after the neck: plain (3x3 conv-BN-ReLU, then a 1x1 conv to the D depth
+    logits and C context channels) | camera_aware (BEVDepth's, as in the authors' BEVStereo4D: the 27 camera
+    parameters gate the depth and the context branch through an MLP and an SE layer, three BasicBlocks, ASPP and
+    optionally a deformable conv before the logits; :mod:`langocc.model.depth_net`)."""
+    depth_aspp_channels: int = 96
+    """``depth_net: camera_aware``: width of each ASPP branch in the depth branch (96 in the authors' config; 0 = no
+    ASPP)."""
+    depth_dcn: bool = False
+    """``depth_net: camera_aware``: a 3x3 deformable conv after the ASPP (BEVDepth's default; the authors' config
+    turns it off)."""
     decoder_channels: tuple[int, ...] = (32, 64, 128)
     """3D CNN decoder stage widths."""
     decoder_out: int = 256

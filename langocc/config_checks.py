@@ -57,6 +57,7 @@ RANGES: dict[str, Range] = {
     "model.feature_stride": Range(lo=1, hi=32),
     "model.depth_bins": POSITIVE,
     "model.lift_channels": AT_LEAST_1,
+    "model.depth_aspp_channels": NON_NEGATIVE,
     "model.decoder_channels": AT_LEAST_1,
     "model.decoder_out": AT_LEAST_1,
     "model.head_hidden": AT_LEAST_1,

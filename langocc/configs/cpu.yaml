@@ -2,7 +2,8 @@
 # has the measurements behind each change). What it changes from the paper, and why, below each key.
 #
 # The rows of docs/model.md ("The paper preset and the authors' code"), as this preset takes them:
-#   1 lifting        changed: mono, 1 input keyframe (model.temporal_stereo, data.num_input_frames below)
+#   1 lifting        changed: mono, 1 input keyframe, the plain depth net (model.temporal_stereo,
+#                    data.num_input_frames, model.depth_net below)
 #   2 F.normalize    kept (inherited); with unit_features and head_hidden <= L every voxel has |psi| = 1 anyway
 #   3 sampler        kept, scaled: the proposal sampler at 24 -> 48 (the paper's 50 -> 100)
 #   4 ReLU heads     kept (inherited)
@@ -35,6 +36,9 @@ model:
   decoder_out: 32
   head_hidden: 32
   head_layers: 2
+  depth_net: plain              # the plain conv depth net, not the authors' camera-aware one (row 1): the figures
+                                # of docs/results.md are the plain net's; camera_aware costs 1.07x a step here
+                                # (benchmarks/bench_stereo_step.py) and is not measured on the quickstart
   temporal_stereo: false        # mono lifting of 1 keyframe: 2 input keyframes cost 1.28x a step and stereo 1.12x
                                 # more (benchmarks/bench_stereo_step.py); the ablation is in docs/results.md
   unit_features: true           # |psi| <= 1 per voxel: with the unnormalised loss below, rays must turn opaque

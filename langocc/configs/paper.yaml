@@ -23,6 +23,9 @@ model:
   normalize_voxel_features: true  # F.normalize of every voxel's feature before rendering and the point readout
   temporal_stereo: true           # BEVStereo-style cost volume against the previous keyframe (data.num_input_frames 2)
   stereo_cost: authors            # BEVStereo's: SAD of the stride-4 backbone maps, softmax, into the depth net
+  depth_net: camera_aware         # BEVDepth's: the 27 camera parameters gate the depth and context branches (MLP + SE)
+  depth_aspp_channels: 96         # ASPP in the depth branch, 96 wide, no deformable conv (BEVDet's stereo depthnet_cfg)
+  depth_dcn: false
 # 50 coarse intervals with jittered edges, then 100 importance intervals from their weights; only the 100 rendered
 render: {near: 0.05, far: 40.0, n_samples: 50, importance_samples: 100, sampler: proposal, stratified: true}
 loss: {name: cos_guided_mse}

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from langocc.config import ExperimentConfig, GridConfig, ModelConfig
 from langocc.model.decoder3d import Decoder3D
+from langocc.model.depth_net import camera_parameters_of_inputs
 from langocc.model.heads import DensityHead, LanguageHead, SHColorHead, sh_n_coeffs, sh_to_rgb
 from langocc.model.lifting import LSSEncoder
 from langocc.rendering.sampling import grid_padding, grid_sample_coords, inside_grid
@@ -201,13 +202,18 @@ class LangOccNet(nn.Module):
         self._last: Optional[VoxelOutputs] = None
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, *,
-                n_frames: int = 1) -> VoxelOutputs:
+                n_frames: int = 1, ida: Optional[torch.Tensor] = None, bda: Optional[torch.Tensor] = None
+                ) -> VoxelOutputs:
         """images [B, N, 3, H, W] float in [0, 1]; K [B, N, 3, 3] at (H, W); T_ego_cam [B, N, 4, 4] camera ->
         ego(t0). Returns :class:`VoxelOutputs` (features factored).
 
         ``n_frames`` F (``data.num_input_frames``): the N cameras are those of F keyframes, the current keyframe's
         N / F first, then the previous keyframes' (t-1, t-2, ...), every pose in ego(t0): the encoder lifts all
-        of them (the paper's temporal input)."""
+        of them (the paper's temporal input).
+
+        ``ida`` [B, N, 3, 3] (the image augmentation's affine of each camera, K = ida K_image) and ``bda`` [B, 3, 3]
+        (the BEV flip) only reach the camera-aware depth net's camera parameters (``model.depth_net:
+        camera_aware``); None is the identity (no augmentation)."""
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, N, 3, H, W], got {tuple(images.shape)}")
         B, N = images.shape[:2]
@@ -216,8 +222,15 @@ class LangOccNet(nn.Module):
                              f"{tuple(T_ego_cam.shape)}")
         if n_frames < 1 or N % n_frames:
             raise ValueError(f"n_frames={n_frames} must divide the {N} cameras (keyframes x cameras per keyframe)")
-        images, K = resize_inputs(images.float(), K.float(), tuple(self.cfg.image_size))
-        vox, depth_prob = self.encoder(images, K, T_ego_cam.float(), n_frames=n_frames, return_depth=True)
+        K_given = K.float()
+        images, K = resize_inputs(images.float(), K_given, tuple(self.cfg.image_size))
+        camera = {}
+        if self.encoder.camera_aware:  # A: the given image -> the network input, after the augmentation's affine
+            with torch.autocast(device_type=K.device.type, enabled=False):
+                A = K @ torch.linalg.inv(K_given)
+                A = A if ida is None else A @ ida.to(A)
+            camera = {"camera": camera_parameters_of_inputs(K, T_ego_cam.float(), n_frames, A, bda)}
+        vox, depth_prob = self.encoder(images, K, T_ego_cam.float(), n_frames=n_frames, return_depth=True, **camera)
         if self.lift_norm is not None:
             vox = self.lift_norm(vox)
         if self.positions is not None:

@@ -16,7 +16,9 @@ renderer) over precomputed flat voxel indices: no Python loop over points and no
 With ``model.temporal_stereo`` the depth of every input keyframe but the oldest is informed by a cost volume against
 the same cameras one keyframe earlier: ``model.stereo_cost`` correlation refines the logits, ``p = softmax(mono +
 R(cost))`` (:mod:`langocc.model.stereo`); authors computes BEVStereo's cost on the backbone's stride-4 maps and
-feeds it to the depth net (:mod:`langocc.model.stereo_authors`).
+feeds it to the depth net (:mod:`langocc.model.stereo_authors`). ``model.depth_net: camera_aware`` replaces the
+plain per-camera net by BEVDepth's camera-aware one (:mod:`langocc.model.depth_net`), which reads each camera's
+27 parameters.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ import torch.nn as nn
 
 from langocc.config import GridConfig, ModelConfig
 from langocc.model.backbone import build_backbone
+from langocc.model.depth_net import DEPTH_NETS, CameraAwareDepthNet, depth_tail
 from langocc.model.neck import FPNNeck
 from langocc.model.stereo import TemporalStereo
 from langocc.model.stereo_authors import STEREO_STRIDE, BEVStereoDepth
@@ -130,6 +133,12 @@ class LSSEncoder(nn.Module):
         if model.stereo_cost not in STEREO_COSTS:
             raise ValueError(f"model.stereo_cost must be one of {', '.join(STEREO_COSTS)}, got {model.stereo_cost!r}")
         self.authors_stereo = bool(model.temporal_stereo and model.stereo_cost == "authors")
+        if model.depth_net not in DEPTH_NETS:
+            raise ValueError(f"model.depth_net must be one of {', '.join(DEPTH_NETS)}, got {model.depth_net!r}")
+        self.camera_aware = model.depth_net == "camera_aware"
+        if self.camera_aware:
+            self._init_camera_aware(model, c)
+            return
         conv = nn.Conv2d(c, c, 3, padding=1, bias=False)  # created first: the initial weights of the mono net
         head = nn.Conv2d(c, self.n_depth + model.lift_channels, 1)
         if self.authors_stereo:  # the stereo branch gives the depth logits: keep the 1x1 conv's context rows only
@@ -145,42 +154,75 @@ class LSSEncoder(nn.Module):
                 self.stereo = (BEVStereoDepth(c, self.n_depth, model.feature_stride) if self.authors_stereo
                                else TemporalStereo(c))
 
+    def _init_camera_aware(self, model: ModelConfig, c: int) -> None:
+        """``model.depth_net: camera_aware``: BEVDepth's net; with BEVStereo's cost its ASPP / DCN and logit conv
+        sit after the stereo branch's BasicBlocks."""
+        self.depth_net = CameraAwareDepthNet(c, c, model.lift_channels, self.n_depth,
+                                             aspp_channels=model.depth_aspp_channels, dcn=model.depth_dcn,
+                                             stereo=self.authors_stereo)
+        self.stereo = None
+        with torch.random.fork_rng(devices=[]):  # the other layers' initial weights stay those without stereo
+            if self.authors_stereo:
+                self.stereo = BEVStereoDepth(c, self.n_depth, model.feature_stride,
+                                             tail=depth_tail(c, self.n_depth, model.depth_aspp_channels,
+                                                             model.depth_dcn))
+            elif model.temporal_stereo:
+                self.stereo = TemporalStereo(c)
+
     def neck_features(self, images: torch.Tensor) -> torch.Tensor:
         """images [B, N, 3, H, W] in [0, 1] -> neck maps [B N, neck_channels, h, w]."""
         B, N, _, H, W = images.shape
         return self.neck(self.backbone(images.reshape(B * N, 3, H, W)))
 
     def depth_and_context(self, images: torch.Tensor, K: Optional[torch.Tensor] = None,
-                          T_ego_cam: Optional[torch.Tensor] = None, n_frames: int = 1
-                          ) -> tuple[torch.Tensor, torch.Tensor]:
+                          T_ego_cam: Optional[torch.Tensor] = None, n_frames: int = 1,
+                          camera: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """images [B, N, 3, H, W] -> depth distribution [B, N, D, h, w] and context maps [B, N, C, h, w]; with
-        ``model.temporal_stereo``, ``n_frames`` >= 2 and the cameras (K, T_ego_cam) the stereo-refined depth."""
-        depth_prob, context, _ = self._lift_inputs(images, K, T_ego_cam, n_frames)
+        ``model.temporal_stereo``, ``n_frames`` >= 2 and the cameras (K, T_ego_cam) the stereo-refined depth.
+        ``camera``: the camera parameters [B, N, 27] the camera-aware depth net reads (there required)."""
+        depth_prob, context, _ = self._lift_inputs(images, K, T_ego_cam, n_frames, camera)
         return depth_prob, context
 
-    def _lift_inputs(self, images, K, T_ego_cam, n_frames):
+    def _depth_net_outputs(self, neck: torch.Tensor, camera: Optional[torch.Tensor]
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits [B N, D, h, w], context [B N, C, h, w]) of the monocular depth net over neck maps [B N, c, h, w]."""
+        if self.camera_aware:
+            return self.depth_net(neck, self._camera_rows(camera))
+        out = self.depth_net(neck)  # (B N, D + C, h, w)
+        return out[:, : self.n_depth], out[:, self.n_depth:]
+
+    def _camera_rows(self, camera: Optional[torch.Tensor]) -> torch.Tensor:
+        if camera is None:
+            raise ValueError("model.depth_net camera_aware needs the camera parameters [B, N, 27]")
+        return camera.reshape(-1, camera.shape[-1])
+
+    def _lift_inputs(self, images, K, T_ego_cam, n_frames, camera=None):
         if self.authors_stereo:
-            return self._lift_inputs_authors_stereo(images, K, T_ego_cam, n_frames)
+            return self._lift_inputs_authors_stereo(images, K, T_ego_cam, n_frames, camera)
         B, N, _, H, W = images.shape
         neck = self.neck_features(images)
-        out = self.depth_net(neck)  # (B N, D + C, h, w)
-        h, w = out.shape[-2:]
-        logits = out[:, : self.n_depth].reshape(B, N, self.n_depth, h, w)
-        context = out[:, self.n_depth:].reshape(B, N, self.out_channels, h, w)
+        logits, context = self._depth_net_outputs(neck, camera)
+        h, w = logits.shape[-2:]
+        logits = logits.reshape(B, N, self.n_depth, h, w)
+        context = context.reshape(B, N, self.out_channels, h, w)
         points = None if K is None else frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
         if self.stereo is not None and n_frames >= 2 and points is not None:
             logits = self.stereo(logits, neck, points, K, T_ego_cam, (H, W), n_frames)
         return logits.softmax(dim=2), context, points
 
-    def _lift_inputs_authors_stereo(self, images, K, T_ego_cam, n_frames):
+    def _lift_inputs_authors_stereo(self, images, K, T_ego_cam, n_frames, camera=None):
         """:meth:`_lift_inputs` with ``model.stereo_cost: authors``: the depth logits of
         :class:`~langocc.model.stereo_authors.BEVStereoDepth` from the depth net's hidden features and the
         backbone's stride-4 maps."""
         B, N, _, H, W = images.shape
         levels = self.backbone(images.reshape(B * N, 3, H, W))
-        hidden = self.depth_net[:3](self.neck(levels))  # (B N, c, h, w): 3x3 conv-BN-ReLU
+        if self.camera_aware:  # the depth-gated map x_d and the gated context
+            hidden, context = self.depth_net.gated(self.neck(levels), self._camera_rows(camera))
+        else:
+            hidden = self.depth_net[:3](self.neck(levels))  # (B N, c, h, w): 3x3 conv-BN-ReLU
+            context = self.depth_net[3](hidden)
         h, w = hidden.shape[-2:]
-        context = self.depth_net[3](hidden).reshape(B, N, self.out_channels, h, w)
+        context = context.reshape(B, N, self.out_channels, h, w)
         stereo = levels[self.backbone.strides.index(STEREO_STRIDE)]
         points = stereo_points = None
         if K is not None:
@@ -193,15 +235,17 @@ class LSSEncoder(nn.Module):
         return logits.softmax(dim=2), context, points
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1,
-                return_depth: bool = False):
+                return_depth: bool = False, camera: Optional[torch.Tensor] = None):
         """The lifted volume [B, C, X, Y, Z] of images [B, N, 3, H, W] (K [B, N, 3, 3] at (H, W), T_ego_cam
         [B, N, 4, 4]); with ``return_depth`` also the depth distribution [B, N, D, h, w] it was lifted with.
 
         With ``n_frames`` F > 1 the N cameras are F keyframes' (``data.num_input_frames``, posed in ego(t0)): the
         sum-pooled volume is divided by F, the mean of the F keyframes' volumes, to keep one keyframe's scale.
         With ``model.temporal_stereo`` each keyframe's depth but the oldest's is refined by temporal stereo against
-        the next older one (:class:`~langocc.model.stereo.TemporalStereo`); with F = 1 the depth is monocular."""
-        depth_prob, context, points = self._lift_inputs(images, K, T_ego_cam, n_frames)
+        the next older one (:class:`~langocc.model.stereo.TemporalStereo`); with F = 1 the depth is monocular.
+        ``camera`` [B, N, 27]: the camera parameters of ``model.depth_net: camera_aware``
+        (:func:`langocc.model.depth_net.camera_parameters_of_inputs`)."""
+        depth_prob, context, points = self._lift_inputs(images, K, T_ego_cam, n_frames, camera)
         vol = pool_frustum_to_voxels(depth_prob, context, points, self.grid)
         vol = vol if n_frames == 1 else vol / n_frames
         return (vol, depth_prob) if return_depth else vol

@@ -26,11 +26,12 @@ keyframe without a previous one in the input (the oldest; every keyframe when th
 keyframe) gets q = 0, as BEVDet gives a frame without a stereo reference a zero cost volume. The context channels
 stay the depth net's own (its 1x1 conv over h).
 
-Differences from BEVDet's layers, all kept on purpose or out of reach here: no camera-aware SE / MLP on the
-intrinsics and no ASPP or deformable convolution in the depth branch; the previous keyframe's own depth gets a
-zero cost (BEVDet matches it against an extra keyframe t-2, without gradient); cells and samples use the lifting's
-pixel-centre convention (``align_corners=False``; BEVDet spreads the stride-4 cells corner to corner,
-``align_corners=True``) and a point is invalid by its projection (BEVDet: its first channel sampled as exactly 0).
+With ``model.depth_net: camera_aware`` (the ``paper`` preset) h is the camera-aware net's depth-gated map x_d and
+its ASPP (and DCN, when set) come between B3 and the 1x1 conv, as in BEVDet's stereo depth net
+(:mod:`langocc.model.depth_net`). Differences from BEVDet's layers, kept on purpose or out of reach here: the
+previous keyframe's own depth gets a zero cost (BEVDet matches it against an extra keyframe t-2, without gradient);
+cells and samples use the lifting's pixel-centre convention (``align_corners=False``; BEVDet spreads the
+stride-4 cells corner to corner, ``align_corners=True``) and a point is invalid by its projection (BEVDet: its first channel sampled as exactly 0).
 """
 from __future__ import annotations
 
@@ -76,7 +77,9 @@ def sad_cost_probabilities(current: torch.Tensor, previous: torch.Tensor, points
 class BEVStereoDepth(nn.Module):
     """The stereo depth branch (module docstring): Q, the three BasicBlocks and the 1x1 logit conv."""
 
-    def __init__(self, hidden_channels: int, n_depth: int, feature_stride: int):
+    def __init__(self, hidden_channels: int, n_depth: int, feature_stride: int, tail: Optional[list] = None):
+        """``tail``: the layers after B3 (default: the 1x1 logit conv alone; the camera-aware depth net puts its
+        ASPP / DCN before it, :func:`langocc.model.depth_net.depth_tail`)."""
         super().__init__()
         stages = int(round(math.log2(feature_stride / STEREO_STRIDE))) if feature_stride >= STEREO_STRIDE else -1
         if stages < 0 or STEREO_STRIDE * 2 ** stages != feature_stride:
@@ -88,7 +91,7 @@ class BEVStereoDepth(nn.Module):
             layers += [nn.Conv2d(D, D, 3, stride=2, padding=1), nn.BatchNorm2d(D)]
         self.cost_net = nn.Sequential(*layers)
         self.depth_conv = nn.Sequential(BasicBlock(c + D, c, downsample=nn.Conv2d(c + D, c, 1)), BasicBlock(c, c),
-                                        BasicBlock(c, c), nn.Conv2d(c, D, 1))
+                                        BasicBlock(c, c), *(tail if tail is not None else [nn.Conv2d(c, D, 1)]))
         self.n_depth = D
 
     def forward(self, hidden: torch.Tensor, stereo: torch.Tensor, points: Optional[torch.Tensor],

@@ -70,6 +70,8 @@ class TrainSample:
     ray_distance: np.ndarray  # (R,) float32 LiDAR distance along the ray (NaN for grid rays)
     occupancy_target: Optional[np.ndarray] = None  # (X, Y, Z) int8 -1 unknown / 0 free / 1 occupied (carving)
     depth_target: Optional[np.ndarray] = None  # (N_t, h, w) int16 LiDAR depth bin of the centre's cameras, -1 none
+    ida: Optional[np.ndarray] = None  # (N, 3, 3) float32 IDA affine of each camera (K = ida K_cache); None: identity
+    bda: Optional[np.ndarray] = None  # (3, 3) float32 BEV flip F (T_ego0_cam = diag(F, 1) T); None: identity
 
     @property
     def n_rays(self) -> int:
@@ -90,12 +92,19 @@ class Batch:
     keys: list[SampleKey]
     occupancy_target: Optional[torch.Tensor] = None  # (B, X, Y, Z) int8 carving labels (-1 unknown)
     depth_target: Optional[torch.Tensor] = None  # (B, N_t, h, w) int16 depth bins of the centre's cameras (-1 none)
+    ida: Optional[torch.Tensor] = None  # (B, N, 3, 3) IDA affines (None: no augmentation)
+    bda: Optional[torch.Tensor] = None  # (B, 3, 3) BEV flips (None: no augmentation)
 
     def to(self, device: torch.device) -> "Batch":
         move = lambda t: None if t is None else t.to(device, non_blocking=True)  # noqa: E731
         return Batch(move(self.images), move(self.K), move(self.T_ego_cam), move(self.origins),
                      move(self.directions), move(self.targets), self.sample_tokens, self.keys,
-                     move(self.occupancy_target), move(self.depth_target))
+                     move(self.occupancy_target), move(self.depth_target), move(self.ida), move(self.bda))
+
+    def augmentation_kwargs(self) -> dict:
+        """``ida`` / ``bda`` for :meth:`langocc.model.LangOccNet.forward` (what the camera-aware depth net reads);
+        empty for a batch without augmentation."""
+        return {} if self.ida is None and self.bda is None else {"ida": self.ida, "bda": self.bda}
 
     @property
     def n_rays(self) -> int:
@@ -364,7 +373,9 @@ def build_sample(
     T_before_bda = T
     origins, directions = rays["origins"], rays["directions"]
     n_now = len(center.cameras)
+    ida = bda = None
     if augment is not None and augment.enabled:
+        K_before = K
         # the centre's cameras and the BDA draw first, so they do not depend on F; the previous keyframes' cameras
         # after them
         n = n_now
@@ -374,6 +385,8 @@ def build_sample(
             prev_images, prev_K = _apply_ida(images[n:], K[n:], augment, augment_rng)
             now_images, now_K = np.concatenate([now_images, prev_images]), np.concatenate([now_K, prev_K])
         images, K = now_images, now_K
+        ida = (K.astype(np.float64) @ np.linalg.inv(np.asarray(K_before, np.float64))).astype(np.float32)
+        bda = flip.matrix.astype(np.float32)
         if not flip.identity:
             T, origins, directions = flip_pose(T, flip), flip_vectors(origins, flip), flip_vectors(directions, flip)
             occupancy = None if occupancy is None else flip_volume(occupancy, flip)
@@ -384,7 +397,7 @@ def build_sample(
     return TrainSample(key=key, sample_token=center.sample_token, images=images, K=K, T_ego0_cam=T,
                        origins=origins, directions=directions, targets=targets,
                        ray_offset=rays["ray_offset"], ray_distance=rays["ray_distance"], occupancy_target=occupancy,
-                       depth_target=depth_target)
+                       depth_target=depth_target, ida=ida, bda=bda)
 
 
 RAY_FILTERS = ("grid", "range", "none")
@@ -430,8 +443,14 @@ def collate(samples: Sequence[TrainSample]) -> Batch:
     images = torch.from_numpy(np.stack([s.images for s in samples])).permute(0, 1, 4, 2, 3).float().div_(255.0)
     stack = lambda name, dtype=torch.float32: torch.from_numpy(  # noqa: E731
         np.stack([getattr(s, name) for s in samples])).to(dtype)
+    eye = lambda lead: np.broadcast_to(np.eye(3, dtype=np.float32), lead + (3, 3))  # noqa: E731
+    ida = bda = None
+    if any(s.ida is not None or s.bda is not None for s in samples):  # samples without a draw: the identity
+        ida = torch.from_numpy(np.stack([eye(s.K.shape[:1]) if s.ida is None else s.ida for s in samples]))
+        bda = torch.from_numpy(np.stack([eye(()) if s.bda is None else s.bda for s in samples]))
     return Batch(images=images.contiguous(), K=stack("K"), T_ego_cam=stack("T_ego0_cam"), origins=stack("origins"),
                  directions=stack("directions"), targets=stack("targets"),
                  sample_tokens=[s.sample_token for s in samples], keys=[s.key for s in samples],
                  occupancy_target=None if samples[0].occupancy_target is None else stack("occupancy_target", torch.int8),
-                 depth_target=None if samples[0].depth_target is None else stack("depth_target", torch.int16))
+                 depth_target=None if samples[0].depth_target is None else stack("depth_target", torch.int16),
+                 ida=ida, bda=bda)

@@ -260,7 +260,8 @@ class Trainer:
         statistics (``opacity``, ``density_mean``, ``carving_loss`` when that term is on, and ``finite``)."""
         cfg = self.cfg
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.amp):
-            out = self.net(batch.images, batch.K, batch.T_ego_cam, **frames_kwargs(cfg.data.num_input_frames))
+            out = self.net(batch.images, batch.K, batch.T_ego_cam, **frames_kwargs(cfg.data.num_input_frames),
+                           **batch.augmentation_kwargs())
         density = out.density.float()
         # render.fast: from the factored feature volume (the dense [L, X, Y, Z] one is never formed); else the dense
         # reference (the head at every voxel, render_rays_reference)

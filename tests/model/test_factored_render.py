@@ -21,6 +21,7 @@ def _step(net, cfg, fast, images, K, T, origins, dirs, target):
     cfg = copy.deepcopy(cfg)
     cfg.render.fast = fast
     net.zero_grad(set_to_none=True)
+    torch.manual_seed(5)  # the same dropout draws in both steps (the paper's depth net has an ASPP with dropout)
     out = net(images, K, T)
     res = render_outputs(out, [origins], [dirs], cfg.grid, cfg.render, training=True,
                          generator=torch.Generator().manual_seed(3))[0]

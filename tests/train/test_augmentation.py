@@ -182,3 +182,30 @@ def test_previous_keyframes_cameras_are_warped_after_the_current_ones_and_leave_
     np.testing.assert_allclose(two.K[:n], one.K)
     assert not np.allclose(two.K[n:], plain.K[n:])  # t-1's cameras are warped as well
     np.testing.assert_allclose(two.T_ego0_cam[:n], one.T_ego0_cam, atol=1e-6)
+
+
+def test_the_sample_carries_the_ida_affine_and_the_bev_flip_for_the_camera_aware_depth_net(tmp_path):
+    """K = ida K_unaugmented and T = diag(F, 1) T_unaugmented; without augmentation both are absent (the identity);
+    the collated batch gives samples without a draw the identity; the camera-aware net trains with them."""
+    from langocc.pipeline.train.batch import collate
+
+    scene = make_scene("aug", n_keyframes=3, feature_dim=8, image_hw=(48, 80))
+    frames = dict(temporal_windows(scene.keyframes, 1))[1]
+    common = dict(horizon=1, n_rays=64, source="lidar", image_size=(48, 80))
+    plain = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5), previous=[frames[0]], **common)
+    assert plain.ida is None and plain.bda is None
+    cfg = AugmentConfig(ida_resize=(-0.06, 0.11), ida_rotate_deg=5.4, ida_flip=True, bda_flip=True)
+    aug = build_sample(SampleKey("aug", 1), frames, rng=np.random.default_rng(5), previous=[frames[0]],
+                       augment=cfg, augment_rng=np.random.default_rng(2), **common)
+    assert aug.ida.shape == (len(aug.K), 3, 3) and aug.bda.shape == (3, 3)
+    np.testing.assert_allclose(aug.ida @ plain.K, aug.K, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(flip_pose(plain.T_ego0_cam, BdaFlip(aug.bda[0, 0] < 0, aug.bda[1, 1] < 0)),
+                               aug.T_ego0_cam, atol=1e-6)
+    batch = collate([aug, plain])
+    assert torch.equal(batch.ida[1], torch.eye(3).expand(len(aug.K), 3, 3)) and torch.equal(batch.bda[1], torch.eye(3))
+    assert collate([plain]).ida is None
+    on = dict(ida_resize=[-0.06, 0.11], ida_rotate_deg=5.4, ida_flip=True, bda_flip=True)
+    camera = _cfg(**on)
+    camera.model.depth_net = "camera_aware"
+    run = Trainer(camera, _source(), tmp_path / "camera").fit()
+    assert len(run.history) == 3 and all(np.isfinite(h["loss"]) for h in run.history)
