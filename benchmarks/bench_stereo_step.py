@@ -6,16 +6,18 @@ volumes averaged, no stereo), ``stereo-2`` (2 input keyframes, ``model.temporal_
 ``model.stereo_cost: correlation``: the current keyframe's depth refined by the group-wise correlation against the
 previous one, :mod:`langocc.model.stereo`) and ``authors-2`` (the same with ``stereo_cost: authors``: BEVStereo's
 SAD cost of the stride-4 backbone maps into the depth net, :mod:`langocc.model.stereo_authors`); ``camera-1`` and
-``camera-authors-2`` are ``mono-1`` and ``authors-2`` with ``model.depth_net: camera_aware`` (BEVDepth's camera-aware
-depth net with its ASPP, the ``paper`` preset's, :mod:`langocc.model.depth_net`). Everything else is the config's
-(default: the cpu preset). The step is the trainer's: ``zero_grad``, ``LangOccNet`` forward
-from the 6F camera images (``n_frames=F``), volume rendering of the sample's rays
-(:func:`langocc.rendering.render_outputs`), the config's loss, backward, gradient clipping and an AdamW step.
+``camera-authors-2`` are ``mono-1`` and ``authors-2`` with ``model.depth_net: camera_aware`` (BEVDepth's
+camera-aware depth net with its ASPP, :mod:`langocc.model.depth_net`); ``paper-3`` is the ``paper`` preset's
+lifting: 3 input keyframes (t-2 the stereo reference of t-1, not lifted), BEVStereo's cost, the camera-aware net
+and the concatenated volumes. Everything else is the config's (default: the cpu preset). The step is the
+trainer's: ``zero_grad``, ``LangOccNet`` forward from the 6F camera images (``n_frames=F``), volume rendering of
+the sample's rays (:func:`langocc.rendering.render_outputs`), the config's loss, backward, gradient clipping and an
+AdamW step.
 
 Inputs as ``bench_train_step.py``: the nuScenes camera rig, images of uniform noise, rays over the horizon with the
-ego driving 2.5 m per keyframe along x (the previous keyframe's cameras are the rig 2.5 m behind, posed in
-ego(t0)), random unit targets; the same for every variant. Time: all variants in one subprocess, steps interleaved
-after one warm-up step each, median wall and process CPU time. Peak memory: each variant in its own subprocess
+ego driving 2.5 m per keyframe along x (keyframe t-f's cameras are the rig f x 2.5 m behind, posed in ego(t0)),
+random unit targets; the same for every variant. Time: all variants in one subprocess, steps interleaved after one
+warm-up step each, median wall and process CPU time. Peak memory: each variant in its own subprocess
 with ``MALLOC_MMAP_THRESHOLD_=65536``, the resident high-water mark of the measured step (after a warm-up step)
 minus the resident set before it; ``--device cuda``: ``torch.cuda.max_memory_allocated`` above the memory
 allocated before the step.
@@ -38,20 +40,28 @@ from bench_render import (add_step_args, camera_rig, make_rays, measure_child, m
 from langocc.config import load_config
 from langocc.losses import get_loss
 
-VARIANTS = {"mono-1": (False, 1, "correlation", "plain"), "mono-2": (False, 2, "correlation", "plain"),
-            "stereo-2": (True, 2, "correlation", "plain"), "authors-2": (True, 2, "authors", "plain"),
-            "camera-1": (False, 1, "correlation", "camera_aware"),
-            "camera-authors-2": (True, 2, "authors", "camera_aware")}
-"""name -> (model.temporal_stereo, data.num_input_frames, model.stereo_cost, model.depth_net); the first is the
-baseline of the ratios."""
+_OFF = {"temporal_stereo": False, "stereo_cost": "correlation", "depth_net": "plain", "temporal_fusion": "mean",
+        "stereo_reference_frame": False}
+VARIANTS = {
+    "mono-1": (1, {}),
+    "mono-2": (2, {}),
+    "stereo-2": (2, {"temporal_stereo": True}),
+    "authors-2": (2, {"temporal_stereo": True, "stereo_cost": "authors"}),
+    "camera-1": (1, {"depth_net": "camera_aware"}),
+    "camera-authors-2": (2, {"temporal_stereo": True, "stereo_cost": "authors", "depth_net": "camera_aware"}),
+    "paper-3": (3, {"temporal_stereo": True, "stereo_cost": "authors", "depth_net": "camera_aware",
+                    "temporal_fusion": "concat", "stereo_reference_frame": True}),
+}
+"""name -> (data.num_input_frames, model overrides on :data:`_OFF`); the first is the baseline of the ratios."""
 EGO_STEP = 2.5
 """Metres the ego drives along x per keyframe (as ``bench_render.make_rays``)."""
+VARIANT_KEYFRAMES = range(max(frames for frames, _ in VARIANTS.values()))
+"""The keyframes t, t-1, ... whose cameras the inputs hold (a variant reads its first ``num_input_frames``)."""
 
 
 def _config(args, variant: str):
-    stereo, frames, cost, depth_net = VARIANTS[variant]
-    over = {"model": {"temporal_stereo": stereo, "stereo_cost": cost, "depth_net": depth_net},
-            "data": {"num_input_frames": frames}}
+    frames, model = VARIANTS[variant]
+    over = {"model": {**_OFF, **model}, "data": {"num_input_frames": frames}}
     if args.feature_dim:
         over["model"]["feature_dim"] = args.feature_dim
     return load_config(args.config, over)
@@ -63,7 +73,7 @@ def _make_step(variant, data, args):
     frames = cfg.data.num_input_frames
     net = training_net(cfg, args.device)
     loss_fn = get_loss(cfg.loss.name)
-    n = data["images"].shape[1] // 2 * frames  # the current keyframe's cameras, then the previous one's
+    n = data["images"].shape[1] // len(VARIANT_KEYFRAMES) * frames  # the current keyframe's cameras, then t-1's, ...
     cams = {**data, "images": data["images"][:, :n], "K": data["K"][:, :n], "T_ego_cam": data["T_ego_cam"][:, :n]}
     step = optimizer_step(net, cfg, lambda: render_loss(net, cfg, cams, loss_fn, args.device, frames)[1])
     return step, net
@@ -97,12 +107,16 @@ def main():
     Ks, Ts = camera_rig((H, W))
     K = torch.tensor(Ks, dtype=torch.float32)
     T = torch.tensor(Ts, dtype=torch.float32)
-    T_prev = T.clone()
-    T_prev[:, 0, 3] -= EGO_STEP  # keyframe t-1: the rig 2.5 m behind, in ego(t0)
+    Ts_all = []
+    for f in VARIANT_KEYFRAMES:  # keyframe t-f: the rig f x 2.5 m behind, in ego(t0)
+        T_f = T.clone()
+        T_f[:, 0, 3] -= EGO_STEP * f
+        Ts_all.append(T_f)
     origins, dirs = make_rays(cfg, n_rays)
     g = torch.Generator().manual_seed(2)
-    data = {"images": torch.rand(1, 2 * len(Ks), 3, H, W, generator=g), "K": torch.cat([K, K])[None],
-            "T_ego_cam": torch.cat([T, T_prev])[None], "origins": origins, "directions": dirs,
+    n_kf = len(VARIANT_KEYFRAMES)
+    data = {"images": torch.rand(1, n_kf * len(Ks), 3, H, W, generator=g), "K": torch.cat([K] * n_kf)[None],
+            "T_ego_cam": torch.cat(Ts_all)[None], "origins": origins, "directions": dirs,
             "target": torch.nn.functional.normalize(torch.randn(n_rays, L, generator=g), dim=-1)}
     results = measure_variants(__file__, data, list(VARIANTS), args, ())
     X, Y, Z = cfg.grid.shape
@@ -113,8 +127,10 @@ def main():
           f"{'step [s]':>9} {'CPU [s]':>8} {'peak extra [MiB]':>17} {'step ratio':>10} {'CPU ratio':>9} "
           f"{'memory ratio':>12}")
     for v, r in results.items():
-        stereo, frames, cost, depth_net = VARIANTS[v]
-        print(f"{v:<16} {frames:>6} {cost if stereo else 'off':>11} {depth_net:>12} {r['params'] / 1e6:>10.2f} "
+        frames, model = VARIANTS[v]
+        m = {**_OFF, **model}
+        stereo = m["stereo_cost"] if m["temporal_stereo"] else "off"
+        print(f"{v:<16} {frames:>6} {stereo:>11} {m['depth_net']:>12} {r['params'] / 1e6:>10.2f} "
               f"{r['stereo_params'] / 1e3:>10.1f} {r['step_s']:>9.3f} {r['cpu_s']:>8.3f} "
               f"{r['peak_bytes'] / 2**20:>17.1f} {r['step_ratio']:>10.2f} {r['cpu_ratio']:>9.2f} "
               f"{r['memory_ratio']:>12.2f}")

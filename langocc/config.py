@@ -86,6 +86,15 @@ class ModelConfig:
     depth_dcn: bool = False
     """``depth_net: camera_aware``: a 3x3 deformable conv after the ASPP (BEVDepth's default; the authors' config
     turns it off)."""
+    stereo_reference_frame: bool = False
+    """With ``temporal_stereo``: the oldest input keyframe only serves as the stereo reference of the next one and is
+    not lifted into the volume (BEVStereo4D's ``extra_ref_frames = 1``: with ``data.num_input_frames`` 3 the
+    keyframes t and t - 1 are lifted, t - 1 with its cost against t - 2)."""
+    temporal_fusion: str = "mean"
+    """How the lifted volumes of ``data.num_input_frames`` F keyframes meet: mean (their average, C channels; a
+    network trained with one F reads any) | concat (BEVDet4D's: the current keyframe's volume concatenated with the
+    mean of the earlier ones', 2C channels into the 3D decoder; the earlier keyframes' backbone runs without gradient
+    and their volumes are detached; read with one keyframe, the second half is the current volume)."""
     decoder_channels: tuple[int, ...] = (32, 64, 128)
     """3D CNN decoder stage widths."""
     decoder_out: int = 256

@@ -126,6 +126,10 @@ RELATIONS: list[tuple[tuple[str, ...], Callable[..., bool], str]] = [
     (("train.min_lr", "train.lr"), lambda min_lr, lr: min_lr <= lr, "train.min_lr <= train.lr"),
     (("model.temporal_stereo", "data.num_input_frames"), lambda stereo, frames: not stereo or frames >= 2,
      "data.num_input_frames >= 2 with model.temporal_stereo (the previous keyframe to match)"),
+    (("model.stereo_reference_frame", "model.temporal_stereo", "data.num_input_frames"),
+     lambda ref, stereo, frames: not ref or (stereo and frames >= 3),
+     "model.temporal_stereo and data.num_input_frames >= 3 with model.stereo_reference_frame (the oldest keyframe "
+     "is the stereo reference only)"),
 ]
 """(keys, predicate over their values, what must hold): rules between values, checked after :data:`RANGES`."""
 

@@ -39,6 +39,8 @@ model:
   depth_net: plain              # the plain conv depth net, not the authors' camera-aware one (row 1): the figures
                                 # of docs/results.md are the plain net's; camera_aware costs 1.07x a step here
                                 # (benchmarks/bench_stereo_step.py) and is not measured on the quickstart
+  temporal_fusion: mean         # one input keyframe: nothing to fuse (V6's 2 keyframes are averaged)
+  stereo_reference_frame: false # no stereo, no reference keyframe
   temporal_stereo: false        # mono lifting of 1 keyframe: 2 input keyframes cost 1.28x a step and stereo 1.12x
                                 # more (benchmarks/bench_stereo_step.py); the ablation is in docs/results.md
   unit_features: true           # |psi| <= 1 per voxel: with the unnormalised loss below, rays must turn opaque

@@ -26,6 +26,8 @@ model:
   depth_net: camera_aware         # BEVDepth's: the 27 camera parameters gate the depth and context branches (MLP + SE)
   depth_aspp_channels: 96         # ASPP in the depth branch, 96 wide, no deformable conv (BEVDet's stereo depthnet_cfg)
   depth_dcn: false
+  temporal_fusion: concat         # BEVDet4D's: [current volume | previous volume without gradient] into the decoder
+  stereo_reference_frame: true    # BEVStereo4D's extra reference: keyframe t-2 gives t-1 its stereo cost, not lifted
 # 50 coarse intervals with jittered edges, then 100 importance intervals from their weights; only the 100 rendered
 render: {near: 0.05, far: 40.0, n_samples: 50, importance_samples: 100, sampler: proposal, stratified: true}
 loss: {name: cos_guided_mse}
@@ -35,7 +37,7 @@ data:
   rays_per_sample_reduced: 14336   # Reduced (L' = 128)
   ray_source: lidar
   ray_filter: range                # LiDAR pixels with render.near <= distance < render.far
-  num_input_frames: 2              # the current and the previous keyframe (BEVStereo's 2 frames)
+  num_input_frames: 3              # t and t-1 lifted (BEVStereo's 2 frames), t-2 the stereo reference of t-1
   # the authors' (BEVDet) augmentation: per camera resize / crop, rotation and flip; per sample a BEV flip
   augment: {ida_resize: [-0.06, 0.11], ida_rotate_deg: 5.4, ida_flip: true, bda_flip: true}
   # samples (rays, teacher targets) built by 4 worker processes per GPU while it steps (docs/training.md,

@@ -37,9 +37,12 @@ from langocc.rendering.fast import weighted_voxel_sum
 
 STEREO_COSTS = ("correlation", "authors")
 """``model.stereo_cost``: the group-wise correlation refining the logits | BEVStereo's cost into the depth net."""
+TEMPORAL_FUSIONS = ("mean", "concat")
+"""``model.temporal_fusion``: the F keyframes' volumes averaged (C channels) | BEVDet4D's concatenation of the current
+volume with the previous keyframes' (2C channels, the previous ones without gradient)."""
 
-__all__ = ["STEREO_COSTS", "depth_bin_centres", "frustum_points", "frustum_voxel_index", "pool_frustum_to_voxels",
-           "LSSEncoder"]
+__all__ = ["STEREO_COSTS", "TEMPORAL_FUSIONS", "depth_bin_centres", "frustum_points", "frustum_voxel_index",
+           "pool_frustum_to_voxels", "LSSEncoder"]
 
 
 def depth_bin_centres(depth_bins: tuple[float, float, float]) -> torch.Tensor:
@@ -128,11 +131,19 @@ class LSSEncoder(nn.Module):
         self.neck = FPNNeck(self.backbone.out_channels, self.backbone.strides, model.neck_channels, model.feature_stride)
         self.register_buffer("depths", depth_bin_centres(model.depth_bins), persistent=False)
         self.n_depth = int(self.depths.numel())
-        self.out_channels = model.lift_channels
+        self.out_channels = model.lift_channels  # C of the volume handed on (2C with temporal_fusion concat)
         c = model.neck_channels
         if model.stereo_cost not in STEREO_COSTS:
             raise ValueError(f"model.stereo_cost must be one of {', '.join(STEREO_COSTS)}, got {model.stereo_cost!r}")
         self.authors_stereo = bool(model.temporal_stereo and model.stereo_cost == "authors")
+        if model.temporal_fusion not in TEMPORAL_FUSIONS:
+            raise ValueError(f"model.temporal_fusion must be one of {', '.join(TEMPORAL_FUSIONS)}, got "
+                             f"{model.temporal_fusion!r}")
+        self.concat = model.temporal_fusion == "concat"
+        self.reference_frame = bool(model.stereo_reference_frame)
+        self.lift_channels = model.lift_channels  # C of the context maps
+        if self.concat:
+            self.out_channels = 2 * model.lift_channels
         if model.depth_net not in DEPTH_NETS:
             raise ValueError(f"model.depth_net must be one of {', '.join(DEPTH_NETS)}, got {model.depth_net!r}")
         self.camera_aware = model.depth_net == "camera_aware"
@@ -169,10 +180,23 @@ class LSSEncoder(nn.Module):
             elif model.temporal_stereo:
                 self.stereo = TemporalStereo(c)
 
-    def neck_features(self, images: torch.Tensor) -> torch.Tensor:
-        """images [B, N, 3, H, W] in [0, 1] -> neck maps [B N, neck_channels, h, w]."""
+    def backbone_levels(self, images: torch.Tensor, n_frames: int = 1) -> list[torch.Tensor]:
+        """images [B, N, 3, H, W] -> the backbone's levels [B N, C_l, h_l, w_l]. With ``model.temporal_fusion:
+        concat`` the cameras of the earlier keyframes (all but the first N / ``n_frames``) run without gradient, as
+        BEVDet4D runs its previous frames."""
         B, N, _, H, W = images.shape
-        return self.neck(self.backbone(images.reshape(B * N, 3, H, W)))
+        M = N // n_frames
+        if not (self.concat and n_frames > 1 and torch.is_grad_enabled()):
+            return self.backbone(images.reshape(B * N, 3, H, W))
+        now = self.backbone(images[:, :M].reshape(B * M, 3, H, W))
+        with torch.no_grad():
+            before = self.backbone(images[:, M:].reshape(B * (N - M), 3, H, W))
+        return [torch.cat([a.view(B, M, *a.shape[1:]), b.view(B, N - M, *b.shape[1:])], dim=1).flatten(0, 1)
+                for a, b in zip(now, before)]
+
+    def neck_features(self, images: torch.Tensor, n_frames: int = 1) -> torch.Tensor:
+        """images [B, N, 3, H, W] in [0, 1] -> neck maps [B N, neck_channels, h, w]."""
+        return self.neck(self.backbone_levels(images, n_frames))
 
     def depth_and_context(self, images: torch.Tensor, K: Optional[torch.Tensor] = None,
                           T_ego_cam: Optional[torch.Tensor] = None, n_frames: int = 1,
@@ -200,11 +224,11 @@ class LSSEncoder(nn.Module):
         if self.authors_stereo:
             return self._lift_inputs_authors_stereo(images, K, T_ego_cam, n_frames, camera)
         B, N, _, H, W = images.shape
-        neck = self.neck_features(images)
+        neck = self.neck_features(images, n_frames)
         logits, context = self._depth_net_outputs(neck, camera)
         h, w = logits.shape[-2:]
         logits = logits.reshape(B, N, self.n_depth, h, w)
-        context = context.reshape(B, N, self.out_channels, h, w)
+        context = context.reshape(B, N, self.lift_channels, h, w)
         points = None if K is None else frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
         if self.stereo is not None and n_frames >= 2 and points is not None:
             logits = self.stereo(logits, neck, points, K, T_ego_cam, (H, W), n_frames)
@@ -215,14 +239,14 @@ class LSSEncoder(nn.Module):
         :class:`~langocc.model.stereo_authors.BEVStereoDepth` from the depth net's hidden features and the
         backbone's stride-4 maps."""
         B, N, _, H, W = images.shape
-        levels = self.backbone(images.reshape(B * N, 3, H, W))
+        levels = self.backbone_levels(images, n_frames)
         if self.camera_aware:  # the depth-gated map x_d and the gated context
             hidden, context = self.depth_net.gated(self.neck(levels), self._camera_rows(camera))
         else:
             hidden = self.depth_net[:3](self.neck(levels))  # (B N, c, h, w): 3x3 conv-BN-ReLU
             context = self.depth_net[3](hidden)
         h, w = hidden.shape[-2:]
-        context = context.reshape(B, N, self.out_channels, h, w)
+        context = context.reshape(B, N, self.lift_channels, h, w)
         stereo = levels[self.backbone.strides.index(STEREO_STRIDE)]
         points = stereo_points = None
         if K is not None:
@@ -240,12 +264,34 @@ class LSSEncoder(nn.Module):
         [B, N, 4, 4]); with ``return_depth`` also the depth distribution [B, N, D, h, w] it was lifted with.
 
         With ``n_frames`` F > 1 the N cameras are F keyframes' (``data.num_input_frames``, posed in ego(t0)): the
-        sum-pooled volume is divided by F, the mean of the F keyframes' volumes, to keep one keyframe's scale.
+        sum-pooled volume is divided by F, the mean of the F keyframes' volumes, to keep one keyframe's scale
+        (``model.temporal_fusion: concat``: :meth:`_concatenated_volume`). With ``model.stereo_reference_frame``
+        the oldest of F >= 2 keyframes is not lifted: it only gave the next one its stereo cost (BEVStereo4D's
+        extra reference frame), and the volume is that of the F - 1 newer ones.
         With ``model.temporal_stereo`` each keyframe's depth but the oldest's is refined by temporal stereo against
         the next older one (:class:`~langocc.model.stereo.TemporalStereo`); with F = 1 the depth is monocular.
         ``camera`` [B, N, 27]: the camera parameters of ``model.depth_net: camera_aware``
         (:func:`langocc.model.depth_net.camera_parameters_of_inputs`)."""
         depth_prob, context, points = self._lift_inputs(images, K, T_ego_cam, n_frames, camera)
-        vol = pool_frustum_to_voxels(depth_prob, context, points, self.grid)
-        vol = vol if n_frames == 1 else vol / n_frames
+        if self.reference_frame and n_frames >= 2:  # the oldest keyframe was the stereo reference only
+            kept = depth_prob.shape[1] // n_frames * (n_frames - 1)
+            depth_prob, context, points, n_frames = (depth_prob[:, :kept], context[:, :kept], points[:, :kept],
+                                                     n_frames - 1)
+        if self.concat:
+            vol = self._concatenated_volume(depth_prob, context, points, n_frames)
+        else:
+            vol = pool_frustum_to_voxels(depth_prob, context, points, self.grid)
+            vol = vol if n_frames == 1 else vol / n_frames
         return (vol, depth_prob) if return_depth else vol
+
+    def _concatenated_volume(self, depth_prob, context, points, n_frames: int) -> torch.Tensor:
+        """``model.temporal_fusion: concat``: ``[V_t | sg(mean_{f >= 1} V_{t-f})]`` [B, 2C, X, Y, Z], each keyframe's
+        cameras pooled on their own; with one input keyframe the second half is ``sg(V_t)`` (a scene's first
+        keyframe is its own previous one, as the input clamps it)."""
+        M = depth_prob.shape[1] // n_frames
+        now = pool_frustum_to_voxels(depth_prob[:, :M], context[:, :M], points[:, :M], self.grid)
+        if n_frames == 1:
+            return torch.cat([now, now.detach()], dim=1)
+        before = pool_frustum_to_voxels(depth_prob[:, M:].detach(), context[:, M:].detach(), points[:, M:],
+                                        self.grid) / (n_frames - 1)
+        return torch.cat([now, before], dim=1)

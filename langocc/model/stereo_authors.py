@@ -28,10 +28,11 @@ stay the depth net's own (its 1x1 conv over h).
 
 With ``model.depth_net: camera_aware`` (the ``paper`` preset) h is the camera-aware net's depth-gated map x_d and
 its ASPP (and DCN, when set) come between B3 and the 1x1 conv, as in BEVDet's stereo depth net
-(:mod:`langocc.model.depth_net`). Differences from BEVDet's layers, kept on purpose or out of reach here: the
-previous keyframe's own depth gets a zero cost (BEVDet matches it against an extra keyframe t-2, without gradient);
-cells and samples use the lifting's pixel-centre convention (``align_corners=False``; BEVDet spreads the
-stride-4 cells corner to corner, ``align_corners=True``) and a point is invalid by its projection (BEVDet: its first channel sampled as exactly 0).
+(:mod:`langocc.model.depth_net`). With ``model.stereo_reference_frame`` the oldest input keyframe only serves as
+the reference of the next one (BEVDet's extra keyframe t-2), so every lifted keyframe gets a cost. Differences from
+BEVDet's layers, kept on purpose: cells and samples use the lifting's pixel-centre convention
+(``align_corners=False``; BEVDet spreads the stride-4 cells corner to corner, ``align_corners=True``) and a point is
+invalid by its projection (BEVDet: its first channel sampled as exactly 0).
 """
 from __future__ import annotations
 

@@ -72,3 +72,67 @@ def test_input_keyframes_clamp_at_the_scene_start_and_poses_are_in_the_current_e
     assert images.shape == (4, 8, 16, 3) and K.shape == (4, 3, 3)
     assert [int(i[0, 0, 0]) for i in images] == [3, 3, 2, 2]  # the current keyframe's cameras first
     np.testing.assert_allclose(T[:, 0, 3], [0.0, 0.0, -2.0, -2.0])  # t-1's cameras 2 m behind ego(t)
+
+
+def test_concat_fusion_stacks_the_current_volume_and_the_previous_one_without_gradient():
+    """model.temporal_fusion concat (BEVDet4D's): the volume is [V_t | V_{t-1}] with 2C channels, each half the
+    keyframe's cameras pooled alone; no gradient reaches the previous keyframe's images; with one input keyframe
+    the second half repeats the first; the decoder takes 2C channels."""
+    net = _model(temporal_fusion="concat")
+    enc, C = net.encoder, 8
+    assert enc.out_channels == 2 * C
+    assert next(p for p in net.decoder.parameters() if p.ndim == 5).shape[1] == 2 * C
+    K, T = _cams(3)
+    K2, T2 = torch.cat([K, K], dim=1), torch.cat([T, _cams(3, x=-1.0)[1]], dim=1)
+    g = torch.Generator().manual_seed(1)
+    images = torch.rand(1, 6, 3, 64, 176, generator=g)
+    with torch.no_grad():
+        both = enc(images, K2, T2, n_frames=2)
+        now = enc(images[:, :3], K, T)
+        before = enc(images[:, 3:], K2[:, 3:], T2[:, 3:])
+    assert both.shape[1] == 2 * C
+    assert torch.allclose(both[:, :C], now[:, :C], atol=1e-6) and torch.allclose(both[:, C:], before[:, :C], atol=1e-6)
+    assert torch.equal(now[:, :C], now[:, C:])
+    x = images.clone().requires_grad_(True)
+    net.train()(x, K2, T2, n_frames=2).density.mean().backward()
+    assert x.grad[:, :3].abs().sum() > 0 and x.grad[:, 3:].abs().sum() == 0
+    with pytest.raises(ValueError, match="model.temporal_fusion must be one of mean, concat"):
+        _model(temporal_fusion="sum")
+    from langocc.config import load_config
+
+    assert load_config("paper").model.temporal_fusion == "concat" and load_config("cpu").model.temporal_fusion == "mean"
+
+
+def test_the_stereo_reference_keyframe_gives_its_cost_and_is_not_lifted():
+    """model.stereo_reference_frame (BEVStereo4D's extra reference): with 3 input keyframes the volume is that of
+    t and t-1 (concat: [V_t | V_{t-1}]), V_{t-1} with its stereo cost against t-2, so t-2's images change the
+    second half only; the paper preset reads 3 keyframes; a config without stereo or with fewer keyframes is
+    refused."""
+    from langocc.config import load_config
+    from langocc.errors import ConfigError
+
+    over = dict(temporal_fusion="concat", temporal_stereo=True, stereo_cost="authors", stereo_reference_frame=True,
+                feature_stride=16)
+    net = _model(**over)
+    plain = _model(**{**over, "stereo_reference_frame": False})
+    C = 8
+    K, T = _cams(3)
+    K3 = torch.cat([K, K, K], dim=1)
+    T3 = torch.cat([T, _cams(3, x=-1.0)[1], _cams(3, x=-3.0)[1]], dim=1)
+    g = torch.Generator().manual_seed(2)
+    images = torch.rand(1, 9, 3, 64, 176, generator=g)
+    other = images.clone()
+    other[:, 6:] = torch.rand(1, 3, 3, 64, 176, generator=g)  # another t-2
+    with torch.no_grad():
+        vol = net.encoder(images, K3, T3, n_frames=3)
+        vol_other = net.encoder(other, K3, T3, n_frames=3)
+        two = plain.encoder(images[:, :6], K3[:, :6], T3[:, :6], n_frames=2)
+    assert vol.shape[1] == 2 * C
+    assert torch.allclose(vol[:, :C], vol_other[:, :C], atol=1e-6)  # V_t: its cost is against t-1
+    assert not torch.allclose(vol[:, C:], vol_other[:, C:], atol=1e-4)  # V_{t-1}: its cost reads t-2
+    assert torch.allclose(vol[:, :C], two[:, :C], atol=1e-6)
+    paper = load_config("paper")
+    assert paper.data.num_input_frames == 3 and paper.model.stereo_reference_frame
+    with pytest.raises(ConfigError, match="stereo_reference_frame"):
+        load_config("tiny", {"model": {"stereo_reference_frame": True, "temporal_stereo": True},
+                             "data": {"num_input_frames": 2}})

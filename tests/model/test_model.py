@@ -130,7 +130,8 @@ def test_paper_config_structure():
     cfg = load_config("paper")
     assert isinstance(cfg, ExperimentConfig)
     net = LangOccNet(cfg)
-    assert net.encoder.n_depth == 88 and net.encoder.out_channels == 32
+    assert net.encoder.n_depth == 88 and net.encoder.lift_channels == 32
+    assert net.encoder.out_channels == 64  # temporal_fusion concat: [V_t | V_{t-1}]
     assert net.feature_dim == 512 and tuple(net.grid.shape) == (200, 200, 16)
     assert sum(isinstance(m, torch.nn.Linear) for m in net.density_head.modules()) == 4  # 3 hidden x 256 + out
     with torch.no_grad():  # neck output at stride 16 for the 256x704 input: 16 x 44 cells

@@ -209,3 +209,27 @@ def test_the_sample_carries_the_ida_affine_and_the_bev_flip_for_the_camera_aware
     camera.model.depth_net = "camera_aware"
     run = Trainer(camera, _source(), tmp_path / "camera").fit()
     assert len(run.history) == 3 and all(np.isfinite(h["loss"]) for h in run.history)
+
+
+def test_the_paper_lifting_trains_at_toy_size_with_augmentation(tmp_path):
+    """The paper preset's lifting (3 input keyframes, t-2 the stereo reference, BEVStereo's cost, the camera-aware
+    depth net, the concatenated volumes) with the authors' augmentation, at the tiny preset's sizes: the trainer
+    streams the keyframes, steps, and the checkpoint reloads for evaluation with one and with three keyframes."""
+    from fixtures.stereo import moving_rig
+    from langocc.pipeline.formats.checkpoint import load_model
+
+    over = {"model": {"feature_dim": 8, "temporal_stereo": True, "stereo_cost": "authors",
+                      "depth_net": "camera_aware", "depth_aspp_channels": 8, "temporal_fusion": "concat",
+                      "stereo_reference_frame": True},
+            "data": {"rays_per_sample": 128, "num_input_frames": 3,
+                     "augment": dict(ida_resize=[-0.06, 0.11], ida_rotate_deg=5.4, ida_flip=True, bda_flip=True)},
+            "train": {"max_steps": 2, "checkpoint_every": 2, "log_every": 1}}
+    run = Trainer(load_config("tiny", over), CountingScenes([make_scene("s0", n_keyframes=4, image_hw=(64, 112),
+                                                                          n_points=800)]), tmp_path / "run").fit()
+    assert len(run.history) == 2 and all(np.isfinite(h["loss"]) for h in run.history)
+    net, cfg, _ = load_model(tmp_path / "run" / "checkpoint.pt")
+    K, T = moving_rig(3)
+    with torch.no_grad():
+        three = net.eval()(torch.rand(1, 18, 3, 64, 112), K, T, n_frames=3)
+        one = net(torch.rand(1, 6, 3, 64, 112), K[:, :6], T[:, :6], n_frames=1)
+    assert three.is_finite() and one.is_finite()
