@@ -37,11 +37,11 @@ model:
   head_hidden: 32
   head_layers: 2
   depth_net: plain              # the plain conv depth net, not the authors' camera-aware one (row 1): the figures
-                                # of docs/results.md are the plain net's; camera_aware costs 1.07x a step here
+                                # of docs/results.md are the plain net's; camera_aware costs 1.07-1.14x a step here
                                 # (benchmarks/bench_stereo_step.py) and is not measured on the quickstart
   temporal_fusion: mean         # one input keyframe: nothing to fuse (V6's 2 keyframes are averaged)
   stereo_reference_frame: false # no stereo, no reference keyframe
-  temporal_stereo: false        # mono lifting of 1 keyframe: 2 input keyframes cost 1.28x a step and stereo 1.12x
+  temporal_stereo: false        # mono lifting of 1 keyframe: 2 input keyframes cost 1.3-1.5x a step and stereo 1.1-1.2x
                                 # more (benchmarks/bench_stereo_step.py); the ablation is in docs/results.md
   unit_features: true           # |psi| <= 1 per voxel: with the unnormalised loss below, rays must turn opaque
   position_channels: true       # voxel coordinates into the decoder: the layout carries to voxels few rays reach
