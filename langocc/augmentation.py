@@ -117,13 +117,14 @@ def check_bda_grid(bounds: Sequence[float], where: str = "data.augment.bda_flip"
 
 
 def augment_inputs(images: np.ndarray, K: np.ndarray, rng: np.random.Generator, *, resize: Sequence[float],
-                   rotate_deg: float, flip: bool) -> tuple[np.ndarray, np.ndarray]:
-    """IDA of one sample's input cameras: images (N, H, W, 3) uint8 and K (N, 3, 3) -> warped images and ``A K``.
-    One :func:`ida_matrix` per camera."""
-    out_images, out_K = [], []
+                   rotate_deg: float, flip: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IDA of one sample's input cameras: images (N, H, W, 3) uint8 and K (N, 3, 3) -> warped images, ``A K`` and
+    the affines A (N, 3, 3) float64. One :func:`ida_matrix` per camera."""
+    out_images, out_K, affines = [], [], []
     hw = images.shape[1:3]
     for n in range(len(images)):
         A = ida_matrix(rng, hw, resize=resize, rotate_deg=rotate_deg, flip=flip)
         out_images.append(warp_image(images[n], A))
         out_K.append(A @ np.asarray(K[n], np.float64))
-    return np.stack(out_images), np.stack(out_K).astype(np.asarray(K).dtype)
+        affines.append(A)
+    return np.stack(out_images), np.stack(out_K).astype(np.asarray(K).dtype), np.stack(affines)

@@ -311,12 +311,13 @@ def lidar_carving_target(frames: Sequence, center, grid, *, step: float, margin:
 
 
 def _apply_ida(images: np.ndarray, K: np.ndarray, augment, augment_rng: Optional[np.random.Generator]
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """The config's IDA (when ``augment.ida``) on the images and K, drawn from ``augment_rng``."""
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The config's IDA (when ``augment.ida``) on the images and K, drawn from ``augment_rng``: images, ``A K`` and
+    the affines A (the identity without IDA)."""
     if augment_rng is None:
         raise ValueError("augment needs augment_rng")
     if not augment.ida:
-        return images, K
+        return images, K, np.broadcast_to(np.eye(3), (len(K), 3, 3))
     return augment_inputs(images, K, augment_rng, resize=augment.ida_resize, rotate_deg=augment.ida_rotate_deg,
                           flip=augment.ida_flip)
 
@@ -375,18 +376,17 @@ def build_sample(
     n_now = len(center.cameras)
     ida = bda = None
     if augment is not None and augment.enabled:
-        K_before = K
         # the centre's cameras and the BDA draw first, so they do not depend on F; the previous keyframes' cameras
         # after them
         n = n_now
-        now_images, now_K = _apply_ida(images[:n], K[:n], augment, augment_rng)
+        now_images, now_K, ida = _apply_ida(images[:n], K[:n], augment, augment_rng)
         flip = draw_bda(augment_rng, augment.bda_flip)
         if len(images) > n:
-            prev_images, prev_K = _apply_ida(images[n:], K[n:], augment, augment_rng)
+            prev_images, prev_K, prev_ida = _apply_ida(images[n:], K[n:], augment, augment_rng)
             now_images, now_K = np.concatenate([now_images, prev_images]), np.concatenate([now_K, prev_K])
+            ida = np.concatenate([ida, prev_ida])
         images, K = now_images, now_K
-        ida = (K.astype(np.float64) @ np.linalg.inv(np.asarray(K_before, np.float64))).astype(np.float32)
-        bda = flip.matrix.astype(np.float32)
+        ida, bda = ida.astype(np.float32), flip.matrix.astype(np.float32)
         if not flip.identity:
             T, origins, directions = flip_pose(T, flip), flip_vectors(origins, flip), flip_vectors(directions, flip)
             occupancy = None if occupancy is None else flip_volume(occupancy, flip)

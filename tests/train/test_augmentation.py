@@ -65,7 +65,8 @@ def test_augmented_intrinsics_project_a_camera_point_onto_its_warped_pixel():
     img = np.zeros((1, H, W, 3), np.uint8)
     img[0, 19:22, 29:32] = 255
     for seed in range(4):
-        out, K2 = augment_inputs(img, K[None].astype(np.float32), np.random.default_rng(seed), **AUTHORS)
+        out, K2, A = augment_inputs(img, K[None].astype(np.float32), np.random.default_rng(seed), **AUTHORS)
+        np.testing.assert_allclose(A[0] @ K, K2[0], rtol=1e-5, atol=1e-4)
         p = K2[0].astype(np.float64) @ x
         np.testing.assert_allclose(_centroid(out[0, ..., 0]), p[:2] / p[2], atol=0.15)
 
