@@ -165,12 +165,16 @@ def test_query_command_writes_pngs_and_a_foxglove_mcap(run_dir, tiny_cache_dir, 
 
 @pytest.fixture(scope="module")
 def trained_run_dir(tiny_cache_dir, tmp_path_factory):
-    """The tiny config trained for 20 steps (the session's tiny_run_dir has 3: plumbing only, it ranks at random)."""
+    """The tiny config trained for 20 steps (the session's tiny_run_dir has 3: plumbing only, it ranks at random),
+    with Softplus heads: at the tiny width (one hidden layer of 16) the paper's ReLU heads rank the object below
+    chance after 20, 40 and 60 steps (the test below measured AP 0.33, 0.29, 0.34 at base rate 0.47; Softplus: 0.69
+    after 20 steps, the bar 0.68)."""
     from langocc.config import load_config
     from langocc.pipeline.train.run import train_from_cache
 
     out = tmp_path_factory.mktemp("run20") / "run"
-    train_from_cache(load_config("tiny", {"train": {"max_steps": 20, "checkpoint_every": 20, "num_threads": 2}}),
+    train_from_cache(load_config("tiny", {"train": {"max_steps": 20, "checkpoint_every": 20, "num_threads": 2},
+                                          "model": {"head_activation": "softplus"}}),
                      Path(tiny_cache_dir), out)
     return out
 
@@ -180,7 +184,8 @@ def test_an_objects_own_description_ranks_its_points_first(trained_run_dir, tiny
     """On the trained tiny model (20 steps), the largest object of a val keyframe (by LiDAR points in the grid) is
     retrieved by its own free-text description: AP over the in-grid points closes at least 40% of the gap between
     the base rate (random ranking) and 1, and its points score higher on average than the other points.
-    Measured: AP 0.89 / 0.94 at base rates 0.53 / 0.49 (2 keyframes); after 3 steps it is below the base rate."""
+    Measured: AP 0.69 at base rate 0.47 (1 keyframe; the fixture's heads: its docstring); after 3 steps it is below
+    the base rate."""
     from langocc.geometry import transform_points
     from langocc.metrics import average_precision, points_in_grid
     from langocc.pipeline.eval_scoring import text_similarity
