@@ -131,7 +131,6 @@ class LSSEncoder(nn.Module):
         self.neck = FPNNeck(self.backbone.out_channels, self.backbone.strides, model.neck_channels, model.feature_stride)
         self.register_buffer("depths", depth_bin_centres(model.depth_bins), persistent=False)
         self.n_depth = int(self.depths.numel())
-        self.out_channels = model.lift_channels  # C of the volume handed on (2C with temporal_fusion concat)
         c = model.neck_channels
         if model.stereo_cost not in STEREO_COSTS:
             raise ValueError(f"model.stereo_cost must be one of {', '.join(STEREO_COSTS)}, got {model.stereo_cost!r}")
@@ -142,43 +141,32 @@ class LSSEncoder(nn.Module):
         self.concat = model.temporal_fusion == "concat"
         self.reference_frame = bool(model.stereo_reference_frame)
         self.lift_channels = model.lift_channels  # C of the context maps
-        if self.concat:
-            self.out_channels = 2 * model.lift_channels
+        self.out_channels = model.lift_channels * (2 if self.concat else 1)  # C of the volume handed on
         if model.depth_net not in DEPTH_NETS:
             raise ValueError(f"model.depth_net must be one of {', '.join(DEPTH_NETS)}, got {model.depth_net!r}")
         self.camera_aware = model.depth_net == "camera_aware"
-        if self.camera_aware:
-            self._init_camera_aware(model, c)
-            return
-        conv = nn.Conv2d(c, c, 3, padding=1, bias=False)  # created first: the initial weights of the mono net
-        head = nn.Conv2d(c, self.n_depth + model.lift_channels, 1)
-        if self.authors_stereo:  # the stereo branch gives the depth logits: keep the 1x1 conv's context rows only
-            with torch.random.fork_rng(devices=[]), torch.no_grad():
-                context_head = nn.Conv2d(c, model.lift_channels, 1)
-                context_head.weight.copy_(head.weight[self.n_depth:])
-                context_head.bias.copy_(head.bias[self.n_depth:])
-            head = context_head
-        self.depth_net = nn.Sequential(conv, nn.BatchNorm2d(c), nn.ReLU(inplace=True), head)
+        if self.camera_aware:  # BEVDepth's net; with BEVStereo's cost its ASPP / DCN and logit conv follow the
+            # stereo branch's BasicBlocks
+            self.depth_net = CameraAwareDepthNet(c, c, model.lift_channels, self.n_depth,
+                                                 aspp_channels=model.depth_aspp_channels, dcn=model.depth_dcn,
+                                                 stereo=self.authors_stereo)
+        else:
+            conv = nn.Conv2d(c, c, 3, padding=1, bias=False)  # created first: the initial weights of the mono net
+            head = nn.Conv2d(c, self.n_depth + model.lift_channels, 1)
+            if self.authors_stereo:  # the stereo branch gives the depth logits: keep the 1x1 conv's context rows
+                with torch.random.fork_rng(devices=[]), torch.no_grad():
+                    context_head = nn.Conv2d(c, model.lift_channels, 1)
+                    context_head.weight.copy_(head.weight[self.n_depth:])
+                    context_head.bias.copy_(head.bias[self.n_depth:])
+                head = context_head
+            self.depth_net = nn.Sequential(conv, nn.BatchNorm2d(c), nn.ReLU(inplace=True), head)
         self.stereo = None
         if model.temporal_stereo:
             with torch.random.fork_rng(devices=[]):  # the other layers' initial weights stay those without stereo
-                self.stereo = (BEVStereoDepth(c, self.n_depth, model.feature_stride) if self.authors_stereo
-                               else TemporalStereo(c))
-
-    def _init_camera_aware(self, model: ModelConfig, c: int) -> None:
-        """``model.depth_net: camera_aware``: BEVDepth's net; with BEVStereo's cost its ASPP / DCN and logit conv
-        sit after the stereo branch's BasicBlocks."""
-        self.depth_net = CameraAwareDepthNet(c, c, model.lift_channels, self.n_depth,
-                                             aspp_channels=model.depth_aspp_channels, dcn=model.depth_dcn,
-                                             stereo=self.authors_stereo)
-        self.stereo = None
-        with torch.random.fork_rng(devices=[]):  # the other layers' initial weights stay those without stereo
-            if self.authors_stereo:
-                self.stereo = BEVStereoDepth(c, self.n_depth, model.feature_stride,
-                                             tail=depth_tail(c, self.n_depth, model.depth_aspp_channels,
-                                                             model.depth_dcn))
-            elif model.temporal_stereo:
-                self.stereo = TemporalStereo(c)
+                tail = (depth_tail(c, self.n_depth, model.depth_aspp_channels, model.depth_dcn)
+                        if self.camera_aware and self.authors_stereo else None)
+                self.stereo = (BEVStereoDepth(c, self.n_depth, model.feature_stride, tail=tail)
+                               if self.authors_stereo else TemporalStereo(c))
 
     def backbone_levels(self, images: torch.Tensor, n_frames: int = 1) -> list[torch.Tensor]:
         """images [B, N, 3, H, W] -> the backbone's levels [B N, C_l, h_l, w_l]. With ``model.temporal_fusion:
