@@ -1,19 +1,25 @@
-"""Speed of the carving labels (``loss.lidar_carving_weight`` with ``loss.carving_pixel_stride``): the blocked march
-of :mod:`langocc.lidar_carving` (samples from where each ray enters the grid, rays dropped at their return, at
-their first occupied voxel or where they leave the grid) against a dense march that visits every sample of every
-ray up to the longest range, 4096 rays at a time (the baseline, defined here). Both run
-:func:`langocc.pipeline.train.batch.lidar_carving_target` on the same real training windows, side by side, and must
-give identical labels.
+"""Speed of the carving labels (``loss.lidar_carving_weight`` with ``loss.carving_pixel_stride``): three marches of
+the same labels, side by side on the same real training windows, all through
+:func:`langocc.pipeline.train.batch.lidar_carving_target`, which must give identical labels:
 
-    python benchmarks/bench_carving.py --cache QS/cache --config cpu --samples 6
+  dense     every sample of every ray up to the longest range, 4096 rays at a time (the baseline, defined here);
+  blocked   :func:`langocc.lidar_carving.carve_free` with ``compiled=False``: tensor ops over ``block`` samples of
+            every active ray at a time, from where each ray enters the grid, rays dropped at their return, their
+            first occupied voxel or where they leave the grid;
+  compiled  ``carve_free`` as the trainer runs it: the same march ray by ray in compiled code
+            (:mod:`langocc.carving_march`, numba).
 
-Prints the seconds per sample of each and the headline: their median ratio (dense / blocked).
+    python benchmarks/bench_carving.py --cache QS/cache --config cpu-lidar-pretrain --samples 6
+
+Prints the seconds per sample of each and the headline: the median ratios dense / blocked and blocked / compiled
+(the first compiled call, which may compile the march, is a warm-up outside the timings).
 """
 from __future__ import annotations
 
 import argparse
 import time
 from contextlib import nullcontext
+from functools import partial
 from unittest import mock
 
 import numpy as np
@@ -58,25 +64,31 @@ def main() -> None:
     entry = next(e for e in cache.scenes() if e.split == "train")
     windows = dict(temporal_windows(cache.load_scene(entry).keyframes, H))
     picks = sorted(windows)[::max(1, len(windows) // args.samples)][:args.samples]
-    ratios = []
+    marches = {"dense": dense_carve_free, "blocked": partial(carving.carve_free, compiled=False), "compiled": None}
     print(f"{entry.scene_name}: grid {tuple(cfg.grid.shape)}, step {opts['step']:.2f} m, {opts['carve_rays']} beams, "
           f"camera rays every {opts['pixel_stride']}nd pixel up to {opts['max_range']:.1f} m, horizon {H}, "
           f"{args.threads} thread(s)")
+    first = windows[picks[0]]
+    lidar_carving_target(first, first[H], rng=np.random.default_rng(0), **opts)  # warm-up: compiles or loads the march
+    ratios = {"dense / blocked": [], "blocked / compiled": []}
     for t in picks:
         frames = windows[t]
         out = {}
-        for name in ("dense", "blocked"):
-            with mock.patch.object(carving, "carve_free", dense_carve_free) if name == "dense" else nullcontext():
+        for name, march in marches.items():
+            with mock.patch.object(carving, "carve_free", march) if march is not None else nullcontext():
                 t0 = time.perf_counter()
                 lab = lidar_carving_target(frames, frames[H], rng=np.random.default_rng(t), **opts)
                 out[name] = (time.perf_counter() - t0, lab)
-        if not np.array_equal(out["dense"][1], out["blocked"][1]):
-            raise SystemExit(f"keyframe {t}: the blocked march gives other labels than the dense one")
-        r = out["dense"][0] / out["blocked"][0]
-        ratios.append(r)
-        print(f"keyframe {t:3d}: dense {out['dense'][0]:.3f} s, blocked {out['blocked'][0]:.3f} s per sample (x{r:.2f}), "
-              f"labels identical")
-    print(f"median speed-up x{np.median(ratios):.2f}")
+        for name in ("blocked", "compiled"):
+            if not np.array_equal(out["dense"][1], out[name][1]):
+                raise SystemExit(f"keyframe {t}: the {name} march gives other labels than the dense one")
+        sec = {k: v[0] for k, v in out.items()}
+        ratios["dense / blocked"].append(sec["dense"] / sec["blocked"])
+        ratios["blocked / compiled"].append(sec["blocked"] / sec["compiled"])
+        print(f"keyframe {t:3d}: " + ", ".join(f"{k} {v:.3f} s" for k, v in sec.items())
+              + f" per sample (dense / blocked x{ratios['dense / blocked'][-1]:.2f}, blocked / compiled "
+              f"x{ratios['blocked / compiled'][-1]:.2f}), labels identical")
+    print("median speed-up: " + ", ".join(f"{k} x{np.median(v):.2f}" for k, v in ratios.items()))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from langocc.carving_march import march_free, mark_voxels
 from langocc.config import GridConfig
 from langocc.model.lifting import frustum_voxel_index
 
@@ -43,8 +44,15 @@ def ray_box_interval(o: torch.Tensor, u: torch.Tensor, bounds, s_max: float) -> 
     return near.amax(dim=1).clamp_min(0.0), far.amin(dim=1).clamp_max(s_max)
 
 
+def _grid_arrays(grid: GridConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``lo``, ``vs`` (float32, the tensors' values) and ``shape`` (int64) of the grid, for the compiled kernels."""
+    return (np.asarray(grid.bounds[:3], np.float32), np.asarray(grid.voxel_size, np.float32),
+            np.asarray(grid.shape, np.int64))
+
+
 def carve_free(flat: torch.Tensor, o: torch.Tensor, u: torch.Tensor, step: float, s_max: float,
-                s_limit: Optional[torch.Tensor], grid: GridConfig, *, stop_at_occupied: bool, block: int = BLOCK) -> None:
+                s_limit: Optional[torch.Tensor], grid: GridConfig, *, stop_at_occupied: bool, block: int = BLOCK,
+                compiled: bool = True) -> None:
     """Mark ``FREE`` in ``flat`` (the grid's labels, flat view) the voxel of every sample ``o_r + s_k u_r``,
     ``s_k = k step`` up to ``s_max`` (``torch.arange(0, s_max, step)``), inside the grid with ``s_k <= s_limit_r``
     (every sample when ``s_limit`` is None); with ``stop_at_occupied`` only the samples before the ray's first sample in
@@ -53,7 +61,11 @@ def carve_free(flat: torch.Tensor, o: torch.Tensor, u: torch.Tensor, step: float
     The samples are visited ``block`` at a time from where each ray enters the grid (:func:`ray_box_interval`, two
     samples of margin each side), and a ray is dropped once it is past ``s_limit``, out of the grid or (with
     ``stop_at_occupied``) at an occupied voxel: the cost follows each ray's free path inside the grid, not the
-    longest range, and the labels are those of visiting every sample."""
+    longest range, and the labels are those of visiting every sample.
+
+    ``compiled`` (default): the same march ray by ray in compiled code (:func:`langocc.carving_march.march_free`,
+    identical labels, no temporaries; ``benchmarks/bench_carving.py`` times both); False: the tensor march, ``block``
+    samples of every active ray at a time."""
     s = torch.arange(0.0, s_max, step)
     n = len(s)
     if s_limit is None:
@@ -62,6 +74,12 @@ def carve_free(flat: torch.Tensor, o: torch.Tensor, u: torch.Tensor, step: float
     s_out = torch.minimum(s_out, s_limit)
     k_next = (torch.floor(s_in / step).long() - 2).clamp_min(0)
     k_last = (torch.ceil(s_out / step).long() + 2).clamp_max(n - 1)
+    if compiled:
+        k_first = torch.where(s_in <= s_out, k_next, k_last + 1)  # k_first > k_last: the ray misses the grid
+        march_free(flat.numpy(), o.to(torch.float32).contiguous().numpy(), u.to(torch.float32).contiguous().numpy(),
+                   s.numpy(), k_first.numpy(), k_last.numpy(), s_limit.to(torch.float32).contiguous().numpy(),
+                   *_grid_arrays(grid), stop_at_occupied, FREE, OCCUPIED)
+        return
     active = torch.nonzero(s_in <= s_out).squeeze(1)
     j = torch.arange(block)
     while len(active):
@@ -104,8 +122,7 @@ def carve_occupancy(origins: np.ndarray, points: np.ndarray, grid: GridConfig, *
     flat = labels.view(-1)
     if len(o):
         carve_free(flat, o, u, step, float(reach.max()) + step, reach, grid, stop_at_occupied=False)
-    f, inside = frustum_voxel_index(torch.from_numpy(points), grid)
-    flat[f[inside]] = OCCUPIED
+    mark_voxels(flat.numpy(), np.ascontiguousarray(points), *_grid_arrays(grid), OCCUPIED)
     return labels.numpy()
 
 

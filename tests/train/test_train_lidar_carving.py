@@ -4,7 +4,9 @@ import pytest
 import torch
 
 from langocc.config import GridConfig
-from langocc.lidar_carving import FREE, OCCUPIED, UNKNOWN, carve_free_until_occupied, carve_occupancy
+from langocc.carving_march import mark_voxels
+from langocc.lidar_carving import FREE, OCCUPIED, UNKNOWN, carve_free, carve_free_until_occupied, carve_occupancy
+from langocc.model.lifting import frustum_voxel_index
 from langocc.losses import carving_bce
 
 ROW = GridConfig((0.0, 0.0, 0.0, 10.0, 1.0, 1.0), (10, 1, 1))  # ten 1 m voxels along x
@@ -136,3 +138,41 @@ def test_beam_carving_equals_visiting_every_sample_to_the_return():
     got = carve_occupancy(o, p, grid, step=step, margin=margin)
     assert (got == FREE).sum() > 30
     np.testing.assert_array_equal(got, expect)
+
+
+@pytest.mark.parametrize("stop_at_occupied", [False, True])
+def test_compiled_march_gives_the_tensor_marchs_labels_to_the_bit(stop_at_occupied):
+    # origins and directions on the voxel lattice put many samples exactly on voxel faces, where a different
+    # float32 rounding would change the voxel
+    grid = GridConfig((-8.0, -8.0, -1.0, 8.0, 8.0, 2.2), (16, 16, 8))
+    rng = np.random.default_rng(11)
+    o = np.concatenate([rng.integers(-6, 6, size=(150, 3)).astype(np.float32) * 0.4,
+                        rng.uniform(-20, 20, size=(150, 3)).astype(np.float32)])
+    u = np.concatenate([rng.integers(-2, 3, size=(150, 3)), rng.normal(size=(150, 3))]).astype(np.float32)
+    u[(u == 0).all(axis=1)] = [1, 0, 0]
+    u = (u / np.linalg.norm(u, axis=1, keepdims=True)).astype(np.float32)
+    limit = torch.from_numpy(rng.uniform(1, 30, size=300).astype(np.float32))
+    start = np.where(rng.random((16, 16, 8)) < 0.05, OCCUPIED, UNKNOWN).astype(np.int8)
+    got = {}
+    for compiled in (False, True):
+        labels = torch.from_numpy(start.copy())
+        carve_free(labels.view(-1), torch.from_numpy(o), torch.from_numpy(u), 0.4, 30.0, limit, grid,
+                   stop_at_occupied=stop_at_occupied, compiled=compiled)
+        got[compiled] = labels.numpy()
+    assert (got[True] == FREE).sum() > 200
+    np.testing.assert_array_equal(got[True], got[False])
+
+
+def test_compiled_voxel_marking_equals_the_tensor_voxel_index():
+    grid = GridConfig((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (80, 80, 16))
+    rng = np.random.default_rng(3)
+    lattice = rng.integers(-45, 45, size=(4000, 3)).astype(np.float32) * np.float32(0.4)  # on voxel faces
+    points = np.concatenate([lattice, rng.uniform(-45, 45, size=(4000, 3)).astype(np.float32)])
+    f, inside = frustum_voxel_index(torch.from_numpy(points), grid)
+    expect = torch.full(tuple(grid.shape), UNKNOWN, dtype=torch.int8)
+    expect.view(-1)[f[inside]] = OCCUPIED
+    got = np.full(grid.shape, UNKNOWN, np.int8)
+    mark_voxels(got.reshape(-1), points, np.asarray(grid.bounds[:3], np.float32),
+                np.asarray(grid.voxel_size, np.float32), np.asarray(grid.shape, np.int64), OCCUPIED)
+    assert (got == OCCUPIED).sum() > 500
+    np.testing.assert_array_equal(got, expect.numpy())
