@@ -90,6 +90,12 @@ class ModelConfig:
     """With ``temporal_stereo``: the oldest input keyframe only serves as the stereo reference of the next one and is
     not lifted into the volume (BEVStereo4D's ``extra_ref_frames = 1``: with ``data.num_input_frames`` 3 the
     keyframes t and t - 1 are lifted, t - 1 with its cost against t - 2)."""
+    frustum_cells: str = "centres"
+    """Where the lifting puts feature cell (i, j) in the image of size (H, W) with an (h, w) feature map: centres
+    (``u_j = (j + 1/2) W / w - 1/2``, the centre of the pixels the cell covers; stereo samples with
+    ``align_corners=False``) | corners (BEVDet's frustum, ``u_j = j (W - 1) / (w - 1)``: the first cell at pixel 0,
+    the last at W - 1; stereo samples with ``align_corners=True``, as BEVStereo's ``u / (W - 1)``). The same for
+    v, i and H, h. :func:`langocc.model.lifting.frustum_points`."""
     temporal_fusion: str = "mean"
     """How the lifted volumes of ``data.num_input_frames`` F keyframes meet: mean (their average, C channels; a
     network trained with one F reads any) | concat (BEVDet4D's: the current keyframe's volume concatenated with the

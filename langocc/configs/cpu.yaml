@@ -41,6 +41,8 @@ model:
                                 # (benchmarks/bench_stereo_step.py) and is not measured on the quickstart
   temporal_fusion: mean         # one input keyframe: nothing to fuse (V6's 2 keyframes are averaged)
   stereo_reference_frame: false # no stereo, no reference keyframe
+  frustum_cells: centres        # cells at the centres of their pixels (the figures of docs/results.md), not BEVDet's
+                                # corner-to-corner spread
   temporal_stereo: false        # mono lifting of 1 keyframe: 2 input keyframes cost 1.3-1.5x a step and stereo 1.1-1.2x
                                 # more (benchmarks/bench_stereo_step.py); the ablation is in docs/results.md
   unit_features: true           # |psi| <= 1 per voxel: with the unnormalised loss below, rays must turn opaque

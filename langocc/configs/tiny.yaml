@@ -20,6 +20,7 @@ model:
   depth_net: plain      # the cpu preset's (the paper's camera-aware net has its own tests)
   temporal_fusion: mean # the cpu preset's fusion, without a stereo reference keyframe
   stereo_reference_frame: false
+  frustum_cells: centres
 render: {near: 0.05, far: 30.0, n_samples: 8, importance_samples: 16, sampler: proposal, stratified: true}
 data:
   {horizon: 1, rays_per_sample: 256, rays_per_sample_reduced: null, ray_source: lidar, num_input_frames: 1,

@@ -41,7 +41,11 @@ TEMPORAL_FUSIONS = ("mean", "concat")
 """``model.temporal_fusion``: the F keyframes' volumes averaged (C channels) | BEVDet4D's concatenation of the current
 volume with the previous keyframes' (2C channels, the previous ones without gradient)."""
 
-__all__ = ["STEREO_COSTS", "TEMPORAL_FUSIONS", "depth_bin_centres", "frustum_points", "frustum_voxel_index",
+FRUSTUM_CELLS = ("centres", "corners")
+"""``model.frustum_cells``: feature cells at the centres of the pixels they cover | BEVDet's corner-to-corner
+spread (:func:`cell_pixels`)."""
+
+__all__ = ["FRUSTUM_CELLS", "STEREO_COSTS", "TEMPORAL_FUSIONS", "cell_pixels", "depth_bin_centres", "frustum_points", "frustum_voxel_index",
            "pool_frustum_to_voxels", "LSSEncoder"]
 
 
@@ -55,19 +59,34 @@ def depth_bin_centres(depth_bins: tuple[float, float, float]) -> torch.Tensor:
 
 
 @torch.no_grad()
+def cell_pixels(n_cells: int, n_pixels: int, cells: str = "centres", device=None) -> torch.Tensor:
+    """Pixel coordinate of each of ``n_cells`` feature cells along an image side of ``n_pixels`` (float32):
+
+        centres:  p_j = (j + 1/2) n_pixels / n_cells - 1/2     (the centre of the pixels cell j covers)
+        corners:  p_j = j (n_pixels - 1) / (n_cells - 1)       (BEVDet's ``linspace(0, W - 1, w)``; 0 for one cell)
+    """
+    j = torch.arange(n_cells, device=device, dtype=torch.float32)
+    if cells == "centres":
+        return (j + 0.5) * (n_pixels / n_cells) - 0.5
+    if cells == "corners":
+        return torch.linspace(0.0, float(n_pixels - 1), n_cells, device=device) if n_cells > 1 else j
+    raise ValueError(f"model.frustum_cells must be one of {', '.join(FRUSTUM_CELLS)}, got {cells!r}")
+
+
 def frustum_points(K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int, int], feat_hw: tuple[int, int],
-                   depths: torch.Tensor) -> torch.Tensor:
+                   depths: torch.Tensor, cells: str = "centres") -> torch.Tensor:
     """Ego-frame points of every (camera, depth bin, feature cell): [B, N, D, h, w, 3].
 
-    K: [B, N, 3, 3] at image size ``image_hw``; T_ego_cam: [B, N, 4, 4]; depths: [D] z-depths (m). float32, also
-    under autocast (its bf16 matmuls would move the paper's points by up to 0.3 m).
+    K: [B, N, 3, 3] at image size ``image_hw``; T_ego_cam: [B, N, 4, 4]; depths: [D] z-depths (m); ``cells``: where
+    the cells sit in the image (:func:`cell_pixels`, ``model.frustum_cells``). float32, also under autocast (its
+    bf16 matmuls would move the paper's points by up to 0.3 m).
     """
     H, W = image_hw
     h, w = feat_hw
     dev = K.device
     with torch.autocast(device_type=dev.type, enabled=False):
-        u = (torch.arange(w, device=dev, dtype=torch.float32) + 0.5) * (W / w) - 0.5
-        v = (torch.arange(h, device=dev, dtype=torch.float32) + 0.5) * (H / h) - 0.5
+        u = cell_pixels(w, W, cells, dev)
+        v = cell_pixels(h, H, cells, dev)
         vv, uu = torch.meshgrid(v, u, indexing="ij")
         pix = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1).reshape(-1, 3)  # (h w, 3)
         K_inv = torch.linalg.inv(K.float())  # (B, N, 3, 3)
@@ -140,6 +159,10 @@ class LSSEncoder(nn.Module):
                              f"{model.temporal_fusion!r}")
         self.concat = model.temporal_fusion == "concat"
         self.reference_frame = bool(model.stereo_reference_frame)
+        if model.frustum_cells not in FRUSTUM_CELLS:
+            raise ValueError(f"model.frustum_cells must be one of {', '.join(FRUSTUM_CELLS)}, got "
+                             f"{model.frustum_cells!r}")
+        self.cells = model.frustum_cells
         self.lift_channels = model.lift_channels  # C of the context maps
         self.out_channels = model.lift_channels * (2 if self.concat else 1)  # C of the volume handed on
         if model.depth_net not in DEPTH_NETS:
@@ -165,8 +188,8 @@ class LSSEncoder(nn.Module):
             with torch.random.fork_rng(devices=[]):  # the other layers' initial weights stay those without stereo
                 tail = (depth_tail(c, self.n_depth, model.depth_aspp_channels, model.depth_dcn)
                         if self.camera_aware and self.authors_stereo else None)
-                self.stereo = (BEVStereoDepth(c, self.n_depth, model.feature_stride, tail=tail)
-                               if self.authors_stereo else TemporalStereo(c))
+                self.stereo = (BEVStereoDepth(c, self.n_depth, model.feature_stride, tail=tail, cells=self.cells)
+                               if self.authors_stereo else TemporalStereo(c, cells=self.cells))
 
     def backbone_levels(self, images: torch.Tensor, n_frames: int = 1) -> list[torch.Tensor]:
         """images [B, N, 3, H, W] -> the backbone's levels [B N, C_l, h_l, w_l]. With ``model.temporal_fusion:
@@ -217,7 +240,7 @@ class LSSEncoder(nn.Module):
         h, w = logits.shape[-2:]
         logits = logits.reshape(B, N, self.n_depth, h, w)
         context = context.reshape(B, N, self.lift_channels, h, w)
-        points = None if K is None else frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
+        points = None if K is None else frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths, self.cells)
         if self.stereo is not None and n_frames >= 2 and points is not None:
             logits = self.stereo(logits, neck, points, K, T_ego_cam, (H, W), n_frames)
         return logits.softmax(dim=2), context, points
@@ -238,11 +261,11 @@ class LSSEncoder(nn.Module):
         stereo = levels[self.backbone.strides.index(STEREO_STRIDE)]
         points = stereo_points = None
         if K is not None:
-            points = frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths)
+            points = frustum_points(K, T_ego_cam, (H, W), (h, w), self.depths, self.cells)
             if n_frames >= 2:
                 M = N // n_frames
                 stereo_points = frustum_points(K[:, : N - M], T_ego_cam[:, : N - M], (H, W),
-                                               tuple(stereo.shape[-2:]), self.depths)
+                                               tuple(stereo.shape[-2:]), self.depths, self.cells)
         logits = self.stereo(hidden, stereo, stereo_points, K, T_ego_cam, (H, W), n_frames, B)
         return logits.softmax(dim=2), context, points
 

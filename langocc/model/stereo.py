@@ -13,7 +13,9 @@ is seen by the previous camera at
 and is *valid* when z > ``MIN_DEPTH`` and (u', v') lies inside the image, -0.5 <= u' <= W - 0.5 and
 -0.5 <= v' <= H - 0.5 (pixel p covers [p - 0.5, p + 0.5]); in ``F.grid_sample``'s normalised coordinates
 (``align_corners=False``) that is |g| <= 1 with ``g = (2 (u' + 0.5) / W - 1, 2 (v' + 0.5) / H - 1)``, the same for
-any feature stride. The previous keyframe's stereo features F' [C, h, w] are sampled there bilinearly,
+any feature stride. With ``model.frustum_cells: corners`` (BEVDet's cells, corner to corner) the coordinates are
+BEVStereo's ``g = (2 u' / (W - 1) - 1, 2 v' / (H - 1) - 1)``, sampled with ``align_corners=True``, and valid
+means 0 <= u' <= W - 1, 0 <= v' <= H - 1. The previous keyframe's stereo features F' [C, h, w] are sampled there bilinearly,
 ``s_k = F'(g_k)`` (border values between the outer cell centres and the image edge; 0 where not valid), and the
 cost volume is the group-wise correlation (GwcNet) of the current cell's stereo feature f with them, C channels in
 G groups of C / G:
@@ -62,11 +64,13 @@ STEREO_GROUPS = 8
 
 
 @torch.no_grad()
-def project_to_camera(points: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int, int]
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
+def project_to_camera(points: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int, int],
+                      cells: str = "centres") -> tuple[torch.Tensor, torch.Tensor]:
     """Project ego points [B, N, D, h, w, 3] into cameras (K [B, N, 3, 3], T_ego_cam [B, N, 4, 4], one per
-    (b, n)): ``grid_sample`` coordinates [B, N, D, h, w, 2] (``align_corners=False``; -2 where not valid) and the
-    validity mask [B, N, D, h, w] (in front of the camera and inside the image, see the module docstring)."""
+    (b, n)): ``grid_sample`` coordinates [B, N, D, h, w, 2] (-2 where not valid) and the validity mask
+    [B, N, D, h, w] (in front of the camera and |g| <= 1, see the module docstring). ``cells`` centres:
+    ``g = 2 (u' + 1/2) / W - 1`` for ``align_corners=False``; corners (BEVStereo's): ``g = 2 u' / (W - 1) - 1`` for
+    ``align_corners=True``, the convention of ``model.frustum_cells``."""
     H, W = image_hw
     with torch.autocast(device_type=points.device.type, enabled=False):  # bf16 misplaces u' by up to 7 px at 704
         T_cam_ego = torch.linalg.inv(T_ego_cam.double()).float()
@@ -74,22 +78,28 @@ def project_to_camera(points: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Te
         proj = torch.einsum("bnij,bndhwj->bndhwi", P[..., :3], points.float()) + P[..., None, None, None, :, 3]
     z = proj[..., 2]
     zc = z.clamp_min(MIN_DEPTH)
-    gx = 2.0 * (proj[..., 0] / zc + 0.5) / W - 1.0
-    gy = 2.0 * (proj[..., 1] / zc + 0.5) / H - 1.0
+    if cells == "corners":
+        gx = 2.0 * (proj[..., 0] / zc) / max(W - 1, 1) - 1.0
+        gy = 2.0 * (proj[..., 1] / zc) / max(H - 1, 1) - 1.0
+    else:
+        gx = 2.0 * (proj[..., 0] / zc + 0.5) / W - 1.0
+        gy = 2.0 * (proj[..., 1] / zc + 0.5) / H - 1.0
     valid = (z > MIN_DEPTH) & (gx.abs() <= 1.0) & (gy.abs() <= 1.0)
     grid = torch.stack([gx, gy], dim=-1)
     return torch.where(valid[..., None], grid, torch.full_like(grid, -2.0)), valid
 
 
-def sample_features(features: torch.Tensor, grid: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def sample_features(features: torch.Tensor, grid: torch.Tensor, valid: torch.Tensor, cells: str = "centres"
+                    ) -> torch.Tensor:
     """Bilinear samples [B, N, C, D, h, w] of feature maps [B, N, C, h', w'] at ``grid`` [B, N, D, h, w, 2]
-    (:func:`project_to_camera`), 0 where not ``valid``. Differentiable in ``features``. Sampled in the grid's
-    dtype (float32: a bf16 grid is off by up to 0.7 px at 704 px)."""
+    (:func:`project_to_camera` with the same ``cells``: ``align_corners`` True for corners), 0 where not
+    ``valid``. Differentiable in ``features``. Sampled in the grid's dtype (float32: a bf16 grid is off by up to
+    0.7 px at 704 px)."""
     B, N, C = features.shape[:3]
     D, h, w = grid.shape[2:5]
     g = grid.reshape(B * N, D * h, w, 2)
     s = F.grid_sample(features.reshape(B * N, C, *features.shape[-2:]).to(g.dtype), g, mode="bilinear",
-                      padding_mode="border", align_corners=False)  # (B N, C, D h, w)
+                      padding_mode="border", align_corners=cells == "corners")  # (B N, C, D h, w)
     return s.view(B, N, C, D, h, w) * valid[:, :, None].to(s.dtype)
 
 
@@ -105,14 +115,15 @@ def group_correlation(current: torch.Tensor, sampled: torch.Tensor, groups: int)
 
 
 def cost_volume(current: torch.Tensor, previous: torch.Tensor, points: torch.Tensor, K_prev: torch.Tensor,
-                T_prev: torch.Tensor, image_hw: tuple[int, int], groups: int = STEREO_GROUPS
+                T_prev: torch.Tensor, image_hw: tuple[int, int], groups: int = STEREO_GROUPS, cells: str = "centres"
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The cost volume [B, N, G, D, h, w] and its validity mask [B, N, D, h, w] of the current cameras' stereo
     features ``current`` [B, N, C, h, w] against ``previous`` [B, N, C, h, w], the same cameras one keyframe
     earlier (K_prev [B, N, 3, 3] at ``image_hw``, T_prev [B, N, 4, 4] camera -> ego(t0)), at the current cameras'
-    frustum points [B, N, D, h, w, 3] (ego(t0)). The formulas are in the module docstring."""
-    grid, valid = project_to_camera(points, K_prev, T_prev, image_hw)
-    return group_correlation(current, sample_features(previous, grid, valid), groups), valid
+    frustum points [B, N, D, h, w, 3] (ego(t0)) placed by ``cells`` (``model.frustum_cells``). The formulas are in
+    the module docstring."""
+    grid, valid = project_to_camera(points, K_prev, T_prev, image_hw, cells)
+    return group_correlation(current, sample_features(previous, grid, valid, cells), groups), valid
 
 
 class TemporalStereo(nn.Module):
@@ -120,9 +131,9 @@ class TemporalStereo(nn.Module):
     (module docstring: ``logits = mono + R([cost | mask])``)."""
 
     def __init__(self, in_channels: int, channels: int = STEREO_CHANNELS, groups: int = STEREO_GROUPS,
-                 hidden: int = 8):
+                 hidden: int = 8, cells: str = "centres"):
         super().__init__()
-        self.groups = groups
+        self.groups, self.cells = groups, cells
         self.proj = nn.Conv2d(in_channels, channels, 1)
         self.refine = nn.Sequential(
             nn.Conv3d(groups + 1, hidden, 3, padding=1, padding_mode="replicate"), nn.ReLU(inplace=True),
@@ -140,7 +151,7 @@ class TemporalStereo(nn.Module):
         M = N // n_frames  # cameras per keyframe
         feats = self.proj(neck).view(B, N, -1, h, w)
         cost, valid = cost_volume(feats[:, : N - M], feats[:, M:], points[:, : N - M], K[:, M:], T_ego_cam[:, M:],
-                                  image_hw, self.groups)
+                                  image_hw, self.groups, self.cells)
         x = torch.cat([cost, valid[:, :, None].to(cost.dtype)], dim=2).flatten(0, 1)  # (B (N - M), G + 1, D, h, w)
         delta = self.refine(x).view(B, N - M, D, h, w)
         return torch.cat([logits[:, : N - M] + delta.to(logits.dtype), logits[:, N - M:]], dim=1)

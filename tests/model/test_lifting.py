@@ -1,5 +1,6 @@
 """LSS lifting: frustum geometry and the scatter-add pooling against a naive Python loop."""
 import numpy as np
+import pytest
 import torch
 
 from langocc.config import GridConfig
@@ -61,3 +62,48 @@ def test_frustum_points_project_back_to_their_cells_at_their_depth():
     assert torch.allclose(uv[0, 0, 0], torch.tensor([7.5, 7.5]), atol=1e-4)  # cell centre (0.5 * 16 - 0.5)
     assert torch.allclose(uv[2, 3, 7], torch.tensor([119.5, 55.5]), atol=1e-4)
     assert depth_bin_centres((1.0, 45.0, 0.5)).numel() == 88
+
+
+def test_frustum_cells_at_pixel_centres_or_corner_to_corner_as_bevdet():
+    from langocc.model.lifting import cell_pixels
+
+    # centres: cell j covers pixels [j s, (j + 1) s) of stride s, its centre (j + 1/2) s - 1/2
+    assert cell_pixels(4, 16).tolist() == [1.5, 5.5, 9.5, 13.5]
+    # corners: BEVDet's linspace(0, W - 1, w): first cell at pixel 0, last at W - 1
+    assert cell_pixels(4, 16, "corners").tolist() == [0.0, 5.0, 10.0, 15.0]
+    assert cell_pixels(1, 16, "corners").tolist() == [0.0]
+    with pytest.raises(ValueError, match="frustum_cells"):
+        cell_pixels(4, 16, "edges")
+
+
+@pytest.mark.parametrize("cells", ["centres", "corners"])
+def test_frustum_points_project_back_to_their_cells_pixels_and_stereo_samples_read_the_cell_back(cells):
+    """x_k(i, j) = T d_k K^-1 [u_j, v_i, 1] projects to (u_j, v_i) at every depth; the stereo sampling of the same
+    camera (zero motion) at those projections reads each cell's own feature (align_corners matched to the cells)."""
+    from langocc.model.lifting import cell_pixels
+    from langocc.model.stereo import project_to_camera, sample_features
+
+    H, W, h, w = 64, 112, 8, 14
+    K = torch.tensor([[90.0, 0.0, 55.5], [0.0, 90.0, 31.5], [0.0, 0.0, 1.0]])[None, None]
+    T = torch.eye(4)
+    T[:3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    T[:3, 3] = torch.tensor([1.0, 0.5, 1.6])
+    T = T[None, None]
+    depths = torch.tensor([2.0, 7.5, 30.0])
+    pts = frustum_points(K, T, (H, W), (h, w), depths, cells)  # (1, 1, 3, h, w, 3)
+    cam = torch.einsum("ij,dhwj->dhwi", torch.linalg.inv(T[0, 0])[:3, :3], pts[0, 0]) + torch.linalg.inv(T[0, 0])[:3, 3]
+    uv = torch.einsum("ij,dhwj->dhwi", K[0, 0], cam)
+    uv = uv[..., :2] / uv[..., 2:]
+    torch.testing.assert_close(uv[..., 0], cell_pixels(w, W, cells).expand(3, h, w), atol=1e-3, rtol=0)
+    torch.testing.assert_close(uv[..., 1], cell_pixels(h, H, cells)[:, None].expand(3, h, w), atol=1e-3, rtol=0)
+    feats = torch.arange(h * w, dtype=torch.float32).view(1, 1, 1, h, w)
+    grid, valid = project_to_camera(pts, K, T, (H, W), cells)
+    assert valid.all()
+    read = sample_features(feats, grid, valid, cells)[0, 0, 0]  # (3, h, w)
+    torch.testing.assert_close(read, feats[0, 0, 0].expand(3, h, w), atol=2e-2, rtol=0)
+    from langocc.config import load_config
+
+    assert load_config("paper").model.frustum_cells == "corners" and load_config("cpu").model.frustum_cells == "centres"
+    other = "corners" if cells == "centres" else "centres"
+    wrong = sample_features(feats, grid, valid, other)[0, 0, 0]
+    assert (wrong - feats[0, 0, 0]).abs().max() > 0.1  # the other convention reads between the cells

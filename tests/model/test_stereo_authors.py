@@ -18,25 +18,26 @@ def _one(x):
     return x[None, None]
 
 
+@pytest.mark.parametrize("cells", ["centres", "corners"])
 @pytest.mark.parametrize("motion", [(0.0, 1.5, 0.0), (-1.0, 1.5, 0.0), (-1.5, -1.5, 3.0), (0.0, -2.0, -2.0)],
                          ids=["sideways", "forward+sideways", "forward+sideways+yaw", "sideways+yaw"])
-def test_the_sad_cost_peaks_at_the_true_depth_of_a_textured_plane(motion):
+def test_the_sad_cost_peaks_at_the_true_depth_of_a_textured_plane(motion, cells):
     """The plane of the correlation test (z-depth 5 m, bin 4), seen from a previous pose 1.5 - 2 m to the side:
     where the neighbouring bins sample the previous image at least half a cell away from the true bin, the stereo
-    probability q peaks at the true bin in >= 95 % of the cells, and its mean over the cells peaks there."""
+    probability q peaks at the true bin in >= 95 % of the cells, and its mean over the cells peaks there; with the
+    cells at the pixel centres and with BEVDet's corner-to-corner cells (``model.frustum_cells``)."""
     dx, dy, yaw = motion
     depth, k_true = 5.0, 4
     T_now, T_prev = pose(0.0, 0.0), pose(dx, dy, yaw)
-    now = plane_texture(T_now, depth)
-    prev = plane_texture(T_prev, depth)
-    points = frustum_points(_one(K), _one(T_now), (H, W), (h, w), DEPTHS)
-    q = sad_cost_probabilities(_one(now), _one(prev), points, _one(K), _one(T_prev), (H, W))
+    now = plane_texture(T_now, depth, cells=cells)
+    prev = plane_texture(T_prev, depth, cells=cells)
+    points = frustum_points(_one(K), _one(T_now), (H, W), (h, w), DEPTHS, cells)
+    q = sad_cost_probabilities(_one(now), _one(prev), points, _one(K), _one(T_prev), (H, W), cells=cells)
     assert q.shape == (1, 1, len(DEPTHS), h, w) and torch.allclose(q.sum(dim=2), torch.ones(()), atol=1e-5)
-    grid, valid = project_to_camera(points, _one(K), _one(T_prev), (H, W))
+    grid, valid = project_to_camera(points, _one(K), _one(T_prev), (H, W), cells)
     grid, valid, q = grid[0, 0], valid[0, 0], q[0, 0]
-    cells = (grid + 1) / 2 * torch.tensor([w, h])
-    apart = torch.minimum((cells[k_true] - cells[k_true - 1]).norm(dim=-1),
-                          (cells[k_true] - cells[k_true + 1]).norm(dim=-1))
+    at = (grid + 1) / 2 * (torch.tensor([w, h]) - (1 if cells == "corners" else 0))  # in cells
+    apart = torch.minimum((at[k_true] - at[k_true - 1]).norm(dim=-1), (at[k_true] - at[k_true + 1]).norm(dim=-1))
     resolvable = valid[k_true] & valid[k_true - 1] & valid[k_true + 1] & (apart >= 0.5)
     assert resolvable.float().mean() > 0.5
     hit = (q.argmax(dim=0) == k_true)[resolvable].float().mean().item()
