@@ -90,6 +90,11 @@ class ModelConfig:
     """With ``temporal_stereo``: the oldest input keyframe only serves as the stereo reference of the next one and is
     not lifted into the volume (BEVStereo4D's ``extra_ref_frames = 1``: with ``data.num_input_frames`` 3 the
     keyframes t and t - 1 are lifted, t - 1 with its cost against t - 2)."""
+    stereo_validity: str = "projection"
+    """With ``stereo_cost: authors``: which depth bins get the cost's bias b (5): projection (the points the previous
+    camera does not see: behind it or outside its image, their samples 0) | first_channel (BEVStereo's: the last
+    channel group's first channel sampled with zero padding as exactly 0, which also flags seen points whose
+    post-ReLU feature is 0). :func:`langocc.model.stereo_authors.sad_cost_probabilities`."""
     frustum_cells: str = "centres"
     """Where the lifting puts feature cell (i, j) in the image of size (H, W) with an (h, w) feature map: centres
     (``u_j = (j + 1/2) W / w - 1/2``, the centre of the pixels the cell covers; stereo samples with

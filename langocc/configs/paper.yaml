@@ -28,6 +28,7 @@ model:
   depth_dcn: false
   temporal_fusion: concat         # BEVDet4D's: [current volume | previous volume without gradient] into the decoder
   stereo_reference_frame: true    # BEVStereo4D's extra reference: keyframe t-2 gives t-1 its stereo cost, not lifted
+  stereo_validity: first_channel  # BEVStereo's: a bin is unseen where the last group's first channel samples exactly 0
   frustum_cells: corners          # BEVDet's frustum: cells spread linspace(0, W - 1, w); stereo align_corners=True
 # 50 coarse intervals with jittered edges, then 100 importance intervals from their weights; only the 100 rendered
 render: {near: 0.05, far: 40.0, n_samples: 50, importance_samples: 100, sampler: proposal, stratified: true}

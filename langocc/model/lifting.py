@@ -188,7 +188,8 @@ class LSSEncoder(nn.Module):
             with torch.random.fork_rng(devices=[]):  # the other layers' initial weights stay those without stereo
                 tail = (depth_tail(c, self.n_depth, model.depth_aspp_channels, model.depth_dcn)
                         if self.camera_aware and self.authors_stereo else None)
-                self.stereo = (BEVStereoDepth(c, self.n_depth, model.feature_stride, tail=tail, cells=self.cells)
+                self.stereo = (BEVStereoDepth(c, self.n_depth, model.feature_stride, tail=tail, cells=self.cells,
+                                              validity=model.stereo_validity)
                                if self.authors_stereo else TemporalStereo(c, cells=self.cells))
 
     def backbone_levels(self, images: torch.Tensor, n_frames: int = 1) -> list[torch.Tensor]:

@@ -48,6 +48,8 @@ its last blocks); no iterative depth-range sampling (the original BEVStereo's mu
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -65,12 +67,13 @@ STEREO_GROUPS = 8
 
 @torch.no_grad()
 def project_to_camera(points: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int, int],
-                      cells: str = "centres") -> tuple[torch.Tensor, torch.Tensor]:
+                      cells: str = "centres", mask_outside: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """Project ego points [B, N, D, h, w, 3] into cameras (K [B, N, 3, 3], T_ego_cam [B, N, 4, 4], one per
     (b, n)): ``grid_sample`` coordinates [B, N, D, h, w, 2] (-2 where not valid) and the validity mask
     [B, N, D, h, w] (in front of the camera and |g| <= 1, see the module docstring). ``cells`` centres:
     ``g = 2 (u' + 1/2) / W - 1`` for ``align_corners=False``; corners (BEVStereo's): ``g = 2 u' / (W - 1) - 1`` for
-    ``align_corners=True``, the convention of ``model.frustum_cells``."""
+    ``align_corners=True``, the convention of ``model.frustum_cells``. ``mask_outside`` False: only the points
+    behind the camera get -2 (BEVStereo's grid: the others keep their coordinates, inside the image or not)."""
     H, W = image_hw
     with torch.autocast(device_type=points.device.type, enabled=False):  # bf16 misplaces u' by up to 7 px at 704
         T_cam_ego = torch.linalg.inv(T_ego_cam.double()).float()
@@ -86,21 +89,24 @@ def project_to_camera(points: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Te
         gy = 2.0 * (proj[..., 1] / zc + 0.5) / H - 1.0
     valid = (z > MIN_DEPTH) & (gx.abs() <= 1.0) & (gy.abs() <= 1.0)
     grid = torch.stack([gx, gy], dim=-1)
-    return torch.where(valid[..., None], grid, torch.full_like(grid, -2.0)), valid
+    keep = valid if mask_outside else z > MIN_DEPTH
+    return torch.where(keep[..., None], grid, torch.full_like(grid, -2.0)), valid
 
 
-def sample_features(features: torch.Tensor, grid: torch.Tensor, valid: torch.Tensor, cells: str = "centres"
-                    ) -> torch.Tensor:
+def sample_features(features: torch.Tensor, grid: torch.Tensor, valid: Optional[torch.Tensor],
+                    cells: str = "centres") -> torch.Tensor:
     """Bilinear samples [B, N, C, D, h, w] of feature maps [B, N, C, h', w'] at ``grid`` [B, N, D, h, w, 2]
     (:func:`project_to_camera` with the same ``cells``: ``align_corners`` True for corners), 0 where not
-    ``valid``. Differentiable in ``features``. Sampled in the grid's dtype (float32: a bf16 grid is off by up to
-    0.7 px at 704 px)."""
+    ``valid``; ``valid`` None: BEVStereo's sampling, zero padding outside the map and no mask. Differentiable in
+    ``features``. Sampled in the grid's dtype (float32: a bf16 grid is off by up to 0.7 px at 704 px)."""
     B, N, C = features.shape[:3]
     D, h, w = grid.shape[2:5]
     g = grid.reshape(B * N, D * h, w, 2)
     s = F.grid_sample(features.reshape(B * N, C, *features.shape[-2:]).to(g.dtype), g, mode="bilinear",
-                      padding_mode="border", align_corners=cells == "corners")  # (B N, C, D h, w)
-    return s.view(B, N, C, D, h, w) * valid[:, :, None].to(s.dtype)
+                      padding_mode="border" if valid is not None else "zeros",
+                      align_corners=cells == "corners")  # (B N, C, D h, w)
+    s = s.view(B, N, C, D, h, w)
+    return s if valid is None else s * valid[:, :, None].to(s.dtype)
 
 
 def group_correlation(current: torch.Tensor, sampled: torch.Tensor, groups: int) -> torch.Tensor:

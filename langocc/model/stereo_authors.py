@@ -30,9 +30,11 @@ With ``model.depth_net: camera_aware`` (the ``paper`` preset) h is the camera-aw
 its ASPP (and DCN, when set) come between B3 and the 1x1 conv, as in BEVDet's stereo depth net
 (:mod:`langocc.model.depth_net`). With ``model.stereo_reference_frame`` the oldest input keyframe only serves as
 the reference of the next one (BEVDet's extra keyframe t-2), so every lifted keyframe gets a cost. Differences from
-BEVDet's layers: a point is invalid by its projection (BEVDet: its first channel sampled as exactly 0). The cells
-and samples follow ``model.frustum_cells``: corner to corner with ``align_corners=True`` as BEVDet (the ``paper``
-preset), or at the pixel centres with ``align_corners=False``.
+The cells and samples follow ``model.frustum_cells``: corner to corner with ``align_corners=True`` as BEVDet (the
+``paper`` preset), or at the pixel centres with ``align_corners=False``. Which bins get b follows
+``model.stereo_validity``: ``first_channel`` (the ``paper`` preset) is BEVDet's test, the last channel group's
+first channel sampled (zero padding) as exactly 0, which also flags seen points whose post-ReLU feature is 0;
+``projection`` flags the points behind the previous camera or outside its image and zeroes their samples.
 """
 from __future__ import annotations
 
@@ -46,10 +48,13 @@ from torchvision.models.resnet import BasicBlock
 
 from langocc.model.stereo import project_to_camera, sample_features
 
-__all__ = ["INVALID_BIAS", "GROUP", "STEREO_STRIDE", "sad_cost_probabilities", "BEVStereoDepth"]
+__all__ = ["INVALID_BIAS", "GROUP", "STEREO_VALIDITY", "STEREO_STRIDE", "sad_cost_probabilities", "BEVStereoDepth"]
 
 INVALID_BIAS = 5.0
 """b: added to the cost of a bin whose point the previous camera does not see (BEVDet's ``bias=5.``)."""
+STEREO_VALIDITY = ("projection", "first_channel")
+"""``model.stereo_validity``: which bins get the bias b: those whose point the previous camera does not see (by its
+projection) | BEVStereo's, those whose sample of the last channel group's first channel is exactly 0."""
 GROUP = 4
 """Channels sampled per ``F.grid_sample`` call while the cost is summed (memory only; the sum is over all)."""
 STEREO_STRIDE = 4
@@ -59,19 +64,27 @@ STEREO_STRIDE = 4
 @torch.no_grad()
 def sad_cost_probabilities(current: torch.Tensor, previous: torch.Tensor, points: torch.Tensor,
                            K_prev: torch.Tensor, T_prev: torch.Tensor, image_hw: tuple[int, int],
-                           bias: float = INVALID_BIAS, group: int = GROUP, cells: str = "centres") -> torch.Tensor:
+                           bias: float = INVALID_BIAS, group: int = GROUP, cells: str = "centres",
+                           validity: str = "projection") -> torch.Tensor:
     """``q_k = softmax_k(-(sum_c |f_c - s_{k,c}| + b [not valid]))`` [B, N, D, h, w], float32, no gradient.
 
     current, previous: stereo features [B, N, C, h, w] of the current cameras and of the same cameras one keyframe
     earlier (K_prev [B, N, 3, 3] at ``image_hw``, T_prev [B, N, 4, 4] camera -> ego(t0)); points: the current
     cameras' frustum points [B, N, D, h, w, 3] at the features' cells, placed by ``cells`` (``model.frustum_cells``;
-    module docstring)."""
-    grid, valid = project_to_camera(points, K_prev, T_prev, image_hw, cells)
+    module docstring). ``validity`` (``model.stereo_validity``): projection, ``not valid`` = behind the previous
+    camera or outside its image, those samples 0; first_channel (BEVStereo's), zero-padded samples everywhere and
+    ``not valid`` = the first channel of the last group sampled as exactly 0."""
+    if validity not in STEREO_VALIDITY:
+        raise ValueError(f"model.stereo_validity must be one of {', '.join(STEREO_VALIDITY)}, got {validity!r}")
+    theirs = validity == "first_channel"
+    grid, valid = project_to_camera(points, K_prev, T_prev, image_hw, cells, mask_outside=not theirs)
     B, N, C, h, w = current.shape
     cost = torch.zeros(B, N, points.shape[2], h, w, dtype=torch.float32, device=current.device)
     for c0 in range(0, C, group):
-        s = sample_features(previous[:, :, c0 : c0 + group], grid, valid, cells)  # (B, N, g, D, h, w), 0 where not valid
+        s = sample_features(previous[:, :, c0 : c0 + group], grid, None if theirs else valid, cells)  # (B, N, g, D, h, w)
         cost += (current[:, :, c0 : c0 + group, None].float() - s.float()).abs().sum(dim=2)
+    if theirs:
+        valid = s[:, :, 0] != 0  # the last group's first channel
     cost += bias * (~valid).float()
     return (-cost).softmax(dim=2)
 
@@ -80,7 +93,7 @@ class BEVStereoDepth(nn.Module):
     """The stereo depth branch (module docstring): Q, the three BasicBlocks and the 1x1 logit conv."""
 
     def __init__(self, hidden_channels: int, n_depth: int, feature_stride: int, tail: Optional[list] = None,
-                 cells: str = "centres"):
+                 cells: str = "centres", validity: str = "projection"):
         """``tail``: the layers after B3 (default: the 1x1 logit conv alone; the camera-aware depth net puts its
         ASPP / DCN before it, :func:`langocc.model.depth_net.depth_tail`)."""
         super().__init__()
@@ -95,7 +108,9 @@ class BEVStereoDepth(nn.Module):
         self.cost_net = nn.Sequential(*layers)
         self.depth_conv = nn.Sequential(BasicBlock(c + D, c, downsample=nn.Conv2d(c + D, c, 1)), BasicBlock(c, c),
                                         BasicBlock(c, c), *(tail if tail is not None else [nn.Conv2d(c, D, 1)]))
-        self.n_depth, self.cells = D, cells
+        if validity not in STEREO_VALIDITY:
+            raise ValueError(f"model.stereo_validity must be one of {', '.join(STEREO_VALIDITY)}, got {validity!r}")
+        self.n_depth, self.cells, self.validity = D, cells, validity
 
     def forward(self, hidden: torch.Tensor, stereo: torch.Tensor, points: Optional[torch.Tensor],
                 K: Optional[torch.Tensor], T_ego_cam: Optional[torch.Tensor], image_hw: tuple[int, int],
@@ -113,7 +128,7 @@ class BEVStereoDepth(nn.Module):
             M = N // n_frames  # cameras per keyframe
             f = stereo.view(B, N, -1, h4, w4)
             q[:, : N - M] = sad_cost_probabilities(f[:, : N - M], f[:, M:], points, K[:, M:], T_ego_cam[:, M:],
-                                                   image_hw, cells=self.cells)
+                                                   image_hw, cells=self.cells, validity=self.validity)
         cost = self.cost_net(q.flatten(0, 1).to(hidden.dtype))
         if cost.shape[-2:] != (h, w):  # an input size that is no multiple of the backbone's strides
             cost = F.interpolate(cost, size=(h, w), mode="bilinear", align_corners=False)

@@ -104,6 +104,7 @@ def test_frustum_points_project_back_to_their_cells_pixels_and_stereo_samples_re
     from langocc.config import load_config
 
     assert load_config("paper").model.frustum_cells == "corners" and load_config("cpu").model.frustum_cells == "centres"
+    assert load_config("paper").model.stereo_validity == "first_channel"
     other = "corners" if cells == "centres" else "centres"
     wrong = sample_features(feats, grid, valid, other)[0, 0, 0]
     assert (wrong - feats[0, 0, 0]).abs().max() > 0.1  # the other convention reads between the cells

@@ -173,3 +173,31 @@ def test_an_unknown_stereo_cost_or_a_stride_it_cannot_reach_is_refused():
         LangOccNet(cfg)
     with pytest.raises(ValueError, match="lifting stride of 4 x 2"):
         BEVStereoDepth(32, 8, 2)
+
+
+@pytest.mark.parametrize("validity", ["projection", "first_channel"])
+def test_which_bins_get_the_bias_by_projection_or_as_bevstereo_where_the_first_channel_samples_zero(validity):
+    """model.stereo_validity. The previous image's features are 0 in its left half (as post-ReLU maps often are);
+    seen from 1.5 m to the side, a cell's bins land in either half. BEVStereo's test (first_channel) adds b = 5 to
+    the bins that sample exactly 0 there although the camera sees them; the projection test adds nothing to bins it
+    sees. Read off q: log q_k(b) - log q_k(0) = -b [flagged_k] + const per cell."""
+    T_now, T_prev = pose(0.0, 0.0), pose(0.0, 1.5)
+    now = plane_texture(T_now, 5.0, cells="corners").abs() + 1.0
+    prev = plane_texture(T_prev, 5.0, cells="corners").abs() + 1.0
+    prev[:, :, : w // 2] = 0.0
+    points = frustum_points(_one(K), _one(T_now), (H, W), (h, w), DEPTHS, "corners")
+    lq = {b: sad_cost_probabilities(_one(now), _one(prev), points, _one(K), _one(T_prev), (H, W), bias=b,
+                                    cells="corners", validity=validity)[0, 0].log() for b in (0.0, INVALID_BIAS)}
+    shift = lq[INVALID_BIAS] - lq[0.0]  # (D, h, w)
+    grid, valid = project_to_camera(points, _one(K), _one(T_prev), (H, W), "corners")
+    x = ((grid[0, 0, ..., 0] + 1) / 2 * (w - 1))  # sampled column, in cells
+    zero = valid[0, 0] & (x <= w // 2 - 1.5)
+    lit = valid[0, 0] & (x >= w // 2 + 0.5)
+    both = zero.any(dim=0) & lit.any(dim=0)  # cells with bins in both halves
+    assert both.sum() >= 20
+    d_zero = (shift * zero).sum(dim=0)[both] / zero.sum(dim=0)[both]
+    d_lit = (shift * lit).sum(dim=0)[both] / lit.sum(dim=0)[both]
+    expect = -INVALID_BIAS if validity == "first_channel" else 0.0
+    torch.testing.assert_close(d_zero - d_lit, torch.full_like(d_zero, expect), atol=1e-3, rtol=0)
+    with pytest.raises(ValueError, match="stereo_validity"):
+        sad_cost_probabilities(_one(now), _one(prev), points, _one(K), _one(T_prev), (H, W), validity="zeros")
