@@ -22,7 +22,7 @@ plain per-camera net by BEVDepth's camera-aware one (:mod:`langocc.model.depth_n
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 import torch.nn as nn
@@ -192,23 +192,43 @@ class LSSEncoder(nn.Module):
                                               validity=model.stereo_validity)
                                if self.authors_stereo else TemporalStereo(c, cells=self.cells))
 
+    def by_keyframe(self, fn: Callable, *inputs, batch: int, n_frames: int):
+        """``fn(*inputs)`` for inputs whose first dimension is B N (tensors, or lists of them), B = ``batch``, the N
+        cameras of ``n_frames`` keyframes (keyframe t's first). With ``model.temporal_fusion: concat`` and several
+        keyframes, as BEVDet4D: ``fn`` runs on one keyframe's cameras at a time (its own batch-norm batch), the
+        oldest first, and on the earlier keyframes without gradient; the outputs (a tensor, or a tuple / list of
+        them, first dimension B M) are put back in the input's order. Otherwise ``fn`` over all at once."""
+        if not (self.concat and n_frames > 1):
+            return fn(*inputs)
+
+        def part(x, f):
+            if isinstance(x, (list, tuple)):
+                return type(x)(part(y, f) for y in x)
+            return x.view(batch, n_frames, -1, *x.shape[1:])[:, f].flatten(0, 1)
+
+        outs = [None] * n_frames
+        for f in reversed(range(n_frames)):
+            with torch.set_grad_enabled(torch.is_grad_enabled() and f == 0):
+                outs[f] = fn(*(part(x, f) for x in inputs))
+
+        def join(parts):
+            if isinstance(parts[0], (list, tuple)):
+                return type(parts[0])(join([p[i] for p in parts]) for i in range(len(parts[0])))
+            return torch.stack([p.view(batch, -1, *p.shape[1:]) for p in parts], dim=1).flatten(0, 2)
+
+        return join(outs)
+
     def backbone_levels(self, images: torch.Tensor, n_frames: int = 1) -> list[torch.Tensor]:
         """images [B, N, 3, H, W] -> the backbone's levels [B N, C_l, h_l, w_l]. With ``model.temporal_fusion:
-        concat`` the cameras of the earlier keyframes (all but the first N / ``n_frames``) run without gradient, as
-        BEVDet4D runs its previous frames."""
+        concat`` each keyframe's cameras are a batch of their own and the earlier keyframes' run without gradient,
+        as BEVDet4D runs its previous frames (:meth:`by_keyframe`)."""
         B, N, _, H, W = images.shape
-        M = N // n_frames
-        if not (self.concat and n_frames > 1 and torch.is_grad_enabled()):
-            return self.backbone(images.reshape(B * N, 3, H, W))
-        now = self.backbone(images[:, :M].reshape(B * M, 3, H, W))
-        with torch.no_grad():
-            before = self.backbone(images[:, M:].reshape(B * (N - M), 3, H, W))
-        return [torch.cat([a.view(B, M, *a.shape[1:]), b.view(B, N - M, *b.shape[1:])], dim=1).flatten(0, 1)
-                for a, b in zip(now, before)]
+        return self.by_keyframe(self.backbone, images.reshape(B * N, 3, H, W), batch=B, n_frames=n_frames)
 
     def neck_features(self, images: torch.Tensor, n_frames: int = 1) -> torch.Tensor:
         """images [B, N, 3, H, W] in [0, 1] -> neck maps [B N, neck_channels, h, w]."""
-        return self.neck(self.backbone_levels(images, n_frames))
+        return self.by_keyframe(self.neck, self.backbone_levels(images, n_frames), batch=images.shape[0],
+                                n_frames=n_frames)
 
     def depth_and_context(self, images: torch.Tensor, K: Optional[torch.Tensor] = None,
                           T_ego_cam: Optional[torch.Tensor] = None, n_frames: int = 1,
@@ -219,12 +239,13 @@ class LSSEncoder(nn.Module):
         depth_prob, context, _ = self._lift_inputs(images, K, T_ego_cam, n_frames, camera)
         return depth_prob, context
 
-    def _depth_net_outputs(self, neck: torch.Tensor, camera: Optional[torch.Tensor]
+    def _depth_net_outputs(self, neck: torch.Tensor, camera: Optional[torch.Tensor], batch: int, n_frames: int
                            ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(logits [B N, D, h, w], context [B N, C, h, w]) of the monocular depth net over neck maps [B N, c, h, w]."""
+        """(logits [B N, D, h, w], context [B N, C, h, w]) of the monocular depth net over neck maps [B N, c, h, w]
+        (:meth:`by_keyframe`)."""
         if self.camera_aware:
-            return self.depth_net(neck, self._camera_rows(camera))
-        out = self.depth_net(neck)  # (B N, D + C, h, w)
+            return self.by_keyframe(self.depth_net, neck, self._camera_rows(camera), batch=batch, n_frames=n_frames)
+        out = self.by_keyframe(self.depth_net, neck, batch=batch, n_frames=n_frames)  # (B N, D + C, h, w)
         return out[:, : self.n_depth], out[:, self.n_depth:]
 
     def _camera_rows(self, camera: Optional[torch.Tensor]) -> torch.Tensor:
@@ -237,7 +258,7 @@ class LSSEncoder(nn.Module):
             return self._lift_inputs_authors_stereo(images, K, T_ego_cam, n_frames, camera)
         B, N, _, H, W = images.shape
         neck = self.neck_features(images, n_frames)
-        logits, context = self._depth_net_outputs(neck, camera)
+        logits, context = self._depth_net_outputs(neck, camera, B, n_frames)
         h, w = logits.shape[-2:]
         logits = logits.reshape(B, N, self.n_depth, h, w)
         context = context.reshape(B, N, self.lift_channels, h, w)
@@ -252,10 +273,12 @@ class LSSEncoder(nn.Module):
         backbone's stride-4 maps."""
         B, N, _, H, W = images.shape
         levels = self.backbone_levels(images, n_frames)
+        neck = self.by_keyframe(self.neck, levels, batch=B, n_frames=n_frames)
         if self.camera_aware:  # the depth-gated map x_d and the gated context
-            hidden, context = self.depth_net.gated(self.neck(levels), self._camera_rows(camera))
+            hidden, context = self.by_keyframe(self.depth_net.gated, neck, self._camera_rows(camera), batch=B,
+                                               n_frames=n_frames)
         else:
-            hidden = self.depth_net[:3](self.neck(levels))  # (B N, c, h, w): 3x3 conv-BN-ReLU
+            hidden = self.by_keyframe(self.depth_net[:3], neck, batch=B, n_frames=n_frames)  # 3x3 conv-BN-ReLU
             context = self.depth_net[3](hidden)
         h, w = hidden.shape[-2:]
         context = context.reshape(B, N, self.lift_channels, h, w)
@@ -267,8 +290,9 @@ class LSSEncoder(nn.Module):
                 M = N // n_frames
                 stereo_points = frustum_points(K[:, : N - M], T_ego_cam[:, : N - M], (H, W),
                                                tuple(stereo.shape[-2:]), self.depths, self.cells)
-        logits = self.stereo(hidden, stereo, stereo_points, K, T_ego_cam, (H, W), n_frames, B)
-        return logits.softmax(dim=2), context, points
+        q = self.stereo.probabilities(stereo, stereo_points, K, T_ego_cam, (H, W), n_frames, B)
+        logits = self.by_keyframe(self.stereo.logits, hidden, q, batch=B, n_frames=n_frames)
+        return logits.view(B, N, self.n_depth, h, w).softmax(dim=2), context, points
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T_ego_cam: torch.Tensor, n_frames: int = 1,
                 return_depth: bool = False, camera: Optional[torch.Tensor] = None):

@@ -112,6 +112,29 @@ class BEVStereoDepth(nn.Module):
             raise ValueError(f"model.stereo_validity must be one of {', '.join(STEREO_VALIDITY)}, got {validity!r}")
         self.n_depth, self.cells, self.validity = D, cells, validity
 
+    def probabilities(self, stereo: torch.Tensor, points: Optional[torch.Tensor], K: Optional[torch.Tensor],
+                      T_ego_cam: Optional[torch.Tensor], image_hw: tuple[int, int], n_frames: int, batch: int
+                      ) -> torch.Tensor:
+        """q [B N, D, h4, w4] of :meth:`forward` (0 for the oldest keyframe, or without ``points``)."""
+        BN, _, h4, w4 = stereo.shape
+        B, N, D = batch, BN // batch, self.n_depth
+        q = torch.zeros(B, N, D, h4, w4, dtype=torch.float32, device=stereo.device)
+        if n_frames >= 2 and points is not None:
+            M = N // n_frames  # cameras per keyframe
+            f = stereo.view(B, N, -1, h4, w4)
+            q[:, : N - M] = sad_cost_probabilities(f[:, : N - M], f[:, M:], points, K[:, M:], T_ego_cam[:, M:],
+                                                   image_hw, cells=self.cells, validity=self.validity)
+        return q.flatten(0, 1)
+
+    def logits(self, hidden: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """Depth logits [B N, D, h, w] of hidden features [B N, c, h, w] and probabilities q [B N, D, h4, w4]: Q,
+        the three BasicBlocks and the logit conv."""
+        h, w = hidden.shape[-2:]
+        cost = self.cost_net(q.to(hidden.dtype))
+        if cost.shape[-2:] != (h, w):  # an input size that is no multiple of the backbone's strides
+            cost = F.interpolate(cost, size=(h, w), mode="bilinear", align_corners=False)
+        return self.depth_conv(torch.cat([hidden, cost], dim=1))
+
     def forward(self, hidden: torch.Tensor, stereo: torch.Tensor, points: Optional[torch.Tensor],
                 K: Optional[torch.Tensor], T_ego_cam: Optional[torch.Tensor], image_hw: tuple[int, int],
                 n_frames: int, batch: int) -> torch.Tensor:
@@ -121,15 +144,5 @@ class BEVStereoDepth(nn.Module):
         points [B, N - N / F, D, h4, w4, 3] of all cameras but the oldest keyframe's, at the stride-4 cells (None,
         or ``n_frames`` 1: a zero cost volume everywhere)."""
         BN, _, h, w = hidden.shape
-        B, N, D = batch, BN // batch, self.n_depth
-        h4, w4 = stereo.shape[-2:]
-        q = torch.zeros(B, N, D, h4, w4, dtype=torch.float32, device=hidden.device)
-        if n_frames >= 2 and points is not None:
-            M = N // n_frames  # cameras per keyframe
-            f = stereo.view(B, N, -1, h4, w4)
-            q[:, : N - M] = sad_cost_probabilities(f[:, : N - M], f[:, M:], points, K[:, M:], T_ego_cam[:, M:],
-                                                   image_hw, cells=self.cells, validity=self.validity)
-        cost = self.cost_net(q.flatten(0, 1).to(hidden.dtype))
-        if cost.shape[-2:] != (h, w):  # an input size that is no multiple of the backbone's strides
-            cost = F.interpolate(cost, size=(h, w), mode="bilinear", align_corners=False)
-        return self.depth_conv(torch.cat([hidden, cost], dim=1)).view(B, N, D, h, w)
+        q = self.probabilities(stereo, points, K, T_ego_cam, image_hw, n_frames, batch)
+        return self.logits(hidden, q).view(batch, BN // batch, self.n_depth, h, w)

@@ -103,6 +103,36 @@ def test_concat_fusion_stacks_the_current_volume_and_the_previous_one_without_gr
     assert load_config("paper").model.temporal_fusion == "concat" and load_config("cpu").model.temporal_fusion == "mean"
 
 
+@pytest.mark.parametrize("fusion", ["concat", "mean"])
+def test_with_concat_each_keyframe_is_its_own_batch_norm_batch_in_training(fusion):
+    """BEVDet4D runs each keyframe's backbone, neck and depth net as a batch of its own (the earlier ones under
+    no_grad): in training mode the current keyframe's half of the volume does not depend on the earlier keyframe's
+    images, and equals that keyframe lifted alone; the batch-norm running statistics see each keyframe's batch. With
+    mean fusion the keyframes share one batch (the earlier images move the current half through the statistics)."""
+    net = _model(temporal_fusion=fusion).train()
+    enc, C = net.encoder, 8
+    K, T = _cams(3)
+    K2, T2 = torch.cat([K, K], dim=1), torch.cat([T, _cams(3, x=-1.0)[1]], dim=1)
+    g = torch.Generator().manual_seed(2)
+    images = torch.rand(1, 6, 3, 64, 176, generator=g)
+    other = images.clone()
+    other[:, 3:] = torch.rand(1, 3, 3, 64, 176, generator=g)
+    a = enc(images, K2, T2, n_frames=2)
+    b = enc(other, K2, T2, n_frames=2)
+    if fusion == "mean":
+        alone = (enc(images[:, :3], K, T) + enc(images[:, 3:], K2[:, 3:], T2[:, 3:])) / 2  # separate batches
+        assert not torch.allclose(a, alone, atol=1e-4) and not torch.allclose(a, b, atol=1e-4)
+        return
+    assert torch.allclose(a[:, :C], b[:, :C], atol=1e-6) and not torch.allclose(a[:, C:], b[:, C:], atol=1e-3)
+    assert torch.allclose(a[:, :C], enc(images[:, :3], K, T)[:, :C], atol=1e-6)
+    bn = next(m for m in enc.neck.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    seen = []
+    hook = bn.register_forward_hook(lambda m, i, o: seen.append(i[0].shape[0]))
+    enc(images, K2, T2, n_frames=2)
+    hook.remove()
+    assert seen == [3, 3]  # the earlier keyframe's 3 cameras, then the current one's
+
+
 def test_the_stereo_reference_keyframe_gives_its_cost_and_is_not_lifted():
     """model.stereo_reference_frame (BEVStereo4D's extra reference): with 3 input keyframes the volume is that of
     t and t-1 (concat: [V_t | V_{t-1}]), V_{t-1} with its stereo cost against t-2, so t-2's images change the
