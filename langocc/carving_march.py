@@ -8,7 +8,7 @@ For ray r (origin ``o_r``, unit direction ``u_r``) and the sample distances ``s_
 when ``0 <= ijk < shape``, flat index ``(i Y + j) Z + k``. Each such voxel becomes ``free``; with
 ``stop_at_occupied`` the ray stops at its first sample in an ``occupied`` voxel (that voxel stays as it is).
 
-The labels are those of :func:`langocc.lidar_carving.carve_free_blocked` (the tensor march) to the bit: the same
+The labels are those of the tensor march (:func:`langocc.lidar_carving.carve_free` with ``compiled=False``) to the bit: the same
 float32 operations in the same order, no fused multiply-add. A ray costs its own samples only (no block of
 samples past its stop), and no temporaries are made.
 """

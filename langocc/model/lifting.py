@@ -45,8 +45,8 @@ FRUSTUM_CELLS = ("centres", "corners")
 """``model.frustum_cells``: feature cells at the centres of the pixels they cover | BEVDet's corner-to-corner
 spread (:func:`cell_pixels`)."""
 
-__all__ = ["FRUSTUM_CELLS", "STEREO_COSTS", "TEMPORAL_FUSIONS", "cell_pixels", "depth_bin_centres", "frustum_points", "frustum_voxel_index",
-           "pool_frustum_to_voxels", "LSSEncoder"]
+__all__ = ["FRUSTUM_CELLS", "STEREO_COSTS", "TEMPORAL_FUSIONS", "cell_pixels", "depth_bin_centres", "frustum_points",
+           "frustum_voxel_index", "pool_frustum_to_voxels", "LSSEncoder"]
 
 
 def depth_bin_centres(depth_bins: tuple[float, float, float]) -> torch.Tensor:
@@ -58,7 +58,6 @@ def depth_bin_centres(depth_bins: tuple[float, float, float]) -> torch.Tensor:
     return d_min + step * torch.arange(n, dtype=torch.float32)
 
 
-@torch.no_grad()
 def cell_pixels(n_cells: int, n_pixels: int, cells: str = "centres", device=None) -> torch.Tensor:
     """Pixel coordinate of each of ``n_cells`` feature cells along an image side of ``n_pixels`` (float32):
 
@@ -73,6 +72,7 @@ def cell_pixels(n_cells: int, n_pixels: int, cells: str = "centres", device=None
     raise ValueError(f"model.frustum_cells must be one of {', '.join(FRUSTUM_CELLS)}, got {cells!r}")
 
 
+@torch.no_grad()
 def frustum_points(K: torch.Tensor, T_ego_cam: torch.Tensor, image_hw: tuple[int, int], feat_hw: tuple[int, int],
                    depths: torch.Tensor, cells: str = "centres") -> torch.Tensor:
     """Ego-frame points of every (camera, depth bin, feature cell): [B, N, D, h, w, 3].

@@ -15,10 +15,10 @@ and is *valid* when z > ``MIN_DEPTH`` and (u', v') lies inside the image, -0.5 <
 (``align_corners=False``) that is |g| <= 1 with ``g = (2 (u' + 0.5) / W - 1, 2 (v' + 0.5) / H - 1)``, the same for
 any feature stride. With ``model.frustum_cells: corners`` (BEVDet's cells, corner to corner) the coordinates are
 BEVStereo's ``g = (2 u' / (W - 1) - 1, 2 v' / (H - 1) - 1)``, sampled with ``align_corners=True``, and valid
-means 0 <= u' <= W - 1, 0 <= v' <= H - 1. The previous keyframe's stereo features F' [C, h, w] are sampled there bilinearly,
-``s_k = F'(g_k)`` (border values between the outer cell centres and the image edge; 0 where not valid), and the
-cost volume is the group-wise correlation (GwcNet) of the current cell's stereo feature f with them, C channels in
-G groups of C / G:
+means 0 <= u' <= W - 1, 0 <= v' <= H - 1. The previous keyframe's stereo features F' [C, h, w] are sampled there
+bilinearly, ``s_k = F'(g_k)`` (border values between the outer cell centres and the image edge; 0 where not
+valid), and the cost volume is the group-wise correlation (GwcNet) of the current cell's stereo feature f with
+them, C channels in G groups of C / G:
 
     c_{g,k}(i, j) = (G / C) sum_{c in group g} f_c(i, j) s_{k,c}(i, j)          ([B, N, G, D, h, w]; 0 where invalid)
 

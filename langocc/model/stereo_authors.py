@@ -81,7 +81,8 @@ def sad_cost_probabilities(current: torch.Tensor, previous: torch.Tensor, points
     B, N, C, h, w = current.shape
     cost = torch.zeros(B, N, points.shape[2], h, w, dtype=torch.float32, device=current.device)
     for c0 in range(0, C, group):
-        s = sample_features(previous[:, :, c0 : c0 + group], grid, None if theirs else valid, cells)  # (B, N, g, D, h, w)
+        # (B, N, g, D, h, w); BEVStereo's zero-padded samples, or ours with 0 where not valid
+        s = sample_features(previous[:, :, c0 : c0 + group], grid, None if theirs else valid, cells)
         cost += (current[:, :, c0 : c0 + group, None].float() - s.float()).abs().sum(dim=2)
     if theirs:
         valid = s[:, :, 0] != 0  # the last group's first channel
