@@ -189,7 +189,8 @@ def _fig(stat: Callable, n: int, digits: int = 1) -> str:
     return pct(_nan_none(stat(_all(n))), digits) + interval(intervals.bootstrap(stat, n), digits)
 
 
-def _diff(a: Callable, b: Callable, n: int, digits: int = 1) -> str:
+def paired_difference_text(a: Callable, b: Callable, n: int, digits: int = 1) -> str:
+    """``a - b`` in points with its paired 95 % interval over resampled scene indices (statistics of :class:`Row`)."""
     point = a(_all(n)) - b(_all(n))
     if not np.isfinite(point):
         return "-"
@@ -278,14 +279,14 @@ def results_markdown(selection: dict, evals: list[tuple[str, dict, dict]], comma
     for g, r in rows.items():
         if g[0] != "ours":
             continue
-        line = (f"- {label(g)}: IoU - ground height {_diff(r.occ(geometric_iou), r.ground_occ(geometric_iou), n)}, "
-                f"mIoU - ground height {_diff(r.occ(mean_iou), r.ground_occ(mean_iou), n, 2)}, "
-                f"mAP (v) - teacher projection {_diff(r.map_v(), r.proj(), n)}")
+        line = (f"- {label(g)}: IoU - ground height {paired_difference_text(r.occ(geometric_iou), r.ground_occ(geometric_iou), n)}, "
+                f"mIoU - ground height {paired_difference_text(r.occ(mean_iou), r.ground_occ(mean_iou), n, 2)}, "
+                f"mAP (v) - teacher projection {paired_difference_text(r.map_v(), r.proj(), n)}")
         for other in ("random weights", "no LiDAR in training"):
             b = rows.get((other, g[1], g[2]))
             if b is not None:
-                line += (f"; - {other}: IoU {_diff(r.occ(geometric_iou), b.occ(geometric_iou), n)}, mIoU "
-                         f"{_diff(r.occ(mean_iou), b.occ(mean_iou), n, 2)}, mAP (v) {_diff(r.map_v(), b.map_v(), n)}")
+                line += (f"; - {other}: IoU {paired_difference_text(r.occ(geometric_iou), b.occ(geometric_iou), n)}, mIoU "
+                         f"{paired_difference_text(r.occ(mean_iou), b.occ(mean_iou), n, 2)}, mAP (v) {paired_difference_text(r.map_v(), b.map_v(), n)}")
         parts.append(line)
     parts.append("")
 
@@ -310,7 +311,7 @@ def results_markdown(selection: dict, evals: list[tuple[str, dict, dict]], comma
         checks = [("mIoU >= 15", r.occ(mean_iou)(a) >= 0.15, pct(_nan_none(r.occ(mean_iou)(a)), 2)),
                   ("car IoU >= 30", np.isfinite(car) and car >= 0.30, pct(_nan_none(car))),
                   ("IoU above ground height", r.occ(geometric_iou)(a) > r.ground_occ(geometric_iou)(a),
-                   _diff(r.occ(geometric_iou), r.ground_occ(geometric_iou), n)),
+                   paired_difference_text(r.occ(geometric_iou), r.ground_occ(geometric_iou), n)),
                   (f"mAP (v) >= {need:.1f}x the teacher projection", np.isfinite(ratio) and ratio >= need, ratio_s)]
         parts.append(f"- {label(g)}: " + "; ".join(f"{what}: {'met' if ok else 'not met'} ({v})"
                                                    for what, ok, v in checks))
